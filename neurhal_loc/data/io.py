@@ -1,0 +1,99 @@
+"""Reading the files of RGB-D datasets: images, depth maps, small matrices. Every failure is a DatasetError."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import cv2
+import numpy as np
+from PIL import Image
+
+from ..errors import DatasetError
+from ..geometry import Size
+
+# Depth values that mean "no measurement" in uint16 depth PNGs (Kinect-style sensors use both).
+INVALID_DEPTH_VALUES = (0, 65535)
+
+
+def require_file(path: Path, what: str) -> Path:
+    if not path.is_file():
+        raise DatasetError(path, f"missing {what}")
+    return path
+
+
+def read_image_size(path: Path) -> Size:
+    """(width, height) from the file header, without decoding the pixels."""
+    require_file(path, "image file")
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except Exception as exc:  # PIL raises many types for bad headers
+        raise DatasetError(path, f"unreadable image ({type(exc).__name__}: {exc})") from None
+
+
+def read_color(path: Path, size: Size | None = None) -> np.ndarray:
+    """RGB uint8 image (H, W, 3), resized (area interpolation) to ``size`` if given."""
+    require_file(path, "image file")
+    with warnings.catch_warnings():
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise DatasetError(path, "unreadable image (corrupt, truncated or not an image)")
+    image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    if size is not None and (image.shape[1], image.shape[0]) != tuple(size):
+        image = cv2.resize(image, tuple(size), interpolation=cv2.INTER_AREA)
+    return image
+
+
+def read_depth(path: Path, depth_scale: float, size: Size | None = None) -> np.ndarray:
+    """Depth in metres (float32, NaN where invalid), resized (nearest) to ``size`` if given.
+
+    uint16 PNGs hold ``value * depth_scale`` metres, with 0 and 65535 invalid; float32 images
+    (TIFF/EXR) are taken as metres already.
+    """
+    require_file(path, "depth file")
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise DatasetError(path, "unreadable depth image (corrupt, truncated or not an image)")
+    if raw.ndim != 2:
+        raise DatasetError(path, f"depth image has {raw.shape[2]} channels, expected a single-channel uint16 image")
+    if raw.dtype == np.uint16:
+        depth = raw.astype(np.float32) * np.float32(depth_scale)
+        depth[np.isin(raw, INVALID_DEPTH_VALUES)] = np.nan
+    elif raw.dtype == np.float32:
+        depth = raw.copy()
+        depth[~np.isfinite(depth) | (depth <= 0)] = np.nan
+    else:
+        raise DatasetError(path, f"depth image is {raw.dtype}, expected uint16 (or float32 metres)")
+    return depth if size is None else resize_depth(depth, size)
+
+
+def resize_depth(depth: np.ndarray, size: Size) -> np.ndarray:
+    """Nearest-neighbour resize, so that no depth is invented across discontinuities or holes."""
+    if (depth.shape[1], depth.shape[0]) == tuple(size):
+        return depth
+    return cv2.resize(depth, tuple(size), interpolation=cv2.INTER_NEAREST)
+
+
+def read_matrix(path: Path, shape: tuple[int, int], what: str) -> np.ndarray:
+    """A whitespace-separated matrix file; a flat file of the right length is reshaped."""
+    require_file(path, what)
+    try:
+        values = np.loadtxt(path, dtype=np.float64, ndmin=1).reshape(-1)
+    except ValueError as exc:
+        raise DatasetError(path, f"{what} is not a whitespace-separated matrix ({exc})") from None
+    if values.size != shape[0] * shape[1]:
+        raise DatasetError(path, f"{what} has {values.size} numbers, expected {shape[0]}x{shape[1]}")
+    return values.reshape(shape)
+
+
+def depth_size_problem(color_size: Size, depth_size: Size, tol: float = 0.02) -> str | None:
+    """Why a depth map cannot be the colour image resized, or None if its aspect agrees within ``tol``."""
+    sx = depth_size[0] / color_size[0]
+    sy = depth_size[1] / color_size[1]
+    if abs(sx - sy) > tol * max(sx, sy):
+        return (
+            f"depth size {depth_size[0]}x{depth_size[1]} does not match colour size "
+            f"{color_size[0]}x{color_size[1]} after scaling"
+        )
+    return None

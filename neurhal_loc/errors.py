@@ -1,0 +1,18 @@
+"""The one error type for bad input: it always names the file and what is wrong with it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class DatasetError(ValueError):
+    """Bad or missing input data.
+
+    ``path`` is the offending file or folder and ``problem`` a short sentence a user can act on.
+    Readers raise it for fatal problems and collect it for per-frame problems (see ``Dataset.problems``).
+    """
+
+    def __init__(self, path: str | Path | None, problem: str):
+        self.path = Path(path) if path is not None else None
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)
