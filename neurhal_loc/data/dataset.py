@@ -54,6 +54,11 @@ class Dataset:
                 paths[p.problem].append(str(p.path))
         return [(problem, n, paths[problem]) for problem, n in counts.most_common()]
 
+    def log_problems(self) -> None:
+        """One warning per kind of problem, with a count and an example."""
+        for problem, n, examples in self.problem_summary(1):
+            logger.warning("%s: skipped %d frame(s): %s (e.g. %s)", self.root, n, problem, examples[0])
+
     def raise_if_empty(self) -> None:
         if not self.frames:
             detail = "; ".join(f"{n}x {p} (e.g. {ex[0]})" for p, n, ex in self.problem_summary(1))
@@ -69,5 +74,5 @@ def collect_frames(items: list, build: Callable[[object], Frame]) -> tuple[list[
             frames.append(build(item))
         except DatasetError as err:
             problems.append(err)
-            logger.warning("skipping frame: %s", err)
+            logger.debug("skipping frame: %s", err)
     return frames, problems

@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import DatasetError
-from ..geometry import intrinsics_matrix, invert_pose, make_pose, qvec_to_rotmat
+from ..geometry import invert_pose, make_pose, qvec_to_rotmat
 from . import io
 from .dataset import Dataset, collect_frames
 from .frame import checked_intrinsics, checked_pose, make_frame
@@ -352,4 +352,5 @@ def load_dataset(root: str | Path, layout: str | None = None, intrinsics=None) -
         raise DatasetError(root, f"unknown layout {layout!r}; known: {', '.join(READERS)}")
     dataset = READERS[layout](root, intrinsics=intrinsics)
     dataset.raise_if_empty()
+    dataset.log_problems()
     return dataset

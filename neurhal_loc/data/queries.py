@@ -89,4 +89,5 @@ def load_queries(images_root: str | Path, intrinsics_list: str | Path) -> Datase
     frames, problems = collect_frames(list(cameras.items()), build)
     dataset = Dataset(images_root, "queries", frames, problems)
     dataset.raise_if_empty()
+    dataset.log_problems()
     return dataset

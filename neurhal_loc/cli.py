@@ -1,0 +1,190 @@
+"""The ``neurhal-loc`` command line: one thin click command per stage; the work lives in the modules."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import click
+import numpy as np
+from rich.console import Console
+from rich.logging import RichHandler
+from rich.table import Table
+
+from . import __version__
+from .errors import DatasetError
+
+console = Console()
+logger = logging.getLogger("neurhal_loc")
+
+
+def _setup_logging(verbose: int) -> None:
+    level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
+    logging.basicConfig(
+        level=level,
+        format="%(message)s",
+        handlers=[RichHandler(console=Console(stderr=True), show_path=verbose > 1, markup=False)],
+        force=True,
+    )
+
+
+def _parse_intrinsics(value: str | None) -> tuple[float, ...] | None:
+    if value is None:
+        return None
+    try:
+        numbers = tuple(float(v) for v in value.replace(",", " ").split())
+    except ValueError:
+        raise click.BadParameter(f"expected fx,fy,cx,cy, got {value!r}") from None
+    if len(numbers) != 4:
+        raise click.BadParameter(f"expected 4 numbers fx,fy,cx,cy, got {len(numbers)}")
+    return numbers
+
+
+def _parse_size(value: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"expected WIDTHxHEIGHT, got {value!r}") from None
+    if w <= 0 or h <= 0:
+        raise click.BadParameter(f"size must be positive, got {value!r}")
+    return w, h
+
+
+class NeurhalGroup(click.Group):
+    """Turns a DatasetError into one clear line and exit code 2, never a traceback."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except DatasetError as err:
+            console.print(f"[bold red]error:[/] {err}", highlight=False)
+            sys.exit(2)
+
+
+@click.group(cls=NeurhalGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="neurhal-loc")
+@click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
+def main(verbose: int) -> None:
+    """neurhal-loc: relocalize low-overlap queries against RGB-D references."""
+    _setup_logging(verbose)
+
+
+# ---------------------------------------------------------------------------------------------
+# dataset
+
+
+@main.group()
+def dataset() -> None:
+    """Inspect RGB-D datasets and make synthetic ones."""
+
+
+LAYOUT_CHOICE = click.Choice(["7scenes", "scannet", "tum", "dvmvs", "manifest"])
+
+
+@dataset.command("info")
+@click.argument("root", type=click.Path(path_type=Path))
+@click.option("--layout", type=LAYOUT_CHOICE, default=None, help="Layout to read (default: detected).")
+@click.option("--intrinsics", default=None, help="fx,fy,cx,cy overriding the layout's intrinsics.")
+@click.option("--max-frames", type=int, default=None, help="Decode only this many frames, evenly spread.")
+@click.option("--overlap", "overlap_size", default=None, metavar="WxH",
+              help="Also histogram the visual overlap of all pairs, computed at this depth resolution (e.g. 160x120).")
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+def dataset_info(root: Path, layout, intrinsics, max_frames, overlap_size, as_json) -> None:
+    """Print what the dataset in ROOT holds and warn about its problems."""
+    import json
+
+    from .data import load_dataset
+    from .data.inspect import inspect_dataset
+
+    ds = load_dataset(root, layout, _parse_intrinsics(intrinsics))
+    report = inspect_dataset(ds, max_frames)
+    histogram = _overlap_histogram(ds, _parse_size(overlap_size)) if overlap_size else None
+    if as_json:
+        doc = asdict(report)
+        if histogram is not None:
+            doc["overlap_histogram"] = histogram
+        click.echo(json.dumps(doc, indent=1))
+        return
+    _print_report(report, histogram)
+
+
+def _overlap_histogram(ds, size: tuple[int, int]) -> list[dict]:
+    from .covisibility import covisibility_ratios, load_for_covisibility, overlap_matrix
+
+    frames = [f for f in ds if f.has_depth and f.has_pose]
+    if len(frames) < 2:
+        return []
+    cell = max(2, round(16 * size[0] / frames[0].image_size[0]))  # the 16 px grid at full resolution
+    overlap = overlap_matrix(covisibility_ratios(*load_for_covisibility(frames, size), cell=cell))
+    values = overlap[np.triu_indices(len(frames), 1)]
+    edges = [0.0, 0.02, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 1.0001]
+    counts, _ = np.histogram(values, edges)
+    return [{"from": lo, "to": min(hi, 1.0), "pairs": int(n)} for lo, hi, n in zip(edges[:-1], edges[1:], counts)]
+
+
+def _print_report(report, histogram) -> None:
+    table = Table(title=f"{report.root}", show_header=False, title_justify="left")
+    table.add_column(style="bold")
+    table.add_column()
+    fmt = lambda v, unit="": "-" if v is None else f"{v:.3g}{unit}"  # noqa: E731
+    table.add_row("layout", report.layout)
+    table.add_row("frames", f"{report.frames} ({report.with_depth} with depth, {report.with_pose} with pose)")
+    table.add_row("image size", ", ".join(f"{s} ({n})" for s, n in report.image_sizes.items()))
+    table.add_row("depth size", ", ".join(f"{s} ({n})" for s, n in report.depth_sizes.items()) or "-")
+    if report.focal_px:
+        table.add_row("focal (px)", f"fx {report.focal_px[0]:.1f}, fy {report.focal_px[1]:.1f}")
+    table.add_row("depth range", f"{fmt(report.depth_min_m, ' m')} .. {fmt(report.depth_max_m, ' m')} "
+                                 f"(median {fmt(report.depth_median_m, ' m')})")
+    table.add_row("invalid depth", "-" if report.invalid_depth_share is None else f"{report.invalid_depth_share:.1%}")
+    if report.pose_span_m:
+        span = " x ".join(f"{v:.2f}" for v in report.pose_span_m)
+        table.add_row("pose span", f"{span} m (camera centres), path {report.path_length_m:.2f} m")
+    table.add_row("decoded", f"{report.frames_checked} of {report.frames} frames")
+    console.print(table)
+    if histogram:
+        h = Table(title="visual overlap of all pairs", title_justify="left")
+        h.add_column("overlap")
+        h.add_column("pairs", justify="right")
+        for row in histogram:
+            h.add_row(f"{row['from']:.2f}-{row['to']:.2f}", str(row["pairs"]))
+        console.print(h)
+    for w in report.warnings:
+        console.print(f"[yellow]warning:[/] {w}", highlight=False)
+    if report.problems:
+        p = Table(title="problems", title_justify="left")
+        p.add_column("count", justify="right")
+        p.add_column("problem")
+        p.add_column("examples")
+        for problem, n, examples in report.problems:
+            p.add_row(str(n), problem, "\n".join(examples))
+        console.print(p)
+
+
+@dataset.command("synth")
+@click.argument("out_dir", type=click.Path(path_type=Path))
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--frames", type=int, default=50, show_default=True)
+@click.option("--size", "size", default="320x240", show_default=True, metavar="WxH")
+def dataset_synth(out_dir: Path, seed: int, frames: int, size: str) -> None:
+    """Render a synthetic RGB-D room (7-Scenes layout) into OUT_DIR."""
+    import time
+
+    from .data.synthetic import SceneConfig, SyntheticScene
+
+    width, height = _parse_size(size)
+    if frames < 2:
+        raise click.BadParameter("a scene needs at least 2 frames", param_hint="--frames")
+    start = time.perf_counter()
+    scene = SyntheticScene.generate(seed, SceneConfig(frames=frames, width=width, height=height))
+    with console.status(f"rendering {frames} frames at {width}x{height}"):
+        scene.write(out_dir)
+    console.print(
+        f"wrote {frames} frames ({len(scene.boxes)} occluders, room "
+        f"{' x '.join(f'{v:.1f}' for v in scene.room)} m) to {out_dir} in {time.perf_counter() - start:.1f} s"
+    )
+
+
+if __name__ == "__main__":
+    main()
