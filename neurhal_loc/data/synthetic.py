@@ -338,13 +338,23 @@ def _look_pose(p: np.ndarray) -> np.ndarray:
 
 
 def _place_boxes(rng: np.random.Generator, room: np.ndarray, path_xy: np.ndarray, n: int) -> np.ndarray:
-    """Boxes on the floor that keep clear of the camera path (0.35 m) and of each other."""
+    """Boxes on the floor that keep clear of the camera path (0.35 m) and of each other.
+
+    A third of them stand inside the camera loop, tall, so that views across the room are occluded.
+    """
     boxes = []
-    for _ in range(400):
+    n_central = max(1, n // 3)
+    for attempt in range(600):
         if len(boxes) == n:
             break
-        size = np.array([rng.uniform(0.3, 1.3), rng.uniform(0.3, 1.3), rng.uniform(0.4, min(2.2, room[2] - 0.3))])
-        lo_xy = rng.uniform([0.05, 0.05], room[:2] - size[:2] - 0.05)
+        central = len(boxes) < n_central and attempt < 300
+        if central:
+            size = np.array([rng.uniform(0.3, 0.8), rng.uniform(0.3, 0.8), rng.uniform(1.0, min(2.2, room[2] - 0.3))])
+            centre = room[:2] / 2 + rng.uniform(-0.15, 0.15, 2) * room[:2]
+            lo_xy = np.clip(centre - size[:2] / 2, 0.05, room[:2] - size[:2] - 0.05)
+        else:
+            size = np.array([rng.uniform(0.3, 1.3), rng.uniform(0.3, 1.3), rng.uniform(0.4, min(2.2, room[2] - 0.3))])
+            lo_xy = rng.uniform([0.05, 0.05], room[:2] - size[:2] - 0.05)
         lo = np.array([lo_xy[0], lo_xy[1], 0.0])
         hi = lo + size
         margin = 0.35
