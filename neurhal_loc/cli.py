@@ -153,13 +153,11 @@ def _print_report(report, histogram) -> None:
     for w in report.warnings:
         console.print(f"[yellow]warning:[/] {w}", highlight=False)
     if report.problems:
-        p = Table(title="problems", title_justify="left")
-        p.add_column("count", justify="right")
-        p.add_column("problem")
-        p.add_column("examples")
+        console.print("[bold]problems[/] (count, problem, example files):")
         for problem, n, examples in report.problems:
-            p.add_row(str(n), problem, "\n".join(examples))
-        console.print(p)
+            console.print(f"  {n:>5}  {problem}", highlight=False, soft_wrap=True)
+            for example in examples:
+                console.print(f"         {example}", highlight=False, soft_wrap=True)
 
 
 @dataset.command("synth")

@@ -60,9 +60,16 @@ class Dataset:
             logger.warning("%s: skipped %d frame(s): %s (e.g. %s)", self.root, n, problem, examples[0])
 
     def raise_if_empty(self) -> None:
-        if not self.frames:
-            detail = "; ".join(f"{n}x {p} (e.g. {ex[0]})" for p, n, ex in self.problem_summary(1))
-            raise DatasetError(self.root, f"no usable frame in this {self.layout} dataset" + (f": {detail}" if detail else ""))
+        """DatasetError when no frame is usable; a single cause is raised naming its own file."""
+        if self.frames:
+            return
+        summary = self.problem_summary(1)
+        if len(summary) == 1:
+            problem, n, _ = summary[0]
+            first = self.problems[0]
+            raise DatasetError(first.path, problem + (f" (and {n - 1} more frame(s) like it)" if n > 1 else ""))
+        detail = "; ".join(f"{n}x {p} (e.g. {ex[0]})" for p, n, ex in summary)
+        raise DatasetError(self.root, f"no usable frame in this {self.layout} dataset" + (f": {detail}" if detail else ""))
 
 
 def collect_frames(items: list, build: Callable[[object], Frame]) -> tuple[list[Frame], list[DatasetError]]:

@@ -1,0 +1,137 @@
+"""Each named bad input gives a DatasetError that names the file and the problem."""
+
+import shutil
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from neurhal_loc.cli import main
+from neurhal_loc.data import load_dataset, load_queries
+from neurhal_loc.errors import DatasetError
+
+
+@pytest.fixture
+def scene_copy(small_scene_dir, tmp_path):
+    dst = tmp_path / "room"
+    shutil.copytree(small_scene_dir, dst)
+    return dst
+
+
+def only_problem(ds, path_name):
+    matches = [p for p in ds.problems if p.path is not None and p.path.name == path_name]
+    assert len(matches) == 1, [str(p) for p in ds.problems]
+    return matches[0]
+
+
+def test_missing_depth_file(scene_copy):
+    (scene_copy / "frame-000003.depth.png").unlink()
+    ds = load_dataset(scene_copy)
+    assert "missing depth file" in only_problem(ds, "frame-000003.depth.png").problem
+    assert "frame-000003.color.png" not in ds
+
+
+def test_unreadable_image(scene_copy):
+    (scene_copy / "frame-000004.color.png").write_bytes(b"not a png at all")
+    ds = load_dataset(scene_copy)
+    assert "unreadable image" in only_problem(ds, "frame-000004.color.png").problem
+
+
+def test_truncated_image_is_found_when_decoded(scene_copy):
+    path = scene_copy / "frame-000005.color.png"
+    path.write_bytes(path.read_bytes()[:200])  # header intact, pixels cut
+    ds = load_dataset(scene_copy)
+    with pytest.raises(DatasetError, match="frame-000005.color.png: unreadable image"):
+        ds["frame-000005.color.png"].load_color()
+
+
+def test_depth_size_not_matching_colour(scene_copy):
+    import cv2
+
+    cv2.imwrite(str(scene_copy / "frame-000006.depth.png"), np.full((50, 160), 1000, np.uint16))
+    ds = load_dataset(scene_copy)
+    assert "does not match colour size 160x120" in only_problem(ds, "frame-000006.depth.png").problem
+
+
+def test_depth_of_wrong_type(scene_copy):
+    import cv2
+
+    cv2.imwrite(str(scene_copy / "frame-000007.depth.png"), np.full((120, 160, 3), 100, np.uint8))
+    ds = load_dataset(scene_copy)
+    with pytest.raises(DatasetError, match="frame-000007.depth.png: depth image has 3 channels"):
+        ds["frame-000007.color.png"].load_depth()
+
+
+def test_non_rigid_pose(scene_copy):
+    np.savetxt(scene_copy / "frame-000008.pose.txt", np.diag([2.0, 1.0, 1.0, 1.0]))
+    np.savetxt(scene_copy / "frame-000009.pose.txt", np.full((4, 4), np.nan))
+    (scene_copy / "frame-000010.pose.txt").write_text("1 0 0\n0 1 0\n")
+    ds = load_dataset(scene_copy)
+    assert "not orthonormal" in only_problem(ds, "frame-000008.pose.txt").problem
+    assert "inf or NaN" in only_problem(ds, "frame-000009.pose.txt").problem
+    assert "expected 4x4" in only_problem(ds, "frame-000010.pose.txt").problem
+
+
+def test_missing_or_zero_intrinsics(scene_copy):
+    (scene_copy / "camera-intrinsics.txt").unlink()
+    with pytest.raises(DatasetError, match="camera-intrinsics.txt: missing intrinsics"):
+        load_dataset(scene_copy)
+    np.savetxt(scene_copy / "camera-intrinsics.txt", np.array([[0, 0, 80], [0, 0, 60], [0, 0, 1.0]]))
+    with pytest.raises(DatasetError, match="non-positive focal length"):
+        load_dataset(scene_copy)
+    # an explicit override rescues a dataset without intrinsics
+    assert len(load_dataset(scene_copy, intrinsics=(140, 140, 79.5, 59.5))) > 0
+
+
+def test_not_a_dataset(tmp_path):
+    with pytest.raises(DatasetError, match="no known dataset layout"):
+        load_dataset(tmp_path)
+    with pytest.raises(DatasetError, match="does not exist"):
+        load_dataset(tmp_path / "nowhere")
+
+
+def test_dvmvs_pose_count_mismatch(tmp_path, small_scene_dir):
+    root = tmp_path / "dvmvs"
+    (root / "images").mkdir(parents=True)
+    (root / "depth").mkdir()
+    shutil.copy(small_scene_dir / "frame-000000.color.png", root / "images" / "00000.png")
+    shutil.copy(small_scene_dir / "frame-000000.depth.png", root / "depth" / "00000.png")
+    np.savetxt(root / "K.txt", np.array([[140, 0, 79.5], [0, 140, 59.5], [0, 0, 1.0]]))
+    (root / "poses.txt").write_text(" ".join(["1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1"] * 1) + "\n" + "1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1\n")
+    with pytest.raises(DatasetError, match="poses.txt: has 2 poses for 1 images"):
+        load_dataset(root)
+
+
+def test_query_list_errors(small_scene_dir, tmp_path):
+    lst = tmp_path / "q.txt"
+    lst.write_text("frame-000000.color.png OPENCV 160 120 140 140 80 60 0.1 0 0 0\n")
+    with pytest.raises(DatasetError, match="q.txt: line 1 .*non-zero distortion"):
+        load_queries(small_scene_dir, lst)
+    lst.write_text("frame-000000.color.png PINHOLE 320 240 140 140 80 60\n")
+    with pytest.raises(DatasetError, match="image is 160x120 but q.txt gives 320x240"):
+        load_queries(small_scene_dir, lst)
+    lst.write_text("missing.png PINHOLE 160 120 140 140 80 60\n")
+    with pytest.raises(DatasetError, match="missing.png: missing image file"):
+        load_queries(small_scene_dir, lst)
+
+
+def test_dataset_info_reports_every_problem(scene_copy):
+    (scene_copy / "frame-000003.depth.png").unlink()
+    (scene_copy / "frame-000004.color.png").write_bytes(b"garbage")
+    np.savetxt(scene_copy / "frame-000008.pose.txt", np.diag([2.0, 1.0, 1.0, 1.0]))
+    path = scene_copy / "frame-000011.color.png"
+    path.write_bytes(path.read_bytes()[:200])
+    result = CliRunner().invoke(main, ["dataset", "info", str(scene_copy)])
+    assert result.exit_code == 0, result.output
+    out = " ".join(result.output.split())
+    for fragment in ("missing depth file", "unreadable image", "not orthonormal", "frame-000003.depth.png",
+                     "frame-000004.color.png", "frame-000008.pose.txt", "frame-000011.color.png"):
+        assert fragment in out, fragment
+    assert "4 file(s) have problems" in out
+
+
+def test_cli_error_is_one_clear_line(tmp_path):
+    result = CliRunner().invoke(main, ["dataset", "info", str(tmp_path / "nowhere")])
+    assert result.exit_code == 2
+    assert "error:" in result.output and "does not exist" in result.output
+    assert "Traceback" not in result.output
