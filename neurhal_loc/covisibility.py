@@ -85,31 +85,34 @@ def _labels_batch(
     ``target_depths`` (B, h, w) are hole-filled depth maps, ``K_targets`` (B, 3, 3) their intrinsics.
     """
     B, h, w = target_depths.shape
-    R, t = targets_from_src[:, :3, :3], targets_from_src[:, :3, 3]
-    X_t = np.einsum("bij,nj->bni", R, X_src) + t[:, None, :]
+    # float32: labels need ~1e-3 relative precision, and half the memory traffic is twice the speed.
+    X_src = X_src.astype(np.float32)
+    R, t = targets_from_src[:, :3, :3].astype(np.float32), targets_from_src[:, :3, 3].astype(np.float32)
+    K_targets = K_targets.astype(np.float32)
+    # Dense (B, N) arrays and batched matmuls throughout: einsum was 70% of the time here.
+    X_t = np.matmul(X_src, np.swapaxes(R, 1, 2)) + t[:, None, :]
     z = X_t[..., 2]
     f = np.stack([K_targets[:, 0, 0], K_targets[:, 1, 1]], -1)[:, None, :]
     c = K_targets[:, None, :2, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = X_t[..., :2] / z[..., None] * f + c
-    ix = np.rint(uv[..., 0])
-    iy = np.rint(uv[..., 1])
-    inside = (z > 1e-6) & (ix >= 0) & (ix <= w - 1) & (iy >= 0) & (iy <= h - 1)
-    labels = np.full((B, X_src.shape[0]), Label.OUTPAINTED, dtype=np.int8)
-
+        ix = np.rint(uv[..., 0])
+        iy = np.rint(uv[..., 1])
+        inside = (z > 1e-6) & (ix >= 0) & (ix <= w - 1) & (iy >= 0) & (iy <= h - 1)
     b, n = np.nonzero(inside)
-    d_t = target_depths[b, iy[b, n].astype(np.intp), ix[b, n].astype(np.intp)]
-    z_in = z[b, n]
-    # Cycle: lift the target pixel with the target's depth and bring it back to the source.
-    rays = (uv[b, n] - c[b, 0]) / f[b, 0]
-    X_back_t = np.concatenate([rays * d_t[:, None], d_t[:, None]], -1)
-    src_from_t = invert_pose(targets_from_src)[b]
-    X_back = np.einsum("kij,kj->ki", src_from_t[:, :3, :3], X_back_t) + src_from_t[:, :3, 3]
+    d_t = np.full(z.shape, np.nan, dtype=np.float32)
+    d_t[b, n] = target_depths[b, iy[b, n].astype(np.intp), ix[b, n].astype(np.intp)]
+    # Cycle: lift the target pixel with the target's depth and bring it back to the source
+    # (x_src = R^T (x_t - t), i.e. (x_t - t) @ R in row form).
+    rays = (uv - c) / f
+    X_back_t = np.concatenate([rays * d_t[..., None], d_t[..., None]], -1)
+    X_back = np.matmul(X_back_t - t[:, None, :], R)
     with np.errstate(divide="ignore", invalid="ignore"):
-        uv_back = X_back[:, :2] / X_back[:, 2:3] * np.array([K_src[0, 0], K_src[1, 1]]) + K_src[:2, 2]
-        cycle_err = np.linalg.norm(uv_back - points_src[n], axis=-1)
-        ok = (np.abs(d_t - z_in) <= depth_tolerance * z_in) & (cycle_err <= max(cycle_tolerance * src_width, 1.0))
-    labels[b, n] = np.where(ok, Label.IDENTIFIED, Label.INPAINTED)
+        uv_back = X_back[..., :2] / X_back[..., 2:3] * np.float32([K_src[0, 0], K_src[1, 1]]) + K_src[:2, 2].astype(np.float32)
+        diff = uv_back - points_src[None].astype(np.float32)
+        cycle_err = np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2)
+        ok = (np.abs(d_t - z) <= depth_tolerance * z) & (cycle_err <= max(cycle_tolerance * src_width, 1.0))
+    labels = np.where(inside, np.where(ok, Label.IDENTIFIED, Label.INPAINTED), Label.OUTPAINTED).astype(np.int8)
     return labels
 
 
