@@ -184,5 +184,54 @@ def dataset_synth(out_dir: Path, seed: int, frames: int, size: str) -> None:
     )
 
 
+# ---------------------------------------------------------------------------------------------
+# train and model
+
+
+@main.command("train")
+@click.option("--config", "config_path", required=True, type=click.Path(path_type=Path), help="Training config (.toml or .yaml).")
+@click.option("--output", required=True, type=click.Path(path_type=Path), help="Run folder: checkpoints, logs, cache.")
+@click.option("--resume", is_flag=True, help="Continue the run in --output from its last checkpoint.")
+def train_command(config_path: Path, output: Path, resume: bool) -> None:
+    """Train NeurHal from random initialisation with the NRE loss."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from .train.config import load_config
+    from .train.loop import train
+
+    config = load_config(config_path)
+    columns = [TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+               TimeRemainingColumn()]
+    with Progress(*columns, console=console, transient=False) as bar:
+        task = bar.add_task("train", total=config.optim.epochs * config.optim.steps_per_epoch, info="preparing data")
+
+        def progress(row: dict) -> None:
+            info = f"epoch {row['epoch']:.2f}  loss {row['loss']:.3f}  lr {row['lr']:.2e}  {1 / max(row['seconds'], 1e-9):.2f} steps/s"
+            bar.update(task, completed=row["step"] + 1, info=info)
+
+        best = train(config, output, resume=resume, progress=progress)
+    console.print(f"best checkpoint: {best}")
+
+
+@main.group()
+def model() -> None:
+    """The NeurHal network."""
+
+
+@model.command("params")
+@click.option("--dim", type=int, default=384, show_default=True)
+@click.option("--cross-layers", type=int, default=4, show_default=True)
+def model_params(dim: int, cross_layers: int) -> None:
+    """Print the parameter count per block (the paper's configuration by default: 11.7 M)."""
+    from .model.neurhal import NeurHal, NeurHalConfig, parameter_counts
+
+    table = Table(title=f"NeurHal parameters (dim {dim}, k = {cross_layers})", title_justify="left")
+    table.add_column("block")
+    table.add_column("parameters", justify="right")
+    for block, n in parameter_counts(NeurHal(NeurHalConfig(dim=dim, cross_layers=cross_layers))).items():
+        table.add_row(block, f"{n / 1e6:.2f} M" if n >= 1e6 else f"{n / 1e3:.0f} K")
+    console.print(table)
+
+
 if __name__ == "__main__":
     main()

@@ -1,0 +1,51 @@
+"""The NRE loss of the paper's eq. (2), and the per-keypoint map read-outs it rests on."""
+
+from __future__ import annotations
+
+import torch
+
+
+def read_log_maps(log_maps: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+    """Bilinear interpolation of log maps (B, N, H, W) at continuous cells (B, N, 2) = (x, y).
+
+    Interpolating *after* the log, as the paper specifies. Cells must lie inside [0, W-1] x [0, H-1].
+    """
+    B, N, H, W = log_maps.shape
+    x = cells[..., 0].clamp(0, W - 1)
+    y = cells[..., 1].clamp(0, H - 1)
+    x0 = x.floor().clamp(max=W - 2).long()
+    y0 = y.floor().clamp(max=H - 2).long()
+    fx, fy = x - x0, y - y0
+    flat = log_maps.reshape(B, N, H * W)
+
+    def at(yy, xx):
+        return flat.gather(2, (yy * W + xx).unsqueeze(-1)).squeeze(-1)
+
+    return (
+        at(y0, x0) * (1 - fx) * (1 - fy)
+        + at(y0, x0 + 1) * fx * (1 - fy)
+        + at(y0 + 1, x0) * (1 - fx) * fy
+        + at(y0 + 1, x0 + 1) * fx * fy
+    )
+
+
+def inside_plane(cells: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """(B, N) whether cells can be read bilinearly inside a plane of ``size`` = (W, H); NaN is outside."""
+    W, H = size
+    x, y = cells[..., 0], cells[..., 1]
+    return (x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)
+
+
+def nre_loss(log_maps: torch.Tensor, cells: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, dict[str, int]]:
+    """Mean NRE = -ln C_T(K_C omega(...)) over valid keypoints whose ground-truth correspondent lies in
+    the padded plane; those outside it (or behind the target camera, NaN cells) are excluded and counted.
+
+    Returns (loss, {"used": n, "outside": n}).
+    """
+    H, W = log_maps.shape[-2:]
+    ok = valid & inside_plane(cells, (W, H))
+    stats = {"used": int(ok.sum()), "outside": int((valid & ~ok).sum())}
+    if stats["used"] == 0:
+        return log_maps.sum() * 0.0, stats
+    nre = -read_log_maps(log_maps, torch.where(ok[..., None], cells, torch.zeros_like(cells)))
+    return nre[ok].mean(), stats

@@ -1,0 +1,71 @@
+"""How good correspondence maps are, per task (identified / inpainted / outpainted), as the paper's
+Fig. 3: the NRE at the ground-truth correspondent against ln|Omega| (a uniform map), and the
+argmax error against the error of a random prediction."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import numpy as np
+import torch
+
+from ..covisibility import Label
+from .loss import inside_plane, read_log_maps
+from .plane import MapPlane
+
+
+class MapStatistics:
+    """Accumulates per-keypoint NRE and argmax errors over pairs, by task."""
+
+    def __init__(self, plane: MapPlane, pixel_scale: float = 1.0):
+        self.plane = plane
+        self.pixel_scale = pixel_scale  # network pixels -> reported pixels (e.g. full resolution)
+        self.values: dict[str, dict[str, list[np.ndarray]]] = defaultdict(lambda: defaultdict(list))
+        w, h = plane.size
+        gy, gx = np.mgrid[0:h, 0:w]
+        self._grid = np.stack([gx.ravel(), gy.ravel()], 1).astype(np.float64)
+
+    @property
+    def log_omega(self) -> float:
+        """NRE of a uniform map: ln |Omega| (|Omega| = cells + 1, the NRE code's convention)."""
+        return float(np.log(self.plane.cells + 1))
+
+    @torch.no_grad()
+    def add(self, log_maps: torch.Tensor, cells: torch.Tensor, labels: torch.Tensor, valid: torch.Tensor) -> None:
+        """log_maps (B, N, H, W); cells (B, N, 2); labels (B, N); valid (B, N)."""
+        W, H = self.plane.size
+        ok = (valid & inside_plane(cells, (W, H))).cpu().numpy()
+        nre = (-read_log_maps(log_maps.float(), torch.nan_to_num(cells))).clamp(max=self.log_omega).cpu().numpy()
+        flat = log_maps.flatten(2).argmax(-1).cpu().numpy()
+        argmax = np.stack([flat % W, flat // W], -1).astype(np.float64)
+        gt = cells.cpu().numpy().astype(np.float64)
+        err = np.linalg.norm(argmax - gt, axis=-1) * self.plane.stride * self.pixel_scale
+        labels = labels.cpu().numpy()
+        for label in Label:
+            sel = ok & (labels == label)
+            if not sel.any():
+                continue
+            task = label.name.lower()
+            self.values[task]["nre"].append(nre[sel])
+            self.values[task]["argmax_px"].append(err[sel])
+            # a random prediction: the mean distance from every plane cell to the correspondent
+            pts = gt[sel]
+            rand = np.array([np.linalg.norm(self._grid - p, axis=1).mean() for p in pts])
+            self.values[task]["random_px"].append(rand * self.plane.stride * self.pixel_scale)
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        out = {}
+        for task, v in self.values.items():
+            nre = np.concatenate(v["nre"])
+            err = np.concatenate(v["argmax_px"])
+            rnd = np.concatenate(v["random_px"])
+            out[task] = {
+                "keypoints": int(nre.size),
+                "nre_mean": float(nre.mean()),
+                "nre_median": float(np.median(nre)),
+                "uniform_nre": self.log_omega,
+                "argmax_px_mean": float(err.mean()),
+                "argmax_px_median": float(np.median(err)),
+                "random_px_mean": float(rnd.mean()),
+            }
+        return out

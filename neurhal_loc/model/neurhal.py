@@ -1,0 +1,148 @@
+"""NeurHal (ICLR 2022, section 3.3 and appendix "Architecture details"), every size configurable.
+
+source image + keypoints, target image
+  -> siamese Inception trunk (1/8) -> 1x1 conv to ``dim``: H_S, H_T
+  -> H_T padded by gamma on each side with a learned vector lambda: H_T,pad
+  -> positional encoding (MLP on a meshgrid, image spanning (-1, 1)) added to H_S and H_T,pad
+  -> keypoint descriptors bilinearly sampled from H_S
+  -> self-attention on H_T,pad; cross-attention keypoints -> H_S; k cross-attention keypoints -> H_T,pad
+  -> correspondence maps: 1x1 convolution of D_T,pad with each keypoint descriptor, log-softmax over the plane.
+
+Only the keypoints attend in the cross-attention layers; the target map is updated by its
+self-attention. Map logits are divided by sqrt(dim) (a fixed temperature) for stable training.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+from .attention import GatedAttentionLayer
+from .backbone import InceptionTrunk
+from .plane import MapPlane
+
+
+@dataclass(frozen=True)
+class NeurHalConfig:
+    dim: int = 384
+    heads: int = 4
+    cross_layers: int = 4  # k, keypoints -> H_T,pad
+    stride: int = 8
+    gamma: float = 0.5
+    pool: int = 2  # max-pooling of keys and values
+    pe_widths: tuple[int, ...] = field(default=(32, 64, 128, 256))  # then dim
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NeurHalConfig":
+        d = dict(d)
+        if "pe_widths" in d:
+            d["pe_widths"] = tuple(d["pe_widths"])
+        return cls(**d)
+
+
+class PositionalEncoding(nn.Module):
+    """MLP (1x1 convolutions) with BatchNorm and ReLU between layers, from 2D coordinates to ``dim``."""
+
+    def __init__(self, widths: tuple[int, ...], dim: int):
+        super().__init__()
+        layers: list[nn.Module] = []
+        cin = 2
+        for w in widths:
+            layers += [nn.Conv2d(cin, w, 1), nn.BatchNorm2d(w), nn.ReLU(inplace=True)]
+            cin = w
+        layers.append(nn.Conv2d(cin, dim, 1))
+        self.mlp = nn.Sequential(*layers)
+
+    @staticmethod
+    def grid(feature_size: tuple[int, int], pad: tuple[int, int], device) -> torch.Tensor:
+        """(1, 2, H, W) cell-centre coordinates in units of the image half-size: the image spans (-1, 1)."""
+        fw, fh = feature_size
+        xs = (torch.arange(fw + 2 * pad[0], device=device) - pad[0] + 0.5) / fw * 2 - 1
+        ys = (torch.arange(fh + 2 * pad[1], device=device) - pad[1] + 0.5) / fh * 2 - 1
+        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+        return torch.stack([gx, gy])[None]
+
+    def forward(self, feature_size, pad, device) -> torch.Tensor:
+        return self.mlp(self.grid(feature_size, pad, device))
+
+
+class NeurHal(nn.Module):
+    def __init__(self, config: NeurHalConfig | None = None):
+        super().__init__()
+        self.config = config = config or NeurHalConfig()
+        self.trunk = InceptionTrunk(config.stride)
+        self.compress = nn.Conv2d(InceptionTrunk.out_channels, config.dim, 1)
+        self.pad_vector = nn.Parameter(torch.zeros(config.dim))  # lambda
+        self.positional = PositionalEncoding(config.pe_widths, config.dim)
+        self.self_attention = GatedAttentionLayer(config.dim, config.heads, config.pool)
+        self.source_attention = GatedAttentionLayer(config.dim, config.heads, config.pool)
+        self.target_attention = nn.ModuleList(
+            GatedAttentionLayer(config.dim, config.heads, config.pool) for _ in range(config.cross_layers)
+        )
+
+    def plane(self, target_size: tuple[int, int]) -> MapPlane:
+        return MapPlane.for_image(target_size, self.config.stride, self.config.gamma)
+
+    def features(self, images: torch.Tensor) -> torch.Tensor:
+        return self.compress(self.trunk(images))
+
+    def forward(
+        self, source: torch.Tensor, target: torch.Tensor, keypoints: torch.Tensor, keypoint_chunk: int | None = None
+    ) -> torch.Tensor:
+        """source (B, 3, Hs, Ws), target (B, 3, Ht, Wt) RGB in [0, 1], keypoints (B, N, 2) source pixels
+        -> log correspondence maps (B, N, Hp, Wp) over the padded plane of ``self.plane((Wt, Ht))``."""
+        B, _, Ht, Wt = target.shape
+        plane = self.plane((Wt, Ht))
+        if source.shape[-2:] == target.shape[-2:]:
+            H_S, H_T = self.features(torch.cat([source, target])).split(B)
+        else:
+            H_S, H_T = self.features(source), self.features(target)
+        px, py = plane.pad
+        H_T_pad = F.pad(H_T, (px, px, py, py))
+        inside = torch.zeros(1, 1, *H_T_pad.shape[-2:], dtype=torch.bool, device=H_T.device)
+        inside[..., py : py + H_T.shape[2], px : px + H_T.shape[3]] = True
+        H_T_pad = torch.where(inside, H_T_pad, self.pad_vector.view(1, -1, 1, 1).to(H_T_pad.dtype))
+
+        H_S = H_S + self.positional(H_S.shape[-1:-3:-1], (0, 0), H_S.device)
+        H_T_pad = H_T_pad + self.positional(H_T.shape[-1:-3:-1], plane.pad, H_T.device)
+
+        # keypoint descriptors: bilinear at the keypoints (pixel centres, align_corners=False)
+        Hs, Ws = source.shape[-2:]
+        grid = torch.stack([(keypoints[..., 0] + 0.5) / Ws * 2 - 1, (keypoints[..., 1] + 0.5) / Hs * 2 - 1], -1)
+        desc = F.grid_sample(H_S, grid[:, :, None].to(H_S.dtype), mode="bilinear", align_corners=False)
+        desc = desc[..., 0].transpose(1, 2)  # (B, N, C)
+
+        hp, wp = H_T_pad.shape[-2:]
+        tokens_T = self.self_attention(H_T_pad.flatten(2).transpose(1, 2), H_T_pad)
+        D_T_pad = tokens_T.transpose(1, 2).reshape(B, -1, hp, wp)
+        desc = self.source_attention(desc, H_S)
+        for layer in self.target_attention:
+            desc = layer(desc, D_T_pad)
+
+        scale = 1.0 / math.sqrt(self.config.dim)
+        chunk = keypoint_chunk or desc.shape[1]
+        maps = [
+            torch.log_softmax((desc[:, i : i + chunk] @ tokens_T.transpose(1, 2)).float() * scale, dim=-1)
+            for i in range(0, desc.shape[1], chunk)
+        ]
+        return torch.cat(maps, 1).view(B, -1, hp, wp)
+
+
+def parameter_counts(model: NeurHal) -> dict[str, int]:
+    """Parameters per block, as the paper's Table 'Number of parameters in NeurHal'."""
+    count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
+    counts = {
+        "CNN": count(model.trunk) + count(model.compress) + model.pad_vector.numel(),
+        "Positional Encoding": count(model.positional),
+        "Self-Attention": count(model.self_attention),
+        "Cross-Attention": count(model.source_attention) + count(model.target_attention),
+    }
+    counts["Total"] = sum(counts.values())
+    return counts

@@ -1,0 +1,122 @@
+"""Training configuration: a TOML or YAML file, read into dataclasses with defaults for everything.
+
+Relative dataset paths are resolved against the config file's folder.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+from ..errors import DatasetError
+from ..model.neurhal import NeurHalConfig
+
+
+@dataclass
+class DatasetSpec:
+    path: str  # an RGB-D dataset folder, or where to render synthetic scenes
+    kind: str = "folder"  # "folder" | "synthetic"
+    weight: float = 1.0  # sampling weight
+    overlap: tuple[float, float] = (0.02, 0.5)
+    # synthetic only: scenes rendered into path/scene-<seed> when missing
+    scenes: int = 0
+    frames: int = 40
+    seed: int = 0
+    texture_images: str | None = None  # a dataset whose colour frames texture half the surfaces
+
+
+@dataclass
+class DataConfig:
+    image_size: tuple[int, int] = (320, 240)
+    keypoints_per_pair: int = 128
+    grid_cell: int = 16
+    train: list[DatasetSpec] = field(default_factory=list)
+    validation: list[DatasetSpec] = field(default_factory=list)
+    validation_pairs: int = 48
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 1e-3
+    weight_decay: float = 0.1
+    batch_size: int = 2
+    epochs: int = 40
+    steps_per_epoch: int = 200
+    warmup_epochs: float = 3.0  # linear from 0.1 x lr
+    halve_every_epochs: int = 8
+    patience_epochs: int = 5  # early stopping on the validation loss
+    grad_clip: float = 1.0
+
+
+@dataclass
+class TrainConfig:
+    seed: int = 0
+    device: str = "auto"
+    checkpoint_every_steps: int = 50
+    max_minutes: float | None = None  # stop (with a checkpoint) after this much wall time
+    model: NeurHalConfig = field(default_factory=NeurHalConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _build(cls, values: dict, where: Path):
+    known = {f.name for f in fields(cls)}
+    unknown = set(values) - known
+    if unknown:
+        raise DatasetError(where, f"unknown {cls.__name__} keys: {', '.join(sorted(unknown))}")
+    return cls(**values)
+
+
+def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainConfig:
+    doc = dict(doc)
+    base = base or where.parent
+
+    def spec(d: dict) -> DatasetSpec:
+        s = _build(DatasetSpec, dict(d), where)
+        s.overlap = tuple(s.overlap)
+        s.path = str((base / s.path).resolve()) if not Path(s.path).is_absolute() else s.path
+        if s.texture_images and not Path(s.texture_images).is_absolute():
+            s.texture_images = str((base / s.texture_images).resolve())
+        if s.kind not in ("folder", "synthetic"):
+            raise DatasetError(where, f"dataset kind must be 'folder' or 'synthetic', got {s.kind!r}")
+        return s
+
+    data = dict(doc.pop("data", {}))
+    train = [spec(d) for d in data.pop("train", [])]
+    validation = [spec(d) for d in data.pop("validation", [])]
+    data_cfg = _build(DataConfig, data, where)
+    data_cfg.image_size = tuple(data_cfg.image_size)
+    data_cfg.train, data_cfg.validation = train, validation
+    if not train:
+        raise DatasetError(where, "no training dataset ([[data.train]] entries)")
+    model = NeurHalConfig.from_dict(doc.pop("model", {}))
+    optim = _build(OptimConfig, doc.pop("optim", {}), where)
+    cfg = _build(TrainConfig, doc, where)
+    cfg.model, cfg.data, cfg.optim = model, data_cfg, optim
+    return cfg
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "missing training config")
+    text = path.read_text()
+    try:
+        if path.suffix == ".toml":
+            import tomllib
+
+            doc = tomllib.loads(text)
+        elif path.suffix in (".yaml", ".yml"):
+            import yaml
+
+            doc = yaml.safe_load(text) or {}
+        else:
+            raise DatasetError(path, "config must be .toml, .yaml or .yml")
+    except DatasetError:
+        raise
+    except Exception as exc:  # tomllib / yaml parse errors
+        raise DatasetError(path, f"cannot parse config ({exc})") from None
+    return config_from_dict(doc, path)

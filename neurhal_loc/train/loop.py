@@ -1,0 +1,261 @@
+"""The training loop: AdamW, warm-up and step decay, validation each epoch with early stopping,
+checkpoints every N steps and on stop, resumable, CSV logs; deterministic from the seed."""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..data import load_dataset
+from ..data.synthetic import SceneConfig, SyntheticScene
+from ..model.loss import nre_loss
+from ..model.metrics import MapStatistics
+from ..model.neurhal import NeurHal
+from .config import DatasetSpec, TrainConfig
+from .data import PairSampler, PairSource, build_sample, collate
+
+logger = logging.getLogger(__name__)
+
+LAST, BEST = "last.pt", "best.pt"
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def lr_factor(epoch: float, warmup_epochs: float, halve_every: int) -> float:
+    """Linear warm-up from 0.1x over ``warmup_epochs``, then halved every ``halve_every`` epochs."""
+    warm = 0.1 + 0.9 * min(1.0, epoch / warmup_epochs) if warmup_epochs > 0 else 1.0
+    return warm * 0.5 ** math.floor(epoch / halve_every)
+
+
+# ---------------------------------------------------------------------------------------------
+# Data preparation
+
+
+def _texture_images(path: str | None, count: int = 24) -> list[np.ndarray]:
+    if not path:
+        return []
+    ds = load_dataset(path)
+    picks = np.linspace(0, len(ds) - 1, min(count, len(ds))).astype(int)
+    return [ds.frames[i].load_color() for i in picks]
+
+
+def ensure_synthetic(spec: DatasetSpec, image_size: tuple[int, int]) -> list[Path]:
+    """Render the spec's scenes that are missing; a scene is complete once its scene.json exists
+    (written last), so an interrupted render is redone."""
+    root = Path(spec.path)
+    folders = [root / f"scene-{spec.seed + i:05d}" for i in range(spec.scenes)]
+    missing = [f for f in folders if not (f / "scene.json").is_file()]
+    textures = _texture_images(spec.texture_images) if missing else []
+    config = SceneConfig(frames=spec.frames, width=image_size[0], height=image_size[1])
+    for n, folder in enumerate(missing, 1):
+        seed = spec.seed + folders.index(folder)
+        logger.info("rendering synthetic scene %s (%d/%d)", folder.name, n, len(missing))
+        SyntheticScene.generate(seed, config, texture_images=textures).write(folder)
+    return folders
+
+
+def pair_sources(specs: list[DatasetSpec], image_size, cache_dir: Path) -> tuple[list[PairSource], list[float]]:
+    sources, weights = [], []
+    for spec in specs:
+        folders = ensure_synthetic(spec, image_size) if spec.kind == "synthetic" else [Path(spec.path)]
+        for folder in folders:
+            sources.append(PairSource(load_dataset(folder), spec.overlap, cache_dir))
+            weights.append(spec.weight / len(folders))
+    return sources, weights
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoints and logs
+
+
+def save_checkpoint(path: Path, model: NeurHal, optimizer, state: dict, config: TrainConfig) -> None:
+    """Atomic: written beside, then renamed, so a kill never leaves a half checkpoint."""
+    tmp = path.with_suffix(".tmp")
+    torch.save(
+        {
+            "model": model.state_dict(),
+            "model_config": model.config.to_dict(),
+            "optimizer": optimizer.state_dict() if optimizer is not None else None,
+            "state": state,
+            "train_config": config.to_dict(),
+        },
+        tmp,
+    )
+    os.replace(tmp, path)
+
+
+def _append_csv(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+def _truncate_csv(path: Path, key: str, keep_below: float) -> None:
+    """Drop log rows past the checkpoint being resumed, so logs never hold steps twice."""
+    if not path.exists():
+        return
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    rows = [r for r in rows if float(r[key]) < keep_below]
+    with path.open("w", newline="") as f:
+        if rows:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+
+
+# ---------------------------------------------------------------------------------------------
+# Validation
+
+
+@torch.no_grad()
+def validate(model: NeurHal, samples, device, batch_size: int) -> tuple[float, dict]:
+    model.eval()
+    plane = model.plane(samples[0].target.shape[1::-1])
+    stats = MapStatistics(plane)
+    losses, weights = [], []
+    for i in range(0, len(samples), batch_size):
+        batch = {k: v.to(device) for k, v in collate(samples[i : i + batch_size]).items()}
+        log_maps = model(batch["source"], batch["target"], batch["keypoints"])
+        loss, n = nre_loss(log_maps, batch["cells"], batch["valid"])
+        losses.append(float(loss) * n["used"])
+        weights.append(n["used"])
+        stats.add(log_maps, batch["cells"], batch["labels"], batch["valid"])
+    model.train()
+    return sum(losses) / max(1, sum(weights)), stats.summary()
+
+
+# ---------------------------------------------------------------------------------------------
+# The loop
+
+
+class _StopFlag:
+    """SIGTERM/SIGINT ask the loop to checkpoint and stop at the end of the current step."""
+
+    def __init__(self):
+        self.stop = False
+        self._old = {}
+
+    def __enter__(self):
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, *_):
+        self.stop = True
+
+    def __exit__(self, *exc):
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+
+
+def train(config: TrainConfig, output: Path, resume: bool = False, progress=None) -> Path:
+    """Train NeurHal; returns the path of the best checkpoint. ``progress(dict)`` is called each step."""
+    output = Path(output)
+    output.mkdir(parents=True, exist_ok=True)
+    if (output / LAST).exists() and not resume:
+        raise FileExistsError(f"{output} already holds a training run: pass --resume to continue it, or another --output")
+    (output / "config.json").write_text(json.dumps(config.to_dict(), indent=1))
+    torch.manual_seed(config.seed)
+    device = resolve_device(config.device)
+    data, opt = config.data, config.optim
+
+    model = NeurHal(config.model).to(device)
+    plane = model.plane(data.image_size)
+    cache = output / "cache"
+    sources, weights = pair_sources(data.train, data.image_size, cache)
+    sampler = PairSampler(sources, weights, data.image_size, plane, data.keypoints_per_pair, config.seed, data.grid_cell)
+    val_samples = []
+    if data.validation:
+        val_sources, val_weights = pair_sources(data.validation, data.image_size, cache)
+        val_sampler = PairSampler(val_sources, val_weights, data.image_size, plane, data.keypoints_per_pair, config.seed + 7919)
+        val_samples = [val_sampler.sample(0, k, jitter=False) for k in range(data.validation_pairs)]
+    logger.info("training pairs: %s", ", ".join(f"{len(s)} in {Path(s.dataset.root).name}" for s in sources))
+
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        (no_decay if p.ndim <= 1 else decay).append(p)  # no weight decay on norms, biases and lambda
+    optimizer = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": opt.weight_decay}, {"params": no_decay, "weight_decay": 0.0}], lr=opt.lr
+    )
+    state = {"step": 0, "best_val": float("inf"), "best_epoch": -1, "epochs_without_improvement": 0, "wall_s": 0.0}
+    if resume and (output / LAST).exists():
+        ckpt = torch.load(output / LAST, map_location=device, weights_only=False)
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        state = ckpt["state"]
+        _truncate_csv(output / "train_log.csv", "step", state["step"])
+        _truncate_csv(output / "val_log.csv", "epoch", state["step"] / opt.steps_per_epoch)
+        logger.info("resumed at step %d", state["step"])
+
+    total_steps = opt.epochs * opt.steps_per_epoch
+    started = time.perf_counter()
+    wall_at_start = state["wall_s"]
+    model.train()
+    with _StopFlag() as flag:
+        while state["step"] < total_steps:
+            step = state["step"]
+            epoch = step / opt.steps_per_epoch
+            lr = opt.lr * lr_factor(epoch, opt.warmup_epochs, opt.halve_every_epochs)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            t0 = time.perf_counter()
+            batch = {k: v.to(device) for k, v in collate([sampler.sample(step, k) for k in range(opt.batch_size)]).items()}
+            log_maps = model(batch["source"], batch["target"], batch["keypoints"])
+            loss, n = nre_loss(log_maps, batch["cells"], batch["valid"])
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), opt.grad_clip)
+            optimizer.step()
+            state["step"] = step + 1
+            state["wall_s"] = wall_at_start + time.perf_counter() - started
+            row = {"step": step, "epoch": round(epoch, 4), "lr": lr, "loss": float(loss), "used": n["used"],
+                   "outside": n["outside"], "seconds": round(time.perf_counter() - t0, 3)}
+            _append_csv(output / "train_log.csv", row)
+            if progress:
+                progress({**row, "total_steps": total_steps})
+
+            end_of_epoch = state["step"] % opt.steps_per_epoch == 0
+            out_of_time = config.max_minutes is not None and state["wall_s"] - wall_at_start > 60 * config.max_minutes
+            if end_of_epoch and val_samples:
+                val_loss, tasks = validate(model, val_samples, device, opt.batch_size)
+                done_epoch = state["step"] // opt.steps_per_epoch
+                vrow = {"epoch": done_epoch, "step": state["step"], "val_loss": val_loss}
+                for task, s in sorted(tasks.items()):
+                    vrow[f"{task}_nre"] = s["nre_mean"]
+                    vrow[f"{task}_argmax_px"] = s["argmax_px_mean"]
+                _append_csv(output / "val_log.csv", vrow)
+                logger.info("epoch %d: validation NRE %.3f", done_epoch, val_loss)
+                if val_loss < state["best_val"]:
+                    state.update(best_val=val_loss, best_epoch=done_epoch, epochs_without_improvement=0)
+                    save_checkpoint(output / BEST, model, None, state, config)
+                else:
+                    state["epochs_without_improvement"] += 1
+            if end_of_epoch or state["step"] % config.checkpoint_every_steps == 0 or flag.stop or out_of_time:
+                save_checkpoint(output / LAST, model, optimizer, state, config)
+            if flag.stop or out_of_time:
+                logger.warning("stopping at step %d (%s); resume with --resume", state["step"], "signal" if flag.stop else "max_minutes")
+                break
+            if val_samples and state["epochs_without_improvement"] > opt.patience_epochs:
+                logger.info("early stop: no validation improvement for %d epochs", opt.patience_epochs)
+                break
+        save_checkpoint(output / LAST, model, optimizer, state, config)
+    if not (output / BEST).exists():
+        save_checkpoint(output / BEST, model, None, state, config)
+    return output / BEST

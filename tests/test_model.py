@@ -1,0 +1,118 @@
+"""NeurHal network: shapes, the K_C mapping, gated attention and pooling, and a real overfitting run."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from neurhal_loc.data import load_dataset
+from neurhal_loc.model.attention import GatedAttentionLayer, gated_attention
+from neurhal_loc.model.loss import nre_loss, read_log_maps
+from neurhal_loc.model.neurhal import NeurHal, NeurHalConfig, parameter_counts
+from neurhal_loc.model.plane import MapPlane
+from neurhal_loc.train.data import build_sample, collate
+
+TINY = NeurHalConfig(dim=32, heads=4, cross_layers=1, pe_widths=(16, 32))
+
+
+def test_paper_configuration_has_about_11_7_million_parameters():
+    counts = parameter_counts(NeurHal())
+    assert 11.0e6 < counts["Total"] < 12.0e6
+    assert 2.2e6 < counts["CNN"] < 2.6e6 and 130e3 < counts["Positional Encoding"] < 150e3
+
+
+def test_output_shapes_and_normalised_maps():
+    model = NeurHal(TINY).eval()
+    src, tgt = torch.rand(2, 3, 48, 64), torch.rand(2, 3, 48, 64)
+    kps = torch.tensor([[[3.0, 4.0], [60.0, 40.0], [32.0, 24.0]]] * 2)
+    with torch.no_grad():
+        log_maps = model(src, tgt, kps)
+    plane = model.plane((64, 48))
+    assert plane.feature_size == (8, 6) and plane.pad == (4, 3) and plane.size == (16, 12)
+    assert log_maps.shape == (2, 3, 12, 16)
+    np.testing.assert_allclose(log_maps.exp().sum((-1, -2)).numpy(), 1.0, atol=1e-5)
+    with torch.no_grad():
+        chunked = model(src, tgt, kps, keypoint_chunk=2)
+    torch.testing.assert_close(chunked, log_maps)
+
+
+def test_plane_of_the_paper_and_its_K_C():
+    plane = MapPlane.for_image((640, 480), stride=8, gamma=0.5)
+    assert plane.size == (160, 120)
+    # pixel centres of the query image land on cell centres: pixel (3.5, 3.5) is the middle of cell 0
+    cells = np.array([[3.5, 3.5], [639 - 3.5, 479 - 3.5], [-100.0, 50.0]]) @ plane.K_C[:2, :2].T + plane.K_C[:2, 2]
+    np.testing.assert_allclose(cells[0], [40, 30])
+    np.testing.assert_allclose(cells[1], [40 + 79, 30 + 59])
+    np.testing.assert_allclose(plane.cell_to_pixel(cells), [[3.5, 3.5], [635.5, 475.5], [-100.0, 50.0]])
+    assert plane.contains(cells).all()
+    with pytest.raises(ValueError, match="multiple of the network stride"):
+        MapPlane.for_image((540, 360), 8, 0.5)
+
+
+@pytest.mark.parametrize("pixel", [(100.0, 60.0), (-150.0, 20.0), (700.0, 500.0)])  # inside, left of, beyond the image
+def test_nre_is_read_at_the_cell_of_the_true_correspondent(pixel):
+    plane = MapPlane.for_image((640, 480), 8, 0.5)
+    cell = np.array(pixel) @ plane.K_C[:2, :2].T + plane.K_C[:2, 2]
+    W, H = plane.size
+    logits = torch.full((1, 1, H, W), -10.0)
+    cx, cy = int(round(cell[0])), int(round(cell[1]))
+    logits[0, 0, cy, cx] = 10.0
+    log_maps = torch.log_softmax(logits.flatten(2), -1).view(1, 1, H, W)
+    at_truth = -read_log_maps(log_maps, torch.tensor([[[float(cx), float(cy)]]]))
+    elsewhere = -read_log_maps(log_maps, torch.tensor([[[float(cx) + 2, float(cy)]]]))
+    assert at_truth.item() < 0.01 and elsewhere.item() > 19
+    # the pixel's own cell (continuous) is read bilinearly between the peak and its neighbours
+    loss, stats = nre_loss(log_maps, torch.tensor(np.array([[cell]]), dtype=torch.float32), torch.tensor([[True]]))
+    assert stats == {"used": 1, "outside": 0}
+    frac = abs(cell - np.round(cell)).sum()
+    assert loss.item() == pytest.approx(-(1 - frac) * log_maps[0, 0, cy, cx].item() + frac * 20.0, rel=0.05, abs=0.05)
+
+
+def test_correspondents_outside_the_plane_are_excluded_and_counted():
+    log_maps = torch.log_softmax(torch.zeros(1, 3, 12, 16).flatten(2), -1).view(1, 3, 12, 16)
+    cells = torch.tensor([[[5.0, 5.0], [-3.0, 5.0], [float("nan"), float("nan")]]])
+    loss, stats = nre_loss(log_maps, cells, torch.ones(1, 3, dtype=torch.bool))
+    assert stats == {"used": 1, "outside": 2}
+    assert loss.item() == pytest.approx(math.log(12 * 16), rel=1e-5)
+
+
+def test_gated_attention_matches_its_definition():
+    torch.manual_seed(0)
+    q, k, v = torch.randn(1, 2, 7, 8), torch.randn(1, 2, 5, 8), torch.randn(1, 2, 5, 8)
+    s = q @ k.transpose(-1, -2) / math.sqrt(8)
+    g = torch.sigmoid(s.amax(-1, keepdim=True))
+    expected = torch.softmax(g * s, -1) @ v
+    torch.testing.assert_close(gated_attention(q, k, v, chunk=3), expected, atol=1e-5, rtol=1e-5)
+
+
+def test_keys_and_values_are_max_pooled_with_stride_2():
+    torch.manual_seed(1)
+    layer = GatedAttentionLayer(8, heads=2, pool=2).eval()
+    x, memory = torch.randn(1, 3, 8), torch.randn(1, 8, 4, 6)
+    pooled = F.max_pool2d(memory, 2, 2)
+    # attending to the map equals attending to its 2x2-pooled version without pooling
+    unpooled_layer = GatedAttentionLayer(8, heads=2, pool=1).eval()
+    unpooled_layer.load_state_dict(layer.state_dict())
+    torch.testing.assert_close(layer(x, memory), unpooled_layer(x, pooled))
+    assert not torch.allclose(layer(x, memory), unpooled_layer(x, memory))
+
+
+def test_loss_decreases_when_overfitting_one_synthetic_pair(small_scene_dir):
+    torch.manual_seed(0)
+    ds = load_dataset(small_scene_dir)
+    model = NeurHal(TINY)
+    plane = model.plane((96, 72))
+    sample = build_sample(ds.frames[0], ds.frames[2], (96, 72), plane, 48, np.random.default_rng(0), grid_cell=8)
+    batch = collate([sample])
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=0.0)
+    losses = []
+    for _ in range(40):
+        loss, stats = nre_loss(model(batch["source"], batch["target"], batch["keypoints"]), batch["cells"], batch["valid"])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert stats["used"] > 20
+    assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:3]), losses
