@@ -106,18 +106,19 @@ def _append_csv(path: Path, row: dict) -> None:
         writer.writerow(row)
 
 
-def _truncate_csv(path: Path, key: str, keep_below: float) -> None:
+def _truncate_csv(path: Path, key: str, keep_at_most: float) -> None:
     """Drop log rows past the checkpoint being resumed, so logs never hold steps twice."""
     if not path.exists():
         return
     with path.open() as f:
-        rows = list(csv.DictReader(f))
-    rows = [r for r in rows if float(r[key]) < keep_below]
+        rows = [r for r in csv.DictReader(f) if float(r[key]) <= keep_at_most]
+    if not rows:
+        path.unlink()
+        return
     with path.open("w", newline="") as f:
-        if rows:
-            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -200,8 +201,8 @@ def train(config: TrainConfig, output: Path, resume: bool = False, progress=None
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         state = ckpt["state"]
-        _truncate_csv(output / "train_log.csv", "step", state["step"])
-        _truncate_csv(output / "val_log.csv", "epoch", state["step"] / opt.steps_per_epoch)
+        _truncate_csv(output / "train_log.csv", "step", state["step"] - 1)  # rows hold the 0-based step done
+        _truncate_csv(output / "val_log.csv", "step", state["step"])  # rows hold the step count validated at
         logger.info("resumed at step %d", state["step"])
 
     total_steps = opt.epochs * opt.steps_per_epoch

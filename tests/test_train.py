@@ -1,0 +1,86 @@
+"""The training loop: it runs, checkpoints, resumes exactly where it stopped, and logs each step once."""
+
+import csv
+from pathlib import Path
+
+import pytest
+import torch
+
+from neurhal_loc.errors import DatasetError
+from neurhal_loc.train.config import config_from_dict, load_config
+from neurhal_loc.train.loop import LAST, lr_factor, train
+
+
+def tiny_config(scene_dir: Path):
+    doc = {
+        "seed": 3,
+        "checkpoint_every_steps": 2,
+        "model": {"dim": 32, "heads": 4, "cross_layers": 1, "pe_widths": [16, 32]},
+        "data": {
+            "image_size": [96, 72],
+            "keypoints_per_pair": 32,
+            "grid_cell": 8,
+            "validation_pairs": 2,
+            "train": [{"path": str(scene_dir), "overlap": [0.05, 0.9]}],
+            "validation": [{"path": str(scene_dir), "overlap": [0.05, 0.9]}],
+        },
+        "optim": {"batch_size": 1, "epochs": 2, "steps_per_epoch": 2, "warmup_epochs": 1},
+    }
+    return config_from_dict(doc, scene_dir / "config.toml")
+
+
+class Interrupt(Exception):
+    pass
+
+
+def test_training_resumes_exactly(small_scene_dir, tmp_path):
+    config = tiny_config(small_scene_dir)
+    straight = train(config, tmp_path / "straight")
+
+    def stop_at_step_2(row):
+        if row["step"] == 2:
+            raise Interrupt  # like a kill right after the step-2 checkpoint
+
+    with pytest.raises(Interrupt):
+        train(config, tmp_path / "resumed", progress=stop_at_step_2)
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(config, tmp_path / "resumed")
+    train(config, tmp_path / "resumed", resume=True)
+
+    a = torch.load(tmp_path / "straight" / LAST, weights_only=False)
+    b = torch.load(tmp_path / "resumed" / LAST, weights_only=False)
+    assert a["state"]["step"] == b["state"]["step"] == 4
+    for key in a["model"]:
+        torch.testing.assert_close(a["model"][key], b["model"][key], rtol=1e-5, atol=1e-6)
+    with (tmp_path / "resumed" / "train_log.csv").open() as f:
+        steps = [int(r["step"]) for r in csv.DictReader(f)]
+    assert steps == [0, 1, 2, 3]
+    with (tmp_path / "resumed" / "val_log.csv").open() as f:
+        assert [int(r["epoch"]) for r in csv.DictReader(f)] == [1, 2]
+    assert straight.name == "best.pt" and straight.exists()
+
+
+def test_learning_rate_schedule():
+    assert lr_factor(0, 3, 8) == pytest.approx(0.1)
+    assert lr_factor(1.5, 3, 8) == pytest.approx(0.55)
+    assert lr_factor(5, 3, 8) == pytest.approx(1.0)
+    assert lr_factor(8, 3, 8) == pytest.approx(0.5)
+    assert lr_factor(17, 3, 8) == pytest.approx(0.25)
+
+
+def test_config_errors_name_the_file(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[optim]\nlearning_rate = 1\n[[data.train]]\npath = 'x'\n")
+    with pytest.raises(DatasetError, match="bad.toml: unknown OptimConfig keys: learning_rate"):
+        load_config(bad)
+    bad.write_text("this is = not toml [")
+    with pytest.raises(DatasetError, match="cannot parse config"):
+        load_config(bad)
+    with pytest.raises(DatasetError, match="missing training config"):
+        load_config(tmp_path / "none.toml")
+
+
+def test_shipped_config_parses():
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "neurhal-cpu.toml")
+    assert cfg.model.gamma == 0.5 and cfg.data.image_size == (256, 192)
+    assert all("hololens" not in spec.path for spec in cfg.data.train)
