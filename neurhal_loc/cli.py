@@ -233,5 +233,54 @@ def model_params(dim: int, cross_layers: int) -> None:
     console.print(table)
 
 
+@model.command("validate")
+@click.argument("datasets", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--weights", type=click.Path(path_type=Path), default=None, help="Checkpoint (default: the shipped weights).")
+@click.option("--size", "size", default=None, metavar="WxH", help="Network input size (default: the training size, keeping each dataset's aspect).")
+@click.option("--pairs", type=int, default=50, show_default=True)
+@click.option("--overlap", default="0.02,0.5", show_default=True, help="Overlap range of the pairs drawn.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--output", type=click.Path(path_type=Path), default=None, help="Write the figures as JSON here.")
+def model_validate(datasets, weights, size, pairs, overlap, seed, output) -> None:
+    """Per-task NRE and argmax error of a checkpoint on DATASETS (the paper's Fig. 3 figures)."""
+    import json
+
+    from .data import load_dataset
+    from .model.validation import validate_on_dataset
+    from .model.weights import load_model
+
+    net, meta = load_model(weights)
+    lo, hi = (float(v) for v in overlap.split(","))
+    results = {"weights": meta, "datasets": {}}
+    for root in datasets:
+        ds = load_dataset(root)
+        image_size = _parse_size(size) if size else _network_size(ds.frames[0].image_size, meta)
+        with console.status(f"validating on {root} at {image_size[0]}x{image_size[1]}"):
+            res = validate_on_dataset(net, ds, image_size, pairs, (lo, hi), seed)
+        results["datasets"][str(root)] = res
+        table = Table(title=f"{root}: {res['pairs']} pairs, overlap {lo:.2f}-{hi:.2f}, at {image_size[0]}x{image_size[1]}",
+                      title_justify="left")
+        for col in ("task", "keypoints", "NRE mean", "NRE median", "uniform ln|Omega|", "argmax err (px)", "random err (px)"):
+            table.add_column(col, justify="right")
+        for task in ("identified", "inpainted", "outpainted"):
+            t = res["tasks"].get(task)
+            if t:
+                table.add_row(task, str(t["keypoints"]), f"{t['nre_mean']:.2f}", f"{t['nre_median']:.2f}", f"{t['uniform_nre']:.2f}",
+                              f"{t['argmax_px_mean']:.1f}", f"{t['random_px_mean']:.1f}")
+        console.print(table)
+    if output:
+        Path(output).write_text(json.dumps(results, indent=1))
+
+
+def _network_size(image_size: tuple[int, int], meta: dict) -> tuple[int, int]:
+    """The training height (from the checkpoint's train config if known, else 192) at the image's aspect,
+    both sides multiples of the stride."""
+    stride = meta["model_config"]["stride"]
+    height = 192
+    w, h = image_size
+    width = int(round(w * height / h / stride)) * stride
+    return width, height
+
+
 if __name__ == "__main__":
     main()

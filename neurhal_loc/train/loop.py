@@ -226,7 +226,7 @@ def train(config: TrainConfig, output: Path, resume: bool = False, progress=None
             optimizer.step()
             state["step"] = step + 1
             state["wall_s"] = wall_at_start + time.perf_counter() - started
-            row = {"step": step, "epoch": round(epoch, 4), "lr": lr, "loss": float(loss), "used": n["used"],
+            row = {"step": step, "epoch": round(epoch, 4), "lr": lr, "loss": loss.item(), "used": n["used"],
                    "outside": n["outside"], "seconds": round(time.perf_counter() - t0, 3)}
             _append_csv(output / "train_log.csv", row)
             if progress:

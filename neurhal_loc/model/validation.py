@@ -1,0 +1,46 @@
+"""Validation figures of a NeurHal checkpoint on a dataset: per-task NRE and argmax error
+(the paper's Fig. 3), on pairs drawn by visual overlap."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..data.dataset import Dataset
+from ..geometry import Size
+from ..train.data import PairSource, build_sample, collate
+from .metrics import MapStatistics
+from .neurhal import NeurHal
+
+
+@torch.no_grad()
+def validate_on_dataset(
+    model: NeurHal,
+    dataset: Dataset,
+    image_size: Size,
+    pairs: int = 50,
+    overlap: tuple[float, float] = (0.02, 0.5),
+    seed: int = 0,
+    max_keypoints: int = 400,
+    cache_dir: Path | None = None,
+) -> dict:
+    """Per-task statistics over ``pairs`` pairs drawn at random among those with overlap in range.
+
+    Errors are in pixels of the dataset's own resolution.
+    """
+    source = PairSource(dataset, overlap, cache_dir)
+    rng = np.random.default_rng(seed)
+    picks = rng.choice(len(source), size=min(pairs, len(source)), replace=False)
+    plane = model.plane(image_size)
+    stats = MapStatistics(plane, pixel_scale=source.frames[0].image_size[0] / image_size[0])
+    device = next(model.parameters()).device
+    for p in picks:
+        i, j = source.pairs[p]
+        sample = build_sample(source.frames[i], source.frames[j], image_size, plane, max_keypoints, rng,
+                              overlap=source.overlaps[p])
+        batch = {k: v.to(device) for k, v in collate([sample]).items()}
+        log_maps = model(batch["source"], batch["target"], batch["keypoints"])
+        stats.add(log_maps, batch["cells"], batch["labels"], batch["valid"])
+    return {"pairs": len(picks), "overlap": list(overlap), "image_size": list(image_size), "tasks": stats.summary()}

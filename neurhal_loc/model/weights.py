@@ -1,0 +1,42 @@
+"""Loading NeurHal checkpoints: the weights shipped in the package, or any ``train`` checkpoint."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import torch
+
+from ..errors import DatasetError
+from .neurhal import NeurHal, NeurHalConfig
+
+SHIPPED = Path(__file__).resolve().parents[1] / "weights" / "neurhal-cpu.pt"
+
+
+def weights_identity(path: Path) -> str:
+    """Short content hash of a checkpoint file, to record which weights made a result."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def load_model(path: str | Path | None = None, device: str | torch.device = "cpu") -> tuple[NeurHal, dict]:
+    """(model in eval mode, checkpoint metadata) from ``path`` (default: the shipped weights)."""
+    path = Path(path) if path is not None else SHIPPED
+    if not path.is_file():
+        raise DatasetError(path, "missing NeurHal weights" + (" (the package ships none yet)" if path == SHIPPED else ""))
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=False)
+        model = NeurHal(NeurHalConfig.from_dict(ckpt["model_config"]))
+        model.load_state_dict(ckpt["model"])
+    except Exception as exc:  # a truncated or foreign file
+        raise DatasetError(path, f"not a NeurHal checkpoint ({type(exc).__name__}: {exc})") from None
+    meta = {
+        "weights": str(path),
+        "weights_id": weights_identity(path),
+        "model_config": ckpt["model_config"],
+        "step": ckpt.get("state", {}).get("step"),
+    }
+    return model.to(device).eval(), meta
