@@ -276,7 +276,7 @@ def _network_size(image_size: tuple[int, int], meta: dict) -> tuple[int, int]:
     """The training height (from the checkpoint's train config if known, else 192) at the image's aspect,
     both sides multiples of the stride."""
     stride = meta["model_config"]["stride"]
-    height = 192
+    height = (meta.get("image_size") or (256, 192))[1]
     w, h = image_size
     width = int(round(w * height / h / stride)) * stride
     return width, height

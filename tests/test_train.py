@@ -84,3 +84,35 @@ def test_shipped_config_parses():
     cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "neurhal-cpu.toml")
     assert cfg.model.gamma == 0.5 and cfg.data.image_size == (256, 192)
     assert all("hololens" not in spec.path for spec in cfg.data.train)
+
+
+def test_validate_command_on_a_trained_checkpoint(small_scene_dir, tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from neurhal_loc.cli import main
+    from neurhal_loc.model.weights import load_model
+
+    best = train(tiny_config(small_scene_dir), tmp_path / "run")
+    model, meta = load_model(best)
+    assert meta["step"] in (2, 4) and meta["image_size"] == [96, 72] and len(meta["weights_id"]) == 16
+    out = tmp_path / "figures.json"
+    result = CliRunner().invoke(main, ["model", "validate", str(small_scene_dir), "--weights", str(best),
+                                       "--pairs", "3", "--overlap", "0.05,0.9", "--output", str(out)])
+    assert result.exit_code == 0, result.output
+    figures = json.loads(out.read_text())["datasets"][str(small_scene_dir)]
+    assert figures["pairs"] == 3 and figures["image_size"] == [96, 72]
+    identified = figures["tasks"]["identified"]
+    assert identified["keypoints"] > 0 and identified["uniform_nre"] > 0 and identified["random_px_mean"] > 0
+
+
+def test_missing_or_foreign_weights_are_clear_errors(tmp_path):
+    from neurhal_loc.model.weights import load_model
+
+    with pytest.raises(DatasetError, match="missing NeurHal weights"):
+        load_model(tmp_path / "none.pt")
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(DatasetError, match="junk.pt: not a NeurHal checkpoint"):
+        load_model(junk)

@@ -37,6 +37,7 @@ def load_model(path: str | Path | None = None, device: str | torch.device = "cpu
         "weights": str(path),
         "weights_id": weights_identity(path),
         "model_config": ckpt["model_config"],
-        "step": ckpt.get("state", {}).get("step"),
+        "step": (ckpt.get("state") or {}).get("step"),
+        "image_size": ((ckpt.get("train_config") or {}).get("data") or {}).get("image_size"),
     }
     return model.to(device).eval(), meta
