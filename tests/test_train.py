@@ -96,7 +96,7 @@ def test_validate_command_on_a_trained_checkpoint(small_scene_dir, tmp_path):
 
     best = train(tiny_config(small_scene_dir), tmp_path / "run")
     model, meta = load_model(best)
-    assert meta["step"] in (2, 4) and meta["image_size"] == [96, 72] and len(meta["weights_id"]) == 16
+    assert meta["step"] in (2, 4) and tuple(meta["image_size"]) == (96, 72) and len(meta["weights_id"]) == 16
     out = tmp_path / "figures.json"
     result = CliRunner().invoke(main, ["model", "validate", str(small_scene_dir), "--weights", str(best),
                                        "--pairs", "3", "--overlap", "0.05,0.9", "--output", str(out)])
