@@ -111,13 +111,12 @@ def dataset_info(root: Path, layout, intrinsics, max_frames, overlap_size, as_js
 
 
 def _overlap_histogram(ds, size: tuple[int, int]) -> list[dict]:
-    from .covisibility import covisibility_ratios, load_for_covisibility, overlap_matrix
+    from .covisibility import covisibility_ratios, load_for_covisibility, overlap_cell, overlap_matrix
 
     frames = [f for f in ds if f.has_depth and f.has_pose]
     if len(frames) < 2:
         return []
-    cell = max(2, round(16 * size[0] / frames[0].image_size[0]))  # the 16 px grid at full resolution
-    overlap = overlap_matrix(covisibility_ratios(*load_for_covisibility(frames, size), cell=cell))
+    overlap = overlap_matrix(covisibility_ratios(*load_for_covisibility(frames, size), cell=overlap_cell(size[0])))
     values = overlap[np.triu_indices(len(frames), 1)]
     edges = [0.0, 0.02, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 1.0001]
     counts, _ = np.histogram(values, edges)
@@ -182,6 +181,113 @@ def dataset_synth(out_dir: Path, seed: int, frames: int, size: str) -> None:
         f"wrote {frames} frames ({len(scene.boxes)} occluders, room "
         f"{' x '.join(f'{v:.1f}' for v in scene.room)} m) to {out_dir} in {time.perf_counter() - start:.1f} s"
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# pairs
+
+
+@main.group()
+def pairs() -> None:
+    """Write a pairs file ("query reference" per line) for match and localize."""
+
+
+def _selection_options(f):
+    options = [
+        click.option("--dataset", "dataset_root", required=True, type=click.Path(path_type=Path),
+                     help="RGB-D dataset holding the references (and the queries unless --queries is given)."),
+        click.option("--queries", "queries_root", type=click.Path(path_type=Path), default=None,
+                     help="A separate query dataset (any layout)."),
+        click.option("--query-prefix", multiple=True, help="Keep queries whose name starts with this (repeatable)."),
+        click.option("--reference-prefix", multiple=True, help="Keep references whose name starts with this (repeatable)."),
+        click.option("--query-list", type=click.Path(path_type=Path), default=None, help="File of query names, one per line."),
+        click.option("--reference-list", type=click.Path(path_type=Path), default=None, help="File of reference names."),
+        click.option("--output", required=True, type=click.Path(path_type=Path), help="Pairs file to write."),
+    ]
+    for option in reversed(options):
+        f = option(f)
+    return f
+
+
+def _read_name_list(path: Path | None) -> list[str] | None:
+    if path is None:
+        return None
+    if not path.is_file():
+        raise DatasetError(path, "missing name list")
+    return [line.split()[0] for line in path.read_text().splitlines() if line.strip() and not line.startswith("#")]
+
+
+def _select_frames(dataset_root, queries_root, query_prefix, reference_prefix, query_list, reference_list):
+    from .data import load_dataset
+    from .pairs import select_names
+
+    refs = load_dataset(dataset_root)
+    qds = load_dataset(queries_root) if queries_root else refs
+    qnames = select_names(qds.names, query_prefix, _read_name_list(query_list))
+    rnames = select_names(refs.names, reference_prefix, _read_name_list(reference_list))
+    if not qnames:
+        raise DatasetError(queries_root or dataset_root, "no query left after the prefix/list selection")
+    if not rnames:
+        raise DatasetError(dataset_root, "no reference left after the prefix/list selection")
+    return [qds[n] for n in qnames], [refs[n] for n in rnames]
+
+
+@pairs.command("exhaustive")
+@_selection_options
+def pairs_exhaustive(output, **selection) -> None:
+    """Every selected query with every selected reference (no self-pairs)."""
+    from .pairs import exhaustive_pairs, write_pairs
+
+    queries, refs = _select_frames(**selection)
+    result = exhaustive_pairs([q.name for q in queries], [r.name for r in refs])
+    write_pairs(output, result)
+    console.print(f"wrote {len(result)} pairs ({len(queries)} queries x {len(refs)} references) to {output}")
+
+
+@pairs.command("poses")
+@_selection_options
+@click.option("--top-k", type=int, default=10, show_default=True)
+@click.option("--max-angle", type=float, default=60.0, show_default=True, help="Optical-axis angle limit (degrees).")
+def pairs_poses(output, top_k, max_angle, **selection) -> None:
+    """For queries with a pose prior: the nearest references by camera centre within an axis-angle limit."""
+    from .pairs import pose_pairs, write_pairs
+
+    queries, refs = _select_frames(**selection)
+    result = pose_pairs(queries, refs, top_k, max_angle)
+    write_pairs(output, result)
+    console.print(f"wrote {len(result)} pairs for {len(queries)} queries to {output}")
+
+
+@pairs.command("overlap")
+@_selection_options
+@click.option("--total", type=int, default=2500, show_default=True, help="Pairs to sample (each query used once).")
+@click.option("--bins", default=",".join(str(b) for b in (0.02, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)), show_default=True,
+              help="Overlap bin edges.")
+@click.option("--seed", type=int, default=0, show_default=True)
+def pairs_overlap(output, total, bins, seed, **selection) -> None:
+    """An evaluation set sampled near-uniformly over ground-truth overlap bins; overlaps go to OUTPUT.overlap."""
+    import numpy as np
+
+    from .pairs import overlap_bin_pairs, overlap_path, write_pairs
+
+    edges = [float(b) for b in bins.split(",")]
+    if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])):
+        raise click.BadParameter("bin edges must be increasing, at least two", param_hint="--bins")
+    queries, refs = _select_frames(**selection)
+    with console.status(f"scoring the overlap of {len(queries)} x {len(refs)} pairs"):
+        result, overlaps = overlap_bin_pairs(queries, refs, total, edges, seed)
+    write_pairs(output, result, overlaps)
+    counts, _ = np.histogram(overlaps, edges)
+    console.print(f"wrote {len(result)} pairs to {output} (their overlaps to {overlap_path(output)})", highlight=False)
+    table = Table()
+    table.add_column("overlap")
+    table.add_column("pairs", justify="right")
+    for lo, hi, n in zip(edges[:-1], edges[1:], counts):
+        table.add_row(f"{lo:.2f}-{hi:.2f}", str(int(n)))
+    console.print(table)
+    if len(result) < total:
+        console.print(f"[yellow]warning:[/] only {len(result)} of {total} pairs: the dataset has too few queries "
+                      "with pairs in these bins (each query is used once)", highlight=False)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -26,6 +26,8 @@ class Label(IntEnum):
 
 
 DEFAULT_CELL = 16
+# Overlaps are defined on the 16 px grid of a 640-pixel-wide image, whatever the resolution scored at.
+REFERENCE_WIDTH = 640
 # A keypoint whose depth jumps by more than this fraction to a neighbour sits on a discontinuity.
 DEFAULT_MAX_DEPTH_STEP = 0.1
 # The correspondent is identified when the target depth agrees within this fraction ...
@@ -54,6 +56,11 @@ def grid_keypoints(
             with np.errstate(invalid="ignore"):
                 keep &= ~(np.abs(nb - d) > max_depth_step * d)  # NaN neighbours do not count
     return np.stack([gx[keep], gy[keep]], -1).astype(np.float64)
+
+
+def overlap_cell(width: int) -> int:
+    """Grid cell at ``width`` pixels equivalent to the 16 px grid at 640 pixels (at least 2)."""
+    return max(2, round(DEFAULT_CELL * width / REFERENCE_WIDTH))
 
 
 def fill_depth_holes(depth: np.ndarray, radius: int = 2) -> np.ndarray:

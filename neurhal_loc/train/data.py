@@ -11,16 +11,15 @@ from typing import Sequence
 
 import numpy as np
 
-from ..covisibility import covisibility_ratios, grid_keypoints, label_keypoints, load_for_covisibility, overlap_matrix
+from ..covisibility import grid_keypoints, label_keypoints
 from ..data.dataset import Dataset
 from ..data.frame import Frame
 from ..errors import DatasetError
 from ..geometry import Size, relative_pose, warp
 from ..model.plane import MapPlane
+from ..pairs import frame_overlaps
 
 logger = logging.getLogger(__name__)
-
-OVERLAP_SIZE = (160, 120)  # depth resolution for scoring pair overlaps (same result as full size within 0.01)
 
 
 @dataclass
@@ -42,8 +41,7 @@ def pair_overlaps(dataset: Dataset, cache_dir: Path | None = None) -> np.ndarray
     cache = cache_dir / f"overlap-{key}.npy" if cache_dir else None
     if cache is not None and cache.is_file():
         return np.load(cache)
-    cell = max(2, round(16 * OVERLAP_SIZE[0] / frames[0].image_size[0]))
-    overlap = overlap_matrix(covisibility_ratios(*load_for_covisibility(frames, OVERLAP_SIZE), cell=cell))
+    overlap = frame_overlaps(frames, frames)
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
         np.save(cache, overlap)
