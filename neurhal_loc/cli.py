@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import sys
+import time
 from dataclasses import asdict
 from pathlib import Path
 
@@ -288,6 +289,67 @@ def pairs_overlap(output, total, bins, seed, **selection) -> None:
     if len(result) < total:
         console.print(f"[yellow]warning:[/] only {len(result)} of {total} pairs: the dataset has too few queries "
                       "with pairs in these bins (each query is used once)", highlight=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# match
+
+
+@main.command("match")
+@click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), default=None,
+              help="RGB-D dataset holding references and queries.")
+@click.option("--references", "references_root", type=click.Path(path_type=Path), default=None, help="RGB-D reference dataset.")
+@click.option("--queries", "queries_root", type=click.Path(path_type=Path), default=None,
+              help="Query images: a dataset, or a folder of images with --query-intrinsics.")
+@click.option("--query-intrinsics", type=click.Path(path_type=Path), default=None,
+              help="hloc-style list 'name MODEL w h params...' for --queries.")
+@click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path))
+@click.option("--output", required=True, type=click.Path(path_type=Path), help="maps.h5 store (resumed if it exists).")
+@click.option("--weights", type=click.Path(path_type=Path), default=None, help="Checkpoint (default: the shipped weights).")
+@click.option("--resize", default=None, metavar="WxH", help="Network input size (default: training height at the images' aspect).")
+@click.option("--grid-cell", type=int, default=8, show_default=True, help="Keypoint grid cell at the network size.")
+@click.option("--max-cells", type=int, default=256, show_default=True, help="Map cells kept per keypoint.")
+@click.option("--device", default="cpu", show_default=True)
+def match_command(dataset_root, references_root, queries_root, query_intrinsics, pairs_path, output, weights, resize,
+                  grid_cell, max_cells, device) -> None:
+    """NeurHal correspondence maps for every pair into a maps.h5 store."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from .match import match_pairs
+    from .pairs import read_pairs
+
+    references, queries = _reference_and_query_sets(dataset_root, references_root, queries_root, query_intrinsics)
+    pairs = read_pairs(pairs_path)
+    columns = [TextColumn("[bold]match"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
+               TimeElapsedColumn(), TimeRemainingColumn()]
+    with Progress(*columns, console=console) as bar:
+        task = bar.add_task("match", total=len(pairs), rate="")
+        started = time.perf_counter()
+
+        def progress(done: int, total: int) -> None:
+            bar.update(task, completed=done, rate=f"{done / max(time.perf_counter() - started, 1e-9):.2f} pairs/s")
+
+        summary = match_pairs(references, queries, pairs, output, weights, _parse_size(resize) if resize else None,
+                              grid_cell, max_cells, device, progress)
+    console.print(f"{summary.done} pairs matched, {summary.skipped} already in {output}, {len(summary.failed)} failed "
+                  f"({summary.seconds:.1f} s)", highlight=False)
+    for reason, n in summary.failure_reasons():
+        console.print(f"  [yellow]failed[/] {n}x: {reason}", highlight=False)
+
+
+def _reference_and_query_sets(dataset_root, references_root, queries_root, query_intrinsics):
+    from .data import load_dataset, load_queries
+
+    if dataset_root is not None:
+        if references_root or queries_root:
+            raise click.UsageError("use either --dataset or --references/--queries")
+        ds = load_dataset(dataset_root)
+        return ds, ds
+    if references_root is None or queries_root is None:
+        raise click.UsageError("give --dataset, or both --references and --queries")
+    references = load_dataset(references_root)
+    queries = load_queries(queries_root, query_intrinsics) if query_intrinsics else load_dataset(queries_root)
+    return references, queries
 
 
 # ---------------------------------------------------------------------------------------------

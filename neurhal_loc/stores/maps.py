@@ -1,0 +1,315 @@
+"""maps.h5: NeurHal correspondence maps per pair, compact and crash-safe.
+
+Layout (format "neurhal-loc maps", version 1). All datasets are created up front and only grow,
+so the file is written in HDF5's SWMR mode, whose ordered metadata writes keep it readable
+after a kill at any moment:
+
+    /pairs       (P,)  index: key (hloc's names_to_pair "query/reference", '/' in names -> '-'),
+                       query, reference, first keypoint row, keypoint count
+    /K_C         (P, 3, 3)  query-image pixel -> map cell, per pair (query images may differ in size)
+    /keypoints   (K, 2)  source keypoints, reference-image pixels (OpenCV convention)
+    /depth       (K,)    their depth (metres)
+    /cell_start  (K,)    first row of each keypoint's cells in /cells_*
+    /cell_count  (K,)
+    /cells_index (M,)    flat plane cell (y * W + x) of the stored cells
+    /cells_nll   (M,)    their negative log-likelihood, uint8 in steps of ln|Omega| / 255
+    attrs: format, version, plane_size (W, H), log_omega, max_cells, weights_id, model_config, gamma, network_size
+
+Each keypoint keeps only the cells whose NLL is below the truncation ln|Omega| (those are all the
+NRE estimator reads: truncated cells cost ln|Omega| anyway), at most ``max_cells`` of them, the
+most likely first. A pair is committed when its /pairs row is written, after its data: rows past
+the last committed pair are a half-written pair and are overwritten on resume.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ..errors import DatasetError
+
+FORMAT = "neurhal-loc maps"
+VERSION = 1
+NAME_BYTES = 256
+PAIR_DTYPE = np.dtype([("key", f"S{2 * NAME_BYTES + 1}"), ("query", f"S{NAME_BYTES}"), ("reference", f"S{NAME_BYTES}"),
+                       ("start", "<i8"), ("count", "<i4")])
+# Settings a resumed run must share with the file, or mixing would corrupt the results.
+SETTINGS = ("weights_id", "gamma", "network_size", "plane_size", "max_cells")
+
+
+def names_to_pair(query: str, reference: str) -> str:
+    """hloc's pair key."""
+    return f"{query.replace('/', '-')}/{reference.replace('/', '-')}"
+
+
+@dataclass
+class PairMaps:
+    key: str
+    query: str
+    reference: str
+    keypoints: np.ndarray  # (N, 2)
+    depth: np.ndarray  # (N,)
+    K_C: np.ndarray  # (3, 3)
+    plane_size: tuple[int, int]
+    log_omega: float
+    cells_index: list[np.ndarray]  # per keypoint
+    cells_nll: list[np.ndarray]
+
+    def dense_nll(self) -> np.ndarray:
+        """(N, H, W) float32 truncated NLL maps: cells not stored read as ln|Omega|."""
+        W, H = self.plane_size
+        out = np.full((len(self.keypoints), H * W), self.log_omega, dtype=np.float32)
+        for n, (idx, nll) in enumerate(zip(self.cells_index, self.cells_nll)):
+            out[n, idx] = nll
+        return out.reshape(len(self.keypoints), H, W)
+
+
+def sparsify(nll: np.ndarray, log_omega: float, max_cells: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Per keypoint of (N, H, W) NLL maps: the cells below ln|Omega|, at most ``max_cells``, most likely first,
+    with their NLL quantised to uint8."""
+    flat = nll.reshape(len(nll), -1)
+    k = min(max_cells, flat.shape[1])
+    top = np.argpartition(flat, k - 1, axis=1)[:, :k]
+    indices, values = [], []
+    for n in range(len(flat)):
+        cand = top[n][np.argsort(flat[n, top[n]], kind="stable")]
+        vals = flat[n, cand]
+        keep = vals < log_omega
+        indices.append(cand[keep].astype(np.uint32))
+        values.append(np.clip(np.rint(vals[keep] / log_omega * 255), 0, 255).astype(np.uint8))
+    return indices, values
+
+
+class _Lock:
+    """An exclusive advisory lock beside the store; the kernel drops it when the holder dies."""
+
+    def __init__(self, path: Path):
+        self.path = Path(str(path) + ".lock")
+        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(self.fd, 64, 0).decode(errors="replace").strip() or "unknown"
+            os.close(self.fd)
+            raise DatasetError(path, f"is being written by another process (pid {holder}); wait for it or use another --output") from None
+        os.ftruncate(self.fd, 0)
+        os.pwrite(self.fd, str(os.getpid()).encode(), 0)
+
+    def release(self) -> None:
+        fcntl.flock(self.fd, fcntl.LOCK_UN)
+        os.close(self.fd)
+
+
+def _create_layout(f: h5py.File, attrs: dict) -> None:
+    f.create_dataset("pairs", (0,), maxshape=(None,), dtype=PAIR_DTYPE, chunks=(64,))
+    f.create_dataset("K_C", (0, 3, 3), maxshape=(None, 3, 3), dtype="f8", chunks=(64, 3, 3))
+    f.create_dataset("keypoints", (0, 2), maxshape=(None, 2), dtype="f4", chunks=(4096, 2), compression="gzip", shuffle=True)
+    f.create_dataset("depth", (0,), maxshape=(None,), dtype="f4", chunks=(4096,))
+    f.create_dataset("cell_start", (0,), maxshape=(None,), dtype="i8", chunks=(4096,), compression="gzip", shuffle=True)
+    f.create_dataset("cell_count", (0,), maxshape=(None,), dtype="i4", chunks=(4096,), compression="gzip", shuffle=True)
+    f.create_dataset("cells_index", (0,), maxshape=(None,), dtype="u4", chunks=(1 << 16,), compression="gzip", shuffle=True)
+    f.create_dataset("cells_nll", (0,), maxshape=(None,), dtype="u1", chunks=(1 << 16,), compression="gzip", shuffle=True)
+    f.attrs["format"] = FORMAT
+    f.attrs["version"] = VERSION
+    for key, value in attrs.items():
+        f.attrs[key] = json.dumps(value)
+
+
+def _read_attrs(f: h5py.File, path: Path) -> dict:
+    if f.attrs.get("format") != FORMAT:
+        raise DatasetError(path, "is not a neurhal-loc maps store")
+    if int(f.attrs["version"]) != VERSION:
+        raise DatasetError(path, f"is maps format version {f.attrs['version']}, this neurhal-loc reads version {VERSION}")
+    return {k: json.loads(v) for k, v in f.attrs.items() if k not in ("format", "version")}
+
+
+def _open_committed(path: Path) -> h5py.File:
+    """Open for reading, also a file whose writer was killed (SWMR read ignores its open-for-write flag)."""
+    try:
+        return h5py.File(path, "r")
+    except OSError:
+        try:
+            return h5py.File(path, "r", libver="latest", swmr=True)
+        except OSError as exc:
+            raise DatasetError(path, f"cannot be opened as HDF5 ({exc})") from None
+
+
+def _committed_sizes(f: h5py.File) -> tuple[int, int, int]:
+    """(pairs, keypoints, cells) covered by committed pairs."""
+    pairs = f["pairs"]
+    n = pairs.shape[0]
+    if n == 0:
+        return 0, 0, 0
+    last = pairs[n - 1]
+    k_end = int(last["start"]) + int(last["count"])
+    if k_end == 0:
+        return n, 0, 0
+    c_end = int(f["cell_start"][k_end - 1]) + int(f["cell_count"][k_end - 1])
+    return n, k_end, c_end
+
+
+def _recover(path: Path) -> None:
+    """Rewrite a store whose writer died: committed pairs into a fresh file, swapped in atomically."""
+    tmp = Path(str(path) + ".recover")
+    with _open_committed(path) as src:
+        attrs = _read_attrs(src, path)
+        n, k, c = _committed_sizes(src)
+        with h5py.File(tmp, "w", libver="latest") as dst:
+            _create_layout(dst, attrs)
+            for name, size in [("pairs", n), ("K_C", n), ("keypoints", k), ("depth", k), ("cell_start", k),
+                               ("cell_count", k), ("cells_index", c), ("cells_nll", c)]:
+                dst[name].resize(size, axis=0)
+                if size:
+                    dst[name][:] = src[name][:size]
+    os.replace(tmp, path)
+
+
+class MapsWriter:
+    """Single writer of a maps store; refuses a second writer and settings that differ from the file's."""
+
+    def __init__(self, path: str | Path, settings: dict):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = _Lock(self.path)
+        try:
+            self._open(settings)
+        except BaseException:
+            self._lock.release()
+            raise
+
+    def _open(self, settings: dict) -> None:
+        if self.path.exists():
+            try:
+                f = h5py.File(self.path, "a", libver="latest")
+            except OSError:
+                _recover(self.path)  # the previous writer died: its lock is gone but HDF5's flag stays
+                f = h5py.File(self.path, "a", libver="latest")
+            attrs = _read_attrs(f, self.path)
+            diff = [k for k in SETTINGS if attrs.get(k) != settings.get(k)]
+            if diff:
+                f.close()
+                detail = "; ".join(f"{k}: file {attrs.get(k)!r}, now {settings.get(k)!r}" for k in diff)
+                raise DatasetError(self.path, f"was written with other settings ({detail}); use another --output or the same settings")
+            n, k, c = _committed_sizes(f)
+            for name, size in [("K_C", n), ("keypoints", k), ("depth", k), ("cell_start", k), ("cell_count", k),
+                               ("cells_index", c), ("cells_nll", c)]:
+                f[name].resize(size, axis=0)  # drop a half-written pair
+        else:
+            f = h5py.File(self.path, "w", libver="latest")
+            _create_layout(f, settings)
+        self.attrs = _read_attrs(f, self.path)
+        self.keys = {row.decode() for row in f["pairs"]["key"][:]} if f["pairs"].shape[0] else set()
+        f.swmr_mode = True
+        self.f = f
+
+    def __contains__(self, pair: tuple[str, str]) -> bool:
+        return names_to_pair(*pair) in self.keys
+
+    def write(self, query: str, reference: str, keypoints: np.ndarray, depth: np.ndarray, K_C: np.ndarray,
+              nll: np.ndarray) -> None:
+        """Append one pair: data first, then its /pairs row (the commit), each flushed."""
+        if len(query.encode()) > NAME_BYTES or len(reference.encode()) > NAME_BYTES:
+            raise DatasetError(self.path, f"image names longer than {NAME_BYTES} bytes cannot be stored: {query!r} {reference!r}")
+        key = names_to_pair(query, reference)
+        if key in self.keys:
+            raise ValueError(f"pair {key} is already in {self.path}")
+        f = self.f
+        indices, values = sparsify(nll, float(self.attrs["log_omega"]), int(self.attrs["max_cells"]))
+        counts = np.array([len(i) for i in indices], np.int32)
+        n, k, c = f["pairs"].shape[0], f["keypoints"].shape[0], f["cells_index"].shape[0]
+        starts = c + np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        total = int(counts.sum())
+        for name, data in [("keypoints", keypoints.astype(np.float32)), ("depth", depth.astype(np.float32)),
+                           ("cell_start", starts), ("cell_count", counts)]:
+            f[name].resize(k + len(data), axis=0)
+            f[name][k:] = data
+        for name, data in [("cells_index", np.concatenate(indices) if total else np.zeros(0, np.uint32)),
+                           ("cells_nll", np.concatenate(values) if total else np.zeros(0, np.uint8))]:
+            f[name].resize(c + total, axis=0)
+            if total:
+                f[name][c:] = data
+        f["K_C"].resize(n + 1, axis=0)
+        f["K_C"][n] = K_C
+        f.flush()
+        row = np.array([(key.encode(), query.encode(), reference.encode(), k, len(keypoints))], dtype=PAIR_DTYPE)
+        f["pairs"].resize(n + 1, axis=0)
+        f["pairs"][n] = row[0]
+        f.flush()
+        self.keys.add(key)
+
+    def close(self) -> None:
+        if getattr(self, "f", None) is not None:
+            self.f.close()
+            self.f = None
+        self._lock.release()
+
+    def __enter__(self) -> "MapsWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class MapsReader:
+    """Reads pairs from a maps store without loading the file; works on a store whose writer was killed."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise DatasetError(self.path, "missing maps store")
+        self.f = _open_committed(self.path)
+        self.attrs = _read_attrs(self.f, self.path)
+        n, _, _ = _committed_sizes(self.f)
+        rows = self.f["pairs"][:n]
+        self.index = {r["key"].decode(): i for i, r in enumerate(rows)}
+        self._rows = rows
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    @property
+    def pairs(self) -> list[tuple[str, str]]:
+        return [(r["query"].decode(), r["reference"].decode()) for r in self._rows]
+
+    def __contains__(self, pair: tuple[str, str]) -> bool:
+        return names_to_pair(*pair) in self.index
+
+    def read(self, query: str, reference: str) -> PairMaps:
+        key = names_to_pair(query, reference)
+        if key not in self.index:
+            raise DatasetError(self.path, f"has no maps for pair {query} {reference}")
+        i = self.index[key]
+        row = self._rows[i]
+        k0, k1 = int(row["start"]), int(row["start"]) + int(row["count"])
+        starts = self.f["cell_start"][k0:k1]
+        counts = self.f["cell_count"][k0:k1]
+        c0 = int(starts[0]) if len(starts) else 0
+        c1 = int(starts[-1] + counts[-1]) if len(starts) else 0
+        idx = self.f["cells_index"][c0:c1]
+        nll_q = self.f["cells_nll"][c0:c1]
+        log_omega = float(self.attrs["log_omega"])
+        cells_index, cells_nll = [], []
+        for s, n in zip(starts - c0, counts):
+            cells_index.append(idx[s : s + n])
+            cells_nll.append(nll_q[s : s + n].astype(np.float32) * (log_omega / 255))
+        return PairMaps(key, row["query"].decode(), row["reference"].decode(), self.f["keypoints"][k0:k1],
+                        self.f["depth"][k0:k1], self.f["K_C"][i], tuple(self.attrs["plane_size"]), log_omega,
+                        cells_index, cells_nll)
+
+    def read_batch(self, pairs: list[tuple[str, str]]) -> list[PairMaps]:
+        return [self.read(q, r) for q, r in pairs]
+
+    def close(self) -> None:
+        self.f.close()
+
+    def __enter__(self) -> "MapsReader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
