@@ -353,6 +353,49 @@ def _reference_and_query_sets(dataset_root, references_root, queries_root, query
 
 
 # ---------------------------------------------------------------------------------------------
+# localize
+
+
+@main.command("localize")
+@click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), default=None)
+@click.option("--references", "references_root", type=click.Path(path_type=Path), default=None)
+@click.option("--queries", "queries_root", type=click.Path(path_type=Path), default=None)
+@click.option("--query-intrinsics", type=click.Path(path_type=Path), default=None)
+@click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path))
+@click.option("--maps", "maps_path", type=click.Path(path_type=Path), default=None, help="maps.h5 from match.")
+@click.option("--estimator", type=click.Choice(["nre", "lo-ransac", "identity"]), default="nre", show_default=True)
+@click.option("--output", required=True, type=click.Path(path_type=Path), help="results.txt (records in results.txt.jsonl).")
+@click.option("--iterations", type=int, default=5000, show_default=True, help="NRE: P3P-MSAC iterations.")
+@click.option("--min-support", type=int, default=12, show_default=True, help="NRE: fewer supporting keypoints is a failure.")
+@click.option("--ransac-threshold", type=float, default=12.0, show_default=True, help="LO-RANSAC max error (px).")
+@click.option("--min-inliers", type=int, default=12, show_default=True, help="LO-RANSAC: fewer inliers is a failure.")
+@click.option("--seed", type=int, default=0, show_default=True)
+def localize_command(dataset_root, references_root, queries_root, query_intrinsics, pairs_path, maps_path, estimator,
+                     output, iterations, min_support, ransac_threshold, min_inliers, seed) -> None:
+    """Estimate each query's pose; resumes an interrupted run."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .localize import LocalizeOptions, localize_queries
+    from .pairs import read_pairs
+
+    references, queries = _reference_and_query_sets(dataset_root, references_root, queries_root, query_intrinsics)
+    pairs = read_pairs(pairs_path)
+    options = LocalizeOptions(estimator, iterations, min_support=min_support, ransac_max_error_px=ransac_threshold,
+                              ransac_min_inliers=min_inliers, seed=seed)
+    with Progress(TextColumn(f"[bold]localize ({estimator})"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console) as bar:
+        task = bar.add_task("localize", total=None)
+        summary = localize_queries(references, queries, pairs, output, maps_path, options,
+                                   lambda done, total: bar.update(task, completed=done, total=total))
+    console.print(f"{summary.localized} queries localized, {len(summary.failed)} failed, {summary.skipped} already in "
+                  f"{output} ({summary.seconds:.1f} s)", highlight=False)
+    from collections import Counter
+
+    for reason, n in Counter(summary.failed.values()).most_common(5):
+        console.print(f"  [yellow]failed[/] {n}x: {reason}", highlight=False)
+
+
+# ---------------------------------------------------------------------------------------------
 # train and model
 
 

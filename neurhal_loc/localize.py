@@ -1,0 +1,158 @@
+"""The localize stage: a pose per query from its pairs' correspondence maps (NRE or LO-RANSAC on
+the maps' argmax) or the identity baseline; results in COLMAP/hloc format plus one JSON record per
+query. Resumable; a query whose data is bad is recorded as failed with its reason."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .data.dataset import Dataset
+from .errors import DatasetError
+from .geometry import invert_pose, lift, transform_points
+from .pose.nre import NREEstimator, build_correspondences
+from .pose.ransac import DEFAULT_MAX_ERROR_PX, DEFAULT_MIN_INLIERS, estimate_pose
+from .stores.maps import MapsReader, PairMaps
+from .stores.results import ResultsWriter
+
+logger = logging.getLogger(__name__)
+
+ESTIMATORS = ("nre", "lo-ransac", "identity")
+# NRE: a pose needs this many keypoints at least e times likelier than uniform at the pose, and this
+# share of all keypoints (random maps reach about 1% at a P3P-optimised pose on synthetic scenes).
+DEFAULT_MIN_SUPPORT = 12
+DEFAULT_MIN_SUPPORT_FRACTION = 0.03
+
+
+@dataclass
+class LocalizeOptions:
+    estimator: str = "nre"
+    p3p_iterations: int = 5000
+    top_fraction: float = 0.2
+    min_support: int = DEFAULT_MIN_SUPPORT
+    min_support_fraction: float = DEFAULT_MIN_SUPPORT_FRACTION
+    ransac_max_error_px: float = DEFAULT_MAX_ERROR_PX
+    ransac_min_inliers: int = DEFAULT_MIN_INLIERS
+    seed: int = 0
+
+
+@dataclass
+class LocalizeSummary:
+    localized: int = 0
+    failed: dict[str, str] = field(default_factory=dict)
+    skipped: int = 0
+    seconds: float = 0.0
+
+
+def group_by_query(pairs: list[tuple[str, str]]) -> "OrderedDict[str, list[str]]":
+    groups: OrderedDict[str, list[str]] = OrderedDict()
+    for q, r in pairs:
+        groups.setdefault(q, [])
+        if r not in groups[q]:
+            groups[q].append(r)
+    return groups
+
+
+def argmax_correspondences(pair_maps: list[PairMaps], references: list) -> tuple[np.ndarray, np.ndarray]:
+    """NeurHal + LO-RANSAC: each keypoint's map argmax, back in query pixels, with its 3D point."""
+    pts2d, pts3d = [], []
+    for pm, ref in zip(pair_maps, references):
+        W = pm.plane_size[0]
+        best = np.array([idx[0] if len(idx) else -1 for idx in pm.cells_index])
+        has = best >= 0
+        cells = np.stack([best % W, best // W], 1).astype(np.float64)
+        K_C_inv = np.linalg.inv(pm.K_C)
+        pix = cells @ K_C_inv[:2, :2].T + K_C_inv[:2, 2]
+        X = transform_points(invert_pose(ref.cam_from_world), lift(pm.keypoints.astype(np.float64), pm.depth, ref.K))
+        pts2d.append(pix[has])
+        pts3d.append(X[has])
+    return np.concatenate(pts2d), np.concatenate(pts3d)
+
+
+def localize_queries(
+    references: Dataset,
+    queries: Dataset,
+    pairs: list[tuple[str, str]],
+    output: str | Path,
+    maps: str | Path | None,
+    options: LocalizeOptions | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> LocalizeSummary:
+    options = options or LocalizeOptions()
+    if options.estimator not in ESTIMATORS:
+        raise ValueError(f"unknown estimator {options.estimator!r}; known: {', '.join(ESTIMATORS)}")
+    if options.estimator != "identity" and maps is None:
+        raise DatasetError(None, f"estimator {options.estimator} needs --maps")
+    groups = group_by_query(pairs)
+    writer = ResultsWriter(output)
+    reader = MapsReader(maps) if maps is not None else None
+    estimator = NREEstimator(options.p3p_iterations, options.top_fraction, seed=options.seed)
+    summary = LocalizeSummary()
+    started = time.perf_counter()
+    try:
+        for n, (q, refs) in enumerate(groups.items()):
+            if q in writer.done:
+                summary.skipped += 1
+            else:
+                t0 = time.perf_counter()
+                record = {"query": q, "references": refs, "estimator": options.estimator}
+                try:
+                    pose, details = _localize_one(q, refs, references, queries, reader, estimator, options)
+                except DatasetError as err:
+                    pose, details = None, {"status": "failed", "reason": str(err)}
+                record.update(details)
+                record["seconds"] = round(time.perf_counter() - t0, 4)
+                writer.add(record, pose)
+                if pose is None:
+                    summary.failed[q] = record.get("reason", "failed")
+                else:
+                    summary.localized += 1
+            if progress:
+                progress(n + 1, len(groups))
+    finally:
+        if reader is not None:
+            reader.close()
+    summary.seconds = time.perf_counter() - started
+    return summary
+
+
+def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estimator: NREEstimator, options):
+    if q not in queries:
+        raise DatasetError(queries.root, f"query {q} is not in the dataset")
+    missing = [r for r in refs if r not in references]
+    if missing:
+        raise DatasetError(references.root, f"reference {missing[0]} is not in the dataset")
+    ref_frames = [references[r] for r in refs]
+    if options.estimator == "identity":
+        return ref_frames[0].cam_from_world.copy(), {"status": "ok"}
+    query = queries[q]
+    available = [(r, f) for r, f in zip(refs, ref_frames) if (q, r) in reader]
+    if not available:
+        raise DatasetError(reader.path, f"has no maps for query {q} (run match first)")
+    pair_maps = reader.read_batch([(q, r) for r, _ in available])
+    frames = [f for _, f in available]
+    details = {"references_used": [r for r, _ in available]}
+    if options.estimator == "nre":
+        corr = build_correspondences(pair_maps, frames, query.K)
+        result = estimator.estimate(corr)
+        details.update(cost=result.cost, support=result.support, keypoints=result.keypoints,
+                       timings={k: round(v, 4) for k, v in result.timings.items()})
+        if result.cam_from_world is None:
+            return None, {**details, "status": "failed", "reason": result.status}
+        needed = max(options.min_support, int(np.ceil(options.min_support_fraction * result.keypoints)))
+        if result.support < needed:
+            return None, {**details, "status": "failed", "reason": f"low support ({result.support} < {needed})"}
+        return result.cam_from_world, {**details, "status": "ok"}
+    pts2d, pts3d = argmax_correspondences(pair_maps, frames)
+    result = estimate_pose(pts2d, pts3d, query.K, query.image_size, options.ransac_max_error_px,
+                           options.ransac_min_inliers, options.seed)
+    details.update(inliers=result.inliers, correspondences=result.correspondences, timings={"total_s": round(result.seconds, 4)})
+    if result.cam_from_world is None:
+        return None, {**details, "status": "failed", "reason": result.status}
+    return result.cam_from_world, {**details, "status": "ok"}

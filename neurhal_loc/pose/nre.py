@@ -1,0 +1,287 @@
+"""The Neural Reprojection Error (NRE) pose estimator over correspondence maps.
+
+From the NeurHal paper's appendix and the public NRE estimator's algorithm
+(docs/reference-nre-and-formats.md), written anew here:
+
+1. Initialisation: P3P inside an MSAC-style loop on the most peaked keypoints (top 20% by their
+   lowest NLL), three per sample drawn with weights from the maps' negative entropy, 2D points at
+   the maps' argmax, 3D points lifted from the reference depth. Every P3P solution is scored by
+   the sum of truncated NRE over those keypoints (bilinear after the log; behind the camera or
+   outside the plane costs ln|Omega|). There is no inlier threshold: the truncation is the
+   robustness. The lowest cost wins.
+2. Refinement: coarse graduated non-convexity over all keypoints. A keypoint's cost at its
+   projection u is -sum_q N(q; u, sigma^2 I) (ln|Omega| - NRE(q)) over its non-truncated cells q,
+   sigma (in map cells) annealed from 2.0 to 0.6; Levenberg-Marquardt-damped IRLS steps on SE(3)
+   (R <- Exp(w) R, t <- t + v) with analytic Jacobians.
+
+Everything works in map-cell coordinates: each keypoint projects with K' = K_C K_query.
+Several references (one world frame) simply contribute their keypoints to one problem.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from ..geometry import invert_pose, lift, make_pose, transform_points
+
+SIGMAS = (2.0, 1.0, 0.9, 0.8, 0.7, 0.6)  # the public estimator's schedule from 2.0 to 0.6
+LAMBDA_MIN, LAMBDA_MAX, ETA = 1e-8, 1e7, 0.1
+
+
+@dataclass
+class Correspondences:
+    """Everything the estimator needs, flattened over the keypoints of all references of one query."""
+
+    points3d: np.ndarray  # (N, 3) world
+    Kp: np.ndarray  # (N, 4) fx, fy, cx, cy of K' = K_C K_query per keypoint (map cells)
+    nll: np.ndarray  # (N, H, W) truncated NLL maps
+    log_omega: float
+    cell_kp: np.ndarray  # (M,) keypoint of each non-truncated cell
+    cell_xy: np.ndarray  # (M, 2) its position (x, y) in cells
+    cell_w: np.ndarray  # (M,) ln|Omega| - NLL > 0
+
+    @property
+    def plane_size(self) -> tuple[int, int]:
+        return self.nll.shape[2], self.nll.shape[1]
+
+
+def correspondences_from_dense(points3d: np.ndarray, Kp: np.ndarray, nll: np.ndarray, log_omega: float) -> Correspondences:
+    """From in-memory dense NLL maps (N, H, W): every cell below ln|Omega| is kept."""
+    nll = np.minimum(nll, log_omega).astype(np.float32)
+    kp, y, x = np.nonzero(nll < log_omega)
+    return Correspondences(points3d, Kp, nll, log_omega, kp.astype(np.intp), np.stack([x, y], 1).astype(np.float64),
+                           (log_omega - nll[kp, y, x]).astype(np.float64))
+
+
+def build_correspondences(pair_maps: Sequence, references: Sequence, K_query: np.ndarray) -> Correspondences:
+    """From PairMaps (stores.maps) and their reference Frames, for a query with intrinsics K_query."""
+    pts, Kps, maps, kp_ids, xys, ws = [], [], [], [], [], []
+    offset = 0
+    log_omega = float(pair_maps[0].log_omega)
+    for pm, ref in zip(pair_maps, references):
+        X_cam = lift(pm.keypoints.astype(np.float64), pm.depth.astype(np.float64), ref.K)
+        pts.append(transform_points(invert_pose(ref.cam_from_world), X_cam))
+        Kp = pm.K_C @ K_query
+        Kps.append(np.tile([Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2]], (len(pm.keypoints), 1)))
+        maps.append(pm.dense_nll())
+        W = pm.plane_size[0]
+        for n, (idx, nll) in enumerate(zip(pm.cells_index, pm.cells_nll)):
+            kp_ids.append(np.full(len(idx), offset + n))
+            xys.append(np.stack([idx % W, idx // W], 1).astype(np.float64))
+            ws.append(log_omega - nll.astype(np.float64))
+        offset += len(pm.keypoints)
+    cat = lambda parts, shape: np.concatenate(parts) if parts else np.zeros(shape)  # noqa: E731
+    return Correspondences(
+        points3d=np.concatenate(pts),
+        Kp=np.concatenate(Kps),
+        nll=np.concatenate(maps),
+        log_omega=log_omega,
+        cell_kp=cat(kp_ids, (0,)).astype(np.intp),
+        cell_xy=cat(xys, (0, 2)),
+        cell_w=np.maximum(cat(ws, (0,)), 0.0),
+    )
+
+
+@dataclass
+class NREResult:
+    cam_from_world: np.ndarray | None
+    cost: float  # final truncated NRE summed over all keypoints
+    support: int  # keypoints whose NRE at the pose is at least 1 below ln|Omega| (e times the uniform likelihood)
+    keypoints: int
+    initial_cost: float = float("nan")
+    timings: dict[str, float] = field(default_factory=dict)
+    status: str = "ok"
+
+
+def project_cells(R: np.ndarray, t: np.ndarray, X: np.ndarray, Kp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cells (..., N, 2) and depths (..., N) of world points under poses R (..., 3, 3), t (..., 3)."""
+    Xc = np.einsum("...ij,nj->...ni", R, X) + t[..., None, :]
+    z = Xc[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = Xc[..., 0] / z * Kp[:, 0] + Kp[:, 2]
+        v = Xc[..., 1] / z * Kp[:, 1] + Kp[:, 3]
+    return np.stack([u, v], -1), z
+
+
+def truncated_nre(nll: np.ndarray, kp: np.ndarray, cells: np.ndarray, z: np.ndarray, log_omega: float) -> np.ndarray:
+    """Bilinear NLL of maps ``nll[kp]`` at ``cells`` (same leading shape as kp); ln|Omega| outside or behind."""
+    N, H, W = nll.shape
+    x, y = cells[..., 0], cells[..., 1]
+    with np.errstate(invalid="ignore"):
+        ok = (z > 1e-4) & (x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)
+    x = np.where(ok, x, 0.0)
+    y = np.where(ok, y, 0.0)
+    x0 = np.minimum(np.floor(x).astype(np.intp), W - 2)
+    y0 = np.minimum(np.floor(y).astype(np.intp), H - 2)
+    fx, fy = x - x0, y - y0
+    flat = nll.reshape(N, H * W)
+    base = y0 * W + x0
+    val = (
+        flat[kp, base] * (1 - fx) * (1 - fy)
+        + flat[kp, base + 1] * fx * (1 - fy)
+        + flat[kp, base + W] * (1 - fx) * fy
+        + flat[kp, base + W + 1] * fx * fy
+    )
+    return np.where(ok, np.minimum(val, log_omega), log_omega)
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    theta = np.linalg.norm(w)
+    if theta < 1e-12:
+        return np.eye(3)
+    k = w / theta
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(theta) * Kx + (1 - np.cos(theta)) * Kx @ Kx
+
+
+class NREEstimator:
+    def __init__(self, iterations: int = 5000, top_fraction: float = 0.2, sigmas: Sequence[float] = SIGMAS,
+                 max_iters_per_sigma: int = 30, seed: int = 0):
+        self.iterations, self.top_fraction, self.sigmas = iterations, top_fraction, tuple(sigmas)
+        self.max_iters_per_sigma, self.seed = max_iters_per_sigma, seed
+
+    # ------------------------------------------------------------------ initialisation
+
+    def initialise(self, c: Correspondences) -> tuple[np.ndarray | None, float]:
+        """P3P-MSAC: (cam_from_world, cost over the top keypoints) or (None, inf)."""
+        rng = np.random.default_rng(self.seed)
+        N = len(c.points3d)
+        flat = c.nll.reshape(N, -1)
+        peak = flat.min(1)
+        n_top = max(4, int(round(N * self.top_fraction)))
+        top = np.argsort(peak, kind="stable")[: min(n_top, N)]
+        if len(top) < 4:
+            return None, float("inf")
+        # negative entropy of each (renormalised) map: peaked maps are drawn more often
+        p = np.exp(-(flat[top] - flat[top].min(1, keepdims=True)).astype(np.float64))
+        p /= p.sum(1, keepdims=True)
+        entropy = -(p * np.log(np.maximum(p, 1e-30))).sum(1)
+        weights = entropy.max() - entropy + 1e-6
+        weights /= weights.sum()
+        W = c.plane_size[0]
+        arg = flat[top].argmin(1)
+        uv = np.stack([arg % W, arg // W], 1).astype(np.float64)
+        X = np.ascontiguousarray(c.points3d[top], dtype=np.float64)
+        Kp = c.Kp[top]
+        # all samples drawn at once (three distinct keypoints each, weighted), only P3P runs in the loop
+        draws = np.searchsorted(np.cumsum(weights), rng.random((self.iterations * 2, 3)) * weights.sum())
+        draws = np.minimum(draws, len(top) - 1)
+        distinct = (draws[:, 0] != draws[:, 1]) & (draws[:, 0] != draws[:, 2]) & (draws[:, 1] != draws[:, 2])
+        samples = draws[distinct][: self.iterations]
+        # P3P takes one camera matrix: map every sample's cells to the first keypoint's K' through their rays
+        K = np.array([[Kp[0, 0], 0, Kp[0, 2]], [0, Kp[0, 1], Kp[0, 3]], [0, 0, 1]])
+        img_all = (uv - Kp[:, 2:]) / Kp[:, :2] * Kp[0, :2] + Kp[0, 2:]
+        Rs, ts = [], []
+        for s in samples:
+            try:
+                n_sol, rvecs, tvecs = cv2.solveP3P(X[s], img_all[s], K, None, cv2.SOLVEPNP_P3P)
+            except cv2.error:
+                continue
+            for rv, tv in zip(rvecs[:n_sol], tvecs[:n_sol]):
+                Rs.append(cv2.Rodrigues(rv)[0])
+                ts.append(tv.reshape(3))
+        if not Rs:
+            return None, float("inf")
+        R, t = np.stack(Rs), np.stack(ts)
+        costs = np.empty(len(R))
+        for i in range(0, len(R), 2048):  # score in chunks: (C, n_top) reads
+            cells, z = project_cells(R[i : i + 2048], t[i : i + 2048], X, Kp)
+            kp = np.broadcast_to(top, z.shape)
+            costs[i : i + 2048] = truncated_nre(c.nll, kp, cells, z, c.log_omega).sum(1)
+        best = int(np.argmin(costs))
+        return make_pose(R[best], t[best]), float(costs[best])
+
+    # ------------------------------------------------------------------ refinement
+
+    def _smoothed_cost(self, c: Correspondences, R, t, sigma) -> float:
+        cells, z = project_cells(R, t, c.points3d, c.Kp)
+        u = cells[c.cell_kp]
+        d2 = ((c.cell_xy - u) ** 2).sum(1)
+        g = np.exp(-0.5 * d2 / sigma**2) / (2 * np.pi * sigma**2)
+        g[~(z[c.cell_kp] > 1e-4)] = 0.0
+        return float(-(g * c.cell_w).sum())
+
+    def refine(self, c: Correspondences, pose: np.ndarray) -> np.ndarray:
+        """Coarse GNC over all keypoints: LM-damped IRLS at each sigma of the schedule."""
+        R, t = pose[:3, :3].copy(), pose[:3, 3].copy()
+        X = c.points3d
+        for si, sigma in enumerate(self.sigmas):
+            lam = LAMBDA_MIN
+            cost = self._smoothed_cost(c, R, t, sigma)
+            for _ in range(self.max_iters_per_sigma):
+                Xc = X @ R.T + t
+                z = Xc[:, 2]
+                front = z > 1e-4
+                zs = np.where(front, z, 1.0)
+                u = np.stack([Xc[:, 0] / zs * c.Kp[:, 0] + c.Kp[:, 2], Xc[:, 1] / zs * c.Kp[:, 1] + c.Kp[:, 3]], 1)
+                # du/dX_cam (N, 2, 3) and dX_cam/d(w, v) = [-[R X]x | I] (N, 3, 6)
+                Ju = np.zeros((len(X), 2, 3))
+                Ju[:, 0, 0] = c.Kp[:, 0] / zs
+                Ju[:, 0, 2] = -c.Kp[:, 0] * Xc[:, 0] / zs**2
+                Ju[:, 1, 1] = c.Kp[:, 1] / zs
+                Ju[:, 1, 2] = -c.Kp[:, 1] * Xc[:, 1] / zs**2
+                RX = Xc - t
+                skew = np.zeros((len(X), 3, 3))
+                skew[:, 0, 1], skew[:, 0, 2] = -RX[:, 2], RX[:, 1]
+                skew[:, 1, 0], skew[:, 1, 2] = RX[:, 2], -RX[:, 0]
+                skew[:, 2, 0], skew[:, 2, 1] = -RX[:, 1], RX[:, 0]
+                Jx = np.concatenate([-skew, np.broadcast_to(np.eye(3), (len(X), 3, 3))], 2)
+                J = Ju @ Jx  # (N, 2, 6)
+                diff = c.cell_xy - u[c.cell_kp]
+                tq = np.exp(-0.5 * (diff**2).sum(1) / sigma**2) / (2 * np.pi * sigma**2) * c.cell_w / sigma**2
+                tq[~front[c.cell_kp]] = 0.0
+                wsum = np.bincount(c.cell_kp, tq, minlength=len(X))
+                wdiff = np.stack([np.bincount(c.cell_kp, tq * diff[:, k], minlength=len(X)) for k in range(2)], 1)
+                H0 = np.einsum("n,nki,nkj->ij", wsum, J, J)
+                g = np.einsum("nki,nk->i", J, wdiff)
+                if not np.any(wsum > 0):
+                    break
+                accepted = False
+                while lam <= LAMBDA_MAX:
+                    delta = np.linalg.solve(H0 + lam * np.eye(6), g)
+                    R_new, t_new = _rodrigues(delta[:3]) @ R, t + delta[3:]
+                    cost_new = self._smoothed_cost(c, R_new, t_new, sigma)
+                    if cost_new < cost:
+                        predicted = 0.5 * delta @ (lam * delta + g)
+                        rho = (cost - cost_new) / max(predicted, 1e-30)
+                        small = cost - cost_new < 1e-5 * max(1.0, abs(cost))
+                        R, t, cost = R_new, t_new, cost_new
+                        accepted = True
+                        if rho <= ETA or small:
+                            lam = LAMBDA_MAX * 2  # converged at this sigma: next one
+                        else:
+                            lam = max(LAMBDA_MIN, lam / 2)
+                        break
+                    lam *= 2
+                if not accepted or lam > LAMBDA_MAX:
+                    break
+        return make_pose(R, t)
+
+    # ------------------------------------------------------------------ both
+
+    def evaluate(self, c: Correspondences, pose: np.ndarray) -> tuple[float, int]:
+        cells, z = project_cells(pose[:3, :3], pose[:3, 3], c.points3d, c.Kp)
+        nre = truncated_nre(c.nll, np.arange(len(c.points3d)), cells, z, c.log_omega)
+        return float(nre.sum()), int((nre <= c.log_omega - 1.0).sum())
+
+    def estimate(self, c: Correspondences, initial_pose: np.ndarray | None = None) -> NREResult:
+        timings = {}
+        t0 = time.perf_counter()
+        if initial_pose is None:
+            pose, init_cost = self.initialise(c)
+        else:
+            pose, init_cost = initial_pose, float("nan")
+        timings["init_s"] = time.perf_counter() - t0
+        if pose is None:
+            return NREResult(None, float("inf"), 0, len(c.points3d), status="p3p found no pose", timings=timings)
+        t1 = time.perf_counter()
+        pose = self.refine(c, pose)
+        timings["refine_s"] = time.perf_counter() - t1
+        cost, support = self.evaluate(c, pose)
+        timings["total_s"] = time.perf_counter() - t0
+        return NREResult(pose, cost, support, len(c.points3d), init_cost, timings)

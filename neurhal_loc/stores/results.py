@@ -1,0 +1,91 @@
+"""Results files: COLMAP/hloc poses ``name qw qx qy qz tx ty tz`` (cam_from_world) and one JSON record
+per query beside them (RESULTS.jsonl). Appended a line at a time and fsynced, so a kill loses at
+most the line being written, which a resumed run drops."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DatasetError
+from ..geometry import make_pose, qvec_to_rotmat, rotmat_to_qvec
+
+
+def records_path(results: str | Path) -> Path:
+    return Path(str(results) + ".jsonl")
+
+
+def format_pose_line(name: str, cam_from_world: np.ndarray) -> str:
+    q = rotmat_to_qvec(cam_from_world[:3, :3])
+    t = cam_from_world[:3, 3]
+    return f"{name} " + " ".join(f"{v:.10g}" for v in (*q, *t))
+
+
+def read_results(path: str | Path) -> dict[str, np.ndarray]:
+    """name -> cam_from_world from a results file; a malformed line is an error naming its number."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "missing results file")
+    poses = {}
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        parts = line.split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        try:
+            if len(parts) != 8:
+                raise ValueError
+            q = np.array([float(v) for v in parts[1:5]])
+            t = np.array([float(v) for v in parts[5:8]])
+            if not np.all(np.isfinite(np.r_[q, t])) or np.linalg.norm(q) < 1e-9:
+                raise ValueError
+        except ValueError:
+            raise DatasetError(path, f"line {lineno} is not 'name qw qx qy qz tx ty tz': {line!r}") from None
+        poses[parts[0]] = make_pose(qvec_to_rotmat(q), t)
+    return poses
+
+
+def _drop_partial_last_line(path: Path) -> None:
+    if not path.exists() or path.stat().st_size == 0:
+        return
+    data = path.read_bytes()
+    if not data.endswith(b"\n"):
+        path.write_bytes(data[: data.rfind(b"\n") + 1])
+
+
+class ResultsWriter:
+    """Appends per-query results; ``done`` holds the queries already recorded (for resuming)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.records = records_path(self.path)
+        for p in (self.path, self.records):
+            _drop_partial_last_line(p)
+        self.done: dict[str, dict] = {}
+        if self.records.exists():
+            for line in self.records.read_text().splitlines():
+                if line.strip():
+                    rec = json.loads(line)
+                    self.done[rec["query"]] = rec
+        # a pose line without its record (killed between the two writes) is rewritten on resume
+        if self.path.exists():
+            lines = [l for l in self.path.read_text().splitlines() if l.split() and l.split()[0] in self.done]
+            self.path.write_text("".join(l + "\n" for l in lines))
+        else:
+            self.path.touch()  # a run whose queries all fail still leaves an (empty) results file
+
+    def add(self, record: dict, cam_from_world: np.ndarray | None) -> None:
+        if cam_from_world is not None:
+            self._append(self.path, format_pose_line(record["query"], cam_from_world))
+        self._append(self.records, json.dumps(record))
+        self.done[record["query"]] = record
+
+    @staticmethod
+    def _append(path: Path, line: str) -> None:
+        with path.open("a") as f:
+            f.write(line + "\n")
+            f.flush()
+            os.fsync(f.fileno())

@@ -1,0 +1,132 @@
+"""Pose estimation from correspondence maps with exact ground truth (synthetic scenes): NRE and
+LO-RANSAC recover the pose, GNC converges from a perturbed start, and wrong maps do not give a
+confident wrong pose."""
+
+import json
+
+import numpy as np
+import pytest
+
+from neurhal_loc.covisibility import grid_keypoints
+from neurhal_loc.data import load_dataset
+from neurhal_loc.geometry import make_pose, pose_errors, qvec_to_rotmat, relative_pose, warp
+from neurhal_loc.localize import LocalizeOptions, localize_queries
+from neurhal_loc.match import pixel_to_network
+from neurhal_loc.model.plane import MapPlane
+from neurhal_loc.pose.nre import NREEstimator, build_correspondences
+from neurhal_loc.pose.ransac import estimate_pose
+from neurhal_loc.stores.maps import MapsReader, MapsWriter
+from neurhal_loc.stores.results import read_results, records_path
+
+NETWORK = (320, 240)  # maps as if the network saw the 160x120 images at 320x240: 4 px per cell
+
+
+def oracle_nll(cells_gt, plane, rng, outliers=0.2, noise=0.3, sigma=0.8, wrong=False):
+    """Maps peaked at the true cells (with noise), a share of outliers peaked elsewhere."""
+    W, H = plane.size
+    gy, gx = np.mgrid[0:H, 0:W]
+    centres = cells_gt + rng.normal(0, noise, cells_gt.shape)
+    bad = rng.random(len(centres)) < outliers
+    inside = np.isfinite(centres).all(1) & (centres[:, 0] >= 0) & (centres[:, 0] <= W - 1) & (centres[:, 1] >= 0) & (centres[:, 1] <= H - 1)
+    if wrong:
+        bad[:] = True
+    centres[bad | ~inside] = rng.uniform([0, 0], [W - 1, H - 1], ((bad | ~inside).sum(), 2))
+    logits = -((gx[None] - centres[:, 0, None, None]) ** 2 + (gy[None] - centres[:, 1, None, None]) ** 2) / (2 * sigma**2)
+    logits -= logits.max((1, 2), keepdims=True)
+    return (np.log(np.exp(logits).sum((1, 2), keepdims=True)) - logits).astype(np.float32)
+
+
+def write_oracle_store(ds, pairs, path, wrong=False, seed=0):
+    plane = MapPlane.for_image(NETWORK, 8, 0.5)
+    settings = {"weights_id": "oracle", "model_config": {}, "gamma": 0.5, "network_size": list(NETWORK),
+                "plane_size": list(plane.size), "log_omega": float(np.log(plane.cells + 1)), "max_cells": 128, "grid_cell": 8}
+    rng = np.random.default_rng(seed)
+    with MapsWriter(path, settings) as store:
+        for q, r in pairs:
+            ref, query = ds[r], ds[q]
+            depth = ref.load_depth()
+            kps = grid_keypoints(depth, 4)
+            d = depth[kps[:, 1].astype(int), kps[:, 0].astype(int)]
+            K_C = plane.K_C @ pixel_to_network(query.image_size, NETWORK)
+            uv, z = warp(kps, d, ref.K, query.K, relative_pose(query.cam_from_world, ref.cam_from_world))
+            cells = uv @ K_C[:2, :2].T + K_C[:2, 2]
+            cells[z <= 0] = np.nan
+            store.write(q, r, kps, d, K_C, oracle_nll(cells, plane, rng, wrong=wrong))
+    return path
+
+
+@pytest.fixture(scope="module")
+def scene(small_scene_dir):
+    return load_dataset(small_scene_dir)
+
+
+@pytest.fixture(scope="module")
+def PAIRS(scene):
+    """Three pairs of distinct queries with overlap 0.15-0.6 (low to medium)."""
+    from neurhal_loc.pairs import overlap_bin_pairs
+
+    pairs, overlaps = overlap_bin_pairs(scene.frames, scene.frames, total=3, bins=(0.15, 0.3, 0.45, 0.6), seed=0)
+    assert len(pairs) == 3
+    return pairs
+
+
+@pytest.mark.parametrize("estimator, max_deg, max_m", [("nre", 1.5, 0.05), ("lo-ransac", 2.5, 0.10)])
+def test_oracle_maps_give_the_pose_back(scene, PAIRS, tmp_path, estimator, max_deg, max_m):
+    store = write_oracle_store(scene, PAIRS, tmp_path / "maps.h5")
+    out = tmp_path / "results.txt"
+    summary = localize_queries(scene, scene, PAIRS, out, store, LocalizeOptions(estimator, p3p_iterations=1500, ransac_max_error_px=8))
+    assert summary.localized == len(PAIRS), summary.failed
+    poses = read_results(out)
+    for q, _ in PAIRS:
+        rot, trans = pose_errors(poses[q], scene[q].cam_from_world)
+        assert rot < max_deg and trans < max_m, (q, rot, trans)
+    records = [json.loads(l) for l in records_path(out).read_text().splitlines()]
+    assert [r["status"] for r in records] == ["ok"] * len(PAIRS)
+
+
+def test_identity_baseline_and_resume(scene, PAIRS, tmp_path):
+    out = tmp_path / "results.txt"
+    localize_queries(scene, scene, PAIRS[:2], out, None, LocalizeOptions("identity"))
+    summary = localize_queries(scene, scene, PAIRS, out, None, LocalizeOptions("identity"))
+    assert summary.skipped == 2 and summary.localized == 1
+    poses = read_results(out)
+    np.testing.assert_allclose(poses[PAIRS[2][0]], scene[PAIRS[2][1]].cam_from_world, atol=1e-8)
+    assert len(records_path(out).read_text().splitlines()) == 3
+
+
+def test_gnc_converges_from_a_perturbed_pose(scene, PAIRS, tmp_path):
+    q, r = PAIRS[1]
+    store = write_oracle_store(scene, [(q, r)], tmp_path / "maps.h5", seed=1)
+    with MapsReader(store) as reader:
+        corr = build_correspondences([reader.read(q, r)], [scene[r]], scene[q].K)
+    truth = scene[q].cam_from_world
+    nudge = make_pose(qvec_to_rotmat([1.0, 0.02, -0.015, 0.01]), [0.08, -0.05, 0.06])
+    start = nudge @ truth
+    rot0, trans0 = pose_errors(start, truth)
+    refined = NREEstimator().refine(corr, start)
+    rot, trans = pose_errors(refined, truth)
+    assert rot0 > 2.5 and trans0 > 0.08
+    assert rot < rot0 / 3 and trans < trans0 / 3, (rot, trans)
+
+
+def test_wrong_maps_do_not_give_a_confident_wrong_pose(scene, PAIRS, tmp_path):
+    store = write_oracle_store(scene, PAIRS, tmp_path / "maps.h5", wrong=True, seed=2)
+    out = tmp_path / "results.txt"
+    localize_queries(scene, scene, PAIRS, out, store, LocalizeOptions("nre", p3p_iterations=1000))
+    records = {json.loads(l)["query"]: json.loads(l) for l in records_path(out).read_text().splitlines()}
+    poses = read_results(out)
+    for q, _ in PAIRS:
+        if records[q]["status"] == "ok":  # if a pose is given at all, it is not a confident wrong one
+            rot, trans = pose_errors(poses[q], scene[q].cam_from_world)
+            assert rot < 5 and trans < 0.2, records[q]
+        else:
+            assert "low support" in records[q]["reason"]
+
+
+def test_ransac_fails_below_three_points_and_on_noise():
+    K = np.array([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
+    res = estimate_pose(np.zeros((2, 2)), np.ones((2, 3)), K, (100, 80))
+    assert res.cam_from_world is None and "fewer than 3" in res.status
+    rng = np.random.default_rng(0)
+    res = estimate_pose(rng.uniform(0, 100, (60, 2)), rng.uniform(-1, 1, (60, 3)) + [0, 0, 4], K, (100, 80), max_error_px=2)
+    assert res.cam_from_world is None and "inliers" in res.status
