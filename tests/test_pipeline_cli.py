@@ -1,0 +1,40 @@
+"""The stages chained through files by the command line, as a user runs them: pairs -> match -> localize."""
+
+import json
+
+from click.testing import CliRunner
+
+from neurhal_loc.cli import main
+from neurhal_loc.stores.maps import MapsReader
+from neurhal_loc.stores.results import read_results, records_path
+
+from .test_maps_store import tiny_weights  # noqa: F401  (fixture)
+
+
+def test_pairs_match_localize_chain(small_scene_dir, tiny_weights, tmp_path):  # noqa: F811
+    run = CliRunner().invoke
+    pairs = tmp_path / "pairs.txt"
+    r = run(main, ["pairs", "overlap", "--dataset", str(small_scene_dir), "--total", "4", "--bins", "0.1,0.4,0.8",
+                   "--output", str(pairs)])
+    assert r.exit_code == 0, r.output
+    maps = tmp_path / "maps.h5"
+    r = run(main, ["match", "--dataset", str(small_scene_dir), "--pairs", str(pairs), "--output", str(maps),
+                   "--weights", str(tiny_weights), "--resize", "96x72"])
+    assert r.exit_code == 0, r.output
+    with MapsReader(maps) as reader:
+        assert len(reader) == 4
+    for estimator in ("nre", "lo-ransac", "identity"):
+        out = tmp_path / f"results-{estimator}.txt"
+        args = ["localize", "--dataset", str(small_scene_dir), "--pairs", str(pairs), "--estimator", estimator,
+                "--output", str(out), "--iterations", "200"]
+        if estimator != "identity":
+            args += ["--maps", str(maps)]
+        r = run(main, args)
+        assert r.exit_code == 0, r.output
+        records = [json.loads(line) for line in records_path(out).read_text().splitlines()]
+        assert len(records) == 4 and all(rec["status"] in ("ok", "failed") for rec in records)
+        assert len(read_results(out)) == sum(rec["status"] == "ok" for rec in records)
+    assert len(read_results(tmp_path / "results-identity.txt")) == 4
+    r = run(main, ["localize", "--dataset", str(small_scene_dir), "--pairs", str(pairs), "--estimator", "nre",
+                   "--output", str(tmp_path / "x.txt")])
+    assert r.exit_code == 2 and "needs --maps" in r.output
