@@ -396,6 +396,46 @@ def localize_command(dataset_root, references_root, queries_root, query_intrinsi
 
 
 # ---------------------------------------------------------------------------------------------
+# evaluate
+
+
+@main.command("evaluate")
+@click.option("--dataset", "dataset_root", required=True, type=click.Path(path_type=Path), help="Dataset with ground-truth poses.")
+@click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path))
+@click.option("--results", "results", multiple=True, required=True, metavar="NAME=results.txt",
+              help="A method's results (repeatable).")
+@click.option("--output-dir", required=True, type=click.Path(path_type=Path))
+def evaluate_command(dataset_root, pairs_path, results, output_dir) -> None:
+    """Recall of correct poses by overlap, median errors and the worst-25% analysis, methods side by side."""
+    from .data import load_dataset
+    from .evaluation import THRESHOLDS, run_evaluation, threshold_name
+    from .pairs import read_pairs
+
+    named = {}
+    for item in results:
+        if "=" not in item:
+            raise click.BadParameter(f"expected NAME=results.txt, got {item!r}", param_hint="--results")
+        name, path = item.split("=", 1)
+        named[name] = Path(path)
+    metrics = run_evaluation(load_dataset(dataset_root), read_pairs(pairs_path), pairs_path, named, output_dir)
+    _print_metrics(metrics)
+    console.print(f"report: {Path(output_dir) / 'report.md'}", highlight=False)
+
+
+def _print_metrics(metrics: dict) -> None:
+    from .evaluation import THRESHOLDS, threshold_name
+
+    table = Table(title="correct poses (all pairs)", title_justify="left")
+    table.add_column("method")
+    table.add_column("localized", justify="right")
+    for t in THRESHOLDS:
+        table.add_column(f"{t[0]:g}m/{t[1]:g}deg", justify="right")
+    for m, e in metrics["methods"].items():
+        table.add_row(m, f"{e['localized']}/{e['queries']}", *(f"{e[threshold_name(t)]['recall_all']:.1f}%" for t in THRESHOLDS))
+    console.print(table)
+
+
+# ---------------------------------------------------------------------------------------------
 # train and model
 
 

@@ -1,0 +1,199 @@
+"""Pose-estimation metrics of the paper: recall of correct poses among pairs with overlap between
+2% and x% (Fig. 5 and 7), per overlap bin, median errors, and the worst-25% analysis (Fig. 14);
+written as per_query.csv, metrics.json, PNG plots and report.md."""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .data.dataset import Dataset
+from .errors import DatasetError
+from .geometry import pose_errors
+from .localize import group_by_query
+from .pairs import DEFAULT_BINS, frame_overlaps, overlap_path, read_overlaps
+from .stores.results import read_results
+
+# (metres, degrees): the paper's three and two finer ones for room-scale scenes.
+THRESHOLDS = ((1.5, 20.0), (1.0, 15.0), (0.5, 10.0), (0.25, 5.0), (0.10, 2.0))
+MIN_OVERLAP = 0.02
+CURVE_X = tuple(np.round(np.arange(0.05, 0.801, 0.05), 2))
+WORST_RANGE = (0.02, 0.05)
+
+
+def threshold_name(t: tuple[float, float]) -> str:
+    return f"{t[0]:g}m_{t[1]:g}deg"
+
+
+@dataclass
+class QueryRow:
+    query: str
+    references: list[str]
+    overlap: float
+    rot_err_deg: float
+    trans_err_m: float
+    localized: bool
+    method: str
+
+
+def query_overlaps(dataset: Dataset, pairs_path: Path, groups) -> dict[str, float]:
+    """Each query's overlap with its first reference: from PAIRS.overlap, else computed from ground truth."""
+    path = overlap_path(pairs_path)
+    if path.is_file():
+        by_pair = read_overlaps(path)
+        return {q: by_pair.get((q, refs[0]), float("nan")) for q, refs in groups.items()}
+    out = {}
+    for q, refs in groups.items():
+        out[q] = float(frame_overlaps([dataset[q]], [dataset[refs[0]]])[0, 0])
+    return out
+
+
+def evaluate_methods(dataset: Dataset, pairs: list[tuple[str, str]], pairs_path: Path, results: dict[str, Path]) -> list[QueryRow]:
+    """One row per (method, query of the pairs file); a query without a pose has infinite error."""
+    groups = group_by_query(pairs)
+    for q in groups:
+        if q not in dataset or not dataset[q].has_pose:
+            raise DatasetError(dataset.root, f"query {q} has no ground-truth pose in the dataset")
+    overlaps = query_overlaps(dataset, pairs_path, groups)
+    rows = []
+    for method, path in results.items():
+        poses = read_results(path)
+        for q, refs in groups.items():
+            if q in poses:
+                rot, trans = pose_errors(poses[q], dataset[q].cam_from_world)
+                rows.append(QueryRow(q, refs, overlaps[q], rot, trans, True, method))
+            else:
+                rows.append(QueryRow(q, refs, overlaps[q], float("inf"), float("inf"), False, method))
+    return rows
+
+
+def _correct(rows: list[QueryRow], t) -> np.ndarray:
+    return np.array([r.trans_err_m <= t[0] and r.rot_err_deg <= t[1] for r in rows], bool)
+
+
+def compute_metrics(rows: list[QueryRow], bins=DEFAULT_BINS) -> dict:
+    methods = list(dict.fromkeys(r.method for r in rows))
+    out: dict = {"thresholds": [list(t) for t in THRESHOLDS], "curve_x": list(CURVE_X), "bins": list(bins), "methods": {}}
+    for m in methods:
+        mrows = [r for r in rows if r.method == m]
+        ov = np.array([r.overlap for r in mrows])
+        entry: dict = {"queries": len(mrows), "localized": int(sum(r.localized for r in mrows))}
+        for t in THRESHOLDS:
+            ok = _correct(mrows, t)
+            name = threshold_name(t)
+            curve = []
+            for x in CURVE_X:
+                sel = (ov >= MIN_OVERLAP) & (ov <= x)
+                curve.append(float(100 * ok[sel].mean()) if sel.any() else None)
+            per_bin = []
+            for lo, hi in zip(bins[:-1], bins[1:]):
+                sel = (ov >= lo) & (ov < hi)
+                per_bin.append({"from": lo, "to": hi, "pairs": int(sel.sum()),
+                                "recall": float(100 * ok[sel].mean()) if sel.any() else None})
+            entry[name] = {"recall_all": float(100 * ok.mean()) if len(ok) else None, "curve": curve, "bins": per_bin}
+        rot = np.array([r.rot_err_deg for r in mrows])
+        trans = np.array([r.trans_err_m for r in mrows])
+        entry["median_rot_err_deg"] = float(np.median(rot)) if len(rot) else None  # failures count as infinite
+        entry["median_trans_err_m"] = float(np.median(trans)) if len(trans) else None
+        out["methods"][m] = entry
+    out["worst_25"] = worst_quarter(rows, methods)
+    return out
+
+
+def worst_quarter(rows: list[QueryRow], methods: list[str], overlap_range=WORST_RANGE, t=THRESHOLDS[0]) -> dict:
+    """Fig. 14: for each method, its worst 25% of pairs with overlap in range (by error normalised
+    by the threshold), and every method's recall on that subset."""
+    by = {m: {r.query: r for r in rows if r.method == m and overlap_range[0] <= r.overlap <= overlap_range[1]} for m in methods}
+    common = set.intersection(*(set(v) for v in by.values())) if by else set()
+    out = {"overlap_range": list(overlap_range), "threshold": list(t), "pairs": len(common), "subsets": {}}
+    if not common:
+        return out
+    for m in methods:
+        score = {q: max(by[m][q].trans_err_m / t[0], by[m][q].rot_err_deg / t[1]) for q in common}
+        worst = sorted(common, key=lambda q: (score[q], q), reverse=True)[: max(1, len(common) // 4)]
+        out["subsets"][m] = {other: float(100 * _correct([by[other][q] for q in worst], t).mean()) for other in methods}
+    return out
+
+
+def write_per_query(rows: list[QueryRow], path: Path) -> None:
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["query", "references", "overlap", "rot_err_deg", "trans_err_m", "localized", "method"])
+        for r in rows:
+            w.writerow([r.query, " ".join(r.references), f"{r.overlap:.4f}", f"{r.rot_err_deg:.4f}", f"{r.trans_err_m:.4f}",
+                        int(r.localized), r.method])
+
+
+def plot_curves(metrics: dict, out_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    x = metrics["curve_x"]
+    for t in THRESHOLDS:
+        name = threshold_name(t)
+        fig, ax = plt.subplots(figsize=(5, 3.6))
+        for m, entry in metrics["methods"].items():
+            y = [np.nan if v is None else v for v in entry[name]["curve"]]
+            ax.plot(x, y, marker="o", ms=3, label=m)
+        ax.set_xlabel("maximum visual overlap x (pairs with overlap 2%..x)")
+        ax.set_ylabel("correct poses (%)")
+        ax.set_title(f"t < {t[0]:g} m, R < {t[1]:g} deg")
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = out_dir / f"recall_{name}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def write_report(metrics: dict, plots: list[Path], out_dir: Path) -> Path:
+    lines = ["# Localization report", ""]
+    lines += ["| method | queries | localized | " + " | ".join(f"{t[0]:g} m, {t[1]:g} deg" for t in THRESHOLDS)
+              + " | median R (deg) | median t (m) |",
+              "|---|---|---|" + "---|" * len(THRESHOLDS) + "---|---|"]
+    for m, e in metrics["methods"].items():
+        recalls = " | ".join(f"{e[threshold_name(t)]['recall_all']:.1f}%" for t in THRESHOLDS)
+        lines.append(f"| {m} | {e['queries']} | {e['localized']} | {recalls} | {e['median_rot_err_deg']:.2f} | "
+                     f"{e['median_trans_err_m']:.3f} |")
+    name = threshold_name(THRESHOLDS[0])
+    lines += ["", f"Recall at {THRESHOLDS[0][0]:g} m, {THRESHOLDS[0][1]:g} deg by overlap bin:", ""]
+    bins = metrics["bins"]
+    lines += ["| method | " + " | ".join(f"{lo:.2f}-{hi:.2f}" for lo, hi in zip(bins[:-1], bins[1:])) + " |",
+              "|---|" + "---|" * (len(bins) - 1)]
+    for m, e in metrics["methods"].items():
+        cells = [("-" if b["recall"] is None else f"{b['recall']:.0f}% ({b['pairs']})") for b in e[name]["bins"]]
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    wq = metrics["worst_25"]
+    if wq["subsets"]:
+        methods = list(wq["subsets"])
+        lines += ["", f"Worst 25% of each method's pairs with overlap {wq['overlap_range'][0]:.2f}-{wq['overlap_range'][1]:.2f} "
+                  f"({wq['pairs']} pairs): recall of every method on that subset", "",
+                  "| worst of \\ recall of | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+        for m in methods:
+            lines.append(f"| {m} | " + " | ".join(f"{wq['subsets'][m][o]:.0f}%" for o in methods) + " |")
+    lines += [""] + [f"![{p.stem}]({p.name})" for p in plots]
+    path = out_dir / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def run_evaluation(dataset: Dataset, pairs: list[tuple[str, str]], pairs_path: Path, results: dict[str, Path], out_dir: Path) -> dict:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = evaluate_methods(dataset, pairs, Path(pairs_path), results)
+    metrics = compute_metrics(rows)
+    write_per_query(rows, out_dir / "per_query.csv")
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    plots = plot_curves(metrics, out_dir)
+    write_report(metrics, plots, out_dir)
+    return metrics

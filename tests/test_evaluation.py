@@ -1,0 +1,71 @@
+"""evaluate on hand-made results with known errors."""
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from neurhal_loc.cli import main
+from neurhal_loc.data import load_dataset
+from neurhal_loc.errors import DatasetError
+from neurhal_loc.geometry import make_pose
+from neurhal_loc.pairs import write_pairs
+from neurhal_loc.stores.results import format_pose_line, read_results
+
+
+def rotated(pose, deg, shift_m):
+    """pose with an extra rotation of ``deg`` about the camera's y axis and its centre moved by ``shift_m`` along x."""
+    a = np.radians(deg)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    out = make_pose(R, [0, 0, 0]) @ pose
+    centre = -out[:3, :3].T @ out[:3, 3] + np.array([shift_m, 0, 0])
+    out[:3, 3] = -out[:3, :3] @ centre
+    return out
+
+
+def test_recalls_and_errors_are_exact(small_scene_dir, tmp_path):
+    ds = load_dataset(small_scene_dir)
+    q = [f.name for f in ds.frames[:4]]
+    r = [f.name for f in ds.frames[10:14]]
+    pairs = list(zip(q, r))
+    pairs_file = write_pairs(tmp_path / "pairs.txt", pairs, [0.03, 0.15, 0.35, 0.65])
+    errors = [(1.0, 0.05), (8.0, 0.3), (30.0, 2.0)]  # the fourth query gets no pose
+    lines = [format_pose_line(name, rotated(ds[name].cam_from_world, deg, m)) for name, (deg, m) in zip(q, errors)]
+    (tmp_path / "a.txt").write_text("\n".join(lines) + "\n")
+    (tmp_path / "b.txt").write_text(lines[0] + "\n")
+    out = tmp_path / "report"
+    res = CliRunner().invoke(main, ["evaluate", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file),
+                                    "--results", f"A={tmp_path / 'a.txt'}", "--results", f"B={tmp_path / 'b.txt'}",
+                                    "--output-dir", str(out)])
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    a, b = metrics["methods"]["A"], metrics["methods"]["B"]
+    assert a["localized"] == 3 and b["localized"] == 1 and a["queries"] == b["queries"] == 4
+    assert a["1.5m_20deg"]["recall_all"] == pytest.approx(50.0)  # errors 1 and 8 deg pass, 30 deg and missing fail
+    assert a["0.5m_10deg"]["recall_all"] == pytest.approx(50.0)
+    assert a["0.25m_5deg"]["recall_all"] == pytest.approx(25.0)
+    assert b["1.5m_20deg"]["recall_all"] == pytest.approx(25.0)
+    # the curve: pairs with overlap 2%..x
+    curve = dict(zip(metrics["curve_x"], a["1.5m_20deg"]["curve"]))
+    assert curve[0.05] == pytest.approx(100.0) and curve[0.2] == pytest.approx(100.0)
+    assert curve[0.4] == pytest.approx(200 / 3) and curve[0.8] == pytest.approx(50.0)
+    assert a["median_rot_err_deg"] == pytest.approx(19.0)  # median of 1, 8, 30, inf
+    assert np.isinf(b["median_rot_err_deg"])
+    rows = (out / "per_query.csv").read_text().splitlines()
+    assert len(rows) == 1 + 8
+    assert rows[1].split(",")[3] == "1.0000" and rows[1].split(",")[4] == "0.0500"
+    for png in out.glob("recall_*.png"):
+        assert png.stat().st_size > 5000
+    assert len(list(out.glob("recall_*.png"))) == 5
+    report = (out / "report.md").read_text()
+    assert "| A | 4 | 3 |" in report and "| B | 4 | 1 |" in report
+    wq = metrics["worst_25"]
+    assert wq["pairs"] == 1 and wq["subsets"]["B"]["A"] == pytest.approx(100.0)
+
+
+def test_malformed_results_line_is_named(tmp_path):
+    bad = tmp_path / "r.txt"
+    bad.write_text("img.png 1 0 0 0 0 0 0\nimg2.png 1 0 0\n")
+    with pytest.raises(DatasetError, match="r.txt: line 2 is not 'name qw qx qy qz tx ty tz'"):
+        read_results(bad)
