@@ -310,9 +310,14 @@ def pairs_overlap(output, total, bins, seed, **selection) -> None:
 @click.option("--grid-cell", type=int, default=8, show_default=True, help="Keypoint grid cell at the network size.")
 @click.option("--max-cells", type=int, default=256, show_default=True, help="Map cells kept per keypoint.")
 @click.option("--device", default="cpu", show_default=True)
+@click.option("--method", type=click.Choice(["neurhal", "sift"]), default="neurhal", show_default=True,
+              help="neurhal: maps.h5; a local matcher: hloc-layout matches.h5 (+ features.h5).")
+@click.option("--features", type=click.Path(path_type=Path), default=None,
+              help="Local matchers: features.h5 (default: OUTPUT-features.h5 beside it).")
+@click.option("--max-keypoints", type=int, default=2048, show_default=True, help="Local matchers: keypoint budget.")
 def match_command(dataset_root, references_root, queries_root, query_intrinsics, pairs_path, output, weights, resize,
-                  grid_cell, max_cells, device) -> None:
-    """NeurHal correspondence maps for every pair into a maps.h5 store."""
+                  grid_cell, max_cells, device, method, features, max_keypoints) -> None:
+    """NeurHal correspondence maps (maps.h5), or local-feature matches (matches.h5), for every pair."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     from .match import match_pairs
@@ -329,8 +334,15 @@ def match_command(dataset_root, references_root, queries_root, query_intrinsics,
         def progress(done: int, total: int) -> None:
             bar.update(task, completed=done, rate=f"{done / max(time.perf_counter() - started, 1e-9):.2f} pairs/s")
 
-        summary = match_pairs(references, queries, pairs, output, weights, _parse_size(resize) if resize else None,
-                              grid_cell, max_cells, device, progress)
+        size = _parse_size(resize) if resize else None
+        if method == "neurhal":
+            summary = match_pairs(references, queries, pairs, output, weights, size, grid_cell, max_cells, device, progress)
+        else:
+            from .match import match_pairs_local
+            from .matchers.sift import SiftMatcher
+
+            summary = match_pairs_local(references, queries, pairs, output, SiftMatcher(max_keypoints), features, size,
+                                        progress)
     console.print(f"{summary.done} pairs matched, {summary.skipped} already in {output}, {len(summary.failed)} failed "
                   f"({summary.seconds:.1f} s)", highlight=False)
     for reason, n in summary.failure_reasons():
@@ -363,6 +375,10 @@ def _reference_and_query_sets(dataset_root, references_root, queries_root, query
 @click.option("--query-intrinsics", type=click.Path(path_type=Path), default=None)
 @click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path))
 @click.option("--maps", "maps_path", type=click.Path(path_type=Path), default=None, help="maps.h5 from match.")
+@click.option("--matches", "matches_path", type=click.Path(path_type=Path), default=None,
+              help="Local-feature matches.h5 (hloc layout) for --estimator lo-ransac.")
+@click.option("--features", "features_path", type=click.Path(path_type=Path), default=None,
+              help="features.h5 of --matches (default: MATCHES-features.h5).")
 @click.option("--estimator", type=click.Choice(["nre", "lo-ransac", "identity"]), default="nre", show_default=True)
 @click.option("--output", required=True, type=click.Path(path_type=Path), help="results.txt (records in results.txt.jsonl).")
 @click.option("--iterations", type=int, default=5000, show_default=True, help="NRE: P3P-MSAC iterations.")
@@ -370,8 +386,8 @@ def _reference_and_query_sets(dataset_root, references_root, queries_root, query
 @click.option("--ransac-threshold", type=float, default=12.0, show_default=True, help="LO-RANSAC max error (px).")
 @click.option("--min-inliers", type=int, default=12, show_default=True, help="LO-RANSAC: fewer inliers is a failure.")
 @click.option("--seed", type=int, default=0, show_default=True)
-def localize_command(dataset_root, references_root, queries_root, query_intrinsics, pairs_path, maps_path, estimator,
-                     output, iterations, min_support, ransac_threshold, min_inliers, seed) -> None:
+def localize_command(dataset_root, references_root, queries_root, query_intrinsics, pairs_path, maps_path, matches_path,
+                     features_path, estimator, output, iterations, min_support, ransac_threshold, min_inliers, seed) -> None:
     """Estimate each query's pose; resumes an interrupted run."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -381,7 +397,7 @@ def localize_command(dataset_root, references_root, queries_root, query_intrinsi
     references, queries = _reference_and_query_sets(dataset_root, references_root, queries_root, query_intrinsics)
     pairs = read_pairs(pairs_path)
     options = LocalizeOptions(estimator, iterations, min_support=min_support, ransac_max_error_px=ransac_threshold,
-                              ransac_min_inliers=min_inliers, seed=seed)
+                              ransac_min_inliers=min_inliers, seed=seed, matches=matches_path, features=features_path)
     with Progress(TextColumn(f"[bold]localize ({estimator})"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console) as bar:
         task = bar.add_task("localize", total=None)

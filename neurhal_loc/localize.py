@@ -40,6 +40,8 @@ class LocalizeOptions:
     ransac_max_error_px: float = DEFAULT_MAX_ERROR_PX
     ransac_min_inliers: int = DEFAULT_MIN_INLIERS
     seed: int = 0
+    matches: Path | None = None  # local-feature matches.h5 instead of maps, for lo-ransac
+    features: Path | None = None
 
 
 @dataclass
@@ -87,8 +89,13 @@ def localize_queries(
     options = options or LocalizeOptions()
     if options.estimator not in ESTIMATORS:
         raise ValueError(f"unknown estimator {options.estimator!r}; known: {', '.join(ESTIMATORS)}")
-    if options.estimator != "identity" and maps is None:
-        raise DatasetError(None, f"estimator {options.estimator} needs --maps")
+    if options.matches is not None:
+        if options.estimator != "lo-ransac":
+            raise DatasetError(options.matches, "local-feature matches work with --estimator lo-ransac only")
+        if maps is not None:
+            raise DatasetError(options.matches, "give --maps or --matches, not both")
+    elif options.estimator != "identity" and maps is None:
+        raise DatasetError(None, f"estimator {options.estimator} needs --maps (or --matches for lo-ransac)")
     groups = group_by_query(pairs)
     writer = ResultsWriter(output)
     reader = MapsReader(maps) if maps is not None else None
@@ -132,6 +139,8 @@ def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estima
     if options.estimator == "identity":
         return ref_frames[0].cam_from_world.copy(), {"status": "ok"}
     query = queries[q]
+    if options.matches is not None:
+        return _localize_from_matches(q, query, refs, ref_frames, options)
     available = [(r, f) for r, f in zip(refs, ref_frames) if (q, r) in reader]
     if not available:
         raise DatasetError(reader.path, f"has no maps for query {q} (run match first)")
@@ -153,6 +162,56 @@ def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estima
     result = estimate_pose(pts2d, pts3d, query.K, query.image_size, options.ransac_max_error_px,
                            options.ransac_min_inliers, options.seed)
     details.update(inliers=result.inliers, correspondences=result.correspondences, timings={"total_s": round(result.seconds, 4)})
+    if result.cam_from_world is None:
+        return None, {**details, "status": "failed", "reason": result.status}
+    return result.cam_from_world, {**details, "status": "ok"}
+
+
+def sample_depth(depth: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Depth at sub-pixel points: bilinear where the four neighbours are valid, else the nearest valid
+    of them, else NaN."""
+    h, w = depth.shape
+    x = np.clip(points[:, 0], 0, w - 1)
+    y = np.clip(points[:, 1], 0, h - 1)
+    x0 = np.minimum(np.floor(x).astype(np.intp), w - 2)
+    y0 = np.minimum(np.floor(y).astype(np.intp), h - 2)
+    fx, fy = x - x0, y - y0
+    corners = [(y0, x0, (1 - fx) * (1 - fy)), (y0, x0 + 1, fx * (1 - fy)), (y0 + 1, x0, (1 - fx) * fy), (y0 + 1, x0 + 1, fx * fy)]
+    vals = np.stack([depth[yy, xx] for yy, xx, _ in corners], 1)
+    weights = np.stack([wt for _, _, wt in corners], 1)
+    out = (vals * weights).sum(1)
+    partial = ~np.all(np.isfinite(vals), 1)
+    masked = np.where(np.isfinite(vals), weights, -1.0)
+    nearest = vals[np.arange(len(vals)), masked.argmax(1)]
+    out[partial] = np.where(np.isfinite(vals[partial]).any(1), nearest[partial], np.nan)
+    return out
+
+
+def _localize_from_matches(q, query, refs, ref_frames, options):
+    from .match import features_path_for
+    from .pose.ransac import estimate_pose
+    from .stores.matches import read_matches
+
+    features = options.features or features_path_for(options.matches)
+    pts2d, pts3d, used = [], [], []
+    for r, ref in zip(refs, ref_frames):
+        try:
+            kq, kr, _ = read_matches(options.matches, features, q, r)
+        except DatasetError as err:
+            logger.debug("%s", err)
+            continue
+        depth = ref.load_depth()
+        d = sample_depth(depth, kr)
+        X = transform_points(invert_pose(ref.cam_from_world), lift(kr.astype(np.float64), d, ref.K))
+        pts2d.append(kq.astype(np.float64))
+        pts3d.append(X)
+        used.append(r)
+    if not used:
+        raise DatasetError(options.matches, f"has no matches for query {q}")
+    result = estimate_pose(np.concatenate(pts2d), np.concatenate(pts3d), query.K, query.image_size,
+                           options.ransac_max_error_px, options.ransac_min_inliers, options.seed)
+    details = {"references_used": used, "inliers": result.inliers, "correspondences": result.correspondences,
+               "timings": {"total_s": round(result.seconds, 4)}}
     if result.cam_from_world is None:
         return None, {**details, "status": "failed", "reason": result.status}
     return result.cam_from_world, {**details, "status": "ok"}

@@ -119,3 +119,68 @@ def _match_one(model, store, references: Dataset, queries: Dataset, q: str, r: s
     d = depth[points[:, 1].astype(int), points[:, 0].astype(int)]
     K_C = plane.K_C @ pixel_to_network(query.image_size, size)
     store.write(q, r, keypoints, d, K_C, (-log_maps).cpu().numpy())
+
+
+def features_path_for(matches_path: str | Path) -> Path:
+    """Default features.h5 beside a matches.h5: NAME-features.h5."""
+    p = Path(matches_path)
+    return p.with_name(p.stem + "-features.h5")
+
+
+def match_pairs_local(
+    references: Dataset,
+    queries: Dataset,
+    pairs: list[tuple[str, str]],
+    output: str | Path,
+    matcher,
+    features: str | Path | None = None,
+    resize: Size | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> MatchSummary:
+    """Local-feature matches of every pair into hloc-layout matches.h5 (+ features.h5); resumable."""
+    from .stores.matches import FeatureMatchWriter
+
+    features = Path(features) if features else features_path_for(output)
+    writer = FeatureMatchWriter(features, output)
+    cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+    def describe(name: str, frame) -> tuple[np.ndarray, np.ndarray]:
+        if name not in cache:
+            image = frame.load_color(resize)
+            kps, scores, desc = matcher.extract(image)
+            if resize:
+                back = np.linalg.inv(pixel_to_network(frame.image_size, resize))
+                kps = kps @ back[:2, :2].T + back[:2, 2]
+            if not writer.has_features(name):
+                writer.write_features(name, kps, scores, desc, frame.image_size)
+            cache[name] = (kps, desc)
+        return cache[name]
+
+    summary = MatchSummary()
+    started = time.perf_counter()
+    complete = False
+    try:
+        for n, (q, r) in enumerate(pairs):
+            if writer.has_pair(q, r):
+                summary.skipped += 1
+            else:
+                try:
+                    if q not in queries:
+                        raise DatasetError(queries.root, f"query {q} is not in the dataset")
+                    if r not in references:
+                        raise DatasetError(references.root, f"reference {r} is not in the dataset")
+                    _, dq = describe(q, queries[q])
+                    _, dr = describe(r, references[r])
+                    matches0, scores0 = matcher.match(dq, dr)
+                    writer.write_matches(q, r, matches0, scores0)
+                    summary.done += 1
+                except DatasetError as err:
+                    summary.failed[f"{q} {r}"] = str(err)
+                    logger.warning("skipping pair %s %s: %s", q, r, err)
+            if progress:
+                progress(n + 1, len(pairs))
+        complete = True
+    finally:
+        writer.close(complete=complete)
+    summary.seconds = time.perf_counter() - started
+    return summary

@@ -1,0 +1,1 @@
+"""Local-feature baselines that run on the same pairs as NeurHal."""

@@ -1,0 +1,120 @@
+"""features.h5 / matches.h5 in hloc's layout, so that hloc's own files read and ours read in hloc.
+
+features.h5: a group per image name with keypoints (N, 2, OpenCV pixel convention), scores (N,),
+descriptors (D, N), image_size (w, h). matches.h5: a group per pair, keyed as hloc's
+names_to_pair, with matches0 (N0,) int32 (-1 unmatched; hloc's int16 overflows past 32k keypoints)
+and matching_scores0 (N0,) float16. A run writes into FILE.partial and renames it onto FILE when it
+ends, so a killed run never corrupts a finished store, and the partial file resumes the run.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ..errors import DatasetError
+from .maps import names_to_pair
+
+
+def names_to_pair_old(a: str, b: str) -> str:
+    """hloc's former pair key, still found in older files."""
+    return f"{a.replace('/', '-')}_{b.replace('/', '-')}"
+
+
+def _group(f: h5py.File, name: str) -> h5py.Group:
+    g = f
+    for part in name.split("/"):
+        g = g.require_group(part)
+    return g
+
+
+class FeatureMatchWriter:
+    """Writes features and matches of a matching run; ``close(complete=True)`` publishes both files."""
+
+    def __init__(self, features: str | Path, matches: str | Path):
+        self.paths = {"features": Path(features), "matches": Path(matches)}
+        self.partial = {k: Path(str(p) + ".partial") for k, p in self.paths.items()}
+        self.files = {}
+        for kind, path in self.paths.items():
+            part = self.partial[kind]
+            part.parent.mkdir(parents=True, exist_ok=True)
+            if not part.exists() and path.exists():
+                part.write_bytes(path.read_bytes())  # extend a finished store
+            try:
+                self.files[kind] = h5py.File(part, "a")
+            except OSError:  # a partial file that a kill left unreadable: start it again
+                part.unlink()
+                self.files[kind] = h5py.File(part, "a")
+
+    def has_features(self, name: str) -> bool:
+        return name in self.files["features"] and "keypoints" in self.files["features"][name]
+
+    def has_pair(self, q: str, r: str) -> bool:
+        key = names_to_pair(q, r)
+        return key in self.files["matches"] and "matches0" in self.files["matches"][key]
+
+    def write_features(self, name: str, keypoints: np.ndarray, scores: np.ndarray, descriptors: np.ndarray,
+                       image_size: tuple[int, int]) -> None:
+        g = _group(self.files["features"], name)
+        for key in list(g):
+            del g[key]
+        g.create_dataset("keypoints", data=keypoints.astype(np.float32))
+        g.create_dataset("scores", data=scores.astype(np.float32))
+        g.create_dataset("descriptors", data=descriptors.T.astype(np.float32))
+        g.create_dataset("image_size", data=np.array(image_size, np.int32))
+        self.files["features"].flush()
+
+    def write_matches(self, q: str, r: str, matches0: np.ndarray, scores0: np.ndarray) -> None:
+        g = _group(self.files["matches"], names_to_pair(q, r))
+        for key in list(g):
+            del g[key]
+        g.create_dataset("matching_scores0", data=scores0.astype(np.float16))
+        g.create_dataset("matches0", data=matches0.astype(np.int32))  # last: its presence marks the pair done
+        self.files["matches"].flush()
+
+    def read_features(self, name: str) -> np.ndarray:
+        return self.files["features"][name]["keypoints"][()]
+
+    def close(self, complete: bool = True) -> None:
+        for kind, f in self.files.items():
+            f.close()
+            if complete:
+                os.replace(self.partial[kind], self.paths[kind])
+        self.files = {}
+
+
+def read_keypoints(features: str | Path, name: str) -> np.ndarray:
+    with h5py.File(features, "r") as f:
+        if name not in f:
+            raise DatasetError(features, f"has no features for image {name}")
+        return f[name]["keypoints"][()]
+
+
+def find_pair(matches: h5py.File, q: str, r: str) -> tuple[str, bool] | None:
+    """(key, reversed) of a pair in a matches file, trying both orders and hloc's old key form."""
+    for key, rev in [(names_to_pair(q, r), False), (names_to_pair(r, q), True),
+                     (names_to_pair_old(q, r), False), (names_to_pair_old(r, q), True)]:
+        if key in matches and "matches0" in matches[key]:
+            return key, rev
+    return None
+
+
+def read_matches(matches_path: str | Path, features_path: str | Path, q: str, r: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(query keypoints (M, 2), reference keypoints (M, 2), scores (M,)) of a pair's matches, in either order."""
+    with h5py.File(matches_path, "r") as m:
+        found = find_pair(m, q, r)
+        if found is None:
+            raise DatasetError(matches_path, f"has no matches for pair {q} {r}")
+        key, rev = found
+        matches0 = m[key]["matches0"][()].astype(np.int64)
+        scores = m[key]["matching_scores0"][()].astype(np.float32) if "matching_scores0" in m[key] else np.ones(len(matches0))
+    first, second = (r, q) if rev else (q, r)
+    k0, k1 = read_keypoints(features_path, first), read_keypoints(features_path, second)
+    valid = matches0 > -1
+    if valid.any() and matches0[valid].max() >= len(k1):
+        raise DatasetError(matches_path, f"pair {key} matches keypoint {matches0[valid].max()} but {second} has {len(k1)}")
+    a, b, s = k0[valid], k1[matches0[valid]], scores[valid]
+    return (b, a, s) if rev else (a, b, s)
