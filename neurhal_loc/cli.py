@@ -442,13 +442,64 @@ def _print_metrics(metrics: dict) -> None:
     from .evaluation import THRESHOLDS, threshold_name
 
     table = Table(title="correct poses (all pairs)", title_justify="left")
-    table.add_column("method")
-    table.add_column("localized", justify="right")
+    table.add_column("method", no_wrap=True)
+    table.add_column("posed", justify="right", no_wrap=True)
     for t in THRESHOLDS:
-        table.add_column(f"{t[0]:g}m/{t[1]:g}deg", justify="right")
+        table.add_column(f"{t[0]:g}m {t[1]:g}°", justify="right", no_wrap=True)
     for m, e in metrics["methods"].items():
         table.add_row(m, f"{e['localized']}/{e['queries']}", *(f"{e[threshold_name(t)]['recall_all']:.1f}%" for t in THRESHOLDS))
     console.print(table)
+
+
+# ---------------------------------------------------------------------------------------------
+# demo and maps show
+
+
+@main.command("demo")
+@click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), default=None,
+              help="Your RGB-D dataset (default: a synthetic scene rendered on the spot).")
+@click.option("--output", type=click.Path(path_type=Path), default=Path("neurhal-demo"), show_default=True)
+@click.option("--weights", type=click.Path(path_type=Path), default=None, help="Checkpoint (default: the shipped weights).")
+@click.option("--pairs", "n_pairs", type=int, default=30, show_default=True)
+@click.option("--frames", type=int, default=40, show_default=True, help="Synthetic scene frames.")
+@click.option("--size", default="320x240", show_default=True, metavar="WxH", help="Synthetic scene resolution.")
+def demo_command(dataset_root, output, weights, n_pairs, frames, size) -> None:
+    """Every stage on a synthetic scene: NeurHal (NRE, LO-RANSAC) against SIFT and the identity pose."""
+    from .demo import DemoConfig, run_demo
+
+    config = DemoConfig(frames=frames, size=_parse_size(size), pairs=n_pairs)
+    started = time.perf_counter()
+    result = run_demo(output, dataset_root, weights, config, say=lambda m: console.print(f"[bold cyan]>[/] {m}", highlight=False))
+    _print_metrics(result["metrics"])
+    console.print(f"report: {result['report']}\nqualitative figure: {result['figure']}\n"
+                  f"({time.perf_counter() - started:.0f} s)", highlight=False)
+
+
+@main.group("maps")
+def maps_group() -> None:
+    """Inspect maps.h5 stores."""
+
+
+@maps_group.command("show")
+@click.argument("maps_path", type=click.Path(path_type=Path))
+@click.argument("query")
+@click.argument("reference")
+@click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), required=True)
+@click.option("--queries", "queries_root", type=click.Path(path_type=Path), default=None)
+@click.option("--keypoints", default=None, help="Comma-separated keypoint indices (default: three peaked ones).")
+@click.option("--output", type=click.Path(path_type=Path), default=Path("pair.png"), show_default=True)
+def maps_show(maps_path, query, reference, dataset_root, queries_root, keypoints, output) -> None:
+    """Render the qualitative figure of pair QUERY REFERENCE (PNG)."""
+    from .data import load_dataset
+    from .plots import pair_figure
+    from .stores.maps import MapsReader
+
+    refs = load_dataset(dataset_root)
+    qds = load_dataset(queries_root) if queries_root else refs
+    with MapsReader(maps_path) as reader:
+        pm = reader.read(query, reference)
+    picks = [int(k) for k in keypoints.split(",")] if keypoints else None
+    console.print(f"wrote {pair_figure(pm, refs[reference], qds[query], output, picks)}")
 
 
 # ---------------------------------------------------------------------------------------------

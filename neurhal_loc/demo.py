@@ -1,0 +1,71 @@
+"""The demo: a synthetic scene (or the user's dataset) through every stage, NeurHal against SIFT
+and the identity baseline, with a report and a qualitative figure. Each stage resumes, so a rerun
+only does what is missing."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from .data import load_dataset
+from .data.synthetic import SceneConfig, SyntheticScene
+from .evaluation import run_evaluation
+from .localize import LocalizeOptions, localize_queries
+from .match import match_pairs, match_pairs_local
+from .matchers.sift import SiftMatcher
+from .pairs import overlap_bin_pairs, read_pairs, write_pairs
+from .plots import pair_figure
+from .stores.maps import MapsReader
+
+DEMO_BINS = (0.02, 0.1, 0.2, 0.3, 0.4, 0.5)  # the low-overlap range where hallucination matters
+
+
+@dataclass
+class DemoConfig:
+    frames: int = 40
+    size: tuple[int, int] = (320, 240)
+    pairs: int = 30
+    seed: int = 0
+    p3p_iterations: int = 2000
+
+
+def run_demo(out: Path, dataset: Path | None = None, weights: Path | None = None, config: DemoConfig | None = None,
+             say: Callable[[str], None] = print) -> dict:
+    config = config or DemoConfig()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if dataset is None:
+        dataset = out / "scene"
+        if not (dataset / "scene.json").is_file():
+            say(f"rendering a synthetic scene ({config.frames} frames, {config.size[0]}x{config.size[1]}) into {dataset}")
+            SyntheticScene.generate(config.seed, SceneConfig(frames=config.frames, width=config.size[0],
+                                                             height=config.size[1])).write(dataset)
+    ds = load_dataset(dataset)
+    pairs_path = out / "pairs.txt"
+    if not pairs_path.exists():
+        say(f"sampling {config.pairs} pairs with overlap {DEMO_BINS[0]:.0%}-{DEMO_BINS[-1]:.0%}")
+        pairs, overlaps = overlap_bin_pairs(ds.frames, ds.frames, config.pairs, DEMO_BINS, config.seed)
+        write_pairs(pairs_path, pairs, overlaps)
+    pairs = read_pairs(pairs_path)
+    say(f"match: NeurHal maps for {len(pairs)} pairs")
+    match_pairs(ds, ds, pairs, out / "maps.h5", weights)
+    say("match: SIFT")
+    match_pairs_local(ds, ds, pairs, out / "matches-sift.h5", SiftMatcher())
+    results = {}
+    for name, options, maps in [
+        ("NeurHal+NRE", LocalizeOptions("nre", config.p3p_iterations), out / "maps.h5"),
+        ("NeurHal+LO-RANSAC", LocalizeOptions("lo-ransac"), out / "maps.h5"),
+        ("SIFT+LO-RANSAC", LocalizeOptions("lo-ransac", matches=out / "matches-sift.h5"), None),
+        ("identity", LocalizeOptions("identity"), None),
+    ]:
+        say(f"localize: {name}")
+        path = out / f"results-{name.lower().replace('+', '-')}.txt"
+        localize_queries(ds, ds, pairs, path, maps, options)
+        results[name] = path
+    say("evaluate")
+    metrics = run_evaluation(ds, pairs, pairs_path, results, out / "report")
+    with MapsReader(out / "maps.h5") as reader:
+        q, r = reader.pairs[0]
+        figure = pair_figure(reader.read(q, r), ds[r], ds[q], out / "report" / "qualitative.png")
+    return {"metrics": metrics, "report": out / "report" / "report.md", "figure": figure}
