@@ -310,7 +310,7 @@ def pairs_overlap(output, total, bins, seed, **selection) -> None:
 @click.option("--grid-cell", type=int, default=8, show_default=True, help="Keypoint grid cell at the network size.")
 @click.option("--max-cells", type=int, default=256, show_default=True, help="Map cells kept per keypoint.")
 @click.option("--device", default="cpu", show_default=True)
-@click.option("--method", type=click.Choice(["neurhal", "sift"]), default="neurhal", show_default=True,
+@click.option("--method", type=click.Choice(["neurhal", "sift", "xfeat"]), default="neurhal", show_default=True,
               help="neurhal: maps.h5; a local matcher: hloc-layout matches.h5 (+ features.h5).")
 @click.option("--features", type=click.Path(path_type=Path), default=None,
               help="Local matchers: features.h5 (default: OUTPUT-features.h5 beside it).")
@@ -341,8 +341,13 @@ def match_command(dataset_root, references_root, queries_root, query_intrinsics,
             from .match import match_pairs_local
             from .matchers.sift import SiftMatcher
 
-            summary = match_pairs_local(references, queries, pairs, output, SiftMatcher(max_keypoints), features, size,
-                                        progress)
+            if method == "xfeat":
+                from .matchers.xfeat import XFeatMatcher
+
+                matcher = XFeatMatcher(max_keypoints)
+            else:
+                matcher = SiftMatcher(max_keypoints)
+            summary = match_pairs_local(references, queries, pairs, output, matcher, features, size, progress)
     console.print(f"{summary.done} pairs matched, {summary.skipped} already in {output}, {len(summary.failed)} failed "
                   f"({summary.seconds:.1f} s)", highlight=False)
     for reason, n in summary.failure_reasons():

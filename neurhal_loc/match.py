@@ -142,18 +142,19 @@ def match_pairs_local(
 
     features = Path(features) if features else features_path_for(output)
     writer = FeatureMatchWriter(features, output)
-    cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    cache: dict = {}
 
-    def describe(name: str, frame) -> tuple[np.ndarray, np.ndarray]:
+    def describe(name: str, frame):
+        """Features in the matcher's image (cached); written to features.h5 in the frame's own pixels."""
         if name not in cache:
-            image = frame.load_color(resize)
-            kps, scores, desc = matcher.extract(image)
+            feats = matcher.extract(frame.load_color(resize))
+            kps = feats.keypoints
             if resize:
                 back = np.linalg.inv(pixel_to_network(frame.image_size, resize))
                 kps = kps @ back[:2, :2].T + back[:2, 2]
             if not writer.has_features(name):
-                writer.write_features(name, kps, scores, desc, frame.image_size)
-            cache[name] = (kps, desc)
+                writer.write_features(name, kps, feats.scores, feats.descriptors, frame.image_size)
+            cache[name] = feats
         return cache[name]
 
     summary = MatchSummary()
@@ -169,9 +170,7 @@ def match_pairs_local(
                         raise DatasetError(queries.root, f"query {q} is not in the dataset")
                     if r not in references:
                         raise DatasetError(references.root, f"reference {r} is not in the dataset")
-                    _, dq = describe(q, queries[q])
-                    _, dr = describe(r, references[r])
-                    matches0, scores0 = matcher.match(dq, dr)
+                    matches0, scores0 = matcher.match(describe(q, queries[q]), describe(r, references[r]))
                     writer.write_matches(q, r, matches0, scores0)
                     summary.done += 1
                 except DatasetError as err:

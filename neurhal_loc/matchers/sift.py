@@ -5,6 +5,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .base import LocalFeatures
+
 
 class SiftMatcher:
     name = "sift"
@@ -13,18 +15,20 @@ class SiftMatcher:
         self.sift = cv2.SIFT_create(nfeatures=max_keypoints)
         self.ratio = ratio
 
-    def extract(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(keypoints (N, 2) pixels, scores (N,), descriptors (N, 128)) of an RGB uint8 image."""
+    def extract(self, rgb: np.ndarray) -> LocalFeatures:
+        """SIFT keypoints, responses and 128-d descriptors of an RGB uint8 image."""
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        size = (rgb.shape[1], rgb.shape[0])
         kps, desc = self.sift.detectAndCompute(gray, None)
         if desc is None or not kps:
-            return np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros((0, 128), np.float32)
+            return LocalFeatures.empty(128, size)
         pts = np.array([k.pt for k in kps], np.float32)
         scores = np.array([k.response for k in kps], np.float32)
-        return pts, scores, desc.astype(np.float32)
+        return LocalFeatures(pts, scores, desc.astype(np.float32), size)
 
-    def match(self, desc0: np.ndarray, desc1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def match(self, f0: LocalFeatures, f1: LocalFeatures) -> tuple[np.ndarray, np.ndarray]:
         """(matches0 (N0,) index into 1 or -1, scores0 (N0,)) with the ratio test and a mutual check."""
+        desc0, desc1 = f0.descriptors, f1.descriptors
         matches0 = np.full(len(desc0), -1, np.int32)
         scores0 = np.zeros(len(desc0), np.float32)
         if len(desc0) < 2 or len(desc1) < 2:
