@@ -47,18 +47,27 @@ def run_demo(out: Path, dataset: Path | None = None, weights: Path | None = None
         say(f"sampling {config.pairs} pairs with overlap {DEMO_BINS[0]:.0%}-{DEMO_BINS[-1]:.0%}")
         pairs, overlaps = overlap_bin_pairs(ds.frames, ds.frames, config.pairs, DEMO_BINS, config.seed)
         write_pairs(pairs_path, pairs, overlaps)
+    return compare_methods(ds, out, pairs_path, weights, ("sift",), config.p3p_iterations, say)
+
+
+def compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None = None, matchers: tuple[str, ...] = ("sift",),
+                    p3p_iterations: int = 5000, say: Callable[[str], None] = print) -> dict:
+    """NeurHal (NRE and LO-RANSAC on its argmax), the local ``matchers`` (LO-RANSAC) and the identity
+    pose on one pairs file, then the evaluation; every stage resumes."""
+    out = Path(out)
     pairs = read_pairs(pairs_path)
     say(f"match: NeurHal maps for {len(pairs)} pairs")
     match_pairs(ds, ds, pairs, out / "maps.h5", weights)
-    say("match: SIFT")
-    match_pairs_local(ds, ds, pairs, out / "matches-sift.h5", SiftMatcher())
+    runs = [("NeurHal+NRE", LocalizeOptions("nre", p3p_iterations), out / "maps.h5"),
+            ("NeurHal+LO-RANSAC", LocalizeOptions("lo-ransac"), out / "maps.h5")]
+    for name in matchers:
+        say(f"match: {name}")
+        matches = out / f"matches-{name}.h5"
+        match_pairs_local(ds, ds, pairs, matches, _local_matcher(name))
+        runs.append((f"{name.upper() if name == 'sift' else 'XFeat'}+LO-RANSAC", LocalizeOptions("lo-ransac", matches=matches), None))
+    runs.append(("identity", LocalizeOptions("identity"), None))
     results = {}
-    for name, options, maps in [
-        ("NeurHal+NRE", LocalizeOptions("nre", config.p3p_iterations), out / "maps.h5"),
-        ("NeurHal+LO-RANSAC", LocalizeOptions("lo-ransac"), out / "maps.h5"),
-        ("SIFT+LO-RANSAC", LocalizeOptions("lo-ransac", matches=out / "matches-sift.h5"), None),
-        ("identity", LocalizeOptions("identity"), None),
-    ]:
+    for name, options, maps in runs:
         say(f"localize: {name}")
         path = out / f"results-{name.lower().replace('+', '-')}.txt"
         localize_queries(ds, ds, pairs, path, maps, options)
@@ -69,3 +78,13 @@ def run_demo(out: Path, dataset: Path | None = None, weights: Path | None = None
         q, r = reader.pairs[0]
         figure = pair_figure(reader.read(q, r), ds[r], ds[q], out / "report" / "qualitative.png")
     return {"metrics": metrics, "report": out / "report" / "report.md", "figure": figure}
+
+
+def _local_matcher(name: str):
+    if name == "sift":
+        return SiftMatcher()
+    if name == "xfeat":
+        from .matchers.xfeat import XFeatMatcher
+
+        return XFeatMatcher()
+    raise ValueError(f"unknown matcher {name!r}")
