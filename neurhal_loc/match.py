@@ -37,6 +37,34 @@ class MatchSummary:
         return Counter(self.failed.values()).most_common()
 
 
+def _run_pairs(pairs, done: Callable[[str, str], bool], work: Callable[[str, str], None],
+               progress: Callable[[int, int], None] | None) -> MatchSummary:
+    """The batch loop both matchers share: skip finished pairs, record a bad pair's reason and go on."""
+    summary = MatchSummary()
+    started = time.perf_counter()
+    for n, (q, r) in enumerate(pairs):
+        if done(q, r):
+            summary.skipped += 1
+        else:
+            try:
+                work(q, r)
+                summary.done += 1
+            except DatasetError as err:
+                summary.failed[f"{q} {r}"] = str(err)
+                logger.warning("skipping pair %s %s: %s", q, r, err)
+        if progress:
+            progress(n + 1, len(pairs))
+    summary.seconds = time.perf_counter() - started
+    return summary
+
+
+def _check_names(references: Dataset, queries: Dataset, q: str, r: str) -> None:
+    if r not in references:
+        raise DatasetError(references.root, f"reference {r} is not in the dataset")
+    if q not in queries:
+        raise DatasetError(queries.root, f"query {q} is not in the dataset")
+
+
 def default_network_size(image_size: Size, trained_size: Size | None, stride: int) -> Size:
     """The training height at the image's aspect ratio, both sides multiples of the stride."""
     height = (trained_size or (256, 192))[1]
@@ -77,31 +105,15 @@ def match_pairs(
         "max_cells": max_cells,
         "grid_cell": grid_cell,
     }
-    summary = MatchSummary()
-    started = time.perf_counter()
     with MapsWriter(output, settings) as store:
-        for n, (q, r) in enumerate(pairs):
-            if (q, r) in store:
-                summary.skipped += 1
-            else:
-                try:
-                    _match_one(model, store, references, queries, q, r, size, plane, grid_cell, device)
-                    summary.done += 1
-                except DatasetError as err:
-                    summary.failed[f"{q} {r}"] = str(err)
-                    logger.warning("skipping pair %s %s: %s", q, r, err)
-            if progress:
-                progress(n + 1, len(pairs))
-    summary.seconds = time.perf_counter() - started
-    return summary
+        return _run_pairs(pairs, lambda q, r: (q, r) in store,
+                          lambda q, r: _match_one(model, store, references, queries, q, r, size, plane, grid_cell, device),
+                          progress)
 
 
 @torch.no_grad()
 def _match_one(model, store, references: Dataset, queries: Dataset, q: str, r: str, size: Size, plane, grid_cell: int, device) -> None:
-    if r not in references:
-        raise DatasetError(references.root, f"reference {r} is not in the dataset")
-    if q not in queries:
-        raise DatasetError(queries.root, f"query {q} is not in the dataset")
+    _check_names(references, queries, q, r)
     ref, query = references[r], queries[q]
     if not ref.has_depth or not ref.has_pose:
         raise DatasetError(ref.color_path, "reference has no depth or no pose")
@@ -157,29 +169,14 @@ def match_pairs_local(
             cache[name] = feats
         return cache[name]
 
-    summary = MatchSummary()
-    started = time.perf_counter()
+    def work(q: str, r: str) -> None:
+        _check_names(references, queries, q, r)
+        writer.write_matches(q, r, *matcher.match(describe(q, queries[q]), describe(r, references[r])))
+
     complete = False
     try:
-        for n, (q, r) in enumerate(pairs):
-            if writer.has_pair(q, r):
-                summary.skipped += 1
-            else:
-                try:
-                    if q not in queries:
-                        raise DatasetError(queries.root, f"query {q} is not in the dataset")
-                    if r not in references:
-                        raise DatasetError(references.root, f"reference {r} is not in the dataset")
-                    matches0, scores0 = matcher.match(describe(q, queries[q]), describe(r, references[r]))
-                    writer.write_matches(q, r, matches0, scores0)
-                    summary.done += 1
-                except DatasetError as err:
-                    summary.failed[f"{q} {r}"] = str(err)
-                    logger.warning("skipping pair %s %s: %s", q, r, err)
-            if progress:
-                progress(n + 1, len(pairs))
+        summary = _run_pairs(pairs, writer.has_pair, work, progress)
         complete = True
     finally:
         writer.close(complete=complete)
-    summary.seconds = time.perf_counter() - started
     return summary
