@@ -388,7 +388,8 @@ def _reference_and_query_sets(dataset_root, references_root, queries_root, query
 @click.option("--output", required=True, type=click.Path(path_type=Path), help="results.txt (records in results.txt.jsonl).")
 @click.option("--iterations", type=int, default=5000, show_default=True, help="NRE: P3P-MSAC iterations.")
 @click.option("--min-support", type=int, default=12, show_default=True, help="NRE: fewer supporting keypoints is a failure.")
-@click.option("--ransac-threshold", type=float, default=12.0, show_default=True, help="LO-RANSAC max error (px).")
+@click.option("--ransac-threshold", type=float, default=None,
+              help="LO-RANSAC max error (px); default 12 px on --matches, 1.5 map cells on NeurHal's argmax.")
 @click.option("--min-inliers", type=int, default=12, show_default=True, help="LO-RANSAC: fewer inliers is a failure.")
 @click.option("--seed", type=int, default=0, show_default=True)
 def localize_command(dataset_root, references_root, queries_root, query_intrinsics, pairs_path, maps_path, matches_path,

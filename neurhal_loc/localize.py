@@ -28,6 +28,7 @@ ESTIMATORS = ("nre", "lo-ransac", "identity")
 # share of all keypoints (random maps reach about 1% at a P3P-optimised pose on synthetic scenes).
 DEFAULT_MIN_SUPPORT = 12
 DEFAULT_MIN_SUPPORT_FRACTION = 0.03
+ARGMAX_THRESHOLD_CELLS = 1.5  # LO-RANSAC on NeurHal's argmax: threshold in map cells
 
 
 @dataclass
@@ -37,7 +38,7 @@ class LocalizeOptions:
     top_fraction: float = 0.2
     min_support: int = DEFAULT_MIN_SUPPORT
     min_support_fraction: float = DEFAULT_MIN_SUPPORT_FRACTION
-    ransac_max_error_px: float = DEFAULT_MAX_ERROR_PX
+    ransac_max_error_px: float | None = None  # default: 12 px on local features, 1.5 map cells on NeurHal argmax
     ransac_min_inliers: int = DEFAULT_MIN_INLIERS
     seed: int = 0
     matches: Path | None = None  # local-feature matches.h5 instead of maps, for lo-ransac
@@ -159,8 +160,11 @@ def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estima
             return None, {**details, "status": "failed", "reason": f"low support ({result.support} < {needed})"}
         return result.cam_from_world, {**details, "status": "ok"}
     pts2d, pts3d = argmax_correspondences(pair_maps, frames)
-    result = estimate_pose(pts2d, pts3d, query.K, query.image_size, options.ransac_max_error_px,
-                           options.ransac_min_inliers, options.seed)
+    # an argmax is only known to a map cell: the threshold is in cells unless one is given
+    cell_px = 1.0 / pair_maps[0].K_C[0, 0]
+    threshold = options.ransac_max_error_px or ARGMAX_THRESHOLD_CELLS * cell_px
+    details["threshold_px"] = round(threshold, 3)
+    result = estimate_pose(pts2d, pts3d, query.K, query.image_size, threshold, options.ransac_min_inliers, options.seed)
     details.update(inliers=result.inliers, correspondences=result.correspondences, timings={"total_s": round(result.seconds, 4)})
     if result.cam_from_world is None:
         return None, {**details, "status": "failed", "reason": result.status}
@@ -209,7 +213,7 @@ def _localize_from_matches(q, query, refs, ref_frames, options):
     if not used:
         raise DatasetError(options.matches, f"has no matches for query {q}")
     result = estimate_pose(np.concatenate(pts2d), np.concatenate(pts3d), query.K, query.image_size,
-                           options.ransac_max_error_px, options.ransac_min_inliers, options.seed)
+                           options.ransac_max_error_px or DEFAULT_MAX_ERROR_PX, options.ransac_min_inliers, options.seed)
     details = {"references_used": used, "inliers": result.inliers, "correspondences": result.correspondences,
                "timings": {"total_s": round(result.seconds, 4)}}
     if result.cam_from_world is None:

@@ -74,7 +74,7 @@ def PAIRS(scene):
 def test_oracle_maps_give_the_pose_back(scene, PAIRS, tmp_path, estimator, max_deg, max_m):
     store = write_oracle_store(scene, PAIRS, tmp_path / "maps.h5")
     out = tmp_path / "results.txt"
-    summary = localize_queries(scene, scene, PAIRS, out, store, LocalizeOptions(estimator, p3p_iterations=1500, ransac_max_error_px=8))
+    summary = localize_queries(scene, scene, PAIRS, out, store, LocalizeOptions(estimator, p3p_iterations=1500))
     assert summary.localized == len(PAIRS), summary.failed
     poses = read_results(out)
     for q, _ in PAIRS:
