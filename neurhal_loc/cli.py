@@ -426,8 +426,10 @@ def localize_command(dataset_root, references_root, queries_root, query_intrinsi
 @click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path))
 @click.option("--results", "results", multiple=True, required=True, metavar="NAME=results.txt",
               help="A method's results (repeatable).")
+@click.option("--maps", "maps_path", type=click.Path(path_type=Path), default=None,
+              help="maps.h5: also the per-task correspondence-map metrics (the paper's Fig. 3).")
 @click.option("--output-dir", required=True, type=click.Path(path_type=Path))
-def evaluate_command(dataset_root, pairs_path, results, output_dir) -> None:
+def evaluate_command(dataset_root, pairs_path, results, maps_path, output_dir) -> None:
     """Recall of correct poses by overlap, median errors and the worst-25% analysis, methods side by side."""
     from .data import load_dataset
     from .evaluation import THRESHOLDS, run_evaluation, threshold_name
@@ -439,7 +441,7 @@ def evaluate_command(dataset_root, pairs_path, results, output_dir) -> None:
             raise click.BadParameter(f"expected NAME=results.txt, got {item!r}", param_hint="--results")
         name, path = item.split("=", 1)
         named[name] = Path(path)
-    metrics = run_evaluation(load_dataset(dataset_root), read_pairs(pairs_path), pairs_path, named, output_dir)
+    metrics = run_evaluation(load_dataset(dataset_root), read_pairs(pairs_path), pairs_path, named, output_dir, maps_path)
     _print_metrics(metrics)
     console.print(f"report: {Path(output_dir) / 'report.md'}", highlight=False)
 

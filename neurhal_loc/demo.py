@@ -73,7 +73,7 @@ def compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None = None
         localize_queries(ds, ds, pairs, path, maps, options)
         results[name] = path
     say("evaluate")
-    metrics = run_evaluation(ds, pairs, pairs_path, results, out / "report")
+    metrics = run_evaluation(ds, pairs, pairs_path, results, out / "report", maps=out / "maps.h5")
     with MapsReader(out / "maps.h5") as reader:
         q, r = reader.pairs[0]
         figure = pair_figure(reader.read(q, r), ds[r], ds[q], out / "report" / "qualitative.png")

@@ -181,17 +181,74 @@ def write_report(metrics: dict, plots: list[Path], out_dir: Path) -> Path:
                   "| worst of \\ recall of | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
         for m in methods:
             lines.append(f"| {m} | " + " | ".join(f"{wq['subsets'][m][o]:.0f}%" for o in methods) + " |")
+    hal = metrics.get("hallucination")
+    if hal and hal["tasks"]:
+        lines += ["", f"Correspondence maps on {hal['pairs']} pairs (the paper's Fig. 3): NRE at the true correspondent "
+                  "and argmax error, per task", "",
+                  "| task | keypoints | NRE mean | NRE median | uniform ln|Omega| | argmax error (px) | random (px) |",
+                  "|---|---|---|---|---|---|---|"]
+        for task in ("identified", "inpainted", "outpainted"):
+            t = hal["tasks"].get(task)
+            if t:
+                lines.append(f"| {task} | {t['keypoints']} | {t['nre_mean']:.2f} | {t['nre_median']:.2f} | {t['uniform_nre']:.2f} | "
+                             f"{t['argmax_px_mean']:.1f} | {t['random_px_mean']:.1f} |")
     lines += [""] + [f"![{p.stem}]({p.name})" for p in plots]
     path = out_dir / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
 
 
-def run_evaluation(dataset: Dataset, pairs: list[tuple[str, str]], pairs_path: Path, results: dict[str, Path], out_dir: Path) -> dict:
+def hallucination_metrics(dataset: Dataset, pairs: list[tuple[str, str]], maps: Path) -> dict:
+    """The paper's Fig. 3 on stored maps: per task (identified / inpainted / outpainted, from the
+    ground-truth covisibility), the NRE at the true correspondent against ln|Omega|, and the argmax
+    error (query pixels) against a random prediction's. Pairs whose query has no depth are skipped."""
+    import torch
+
+    from .covisibility import label_keypoints
+    from .geometry import relative_pose, warp
+    from .model.metrics import MapStatistics
+    from .model.plane import MapPlane
+    from .stores.maps import MapsReader
+
+    stats = None
+    used = 0
+    with MapsReader(maps) as reader:
+        W, H = reader.attrs["plane_size"]
+        net_w, net_h = reader.attrs["network_size"]
+        stride = int((reader.attrs.get("model_config") or {}).get("stride", 8))
+        plane = MapPlane.for_image((net_w, net_h), stride, float(reader.attrs["gamma"]))
+        for q, r in pairs:
+            if (q, r) not in reader or q not in dataset or not dataset[q].has_depth:
+                continue
+            pm = reader.read(q, r)
+            ref, query = dataset[r], dataset[q]
+            T = relative_pose(query.cam_from_world, ref.cam_from_world)
+            kps = pm.keypoints.astype(np.float64)
+            uv, z = warp(kps, pm.depth.astype(np.float64), ref.K, query.K, T)
+            cells = uv @ pm.K_C[:2, :2].T + pm.K_C[:2, 2]
+            cells[~(z > 1e-6)] = np.nan
+            # labels at the reference's own resolution: keypoints sit on its pixels
+            ix = np.clip(np.rint(kps[:, 0]), 0, ref.image_size[0] - 1)
+            iy = np.clip(np.rint(kps[:, 1]), 0, ref.image_size[1] - 1)
+            labels = label_keypoints(np.stack([ix, iy], 1), ref.load_depth(), ref.K, query.load_depth(ref.image_size),
+                                     query.intrinsics(ref.image_size), T)
+            if stats is None:
+                stats = MapStatistics(plane, pixel_scale=(1.0 / pm.K_C[0, 0]) / stride)
+            to = lambda a: torch.from_numpy(np.ascontiguousarray(a))[None]  # noqa: E731
+            stats.add(to(-pm.dense_nll()), to(cells.astype(np.float32)), to(labels.astype(np.int64)),
+                      torch.ones(1, len(kps), dtype=torch.bool))
+            used += 1
+    return {"pairs": used, "tasks": stats.summary() if stats else {}}
+
+
+def run_evaluation(dataset: Dataset, pairs: list[tuple[str, str]], pairs_path: Path, results: dict[str, Path], out_dir: Path,
+                   maps: Path | None = None) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = evaluate_methods(dataset, pairs, Path(pairs_path), results)
     metrics = compute_metrics(rows)
+    if maps is not None:
+        metrics["hallucination"] = hallucination_metrics(dataset, pairs, Path(maps))
     write_per_query(rows, out_dir / "per_query.csv")
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
     plots = plot_curves(metrics, out_dir)

@@ -20,6 +20,7 @@ def test_demo_small(tmp_path, tiny_weights):  # noqa: F811
     report = (out / "report" / "report.md").read_text()
     assert all(name in report for name in metrics["methods"])
     assert (out / "report" / "qualitative.png").stat().st_size > 10_000
+    assert metrics["hallucination"]["pairs"] == 5 and "identified" in metrics["hallucination"]["tasks"]
     # a second run resumes: nothing is redone, the same report comes back
     again = CliRunner().invoke(main, ["demo", "--output", str(out), "--weights", str(tiny_weights), "--frames", "12",
                                       "--size", "160x120", "--pairs", "5"])

@@ -130,3 +130,14 @@ def test_ransac_fails_below_three_points_and_on_noise():
     rng = np.random.default_rng(0)
     res = estimate_pose(rng.uniform(0, 100, (60, 2)), rng.uniform(-1, 1, (60, 3)) + [0, 0, 4], K, (100, 80), max_error_px=2)
     assert res.cam_from_world is None and "inliers" in res.status
+
+
+def test_hallucination_metrics_of_oracle_maps(scene, PAIRS, tmp_path):
+    from neurhal_loc.evaluation import hallucination_metrics
+
+    store = write_oracle_store(scene, PAIRS, tmp_path / "maps.h5", seed=4)
+    res = hallucination_metrics(scene, PAIRS, store)
+    assert res["pairs"] == 3
+    identified = res["tasks"]["identified"]
+    assert identified["nre_mean"] < 0.5 * identified["uniform_nre"]
+    assert identified["argmax_px_median"] < 4.0 < identified["random_px_mean"]  # cells are 4 px here
