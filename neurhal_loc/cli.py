@@ -370,6 +370,75 @@ def _reference_and_query_sets(dataset_root, references_root, queries_root, query
 
 
 # ---------------------------------------------------------------------------------------------
+# import
+
+
+@main.group("import")
+def import_group() -> None:
+    """Turn other tools' matches into matches.h5 (hloc layout) for our pairs."""
+
+
+def _import_options(f):
+    options = [
+        click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), default=None),
+        click.option("--references", "references_root", type=click.Path(path_type=Path), default=None),
+        click.option("--queries", "queries_root", type=click.Path(path_type=Path), default=None),
+        click.option("--query-intrinsics", type=click.Path(path_type=Path), default=None),
+        click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path)),
+        click.option("--output", required=True, type=click.Path(path_type=Path), help="matches.h5 to write."),
+        click.option("--features", type=click.Path(path_type=Path), default=None, help="features.h5 (default: OUTPUT-features.h5)."),
+    ]
+    for option in reversed(options):
+        f = option(f)
+    return f
+
+
+def _run_import(fn, source_args, dataset_root, references_root, queries_root, query_intrinsics, pairs_path, output, features, **kw):
+    from .match import features_path_for
+    from .pairs import read_pairs
+
+    references, queries = _reference_and_query_sets(dataset_root, references_root, queries_root, query_intrinsics)
+    report = fn(*source_args, read_pairs(pairs_path), references, queries, output, features or features_path_for(output), **kw)
+    for i, line in enumerate(report.lines()):
+        console.print(("" if i == 0 else "[yellow]warning:[/] ") + line, highlight=False, soft_wrap=True)
+
+
+@import_group.command("superglue")
+@click.argument("npz_dir", type=click.Path(path_type=Path))
+@_import_options
+@click.option("--resize", default="640x480", show_default=True, metavar="WxH",
+              help="The size match_pairs.py resized images to ('none' if it did not).")
+def import_superglue_cmd(npz_dir, resize, **kw) -> None:
+    """SuperPoint+SuperGlue match_pairs.py outputs (<stem0>_<stem1>_matches.npz) in NPZ_DIR."""
+    from .importers import import_superglue
+
+    size = None if resize.lower() == "none" else _parse_size(resize)
+    _run_import(import_superglue, (npz_dir,), resize=size, **kw)
+
+
+@import_group.command("loftr")
+@click.argument("npy_path", type=click.Path(path_type=Path))
+@_import_options
+@click.option("--resize", default=None, metavar="WxH", help="The size LoFTR saw the images at (default: their own).")
+def import_loftr_cmd(npy_path, resize, **kw) -> None:
+    """A LoFTR dump (LoFTR_pred_eval.npy from test.py --dump_dir)."""
+    from .importers import import_loftr
+
+    _run_import(import_loftr, (npy_path,), resize=_parse_size(resize) if resize else None, **kw)
+
+
+@import_group.command("hloc")
+@click.option("--hloc-features", required=True, type=click.Path(path_type=Path))
+@click.option("--hloc-matches", required=True, type=click.Path(path_type=Path))
+@_import_options
+def import_hloc_cmd(hloc_features, hloc_matches, **kw) -> None:
+    """hloc's own features.h5 + matches.h5."""
+    from .importers import import_hloc
+
+    _run_import(import_hloc, (hloc_features, hloc_matches), **kw)
+
+
+# ---------------------------------------------------------------------------------------------
 # localize
 
 

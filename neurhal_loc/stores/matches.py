@@ -113,8 +113,8 @@ def read_matches(matches_path: str | Path, features_path: str | Path, q: str, r:
         scores = m[key]["matching_scores0"][()].astype(np.float32) if "matching_scores0" in m[key] else np.ones(len(matches0))
     first, second = (r, q) if rev else (q, r)
     k0, k1 = read_keypoints(features_path, first), read_keypoints(features_path, second)
-    valid = matches0 > -1
-    if valid.any() and matches0[valid].max() >= len(k1):
-        raise DatasetError(matches_path, f"pair {key} matches keypoint {matches0[valid].max()} but {second} has {len(k1)}")
+    valid = np.nonzero(matches0 > -1)[0]
+    if len(matches0) > len(k0) or (len(valid) and matches0[valid].max() >= len(k1)):
+        raise DatasetError(matches_path, f"pair {key} indexes keypoints that {first} or {second} do not have in {features_path}")
     a, b, s = k0[valid], k1[matches0[valid]], scores[valid]
     return (b, a, s) if rev else (a, b, s)
