@@ -259,6 +259,24 @@ def pairs_poses(output, top_k, max_angle, **selection) -> None:
     console.print(f"wrote {len(result)} pairs for {len(queries)} queries to {output}")
 
 
+@pairs.command("retrieval")
+@_selection_options
+@click.option("--top-k", type=int, default=5, show_default=True)
+@click.option("--clusters", type=int, default=64, show_default=True, help="VLAD codebook size (fitted on the references).")
+@click.option("--cache", type=click.Path(path_type=Path), default=None, help="HDF5 cache of codebook and global descriptors.")
+@click.option("--seed", type=int, default=0, show_default=True)
+def pairs_retrieval(output, top_k, clusters, cache, seed, **selection) -> None:
+    """Top-k references per query by VLAD over RootSIFT (no downloaded weights)."""
+    from .pairs import write_pairs
+    from .retrieval import retrieval_pairs
+
+    queries, refs = _select_frames(**selection)
+    with console.status(f"describing {len(refs)} references and {len(queries)} queries"):
+        result = retrieval_pairs(queries, refs, top_k, clusters, cache, seed)
+    write_pairs(output, result)
+    console.print(f"wrote {len(result)} pairs ({top_k} per query) to {output}")
+
+
 @pairs.command("overlap")
 @_selection_options
 @click.option("--total", type=int, default=2500, show_default=True, help="Pairs to sample (each query used once).")

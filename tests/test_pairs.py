@@ -100,3 +100,31 @@ def test_cli_exhaustive_with_prefixes(sun3d_dir, tmp_path):
     result = CliRunner().invoke(main, ["pairs", "exhaustive", "--dataset", str(sun3d_dir), "--query-prefix", "nope",
                                        "--output", str(out)])
     assert result.exit_code == 2 and "no query left" in result.output
+
+
+def test_retrieval_finds_the_best_overlap_reference_on_real_data(hololens_dir, tmp_path):
+    from neurhal_loc.retrieval import recall_of_best_overlap
+
+    ds = load_dataset(hololens_dir)
+    frames = ds.frames[::3]  # 63 frames keep the test short
+    out = tmp_path / "pairs.txt"
+    result = CliRunner().invoke(main, ["pairs", "retrieval", "--dataset", str(hololens_dir), "--top-k", "5",
+                                       "--reference-list", str(write_names(tmp_path, frames)),
+                                       "--query-list", str(write_names(tmp_path, frames)),
+                                       "--cache", str(tmp_path / "global.h5"), "--output", str(out)])
+    assert result.exit_code == 0, result.output
+    pairs = read_pairs(out)
+    assert len(pairs) == 5 * len(frames) and all(q != r for q, r in pairs)
+    retrieved = {}
+    for q, r in pairs:
+        retrieved.setdefault(q, []).append(r)
+    names = [f.name for f in frames]
+    recall = recall_of_best_overlap(retrieved, frame_overlaps(frames, frames), names, names)
+    assert recall[5] > 0.6 and recall[1] > 0.3  # random picks would give about 8% at 5
+    assert (tmp_path / "global.h5").stat().st_size > 0
+
+
+def write_names(tmp_path, frames):
+    path = tmp_path / "names.txt"
+    path.write_text("".join(f.name + "\n" for f in frames))
+    return path
