@@ -36,18 +36,19 @@ def oracle_nll(cells_gt, plane, rng, outliers=0.2, noise=0.3, sigma=0.8, wrong=F
     return (np.log(np.exp(logits).sum((1, 2), keepdims=True)) - logits).astype(np.float32)
 
 
-def write_oracle_store(ds, pairs, path, wrong=False, seed=0):
-    plane = MapPlane.for_image(NETWORK, 8, 0.5)
-    settings = {"weights_id": "oracle", "model_config": {}, "gamma": 0.5, "network_size": list(NETWORK),
+def write_oracle_store(ds, pairs, path, wrong=False, seed=0, cell=4, network=NETWORK):
+    """A maps.h5 of oracle maps for ``pairs``, keypoints on a ``cell`` px grid, as if seen at ``network`` size."""
+    plane = MapPlane.for_image(network, 8, 0.5)
+    settings = {"weights_id": "oracle", "model_config": {}, "gamma": 0.5, "network_size": list(network),
                 "plane_size": list(plane.size), "log_omega": float(np.log(plane.cells + 1)), "max_cells": 128, "grid_cell": 8}
     rng = np.random.default_rng(seed)
     with MapsWriter(path, settings) as store:
         for q, r in pairs:
             ref, query = ds[r], ds[q]
             depth = ref.load_depth()
-            kps = grid_keypoints(depth, 4)
+            kps = grid_keypoints(depth, cell)
             d = depth[kps[:, 1].astype(int), kps[:, 0].astype(int)]
-            K_C = plane.K_C @ pixel_to_network(query.image_size, NETWORK)
+            K_C = plane.K_C @ pixel_to_network(query.image_size, network)
             uv, z = warp(kps, d, ref.K, query.K, relative_pose(query.cam_from_world, ref.cam_from_world))
             cells = uv @ K_C[:2, :2].T + K_C[:2, 2]
             cells[z <= 0] = np.nan

@@ -100,7 +100,7 @@ class NREResult:
 
 def project_cells(R: np.ndarray, t: np.ndarray, X: np.ndarray, Kp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Cells (..., N, 2) and depths (..., N) of world points under poses R (..., 3, 3), t (..., 3)."""
-    Xc = np.einsum("...ij,nj->...ni", R, X) + t[..., None, :]
+    Xc = np.matmul(X, np.swapaxes(R, -1, -2)) + t[..., None, :]
     z = Xc[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         u = Xc[..., 0] / z * Kp[:, 0] + Kp[:, 2]
@@ -187,14 +187,15 @@ class NREEstimator:
                 ts.append(tv.reshape(3))
         if not Rs:
             return None, float("inf")
-        R, t = np.stack(Rs), np.stack(ts)
+        R, t = np.stack(Rs).astype(np.float32), np.stack(ts).astype(np.float32)  # float32: scoring is the hot loop
+        X32, Kp32 = X.astype(np.float32), Kp.astype(np.float32)
         costs = np.empty(len(R))
         for i in range(0, len(R), 2048):  # score in chunks: (C, n_top) reads
-            cells, z = project_cells(R[i : i + 2048], t[i : i + 2048], X, Kp)
+            cells, z = project_cells(R[i : i + 2048], t[i : i + 2048], X32, Kp32)
             kp = np.broadcast_to(top, z.shape)
             costs[i : i + 2048] = truncated_nre(c.nll, kp, cells, z, c.log_omega).sum(1)
         best = int(np.argmin(costs))
-        return make_pose(R[best], t[best]), float(costs[best])
+        return make_pose(R[best].astype(np.float64), t[best].astype(np.float64)), float(costs[best])
 
     # ------------------------------------------------------------------ refinement
 

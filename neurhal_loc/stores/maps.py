@@ -64,10 +64,13 @@ class PairMaps:
     def dense_nll(self) -> np.ndarray:
         """(N, H, W) float32 truncated NLL maps: cells not stored read as ln|Omega|."""
         W, H = self.plane_size
-        out = np.full((len(self.keypoints), H * W), self.log_omega, dtype=np.float32)
-        for n, (idx, nll) in enumerate(zip(self.cells_index, self.cells_nll)):
-            out[n, idx] = nll
-        return out.reshape(len(self.keypoints), H, W)
+        N = len(self.keypoints)
+        out = np.full(N * H * W, self.log_omega, dtype=np.float32)
+        counts = [len(i) for i in self.cells_index]
+        if sum(counts):
+            rows = np.repeat(np.arange(N, dtype=np.int64), counts)
+            out[rows * (H * W) + np.concatenate(self.cells_index)] = np.concatenate(self.cells_nll)
+        return out.reshape(N, H, W)
 
 
 def sparsify(nll: np.ndarray, log_omega: float, max_cells: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
