@@ -1,0 +1,49 @@
+"""match throughput and store size: NeurHal pairs/s and MB per pair in maps.h5, at 640x480 and
+320x240 network input, against SIFT matching (the baseline) on the same pairs in the same run.
+
+    python benchmarks/bench_match.py [--pairs 6] [--weights PATH]   (default: the shipped weights)
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+from neurhal_loc.data import load_dataset
+from neurhal_loc.data.synthetic import SceneConfig, SyntheticScene
+from neurhal_loc.match import match_pairs, match_pairs_local
+from neurhal_loc.matchers.sift import SiftMatcher
+from neurhal_loc.pairs import overlap_bin_pairs
+from neurhal_loc.stores.maps import MapsReader
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--pairs", type=int, default=6)
+    parser.add_argument("--weights", type=Path, default=None)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        SyntheticScene.generate(2, SceneConfig(frames=20, width=640, height=480)).write(tmp / "scene")
+        ds = load_dataset(tmp / "scene")
+        pairs, _ = overlap_bin_pairs(ds.frames, ds.frames, args.pairs, (0.02, 0.2, 0.5), seed=0)
+        t0 = time.perf_counter()
+        match_pairs_local(ds, ds, pairs, tmp / "sift.h5", SiftMatcher())
+        sift_rate = len(pairs) / (time.perf_counter() - t0)
+        print(f"SIFT (baseline): {sift_rate:.2f} pairs/s")
+        for size, cell in [((640, 480), 16), ((320, 240), 8)]:
+            out = tmp / f"maps-{size[0]}.h5"
+            t0 = time.perf_counter()
+            s = match_pairs(ds, ds, pairs, out, args.weights, network_size=size, grid_cell=cell)
+            rate = s.done / (time.perf_counter() - t0)
+            with MapsReader(out) as r:
+                kps = sum(len(r.read(q, rr).keypoints) for q, rr in r.pairs) / len(r)
+            mb = out.stat().st_size / 1e6 / s.done
+            print(f"NeurHal at {size[0]}x{size[1]} ({kps:.0f} keypoints/pair, grid {cell} px): {rate:.2f} pairs/s, "
+                  f"{mb:.2f} MB/pair in maps.h5; ratio to SIFT: {rate / sift_rate:.3f}x")
+
+
+if __name__ == "__main__":
+    main()
