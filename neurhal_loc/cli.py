@@ -519,7 +519,7 @@ def localize_command(dataset_root, references_root, queries_root, query_intrinsi
 def evaluate_command(dataset_root, pairs_path, results, maps_path, output_dir) -> None:
     """Recall of correct poses by overlap, median errors and the worst-25% analysis, methods side by side."""
     from .data import load_dataset
-    from .evaluation import THRESHOLDS, run_evaluation, threshold_name
+    from .evaluation import run_evaluation
     from .pairs import read_pairs
 
     named = {}

@@ -1,7 +1,6 @@
 """Importers, on files built exactly as SuperGlue's match_pairs.py, LoFTR's test.py and hloc write them,
 with known matches that must come back at the right pixels."""
 
-import pickle
 
 import h5py
 import numpy as np

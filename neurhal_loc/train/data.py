@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+import torch
 
 from ..covisibility import grid_keypoints, label_keypoints
 from ..data.dataset import Dataset
@@ -145,9 +146,7 @@ class PairSampler:
         raise RuntimeError("20 training pairs in a row failed to load; see the warnings above")
 
 
-def collate(samples: Sequence[PairSample]) -> dict[str, "torch.Tensor"]:
-    import torch
-
+def collate(samples: Sequence[PairSample]) -> dict[str, torch.Tensor]:
     def images(key):
         return torch.from_numpy(np.stack([getattr(s, key) for s in samples])).permute(0, 3, 1, 2).float() / 255.0
 

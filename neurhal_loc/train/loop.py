@@ -21,7 +21,7 @@ from ..model.loss import nre_loss
 from ..model.metrics import MapStatistics
 from ..model.neurhal import NeurHal
 from .config import DatasetSpec, TrainConfig
-from .data import PairSampler, PairSource, build_sample, collate
+from .data import PairSampler, PairSource, collate
 
 logger = logging.getLogger(__name__)
 
