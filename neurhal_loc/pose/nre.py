@@ -183,8 +183,9 @@ class NREEstimator:
             except cv2.error:
                 continue
             for rv, tv in zip(rvecs[:n_sol], tvecs[:n_sol]):
-                Rs.append(cv2.Rodrigues(rv)[0])
-                ts.append(tv.reshape(3))
+                if np.all(np.isfinite(tv)) and np.abs(tv).max() < 1e6:  # degenerate samples give wild solutions
+                    Rs.append(cv2.Rodrigues(rv)[0])
+                    ts.append(tv.reshape(3))
         if not Rs:
             return None, float("inf")
         R, t = np.stack(Rs).astype(np.float32), np.stack(ts).astype(np.float32)  # float32: scoring is the hot loop
