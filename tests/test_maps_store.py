@@ -137,13 +137,18 @@ def test_bad_pairs_are_reported_and_skipped(small_scene_dir, tiny_weights, tmp_p
     ds = load_dataset(scene)
     a, b, c = ds.names[:3]
     (scene / "frame-000002.color.png").write_bytes((scene / "frame-000002.color.png").read_bytes()[:300])
-    pairs_file = write_pairs(tmp_path / "pairs.txt", [(a, b), (a, "nope.png"), (a, c), (b, a)])
+    import cv2
+
+    cv2.imwrite(str(scene / "frame-000003.depth.png"), np.zeros((120, 160), np.uint16))  # all depth invalid
+    d = ds.names[3]
+    pairs_file = write_pairs(tmp_path / "pairs.txt", [(a, b), (a, "nope.png"), (a, c), (b, a), (a, d)])
     out = tmp_path / "maps.h5"
     result = CliRunner().invoke(main, ["match", "--dataset", str(scene), "--pairs", str(pairs_file), "--output", str(out),
                                        "--weights", str(tiny_weights), "--resize", "96x72"])
     assert result.exit_code == 0, result.output
     text = " ".join(result.output.split())
-    assert "2 pairs matched" in text and "2 failed" in text
+    assert "2 pairs matched" in text and "3 failed" in text
     assert "nope.png is not in the dataset" in text and "unreadable image" in text
+    assert "no valid depth at any keypoint" in text
     with MapsReader(out) as r:
         assert sorted(r.pairs) == sorted([(a, b), (b, a)])
