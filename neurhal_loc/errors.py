@@ -16,3 +16,8 @@ class DatasetError(ValueError):
         self.path = Path(path) if path is not None else None
         self.problem = problem
         super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)
+
+
+class StoreWriteError(DatasetError):
+    """An output store could not be written (disk full, I/O error): the batch stops, what was
+    committed before stays readable, and rerunning the command resumes."""

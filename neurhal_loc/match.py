@@ -18,7 +18,7 @@ import torch
 
 from .covisibility import grid_keypoints
 from .data.dataset import Dataset
-from .errors import DatasetError
+from .errors import DatasetError, StoreWriteError
 from .geometry import Size, scale_intrinsics
 from .model.weights import load_model
 from .stores.maps import MapsWriter
@@ -49,6 +49,8 @@ def _run_pairs(pairs, done: Callable[[str, str], bool], work: Callable[[str, str
             try:
                 work(q, r)
                 summary.done += 1
+            except StoreWriteError:
+                raise  # the output cannot take more: stop, the store keeps what it has
             except DatasetError as err:
                 summary.failed[f"{q} {r}"] = str(err)
                 logger.warning("skipping pair %s %s: %s", q, r, err)

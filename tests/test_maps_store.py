@@ -152,3 +152,29 @@ def test_bad_pairs_are_reported_and_skipped(small_scene_dir, tiny_weights, tmp_p
     assert "no valid depth at any keypoint" in text
     with MapsReader(out) as r:
         assert sorted(r.pairs) == sorted([(a, b), (b, a)])
+
+
+def test_disk_full_stops_the_batch_and_keeps_what_was_stored(small_scene_dir, tiny_weights, tmp_path, monkeypatch):
+    from neurhal_loc.errors import StoreWriteError
+    from neurhal_loc.match import match_pairs
+
+    ds = load_dataset(small_scene_dir)
+    pairs = exhaustive_pairs(ds.names[:3], ds.names[:3])  # 6 pairs
+    real_append = MapsWriter._append
+    calls = {"n": 0}
+
+    def append_until_full(self, *args):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise OSError(28, "No space left on device")  # what h5py raises on ENOSPC
+        return real_append(self, *args)
+
+    monkeypatch.setattr(MapsWriter, "_append", append_until_full)
+    out = tmp_path / "maps.h5"
+    with pytest.raises(StoreWriteError, match="No space left on device.*2 pairs stored before are safe"):
+        match_pairs(ds, ds, pairs, out, tiny_weights, network_size=(96, 72))
+    monkeypatch.setattr(MapsWriter, "_append", real_append)
+    with MapsReader(out) as r:
+        assert len(r) == 2
+    summary = match_pairs(ds, ds, pairs, out, tiny_weights, network_size=(96, 72))  # space is back: resume
+    assert summary.skipped == 2 and summary.done == 4

@@ -32,7 +32,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from ..errors import DatasetError
+from ..errors import DatasetError, StoreWriteError
 
 FORMAT = "neurhal-loc maps"
 VERSION = 1
@@ -222,6 +222,14 @@ class MapsWriter:
         key = names_to_pair(query, reference)
         if key in self.keys:
             raise ValueError(f"pair {key} is already in {self.path}")
+        try:
+            self._append(key, query, reference, keypoints, depth, K_C, nll)
+        except OSError as exc:  # disk full, quota, I/O error: what was committed stays readable
+            raise StoreWriteError(self.path, f"cannot be written ({exc}); the {len(self.keys)} pairs stored before are safe: "
+                               "free space and rerun the same command to resume") from None
+        self.keys.add(key)
+
+    def _append(self, key, query, reference, keypoints, depth, K_C, nll) -> None:
         f = self.f
         indices, values = sparsify(nll, float(self.attrs["log_omega"]), int(self.attrs["max_cells"]))
         counts = np.array([len(i) for i in indices], np.int32)
@@ -244,7 +252,6 @@ class MapsWriter:
         f["pairs"].resize(n + 1, axis=0)
         f["pairs"][n] = row[0]
         f.flush()
-        self.keys.add(key)
 
     def close(self) -> None:
         if getattr(self, "f", None) is not None:
