@@ -72,8 +72,8 @@ class ResultsWriter:
                     self.done[rec["query"]] = rec
         # a pose line without its record (killed between the two writes) is rewritten on resume
         if self.path.exists():
-            lines = [l for l in self.path.read_text().splitlines() if l.split() and l.split()[0] in self.done]
-            self.path.write_text("".join(l + "\n" for l in lines))
+            lines = [line for line in self.path.read_text().splitlines() if line.split() and line.split()[0] in self.done]
+            self.path.write_text("".join(line + "\n" for line in lines))
         else:
             self.path.touch()  # a run whose queries all fail still leaves an (empty) results file
 
