@@ -99,6 +99,10 @@ def localize_queries(
         raise DatasetError(None, f"estimator {options.estimator} needs --maps (or --matches for lo-ransac)")
     groups = group_by_query(pairs)
     writer = ResultsWriter(output)
+    other = {rec.get("estimator") for rec in writer.done.values()} - {options.estimator}
+    if other:
+        raise DatasetError(output, f"holds results of estimator {sorted(other)[0]}; resuming it with {options.estimator} "
+                           "would mix them: use another --output")
     reader = MapsReader(maps) if maps is not None else None
     estimator = NREEstimator(options.p3p_iterations, options.top_fraction, seed=options.seed)
     summary = LocalizeSummary()

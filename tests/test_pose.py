@@ -142,3 +142,13 @@ def test_hallucination_metrics_of_oracle_maps(scene, PAIRS, tmp_path):
     identified = res["tasks"]["identified"]
     assert identified["nre_mean"] < 0.5 * identified["uniform_nre"]
     assert identified["argmax_px_median"] < 4.0 < identified["random_px_mean"]  # cells are 4 px here
+
+
+def test_resuming_with_another_estimator_is_refused(scene, PAIRS, tmp_path):
+    from neurhal_loc.errors import DatasetError
+
+    out = tmp_path / "results.txt"
+    localize_queries(scene, scene, PAIRS[:1], out, None, LocalizeOptions("identity"))
+    store = write_oracle_store(scene, PAIRS[:1], tmp_path / "maps.h5")
+    with pytest.raises(DatasetError, match="holds results of estimator identity"):
+        localize_queries(scene, scene, PAIRS, out, store, LocalizeOptions("nre"))
