@@ -19,6 +19,7 @@ from .plots import pair_figure
 from .stores.maps import MapsReader
 
 DEMO_BINS = (0.02, 0.1, 0.2, 0.3, 0.4, 0.5)  # the low-overlap range where hallucination matters
+MATCHER_NAMES = {"sift": "SIFT", "xfeat": "XFeat"}
 
 
 @dataclass
@@ -64,7 +65,7 @@ def compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None = None
         say(f"match: {name}")
         matches = out / f"matches-{name}.h5"
         match_pairs_local(ds, ds, pairs, matches, _local_matcher(name))
-        runs.append((f"{name.upper() if name == 'sift' else 'XFeat'}+LO-RANSAC", LocalizeOptions("lo-ransac", matches=matches), None))
+        runs.append((f"{MATCHER_NAMES[name]}+LO-RANSAC", LocalizeOptions("lo-ransac", matches=matches), None))
     runs.append(("identity", LocalizeOptions("identity"), None))
     results = {}
     for name, options, maps in runs:
