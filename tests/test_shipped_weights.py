@@ -1,0 +1,21 @@
+"""The weights shipped in the package: they load by default and beat the uniform map and the random
+prediction on identified keypoints of a synthetic scene never seen in training or validation."""
+
+import pytest
+
+from neurhal_loc.data import load_dataset
+from neurhal_loc.data.synthetic import SceneConfig, SyntheticScene
+from neurhal_loc.model.validation import validate_on_dataset
+from neurhal_loc.model.weights import SHIPPED, load_model
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason=f"no shipped weights at {SHIPPED}")
+def test_shipped_weights_beat_uniform_and_random_on_an_unseen_scene(tmp_path):
+    model, meta = load_model()
+    assert tuple(meta["image_size"]) == (256, 192)
+    scene = SyntheticScene.generate(424242, SceneConfig(frames=16, width=256, height=192)).write(tmp_path / "room")
+    figures = validate_on_dataset(model, load_dataset(scene), (256, 192), pairs=6, overlap=(0.1, 0.6), seed=1)
+    identified = figures["tasks"]["identified"]
+    assert identified["keypoints"] > 100
+    assert identified["nre_mean"] < identified["uniform_nre"] - 0.5
+    assert identified["argmax_px_median"] < 0.5 * identified["random_px_mean"]
