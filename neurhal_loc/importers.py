@@ -127,7 +127,7 @@ class _MatchSink:
         return self.report
 
 
-def _check_pair(pairs, references, queries, q, r):
+def _check_pair(references, queries, q, r):
     if q not in queries or r not in references:
         raise DatasetError(references.root, f"pair {q} {r} names an image that is not in the dataset")
 
@@ -143,7 +143,7 @@ def import_superglue(npz_dir: Path, pairs: list[tuple[str, str]], references: Da
     sink = _MatchSink(references, queries, merge_px)
     used = set()
     for q, r in pairs:
-        _check_pair(pairs, references, queries, q, r)
+        _check_pair(references, queries, q, r)
         name, rev = f"{Path(q).stem}_{Path(r).stem}_matches.npz", False
         if name not in files:
             name, rev = f"{Path(r).stem}_{Path(q).stem}_matches.npz", True
@@ -201,7 +201,7 @@ def import_loftr(npy_path: Path, pairs: list[tuple[str, str]], references: Datas
         else:
             sink.report.unmatched_files.append(f"{a} {b}")
             continue
-        _check_pair(pairs, references, queries, q, r)
+        _check_pair(references, queries, q, r)
         pq = _to_image(pq_raw, resize, queries[q].image_size)
         pr = _to_image(pr_raw, resize, references[r].image_size)
         sink.add(q, r, pq, pr, conf.astype(np.float32))
@@ -216,7 +216,7 @@ def import_hloc(hloc_features: Path, hloc_matches: Path, pairs: list[tuple[str, 
     sink = _MatchSink(references, queries, merge_px=1e-3)
     with h5py.File(hloc_features, "r") as feats, h5py.File(hloc_matches, "r") as matches:
         for q, r in pairs:
-            _check_pair(pairs, references, queries, q, r)
+            _check_pair(references, queries, q, r)
             hit = find_pair(matches, q, r)
             if hit is None:
                 sink.report.missing_pairs.append(f"{q} {r}")
