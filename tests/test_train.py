@@ -1,6 +1,7 @@
 """The training loop: it runs, checkpoints, resumes exactly where it stopped, and logs each step once."""
 
 import csv
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -78,6 +79,27 @@ def test_config_errors_name_the_file(tmp_path):
         load_config(bad)
     with pytest.raises(DatasetError, match="missing training config"):
         load_config(tmp_path / "none.toml")
+
+
+def test_fine_tuning_starts_from_the_named_checkpoint(small_scene_dir, tmp_path):
+    first = train(tiny_config(small_scene_dir), tmp_path / "first")
+    config = tiny_config(small_scene_dir)
+    config.init_from = str(first)
+    config.optim.epochs, config.optim.lr = 1, 0.0  # lr 0: the weights must come through unchanged
+    train(config, tmp_path / "tuned")
+    a = torch.load(first, weights_only=False)["model"]
+    b = torch.load(tmp_path / "tuned" / LAST, weights_only=False)
+    assert b["state"]["step"] == 2
+    for key in a:
+        if "running_" not in key and "num_batches" not in key:  # BatchNorm statistics still move in train mode
+            torch.testing.assert_close(a[key], b["model"][key])
+
+    other = tiny_config(small_scene_dir)
+    other.model = dataclasses.replace(other.model, dim=64)
+    other.init_from = str(first)
+    with pytest.raises(DatasetError, match="init_from") as err:
+        train(other, tmp_path / "mismatch")
+    assert str(first) in str(err.value)
 
 
 def test_shipped_config_parses():

@@ -54,6 +54,7 @@ class TrainConfig:
     device: str = "auto"
     checkpoint_every_steps: int = 50
     max_minutes: float | None = None  # stop (with a checkpoint) after this much wall time
+    init_from: str | None = None  # start from this checkpoint's weights (fresh optimiser and schedule)
     model: NeurHalConfig = field(default_factory=NeurHalConfig)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -95,6 +96,8 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
     model = NeurHalConfig.from_dict(doc.pop("model", {}))
     optim = _build(OptimConfig, doc.pop("optim", {}), where)
     cfg = _build(TrainConfig, doc, where)
+    if cfg.init_from and not Path(cfg.init_from).is_absolute():
+        cfg.init_from = str((base / cfg.init_from).resolve())
     cfg.model, cfg.data, cfg.optim = model, data_cfg, optim
     return cfg
 

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from ..data import load_dataset
+from ..errors import DatasetError
 from ..data.synthetic import SceneConfig, SyntheticScene
 from ..model.loss import nre_loss
 from ..model.metrics import MapStatistics
@@ -166,6 +167,17 @@ class _StopFlag:
             signal.signal(sig, handler)
 
 
+def _load_initial_weights(model: NeurHal, path: Path, device) -> None:
+    """Fine-tuning: copy a checkpoint's weights into ``model``; its architecture must match the config's."""
+    if not path.is_file():
+        raise DatasetError(path, "missing checkpoint named by init_from")
+    ckpt = torch.load(path, map_location=device, weights_only=False)
+    if ckpt.get("model_config") != model.config.to_dict():
+        raise DatasetError(path, f"init_from checkpoint has model {ckpt.get('model_config')}, the config asks for {model.config.to_dict()}")
+    model.load_state_dict(ckpt["model"])
+    logger.info("initialised from %s (step %s)", path, (ckpt.get("state") or {}).get("step"))
+
+
 def train(config: TrainConfig, output: Path, resume: bool = False, progress=None) -> Path:
     """Train NeurHal; returns the path of the best checkpoint. ``progress(dict)`` is called each step."""
     output = Path(output)
@@ -178,6 +190,8 @@ def train(config: TrainConfig, output: Path, resume: bool = False, progress=None
     data, opt = config.data, config.optim
 
     model = NeurHal(config.model).to(device)
+    if config.init_from and not (resume and (output / LAST).exists()):
+        _load_initial_weights(model, Path(config.init_from), device)
     plane = model.plane(data.image_size)
     cache = output / "cache"
     sources, weights = pair_sources(data.train, data.image_size, cache)
