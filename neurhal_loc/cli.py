@@ -313,6 +313,33 @@ def pairs_overlap(output, total, bins, seed, **selection) -> None:
 # match
 
 
+def _executor_options(f):
+    """--executor/--workers/--address/--max-attempts, shared by match and localize."""
+    options = [
+        click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+                     help="local: this process; ray: Ray workers (pip install 'neurhal-loc[distributed]')."),
+        click.option("--workers", type=int, default=2, show_default=True,
+                     help="Ray workers (each loads the model once); a local Ray runtime gets this many CPUs."),
+        click.option("--address", default=None, help="Ray: an existing cluster ('auto' or HOST:PORT) instead of a local one."),
+        click.option("--max-attempts", type=int, default=3, show_default=True,
+                     help="Attempts per item when a worker dies or errors unexpectedly (bad input is not retried)."),
+    ]
+    for option in reversed(options):
+        f = option(f)
+    return f
+
+
+def _executor(executor: str, workers: int, address: str | None, max_attempts: int):
+    from .execution import ExecutorOptions
+
+    if address and executor != "ray":
+        raise click.UsageError("--address needs --executor ray")
+    try:
+        return ExecutorOptions(executor, workers, address, max_attempts)
+    except ValueError as err:
+        raise click.UsageError(str(err)) from None
+
+
 @main.command("match")
 @click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), default=None,
               help="RGB-D dataset holding references and queries.")
@@ -333,14 +360,17 @@ def pairs_overlap(output, total, bins, seed, **selection) -> None:
 @click.option("--features", type=click.Path(path_type=Path), default=None,
               help="Local matchers: features.h5 (default: OUTPUT-features.h5 beside it).")
 @click.option("--max-keypoints", type=int, default=2048, show_default=True, help="Local matchers: keypoint budget.")
+@_executor_options
 def match_command(dataset_root, references_root, queries_root, query_intrinsics, pairs_path, output, weights, resize,
-                  grid_cell, max_cells, device, method, features, max_keypoints) -> None:
+                  grid_cell, max_cells, device, method, features, max_keypoints, executor, workers, address,
+                  max_attempts) -> None:
     """NeurHal correspondence maps (maps.h5), or local-feature matches (matches.h5), for every pair."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     from .match import match_pairs
     from .pairs import read_pairs
 
+    run_on = _executor(executor, workers, address, max_attempts)
     references, queries = _reference_and_query_sets(dataset_root, references_root, queries_root, query_intrinsics)
     pairs = read_pairs(pairs_path)
     columns = [TextColumn("[bold]match"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
@@ -354,22 +384,22 @@ def match_command(dataset_root, references_root, queries_root, query_intrinsics,
 
         size = _parse_size(resize) if resize else None
         if method == "neurhal":
-            summary = match_pairs(references, queries, pairs, output, weights, size, grid_cell, max_cells, device, progress)
+            summary = match_pairs(references, queries, pairs, output, weights, size, grid_cell, max_cells, device, progress,
+                                  run_on)
         else:
             from .match import match_pairs_local
-            from .matchers.sift import SiftMatcher
+            from .matchers import MatcherSpec
 
-            if method == "xfeat":
-                from .matchers.xfeat import XFeatMatcher
-
-                matcher = XFeatMatcher(max_keypoints)
-            else:
-                matcher = SiftMatcher(max_keypoints)
-            summary = match_pairs_local(references, queries, pairs, output, matcher, features, size, progress)
+            summary = match_pairs_local(references, queries, pairs, output, MatcherSpec(method, max_keypoints), features,
+                                        size, progress, run_on)
     console.print(f"{summary.done} pairs matched, {summary.skipped} already in {output}, {len(summary.failed)} failed "
                   f"({summary.seconds:.1f} s)", highlight=False)
     for reason, n in summary.failure_reasons():
         console.print(f"  [yellow]failed[/] {n}x: {reason}", highlight=False)
+    if summary.failed:
+        from .match import failures_path
+
+        console.print(f"failed pairs and reasons: {failures_path(output)} (rerun the command to retry them)", highlight=False)
 
 
 def _reference_and_query_sets(dataset_root, references_root, queries_root, query_intrinsics):
@@ -479,14 +509,17 @@ def import_hloc_cmd(hloc_features, hloc_matches, **kw) -> None:
               help="LO-RANSAC max error (px); default 12 px on --matches, 1.5 map cells on NeurHal's argmax.")
 @click.option("--min-inliers", type=int, default=12, show_default=True, help="LO-RANSAC: fewer inliers is a failure.")
 @click.option("--seed", type=int, default=0, show_default=True)
+@_executor_options
 def localize_command(dataset_root, references_root, queries_root, query_intrinsics, pairs_path, maps_path, matches_path,
-                     features_path, estimator, output, iterations, min_support, ransac_threshold, min_inliers, seed) -> None:
+                     features_path, estimator, output, iterations, min_support, ransac_threshold, min_inliers, seed,
+                     executor, workers, address, max_attempts) -> None:
     """Estimate each query's pose; resumes an interrupted run."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from .localize import LocalizeOptions, localize_queries
     from .pairs import read_pairs
 
+    run_on = _executor(executor, workers, address, max_attempts)
     references, queries = _reference_and_query_sets(dataset_root, references_root, queries_root, query_intrinsics)
     pairs = read_pairs(pairs_path)
     options = LocalizeOptions(estimator, iterations, min_support=min_support, ransac_max_error_px=ransac_threshold,
@@ -495,7 +528,7 @@ def localize_command(dataset_root, references_root, queries_root, query_intrinsi
                   console=console) as bar:
         task = bar.add_task("localize", total=None)
         summary = localize_queries(references, queries, pairs, output, maps_path, options,
-                                   lambda done, total: bar.update(task, completed=done, total=total))
+                                   lambda done, total: bar.update(task, completed=done, total=total), run_on)
     console.print(f"{summary.localized} queries localized, {len(summary.failed)} failed, {summary.skipped} already in "
                   f"{output} ({summary.seconds:.1f} s)", highlight=False)
     from collections import Counter

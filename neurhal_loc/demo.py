@@ -13,7 +13,7 @@ from .data.synthetic import SceneConfig, SyntheticScene
 from .evaluation import run_evaluation
 from .localize import LocalizeOptions, localize_queries
 from .match import match_pairs, match_pairs_local
-from .matchers.sift import SiftMatcher
+from .matchers import MatcherSpec
 from .pairs import overlap_bin_pairs, read_pairs, write_pairs
 from .plots import pair_figure
 from .stores.maps import MapsReader
@@ -82,10 +82,4 @@ def compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None = None
 
 
 def _local_matcher(name: str):
-    if name == "sift":
-        return SiftMatcher()
-    if name == "xfeat":
-        from .matchers.xfeat import XFeatMatcher
-
-        return XFeatMatcher()
-    raise ValueError(f"unknown matcher {name!r}")
+    return MatcherSpec(name).build()

@@ -1,6 +1,7 @@
 """The localize stage: a pose per query from its pairs' correspondence maps (NRE or LO-RANSAC on
 the maps' argmax) or the identity baseline; results in COLMAP/hloc format plus one JSON record per
-query. Resumable; a query whose data is bad is recorded as failed with its reason."""
+query. Resumable; a query whose data is bad is recorded as failed with its reason. Queries run on an
+executor (execution.py); this process is the results files' only writer."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import numpy as np
 
 from .data.dataset import Dataset
 from .errors import DatasetError
+from .execution import ExecutorOptions, execute
 from .geometry import invert_pose, lift, transform_points
 from .pose.nre import NREEstimator, build_correspondences
 from .pose.ransac import DEFAULT_MAX_ERROR_PX, DEFAULT_MIN_INLIERS, estimate_pose
@@ -86,6 +88,7 @@ def localize_queries(
     maps: str | Path | None,
     options: LocalizeOptions | None = None,
     progress: Callable[[int, int], None] | None = None,
+    executor: ExecutorOptions | None = None,
 ) -> LocalizeSummary:
     options = options or LocalizeOptions()
     if options.estimator not in ESTIMATORS:
@@ -97,41 +100,69 @@ def localize_queries(
             raise DatasetError(options.matches, "give --maps or --matches, not both")
     elif options.estimator != "identity" and maps is None:
         raise DatasetError(None, f"estimator {options.estimator} needs --maps (or --matches for lo-ransac)")
+    if maps is not None:
+        MapsReader(maps).close()  # a missing or foreign store is one clear error before any work
     groups = group_by_query(pairs)
     writer = ResultsWriter(output)
     other = {rec.get("estimator") for rec in writer.done.values()} - {options.estimator}
     if other:
         raise DatasetError(output, f"holds results of estimator {sorted(other)[0]}; resuming it with {options.estimator} "
                            "would mix them: use another --output")
-    reader = MapsReader(maps) if maps is not None else None
-    estimator = NREEstimator(options.p3p_iterations, options.top_fraction, seed=options.seed)
-    summary = LocalizeSummary()
+    summary = LocalizeSummary(skipped=sum(q in writer.done for q in groups))
+    todo = [(q, tuple(refs)) for q, refs in groups.items() if q not in writer.done]
+    worker = QueryLocalizer(references, queries, maps, options)
     started = time.perf_counter()
-    try:
-        for n, (q, refs) in enumerate(groups.items()):
-            if q in writer.done:
-                summary.skipped += 1
-            else:
-                t0 = time.perf_counter()
-                record = {"query": q, "references": refs, "estimator": options.estimator}
-                try:
-                    pose, details = _localize_one(q, refs, references, queries, reader, estimator, options)
-                except DatasetError as err:
-                    pose, details = None, {"status": "failed", "reason": str(err)}
-                record.update(details)
-                record["seconds"] = round(time.perf_counter() - t0, 4)
-                writer.add(record, pose)
-                if pose is None:
-                    summary.failed[q] = record.get("reason", "failed")
-                else:
-                    summary.localized += 1
-            if progress:
-                progress(n + 1, len(groups))
-    finally:
-        if reader is not None:
-            reader.close()
+    finished = summary.skipped
+    if progress:
+        progress(finished, len(groups))
+    for outcome in execute(worker.factory, todo, executor):
+        q, refs = outcome.item
+        record = {"query": q, "references": list(refs), "estimator": options.estimator}
+        if outcome.ok:
+            pose, details = outcome.value
+        else:
+            pose, details = None, {"status": "failed", "reason": outcome.error}
+        record.update(details)
+        if outcome.attempts > 1:
+            record["attempts"] = outcome.attempts
+        writer.add(record, pose)
+        if pose is None:
+            summary.failed[q] = record.get("reason", "failed")
+        else:
+            summary.localized += 1
+        finished += 1
+        if progress:
+            progress(finished, len(groups))
     summary.seconds = time.perf_counter() - started
     return summary
+
+
+class QueryLocalizer:
+    """Estimates one query's pose from its references; picklable, opening its stores once per worker
+    (read-only, so any number of workers read the same maps.h5)."""
+
+    def __init__(self, references: Dataset, queries: Dataset, maps: str | Path | None, options: LocalizeOptions):
+        self.references, self.queries, self.maps, self.options = references, queries, maps, options
+        self.reader = None
+        self.estimator = NREEstimator(options.p3p_iterations, options.top_fraction, seed=options.seed)
+
+    def factory(self) -> "QueryLocalizer":
+        return self
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "reader": None}
+
+    def __call__(self, item: tuple[str, tuple[str, ...]]) -> tuple[np.ndarray | None, dict]:
+        if self.reader is None and self.maps is not None:
+            self.reader = MapsReader(self.maps)
+        q, refs = item
+        t0 = time.perf_counter()
+        try:
+            pose, details = _localize_one(q, list(refs), self.references, self.queries, self.reader, self.estimator, self.options)
+        except DatasetError as err:
+            pose, details = None, {"status": "failed", "reason": str(err)}
+        details["seconds"] = round(time.perf_counter() - t0, 4)
+        return pose, details
 
 
 def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estimator: NREEstimator, options):

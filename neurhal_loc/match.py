@@ -1,12 +1,16 @@
 """The match stage: NeurHal correspondence maps for every pair of a pairs file, into a maps.h5 store.
 
 Resumable (pairs already in the store are skipped), and a bad pair (unreadable image, reference
-without valid depth, name not in the dataset) is reported and skipped, never the end of the batch.
+without valid depth, name not in the dataset) is reported, listed in OUTPUT.failed.jsonl and
+skipped, never the end of the batch. The pairs run on an executor (execution.py: in this process
+or on Ray workers); this process stays the store's only writer.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -19,9 +23,11 @@ import torch
 from .covisibility import grid_keypoints
 from .data.dataset import Dataset
 from .errors import DatasetError, StoreWriteError
+from .execution import ExecutorOptions, execute
 from .geometry import Size, scale_intrinsics
+from .matchers import MatcherSpec
 from .model.weights import load_model
-from .stores.maps import MapsWriter
+from .stores.maps import EncodedPair, MapsWriter, encode_pair
 
 logger = logging.getLogger(__name__)
 
@@ -37,26 +43,63 @@ class MatchSummary:
         return Counter(self.failed.values()).most_common()
 
 
-def _run_pairs(pairs, done: Callable[[str, str], bool], work: Callable[[str, str], None],
-               progress: Callable[[int, int], None] | None) -> MatchSummary:
-    """The batch loop both matchers share: skip finished pairs, record a bad pair's reason and go on."""
+def failures_path(output: str | Path) -> Path:
+    """Where a match run lists the pairs it could not do and why (OUTPUT.failed.jsonl)."""
+    return Path(str(output) + ".failed.jsonl")
+
+
+def _write_failures(output: Path, summary: MatchSummary, attempts: dict[str, int]) -> None:
+    """This run's failures, replacing the previous run's (its failed pairs were retried)."""
+    path = failures_path(output)
+    if not summary.failed:
+        path.unlink(missing_ok=True)
+        return
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("".join(json.dumps({"pair": key, "reason": reason, "attempts": attempts.get(key, 1)}) + "\n"
+                           for key, reason in summary.failed.items()))
+    os.replace(tmp, path)
+
+
+def run_pairs(pairs: list[tuple[str, str]], done: Callable[[str, str], bool], factory: Callable,
+              commit: Callable[[str, str, object], None], output: Path, executor: ExecutorOptions | None,
+              progress: Callable[[int, int], None] | None) -> MatchSummary:
+    """The batch loop every matcher shares: skip finished pairs, compute the others on the executor's
+    workers, write each result here (the one writer), record a failed pair's reason and go on."""
     summary = MatchSummary()
     started = time.perf_counter()
-    for n, (q, r) in enumerate(pairs):
+    todo = []
+    for q, r in dict.fromkeys(pairs):  # a pair listed twice is done once
         if done(q, r):
             summary.skipped += 1
         else:
-            try:
-                work(q, r)
-                summary.done += 1
-            except StoreWriteError:
-                raise  # the output cannot take more: stop, the store keeps what it has
-            except DatasetError as err:
-                summary.failed[f"{q} {r}"] = str(err)
-                logger.warning("skipping pair %s %s: %s", q, r, err)
-        if progress:
-            progress(n + 1, len(pairs))
-    summary.seconds = time.perf_counter() - started
+            todo.append((q, r))
+    finished = summary.skipped
+    attempts: dict[str, int] = {}
+    if progress:
+        progress(finished, len(pairs))
+    try:
+        for outcome in execute(factory, todo, executor):
+            q, r = outcome.item
+            key = f"{q} {r}"
+            attempts[key] = outcome.attempts
+            if outcome.ok:
+                try:
+                    commit(q, r, outcome.value)
+                    summary.done += 1
+                except StoreWriteError:
+                    raise  # the output cannot take more: stop, the store keeps what it has
+                except DatasetError as err:
+                    summary.failed[key] = str(err)
+            else:
+                summary.failed[key] = outcome.error
+            if key in summary.failed:
+                logger.warning("skipping pair %s: %s", key, summary.failed[key])
+            finished += 1
+            if progress:
+                progress(finished, len(pairs))
+    finally:
+        _write_failures(output, summary, attempts)
+        summary.seconds = time.perf_counter() - started
     return summary
 
 
@@ -90,11 +133,12 @@ def match_pairs(
     max_cells: int = 256,
     device: str = "cpu",
     progress: Callable[[int, int], None] | None = None,
+    executor: ExecutorOptions | None = None,
 ) -> MatchSummary:
     """Write the maps of every (query, reference) pair into ``output``; returns what was done."""
     model, meta = load_model(weights, device)
     stride = model.config.stride
-    first_ref = references[pairs[0][1]] if pairs[0][1] in references else references.frames[0]
+    first_ref = references[pairs[0][1]] if pairs and pairs[0][1] in references else references.frames[0]
     size = tuple(network_size) if network_size else default_network_size(first_ref.image_size, meta["image_size"], stride)
     plane = model.plane(size)
     settings = {
@@ -107,32 +151,54 @@ def match_pairs(
         "max_cells": max_cells,
         "grid_cell": grid_cell,
     }
+    worker = NeurHalPairWorker(references, queries, weights, size, grid_cell, max_cells, device, settings["log_omega"])
+    if executor is None or executor.kind == "local":
+        worker.model = model  # already loaded: no second copy in this process
     with MapsWriter(output, settings) as store:
-        return _run_pairs(pairs, lambda q, r: (q, r) in store,
-                          lambda q, r: _match_one(model, store, references, queries, q, r, size, plane, grid_cell, device),
-                          progress)
+        return run_pairs(pairs, lambda q, r: (q, r) in store, worker.factory, store.write_encoded, Path(output), executor,
+                         progress)
 
 
-@torch.no_grad()
-def _match_one(model, store, references: Dataset, queries: Dataset, q: str, r: str, size: Size, plane, grid_cell: int, device) -> None:
-    _check_names(references, queries, q, r)
-    ref, query = references[r], queries[q]
-    if not ref.has_depth or not ref.has_pose:
-        raise DatasetError(ref.color_path, "reference has no depth or no pose")
-    depth = ref.load_depth(size)
-    points = grid_keypoints(depth, grid_cell)
-    if len(points) == 0:
-        raise DatasetError(ref.depth_path, "reference has no valid depth at any keypoint")
-    src = torch.from_numpy(ref.load_color(size)).permute(2, 0, 1)[None].float().div(255).to(device)
-    tgt = torch.from_numpy(query.load_color(size)).permute(2, 0, 1)[None].float().div(255).to(device)
-    kps = torch.from_numpy(points.astype(np.float32))[None].to(device)
-    log_maps = model(src, tgt, kps, keypoint_chunk=512)[0]
-    # keypoints back to reference pixels; K_C from query pixels through the network resize
-    to_ref = np.linalg.inv(pixel_to_network(ref.image_size, size))
-    keypoints = points @ to_ref[:2, :2].T + to_ref[:2, 2]
-    d = depth[points[:, 1].astype(int), points[:, 0].astype(int)]
-    K_C = plane.K_C @ pixel_to_network(query.image_size, size)
-    store.write(q, r, keypoints, d, K_C, (-log_maps).cpu().numpy())
+class NeurHalPairWorker:
+    """Computes one pair's maps, sparsified for the store (so a remote worker sends ~1 MB, not the
+    dense maps). Picklable before its model is loaded; each worker loads the weights once."""
+
+    def __init__(self, references: Dataset, queries: Dataset, weights, size: Size, grid_cell: int, max_cells: int,
+                 device: str, log_omega: float):
+        self.references, self.queries, self.weights = references, queries, weights
+        self.size, self.grid_cell, self.max_cells, self.device, self.log_omega = size, grid_cell, max_cells, device, log_omega
+        self.model = None
+
+    def factory(self) -> "NeurHalPairWorker":
+        return self
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "model": None}  # workers load their own copy
+
+    @torch.no_grad()
+    def __call__(self, pair: tuple[str, str]) -> EncodedPair:
+        if self.model is None:
+            self.model, _ = load_model(self.weights, self.device)
+        q, r = pair
+        _check_names(self.references, self.queries, q, r)
+        ref, query, size = self.references[r], self.queries[q], self.size
+        if not ref.has_depth or not ref.has_pose:
+            raise DatasetError(ref.color_path, "reference has no depth or no pose")
+        plane = self.model.plane(size)
+        depth = ref.load_depth(size)
+        points = grid_keypoints(depth, self.grid_cell)
+        if len(points) == 0:
+            raise DatasetError(ref.depth_path, "reference has no valid depth at any keypoint")
+        src = torch.from_numpy(ref.load_color(size)).permute(2, 0, 1)[None].float().div(255).to(self.device)
+        tgt = torch.from_numpy(query.load_color(size)).permute(2, 0, 1)[None].float().div(255).to(self.device)
+        kps = torch.from_numpy(points.astype(np.float32))[None].to(self.device)
+        log_maps = self.model(src, tgt, kps, keypoint_chunk=512)[0]
+        # keypoints back to reference pixels; K_C from query pixels through the network resize
+        to_ref = np.linalg.inv(pixel_to_network(ref.image_size, size))
+        keypoints = points @ to_ref[:2, :2].T + to_ref[:2, 2]
+        d = depth[points[:, 1].astype(int), points[:, 0].astype(int)]
+        K_C = plane.K_C @ pixel_to_network(query.image_size, size)
+        return encode_pair(keypoints, d, K_C, (-log_maps).cpu().numpy(), self.log_omega, self.max_cells)
 
 
 def features_path_for(matches_path: str | Path) -> Path:
@@ -146,39 +212,81 @@ def match_pairs_local(
     queries: Dataset,
     pairs: list[tuple[str, str]],
     output: str | Path,
-    matcher,
+    matcher,  # a MatcherSpec (built in each worker), or a ready matcher (local executor only)
     features: str | Path | None = None,
     resize: Size | None = None,
     progress: Callable[[int, int], None] | None = None,
+    executor: ExecutorOptions | None = None,
 ) -> MatchSummary:
     """Local-feature matches of every pair into hloc-layout matches.h5 (+ features.h5); resumable."""
     from .stores.matches import FeatureMatchWriter
 
     features = Path(features) if features else features_path_for(output)
     writer = FeatureMatchWriter(features, output)
-    cache: dict = {}
+    worker = LocalMatchWorker(references, queries, matcher, resize)
 
-    def describe(name: str, frame):
-        """Features in the matcher's image (cached); written to features.h5 in the frame's own pixels."""
-        if name not in cache:
-            feats = matcher.extract(frame.load_color(resize))
-            kps = feats.keypoints
-            if resize:
-                back = np.linalg.inv(pixel_to_network(frame.image_size, resize))
-                kps = kps @ back[:2, :2].T + back[:2, 2]
-            if not writer.has_features(name):
-                writer.write_features(name, kps, feats.scores, feats.descriptors, frame.image_size)
-            cache[name] = feats
-        return cache[name]
-
-    def work(q: str, r: str) -> None:
-        _check_names(references, queries, q, r)
-        writer.write_matches(q, r, *matcher.match(describe(q, queries[q]), describe(r, references[r])))
+    def commit(q: str, r: str, result: "PairMatches") -> None:
+        for name, feats in ((q, result.query), (r, result.reference)):
+            if feats is not None and not writer.has_features(name):
+                writer.write_features(name, *feats)
+        writer.write_matches(q, r, result.matches0, result.scores0)
 
     complete = False
     try:
-        summary = _run_pairs(pairs, writer.has_pair, work, progress)
+        summary = run_pairs(pairs, writer.has_pair, worker.factory, commit, Path(output), executor, progress)
         complete = True
     finally:
         writer.close(complete=complete)
     return summary
+
+
+@dataclass
+class PairMatches:
+    matches0: np.ndarray
+    scores0: np.ndarray
+    # (keypoints in the frame's own pixels, scores, descriptors, image size) the first time this
+    # worker describes the image, else None (the writer has it already)
+    query: tuple | None
+    reference: tuple | None
+
+
+class LocalMatchWorker:
+    """Describes and matches one pair with a local-feature matcher; caches each image's features."""
+
+    def __init__(self, references: Dataset, queries: Dataset, matcher, resize: Size | None):
+        self.references, self.queries, self.resize = references, queries, resize
+        self.spec = matcher if isinstance(matcher, MatcherSpec) else None
+        self.matcher = None if self.spec else matcher
+        self.cache: dict = {}
+        self.sent: set[str] = set()  # images whose features this worker has returned to the writer
+
+    def factory(self) -> "LocalMatchWorker":
+        return self
+
+    def __getstate__(self) -> dict:
+        if self.spec is None:
+            raise TypeError("a ready matcher cannot be sent to other processes: give a MatcherSpec")
+        return {**self.__dict__, "matcher": None}
+
+    def _describe(self, name: str, frame):
+        """The features the matcher saw (cached) and what features.h5 stores of them (frame pixels)."""
+        if self.matcher is None:
+            self.matcher = self.spec.build()
+        if name not in self.cache:
+            self.cache[name] = self.matcher.extract(frame.load_color(self.resize))
+        feats = self.cache[name]
+        kps = feats.keypoints
+        if self.resize:
+            back = np.linalg.inv(pixel_to_network(frame.image_size, self.resize))
+            kps = kps @ back[:2, :2].T + back[:2, 2]
+        return feats, (kps, feats.scores, feats.descriptors, frame.image_size)
+
+    def __call__(self, pair: tuple[str, str]) -> PairMatches:
+        q, r = pair
+        _check_names(self.references, self.queries, q, r)
+        fq, stored_q = self._describe(q, self.queries[q])
+        fr, stored_r = self._describe(r, self.references[r])
+        matches0, scores0 = self.matcher.match(fq, fr)  # built by _describe
+        result = PairMatches(matches0, scores0, None if q in self.sent else stored_q, None if r in self.sent else stored_r)
+        self.sent.update((q, r))  # only once returned: a pair that failed half-way sent nothing
+        return result

@@ -49,3 +49,19 @@ def small_scene() -> SyntheticScene:
 def small_scene_dir(small_scene, tmp_path_factory) -> Path:
     """The small scene written in the 7-Scenes layout (read-only by convention: copy to modify)."""
     return small_scene.write(tmp_path_factory.mktemp("scene") / "room")
+
+
+@pytest.fixture(scope="session")
+def tiny_weights(tmp_path_factory) -> Path:
+    """An untrained tiny NeurHal checkpoint: real network code, seconds per pair."""
+    import torch
+
+    from neurhal_loc.model.neurhal import NeurHal, NeurHalConfig
+    from neurhal_loc.train.config import TrainConfig
+    from neurhal_loc.train.loop import save_checkpoint
+
+    torch.manual_seed(0)
+    model = NeurHal(NeurHalConfig(dim=32, cross_layers=1, pe_widths=(16, 32)))
+    path = tmp_path_factory.mktemp("weights") / "tiny.pt"
+    save_checkpoint(path, model, None, {"step": 0}, TrainConfig(model=model.config))
+    return path

@@ -6,10 +6,8 @@ from click.testing import CliRunner
 
 from neurhal_loc.cli import main
 
-from .test_maps_store import tiny_weights  # noqa: F401  (fixture)
 
-
-def test_demo_small(tmp_path, tiny_weights):  # noqa: F811
+def test_demo_small(tmp_path, tiny_weights):
     out = tmp_path / "demo"
     result = CliRunner().invoke(main, ["demo", "--output", str(out), "--weights", str(tiny_weights), "--frames", "12",
                                        "--size", "160x120", "--pairs", "5"])

@@ -14,25 +14,11 @@ from click.testing import CliRunner
 from neurhal_loc.cli import main
 from neurhal_loc.data import load_dataset
 from neurhal_loc.errors import DatasetError
-from neurhal_loc.model.neurhal import NeurHal, NeurHalConfig
 from neurhal_loc.pairs import exhaustive_pairs, write_pairs
 from neurhal_loc.stores.maps import MapsReader, MapsWriter, names_to_pair, sparsify
-from neurhal_loc.train.config import TrainConfig
-from neurhal_loc.train.loop import save_checkpoint
 
 SETTINGS = {"weights_id": "abc", "model_config": {}, "gamma": 0.5, "network_size": [64, 48], "plane_size": [16, 12],
             "log_omega": float(np.log(16 * 12 + 1)), "max_cells": 40, "grid_cell": 8}
-
-
-@pytest.fixture(scope="module")
-def tiny_weights(tmp_path_factory):
-    import torch
-
-    torch.manual_seed(0)
-    model = NeurHal(NeurHalConfig(dim=32, cross_layers=1, pe_widths=(16, 32)))
-    path = tmp_path_factory.mktemp("weights") / "tiny.pt"
-    save_checkpoint(path, model, None, {"step": 0}, TrainConfig(model=model.config))
-    return path
 
 
 def random_nll(rng, n, log_omega):
@@ -89,14 +75,17 @@ def run_match(args, **kw):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
 
 
-def test_sigkill_mid_run_then_resume_loses_and_doubles_nothing(small_scene_dir, tiny_weights, tmp_path):
+@pytest.mark.parametrize("executor", ["local", "ray"])
+def test_sigkill_mid_run_then_resume_loses_and_doubles_nothing(small_scene_dir, tiny_weights, tmp_path, executor):
+    if executor == "ray":
+        pytest.importorskip("ray", reason="Ray is the distributed extra: pip install 'neurhal-loc[distributed]'")
     ds = load_dataset(small_scene_dir)
     names = ds.names[:6]
     pairs = exhaustive_pairs(names, names)  # 30 pairs
     pairs_file = write_pairs(tmp_path / "pairs.txt", pairs)
     out = tmp_path / "maps.h5"
     args = ["--dataset", str(small_scene_dir), "--pairs", str(pairs_file), "--output", str(out),
-            "--weights", str(tiny_weights), "--resize", "96x72"]
+            "--weights", str(tiny_weights), "--resize", "96x72", "--executor", executor]
     proc = run_match(args)
     deadline = time.time() + 120
     done_before_kill = 0

@@ -8,10 +8,8 @@ from neurhal_loc.cli import main
 from neurhal_loc.stores.maps import MapsReader
 from neurhal_loc.stores.results import read_results, records_path
 
-from .test_maps_store import tiny_weights  # noqa: F401  (fixture)
 
-
-def test_pairs_match_localize_chain(small_scene_dir, tiny_weights, tmp_path):  # noqa: F811
+def test_pairs_match_localize_chain(small_scene_dir, tiny_weights, tmp_path):
     run = CliRunner().invoke
     pairs = tmp_path / "pairs.txt"
     r = run(main, ["pairs", "overlap", "--dataset", str(small_scene_dir), "--total", "4", "--bins", "0.1,0.4,0.8",

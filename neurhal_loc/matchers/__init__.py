@@ -1,1 +1,27 @@
 """Local-feature baselines that run on the same pairs as NeurHal."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+LOCAL_MATCHERS = ("sift", "xfeat")
+
+
+@dataclass(frozen=True)
+class MatcherSpec:
+    """A matcher by name: picklable, so each worker process builds its own (OpenCV and torch
+    objects do not travel between processes)."""
+
+    name: str
+    max_keypoints: int = 2048
+
+    def build(self):
+        if self.name == "sift":
+            from .sift import SiftMatcher
+
+            return SiftMatcher(self.max_keypoints)
+        if self.name == "xfeat":
+            from .xfeat import XFeatMatcher
+
+            return XFeatMatcher(self.max_keypoints)
+        raise ValueError(f"unknown matcher {self.name!r}; known: {', '.join(LOCAL_MATCHERS)}")

@@ -73,6 +73,23 @@ class PairMaps:
         return out.reshape(N, H, W)
 
 
+@dataclass
+class EncodedPair:
+    """One pair's maps as the store keeps them; computed by a worker so only this crosses processes."""
+
+    keypoints: np.ndarray  # (N, 2) float32
+    depth: np.ndarray  # (N,) float32
+    K_C: np.ndarray  # (3, 3)
+    cells_index: list[np.ndarray]  # per keypoint, uint32
+    cells_nll: list[np.ndarray]  # per keypoint, uint8
+
+
+def encode_pair(keypoints: np.ndarray, depth: np.ndarray, K_C: np.ndarray, nll: np.ndarray, log_omega: float,
+                max_cells: int) -> EncodedPair:
+    indices, values = sparsify(nll, log_omega, max_cells)
+    return EncodedPair(keypoints.astype(np.float32), depth.astype(np.float32), np.asarray(K_C, np.float64), indices, values)
+
+
 def sparsify(nll: np.ndarray, log_omega: float, max_cells: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Per keypoint of (N, H, W) NLL maps: the cells below ln|Omega|, at most ``max_cells``, most likely first,
     with their NLL quantised to uint8."""
@@ -216,6 +233,11 @@ class MapsWriter:
 
     def write(self, query: str, reference: str, keypoints: np.ndarray, depth: np.ndarray, K_C: np.ndarray,
               nll: np.ndarray) -> None:
+        """Append one pair from its dense (N, H, W) NLL maps."""
+        self.write_encoded(query, reference, encode_pair(keypoints, depth, K_C, nll, float(self.attrs["log_omega"]),
+                                                         int(self.attrs["max_cells"])))
+
+    def write_encoded(self, query: str, reference: str, pair: EncodedPair) -> None:
         """Append one pair: data first, then its /pairs row (the commit), each flushed."""
         if len(query.encode()) > NAME_BYTES or len(reference.encode()) > NAME_BYTES:
             raise DatasetError(self.path, f"image names longer than {NAME_BYTES} bytes cannot be stored: {query!r} {reference!r}")
@@ -223,20 +245,20 @@ class MapsWriter:
         if key in self.keys:
             raise ValueError(f"pair {key} is already in {self.path}")
         try:
-            self._append(key, query, reference, keypoints, depth, K_C, nll)
+            self._append(key, query, reference, pair)
         except OSError as exc:  # disk full, quota, I/O error: what was committed stays readable
             raise StoreWriteError(self.path, f"cannot be written ({exc}); the {len(self.keys)} pairs stored before are safe: "
                                "free space and rerun the same command to resume") from None
         self.keys.add(key)
 
-    def _append(self, key, query, reference, keypoints, depth, K_C, nll) -> None:
+    def _append(self, key: str, query: str, reference: str, pair: EncodedPair) -> None:
         f = self.f
-        indices, values = sparsify(nll, float(self.attrs["log_omega"]), int(self.attrs["max_cells"]))
+        indices, values, keypoints = pair.cells_index, pair.cells_nll, pair.keypoints
         counts = np.array([len(i) for i in indices], np.int32)
         n, k, c = f["pairs"].shape[0], f["keypoints"].shape[0], f["cells_index"].shape[0]
         starts = c + np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
         total = int(counts.sum())
-        for name, data in [("keypoints", keypoints.astype(np.float32)), ("depth", depth.astype(np.float32)),
+        for name, data in [("keypoints", keypoints), ("depth", pair.depth),
                            ("cell_start", starts), ("cell_count", counts)]:
             f[name].resize(k + len(data), axis=0)
             f[name][k:] = data
@@ -246,7 +268,7 @@ class MapsWriter:
             if total:
                 f[name][c:] = data
         f["K_C"].resize(n + 1, axis=0)
-        f["K_C"][n] = K_C
+        f["K_C"][n] = pair.K_C
         f.flush()
         row = np.array([(key.encode(), query.encode(), reference.encode(), k, len(keypoints))], dtype=PAIR_DTYPE)
         f["pairs"].resize(n + 1, axis=0)

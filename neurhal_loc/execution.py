@@ -1,0 +1,185 @@
+"""Executors: where the per-item work of a batch stage (a pair for match, a query for localize) runs.
+
+A stage gives a picklable *worker factory* (builds a worker that loads its model or opens its
+stores once, then maps an item to a value) and a list of items; the executor yields one
+``Outcome`` per item in completion order. The caller, in the driver process, is the single writer
+of the output store, so the store stays crash-safe whatever the executor.
+
+- ``local``: in this process, one item after the other.
+- ``ray``: Ray actors, one per worker, each built once; a worker that dies (kill -9, out of memory)
+  is restarted by Ray and its items are retried on any worker. An item whose attempts all fail
+  (worker deaths or unexpected errors) comes back as failed with the last reason. Bad input (a
+  ``DatasetError``) is never retried: it would fail the same way.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import traceback
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Callable, Hashable, Iterable, Iterator
+
+from .errors import DatasetError
+
+logger = logging.getLogger(__name__)
+
+EXECUTORS = ("local", "ray")
+DEFAULT_MAX_ATTEMPTS = 3
+TASKS_IN_FLIGHT_PER_WORKER = 2  # one running, one queued, so a worker never waits for the driver
+
+
+@dataclass
+class Outcome:
+    item: Hashable
+    value: Any = None
+    error: str | None = None  # why the item failed; None when it succeeded
+    attempts: int = 1
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+
+def _unexpected(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}"
+
+
+@dataclass
+class ExecutorOptions:
+    kind: str = "local"
+    workers: int = 2  # ray: actors to start
+    address: str | None = None  # ray: an existing cluster ("auto" or host:port); None starts a local one
+    max_attempts: int = DEFAULT_MAX_ATTEMPTS
+
+    def __post_init__(self) -> None:
+        if self.kind not in EXECUTORS:
+            raise ValueError(f"unknown executor {self.kind!r}; known: {', '.join(EXECUTORS)}")
+        if self.workers < 1 or self.max_attempts < 1:
+            raise ValueError("workers and max_attempts must be at least 1")
+
+
+def execute(factory: Callable[[], Callable[[Any], Any]], items: Iterable[Hashable],
+            options: ExecutorOptions | None = None) -> Iterator[Outcome]:
+    """One Outcome per item, in completion order."""
+    options = options or ExecutorOptions()
+    items = list(items)
+    if not items:
+        return iter(())
+    if options.kind == "ray":
+        return _run_ray(factory, items, options)
+    return _run_local(factory, items, options.max_attempts)
+
+
+def _call(worker: Callable[[Any], Any], item: Hashable) -> tuple[str, Any]:
+    """('ok', value) | ('bad', reason) for bad input | ('error', reason) for anything else."""
+    try:
+        return "ok", worker(item)
+    except DatasetError as err:
+        return "bad", str(err)
+    except Exception as exc:  # a bug or a transient fault: worth another attempt, then recorded
+        logger.debug("item %s failed:\n%s", item, traceback.format_exc())
+        return "error", _unexpected(exc)
+
+
+def _run_local(factory, items: list, max_attempts: int) -> Iterator[Outcome]:
+    worker = factory()
+    for item in items:
+        for attempt in range(1, max_attempts + 1):
+            status, value = _call(worker, item)
+            if status != "error":
+                break
+            logger.warning("item %s failed (attempt %d of %d): %s", item, attempt, max_attempts, value)
+        if status == "ok":
+            yield Outcome(item, value, attempts=attempt)
+        else:
+            yield Outcome(item, error=value, attempts=attempt)
+
+
+# ---------------------------------------------------------------------------------------------
+# Ray
+
+
+class _WorkerActor:
+    """The body of a Ray actor: builds the worker once, then runs items."""
+
+    def __init__(self, factory):
+        self.worker = factory()
+
+    def run(self, item):
+        return _call(self.worker, item)
+
+    def pid(self) -> int:
+        return os.getpid()
+
+
+def start_ray(options: ExecutorOptions) -> bool:
+    """Connect to ``options.address`` or start a local runtime with ``options.workers`` CPUs; True if
+    this call started it (and so must stop it)."""
+    try:
+        import ray
+    except ImportError:
+        raise DatasetError(None, "--executor ray needs Ray: pip install 'neurhal-loc[distributed]'") from None
+    if ray.is_initialized():
+        return False
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no network calls from a localization batch
+    if options.address:
+        ray.init(address=options.address, logging_level=logging.WARNING, log_to_driver=False)
+    else:
+        ray.init(num_cpus=options.workers, include_dashboard=False, logging_level=logging.WARNING,
+                 log_to_driver=False)
+    return True
+
+
+def _run_ray(factory, items: list, options: ExecutorOptions) -> Iterator[Outcome]:
+    import ray
+    from ray.exceptions import RayActorError, RayError
+
+    started_here = start_ray(options)
+    try:
+        # max_restarts=-1: Ray brings a dead worker back (rebuilding it from the factory); its lost
+        # calls fail with RayActorError and the driver resubmits them.
+        actor_class = ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=0)(_WorkerActor)
+        factory_ref = ray.put(factory)
+        actors = [actor_class.remote(factory_ref) for _ in range(options.workers)]
+        yield from _schedule(actors, items, options.max_attempts, ray, RayActorError, RayError)
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def _schedule(actors, items, max_attempts, ray, RayActorError, RayError) -> Iterator[Outcome]:
+    queue = deque((item, 1) for item in items)
+    load = {i: 0 for i in range(len(actors))}
+    running: dict = {}  # ObjectRef -> (item, attempt, actor index)
+
+    def submit() -> None:
+        while queue:
+            idx = min(load, key=load.get)
+            if load[idx] >= TASKS_IN_FLIGHT_PER_WORKER:
+                return
+            item, attempt = queue.popleft()
+            running[actors[idx].run.remote(item)] = (item, attempt, idx)
+            load[idx] += 1
+
+    submit()
+    while running:
+        ready, _ = ray.wait(list(running), num_returns=1)
+        ref = ready[0]
+        item, attempt, idx = running.pop(ref)
+        load[idx] -= 1
+        try:
+            status, value = ray.get(ref)
+        except RayActorError as exc:
+            status, value = "error", f"worker died ({type(exc).__name__})"
+        except RayError as exc:
+            status, value = "error", _unexpected(exc)
+        if status == "error" and attempt < max_attempts:
+            logger.warning("item %s: %s; retrying (attempt %d of %d)", item, value, attempt + 1, max_attempts)
+            queue.append((item, attempt + 1))
+        elif status == "ok":
+            yield Outcome(item, value, attempts=attempt)
+        else:
+            yield Outcome(item, error=value, attempts=attempt)
+        submit()

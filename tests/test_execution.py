@@ -1,0 +1,132 @@
+"""Executors: the Ray executor gives what the local one gives, survives a worker killed mid-run,
+and records an item that keeps failing instead of losing the batch."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from neurhal_loc.data import load_dataset
+from neurhal_loc.errors import DatasetError
+from neurhal_loc.execution import ExecutorOptions, execute
+from neurhal_loc.localize import LocalizeOptions, localize_queries
+from neurhal_loc.match import failures_path, match_pairs
+from neurhal_loc.pairs import exhaustive_pairs
+from neurhal_loc.stores.maps import MapsReader
+from neurhal_loc.stores.results import read_results, records_path
+
+ray = pytest.importorskip("ray", reason="Ray is the distributed extra: pip install 'neurhal-loc[distributed]'")
+
+
+class FlakyWorker:
+    """Doubles numbers; 'bad' is bad input, 'bug' always raises, 'crash' kills its process."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def factory(self):
+        return self
+
+    def __call__(self, item):
+        self.calls += 1
+        if item == "bad":
+            raise DatasetError(None, "bad item")
+        if item == "bug":
+            raise ZeroDivisionError("division by zero")
+        if item == "crash":
+            os._exit(1)
+        return 2 * item
+
+
+def test_local_executor_retries_unexpected_errors_only():
+    worker = FlakyWorker()
+    outcomes = {o.item: o for o in execute(worker.factory, [1, "bad", "bug", 3], ExecutorOptions("local", max_attempts=3))}
+    assert outcomes[1].value == 2 and outcomes[3].value == 6
+    assert outcomes["bad"].error == "bad item" and outcomes["bad"].attempts == 1  # bad input: never retried
+    assert outcomes["bug"].error == "ZeroDivisionError: division by zero" and outcomes["bug"].attempts == 3
+    assert worker.calls == 2 + 1 + 3
+
+
+@pytest.fixture(scope="module")
+def ray_runtime():
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # workers cannot import the tests package
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def test_ray_records_an_item_that_kills_its_worker_every_time(ray_runtime):
+    items = [1, 2, "crash", 3, "bad", 4]
+    outcomes = {o.item: o for o in execute(FlakyWorker().factory, items, ExecutorOptions("ray", 2, max_attempts=2))}
+    assert sorted(outcomes, key=str) == sorted(items, key=str)  # every item comes back once
+    assert [outcomes[i].value for i in (1, 2, 3, 4)] == [2, 4, 6, 8]
+    assert outcomes["crash"].error.startswith("worker died") and outcomes["crash"].attempts == 2
+    assert outcomes["bad"].error == "bad item"
+
+
+@pytest.fixture(scope="module")
+def scene_pairs(small_scene_dir):
+    ds = load_dataset(small_scene_dir)
+    names = ds.names[:5]
+    return ds, exhaustive_pairs(names, names)  # 20 pairs
+
+
+def test_ray_and_local_give_the_same_maps_and_poses(ray_runtime, scene_pairs, tiny_weights, tmp_path):
+    ds, pairs = scene_pairs
+    pairs = pairs[:8]
+    stores = {}
+    for kind in ("local", "ray"):
+        stores[kind] = tmp_path / f"{kind}.h5"
+        summary = match_pairs(ds, ds, pairs, stores[kind], tiny_weights, network_size=(96, 72),
+                              executor=ExecutorOptions(kind, 2))
+        assert summary.done == len(pairs) and not summary.failed
+    with MapsReader(stores["local"]) as a, MapsReader(stores["ray"]) as b:
+        assert sorted(a.pairs) == sorted(b.pairs) == sorted(pairs)
+        step = a.attrs["log_omega"] / 255
+        for q, r in pairs:
+            # other processes, other thread counts: the float maps may differ in the last bits,
+            # so a stored cell may move by one quantisation step
+            np.testing.assert_allclose(a.read(q, r).dense_nll(), b.read(q, r).dense_nll(), atol=step + 1e-6)
+
+    results = {}
+    for kind in ("local", "ray"):
+        out = tmp_path / f"{kind}-results.txt"
+        localize_queries(ds, ds, pairs, out, stores["local"], LocalizeOptions("lo-ransac"),
+                         executor=ExecutorOptions(kind, 2))
+        results[kind] = read_results(out)
+        assert len(records_path(out).read_text().splitlines()) == len({q for q, _ in pairs})
+    assert results["local"].keys() == results["ray"].keys()
+    for name, pose in results["local"].items():
+        np.testing.assert_allclose(results["ray"][name], pose, atol=1e-9)
+
+
+def _worker_pids() -> list[int]:
+    out = subprocess.run(["pgrep", "-f", "ray::_WorkerActor"], capture_output=True, text=True).stdout
+    return [int(p) for p in out.split()]
+
+
+def test_ray_worker_killed_mid_run_loses_no_pair(ray_runtime, scene_pairs, tiny_weights, tmp_path, caplog):
+    ds, pairs = scene_pairs
+    killed = []
+
+    def kill_a_worker_after_two_pairs(done: int, total: int) -> None:
+        if done == 2 and not killed:
+            pids = _worker_pids()
+            assert pids, "no Ray worker process found"
+            os.kill(pids[0], signal.SIGKILL)
+            killed.append(pids[0])
+
+    out = tmp_path / "maps.h5"
+    summary = match_pairs(ds, ds, pairs, out, tiny_weights, network_size=(96, 72), progress=kill_a_worker_after_two_pairs,
+                          executor=ExecutorOptions("ray", 2))
+    assert killed
+    assert "worker died" in caplog.text  # its pairs in flight were lost, then retried
+    assert summary.done == len(pairs) and not summary.failed
+    assert not failures_path(out).exists()
+    with MapsReader(out) as reader:
+        assert sorted(reader.pairs) == sorted(pairs)  # every pair, none twice
