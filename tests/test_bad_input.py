@@ -135,3 +135,94 @@ def test_cli_error_is_one_clear_line(tmp_path):
     assert result.exit_code == 2
     assert "error:" in result.output and "does not exist" in result.output
     assert "Traceback" not in result.output
+
+
+# ---------------------------------------------------------------------------------------------
+# Output files that are damaged, foreign, or cannot be written
+
+
+def _identity_run(ds, out, n):
+    from neurhal_loc.localize import LocalizeOptions, localize_queries
+
+    pairs = [(ds.names[i], ds.names[i + 1]) for i in range(n)]
+    return pairs, localize_queries(ds, ds, pairs, out, None, LocalizeOptions("identity"))
+
+
+def test_results_records_with_malformed_lines_are_redone_not_fatal(small_scene_dir, tmp_path, caplog):
+    from neurhal_loc.stores.results import read_results, records_path
+
+    ds = load_dataset(small_scene_dir)
+    out = tmp_path / "results.txt"
+    pairs, _ = _identity_run(ds, out, 4)
+    lines = records_path(out).read_text().splitlines()
+    lines[1] = "{not json"  # a damaged record in the middle
+    records_path(out).write_text("\n".join(lines) + "\n")
+    _, summary = _identity_run(ds, out, 4)
+    assert summary.skipped == 3 and summary.localized == 1  # only the damaged query is redone
+    assert "results.txt.jsonl: lines 2 are not JSON records" in caplog.text
+    assert len(read_results(out)) == 4 and len(records_path(out).read_text().splitlines()) == 4
+
+
+def test_results_file_of_another_tool_is_not_overwritten(small_scene_dir, tmp_path):
+    ds = load_dataset(small_scene_dir)
+    out = tmp_path / "hloc_results.txt"
+    theirs = f"{ds.names[0]} 1 0 0 0 0 0 0\n"
+    out.write_text(theirs)
+    with pytest.raises(DatasetError, match="hloc_results.txt: holds poses but no hloc_results.txt.jsonl"):
+        _identity_run(ds, out, 2)
+    assert out.read_text() == theirs
+
+
+def test_disk_full_while_writing_results_keeps_what_was_recorded(small_scene_dir, tmp_path, monkeypatch):
+    from neurhal_loc.errors import StoreWriteError
+    from neurhal_loc.stores.results import ResultsWriter, read_results
+
+    ds = load_dataset(small_scene_dir)
+    out = tmp_path / "results.txt"
+    real = ResultsWriter._write_line
+    calls = {"n": 0}
+
+    def write_until_full(path, line):
+        calls["n"] += 1
+        if calls["n"] == 5:  # the third query's pose line
+            raise OSError(28, "No space left on device")
+        return real(path, line)
+
+    monkeypatch.setattr(ResultsWriter, "_write_line", staticmethod(write_until_full))
+    with pytest.raises(StoreWriteError, match="No space left on device.*2 queries recorded before are safe"):
+        _identity_run(ds, out, 4)
+    monkeypatch.setattr(ResultsWriter, "_write_line", staticmethod(real))
+    assert len(read_results(out)) == 2
+    _, summary = _identity_run(ds, out, 4)  # space is back: resume
+    assert summary.skipped == 2 and summary.localized == 2 and len(read_results(out)) == 4
+
+
+def test_disk_full_while_writing_matches_leaves_the_finished_store_alone(small_scene_dir, tmp_path, monkeypatch):
+    from neurhal_loc.errors import StoreWriteError
+    from neurhal_loc.match import match_pairs_local
+    from neurhal_loc.matchers import MatcherSpec
+    from neurhal_loc.stores.matches import FeatureMatchWriter, read_matches
+
+    ds = load_dataset(small_scene_dir)
+    pairs = [(ds.names[0], ds.names[1]), (ds.names[1], ds.names[2]), (ds.names[2], ds.names[3])]
+    out = tmp_path / "sift.h5"
+    match_pairs_local(ds, ds, pairs[:1], out, MatcherSpec("sift"))
+    before = out.read_bytes()
+    real = FeatureMatchWriter._write_matches
+    calls = {"n": 0}
+
+    def write_until_full(self, *args):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise OSError(28, "No space left on device")
+        return real(self, *args)
+
+    monkeypatch.setattr(FeatureMatchWriter, "_write_matches", write_until_full)
+    with pytest.raises(StoreWriteError, match="sift.h5.partial: cannot be written.*No space left"):
+        match_pairs_local(ds, ds, pairs, out, MatcherSpec("sift"))
+    assert out.read_bytes() == before  # the finished store is untouched
+    monkeypatch.setattr(FeatureMatchWriter, "_write_matches", real)
+    summary = match_pairs_local(ds, ds, pairs, out, MatcherSpec("sift"))  # resumes from the partial file
+    assert summary.skipped == 2 and summary.done == 1
+    for q, r in pairs:
+        read_matches(out, tmp_path / "sift-features.h5", q, r)

@@ -9,13 +9,14 @@ ends, so a killed run never corrupts a finished store, and the partial file resu
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from ..errors import DatasetError
+from ..errors import DatasetError, StoreWriteError
 from .maps import names_to_pair
 
 
@@ -58,6 +59,22 @@ class FeatureMatchWriter:
 
     def write_features(self, name: str, keypoints: np.ndarray, scores: np.ndarray, descriptors: np.ndarray,
                        image_size: tuple[int, int]) -> None:
+        with self._reporting_write_errors("features"):
+            self._write_features(name, keypoints, scores, descriptors, image_size)
+
+    def write_matches(self, q: str, r: str, matches0: np.ndarray, scores0: np.ndarray) -> None:
+        with self._reporting_write_errors("matches"):
+            self._write_matches(q, r, matches0, scores0)
+
+    @contextlib.contextmanager
+    def _reporting_write_errors(self, kind: str):
+        try:
+            yield
+        except OSError as exc:  # disk full, quota, I/O error
+            raise StoreWriteError(self.partial[kind], f"cannot be written ({exc}); {self.paths[kind]} as it was before this "
+                                  "run is untouched: free space and rerun the same command to resume") from None
+
+    def _write_features(self, name, keypoints, scores, descriptors, image_size) -> None:
         g = _group(self.files["features"], name)
         for key in list(g):
             del g[key]
@@ -67,7 +84,7 @@ class FeatureMatchWriter:
         g.create_dataset("image_size", data=np.array(image_size, np.int32))
         self.files["features"].flush()
 
-    def write_matches(self, q: str, r: str, matches0: np.ndarray, scores0: np.ndarray) -> None:
+    def _write_matches(self, q, r, matches0, scores0) -> None:
         g = _group(self.files["matches"], names_to_pair(q, r))
         for key in list(g):
             del g[key]

@@ -5,13 +5,16 @@ most the line being written, which a resumed run drops."""
 from __future__ import annotations
 
 import json
+import logging
 import os
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import DatasetError
+from ..errors import DatasetError, StoreWriteError
 from ..geometry import make_pose, qvec_to_rotmat, rotmat_to_qvec
+
+logger = logging.getLogger(__name__)
 
 
 def records_path(results: str | Path) -> Path:
@@ -55,6 +58,20 @@ def _drop_partial_last_line(path: Path) -> None:
         path.write_bytes(data[: data.rfind(b"\n") + 1])
 
 
+def _read_records(path: Path) -> tuple[dict[str, dict], list[int]]:
+    """(query -> record, numbers of the lines that are not a record)."""
+    done, bad = {}, []
+    for lineno, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+            done[str(rec["query"])] = rec
+        except (ValueError, KeyError, TypeError):
+            bad.append(lineno)
+    return done, bad
+
+
 class ResultsWriter:
     """Appends per-query results; ``done`` holds the queries already recorded (for resuming)."""
 
@@ -62,20 +79,28 @@ class ResultsWriter:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.records = records_path(self.path)
+        if self.path.exists() and not self.records.exists() and self.path.read_text(errors="replace").strip():
+            raise DatasetError(self.path, f"holds poses but no {self.records.name} beside it, so it was not written by "
+                               "neurhal-loc localize (or its records were deleted): use another --output")
         for p in (self.path, self.records):
             _drop_partial_last_line(p)
         self.done: dict[str, dict] = {}
         if self.records.exists():
-            for line in self.records.read_text().splitlines():
-                if line.strip():
-                    rec = json.loads(line)
-                    self.done[rec["query"]] = rec
+            self.done, bad = _read_records(self.records)
+            if bad:
+                # a damaged line loses only its query, which is redone: keep the rest, drop the damage
+                logger.warning("%s: lines %s are not JSON records; their queries will be redone", self.records,
+                               ", ".join(map(str, bad[:10])) + (" ..." if len(bad) > 10 else ""))
+                tmp = self.records.with_suffix(".tmp")
+                tmp.write_text("".join(json.dumps(rec) + "\n" for rec in self.done.values()))
+                os.replace(tmp, self.records)
         # a pose line without its record (killed between the two writes) is rewritten on resume
         if self.path.exists():
             lines = [line for line in self.path.read_text().splitlines() if line.split() and line.split()[0] in self.done]
             self.path.write_text("".join(line + "\n" for line in lines))
         else:
             self.path.touch()  # a run whose queries all fail still leaves an (empty) results file
+        self.records.touch()  # from the start, so a pose line always has its records file beside it
 
     def add(self, record: dict, cam_from_world: np.ndarray | None) -> None:
         if cam_from_world is not None:
@@ -83,8 +108,15 @@ class ResultsWriter:
         self._append(self.records, json.dumps(record))
         self.done[record["query"]] = record
 
+    def _append(self, path: Path, line: str) -> None:
+        try:
+            self._write_line(path, line)
+        except OSError as exc:  # disk full, quota, I/O error: earlier lines are fsynced and safe
+            raise StoreWriteError(path, f"cannot be written ({exc}); the {len(self.done)} queries recorded before are safe: "
+                                  "free space and rerun the same command to resume") from None
+
     @staticmethod
-    def _append(path: Path, line: str) -> None:
+    def _write_line(path: Path, line: str) -> None:
         with path.open("a") as f:
             f.write(line + "\n")
             f.flush()
