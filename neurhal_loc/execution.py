@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import os
 import traceback
+import time
 from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable, Hashable, Iterable, Iterator
@@ -28,6 +29,8 @@ logger = logging.getLogger(__name__)
 EXECUTORS = ("local", "ray")
 DEFAULT_MAX_ATTEMPTS = 3
 TASKS_IN_FLIGHT_PER_WORKER = 2  # one running, one queued, so a worker never waits for the driver
+PING_INTERVAL_S = 0.5  # how often a failed worker is asked whether Ray has restarted it
+WORKER_GONE_AFTER_S = 300.0  # with every worker failing this long, the batch stops
 
 
 @dataclass
@@ -150,34 +153,83 @@ def _run_ray(factory, items: list, options: ExecutorOptions) -> Iterator[Outcome
 
 
 def _schedule(actors, items, max_attempts, ray, RayActorError, RayError) -> Iterator[Outcome]:
+    """Keep every healthy worker busy; a worker whose call failed is pinged until Ray has it back,
+    so its retries go to the others instead of burning their attempts on a restarting worker. A
+    retried item runs alone on its worker: if it is the one that kills workers, it takes no
+    innocent item down with it."""
+    n = len(actors)
     queue = deque((item, 1) for item in items)
-    load = {i: 0 for i in range(len(actors))}
-    running: dict = {}  # ObjectRef -> (item, attempt, actor index)
+    retries: deque = deque()
+    load = [0] * n
+    alone = [False] * n  # running a retried item
+    healthy = [True] * n
+    unhealthy_since = [0.0] * n
+    running: dict = {}  # ObjectRef -> (item, attempt, worker index)
+    pings: dict = {}  # ObjectRef -> worker index
+    next_ping: dict[int, float] = {}  # worker index -> when to ping it again
+    last_error = ""
+
+    def send(idx: int, item, attempt: int) -> None:
+        running[actors[idx].run.remote(item)] = (item, attempt, idx)
+        load[idx] += 1
+        alone[idx] = attempt > 1
 
     def submit() -> None:
+        while retries:
+            idle = [i for i in range(n) if healthy[i] and load[i] == 0]
+            if not idle:
+                break
+            send(idle[0], *retries.popleft())
         while queue:
-            idx = min(load, key=load.get)
-            if load[idx] >= TASKS_IN_FLIGHT_PER_WORKER:
+            free = [i for i in range(n) if healthy[i] and not alone[i] and load[i] < TASKS_IN_FLIGHT_PER_WORKER]
+            if not free:
                 return
-            item, attempt = queue.popleft()
-            running[actors[idx].run.remote(item)] = (item, attempt, idx)
-            load[idx] += 1
+            send(min(free, key=load.__getitem__), *queue.popleft())
+
+    def suspect(idx: int) -> None:
+        if healthy[idx]:
+            healthy[idx] = False
+            unhealthy_since[idx] = time.monotonic()
+            next_ping[idx] = time.monotonic()
 
     submit()
-    while running:
-        ready, _ = ray.wait(list(running), num_returns=1)
+    while running or queue or retries:
+        now = time.monotonic()
+        for idx, when in list(next_ping.items()):
+            if when <= now:
+                del next_ping[idx]
+                pings[actors[idx].pid.remote()] = idx
+        if (queue or retries) and not running and all(not h and now - t > WORKER_GONE_AFTER_S for h, t in zip(healthy, unhealthy_since)):
+            raise DatasetError(None, f"every Ray worker failed for {WORKER_GONE_AFTER_S:.0f} s; last error: {last_error}")
+        ready, _ = ray.wait(list(running) + list(pings), num_returns=1, timeout=0.25)
+        if not ready:
+            continue
         ref = ready[0]
+        if ref in pings:
+            idx = pings.pop(ref)
+            try:
+                ray.get(ref)
+                healthy[idx] = True
+                logger.info("Ray worker %d is back", idx)
+            except RayError as exc:
+                last_error = _unexpected(exc)
+                next_ping[idx] = time.monotonic() + PING_INTERVAL_S
+            submit()
+            continue
         item, attempt, idx = running.pop(ref)
         load[idx] -= 1
+        alone[idx] = False
         try:
             status, value = ray.get(ref)
         except RayActorError as exc:
             status, value = "error", f"worker died ({type(exc).__name__})"
+            last_error = _unexpected(exc)
+            suspect(idx)
         except RayError as exc:
             status, value = "error", _unexpected(exc)
         if status == "error" and attempt < max_attempts:
             logger.warning("item %s: %s; retrying (attempt %d of %d)", item, value, attempt + 1, max_attempts)
-            queue.append((item, attempt + 1))
+            retries.append((item, attempt + 1))
         elif status == "ok":
             yield Outcome(item, value, attempts=attempt)
         else:
