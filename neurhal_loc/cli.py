@@ -505,13 +505,16 @@ def import_hloc_cmd(hloc_features, hloc_matches, **kw) -> None:
 @click.option("--output", required=True, type=click.Path(path_type=Path), help="results.txt (records in results.txt.jsonl).")
 @click.option("--iterations", type=int, default=5000, show_default=True, help="NRE: P3P-MSAC iterations.")
 @click.option("--min-support", type=int, default=12, show_default=True, help="NRE: fewer supporting keypoints is a failure.")
+@click.option("--min-support-fraction", type=float, default=0.4, show_default=True,
+              help="NRE: a smaller share of supporting keypoints is a failure (0 keeps every pose).")
 @click.option("--ransac-threshold", type=float, default=None,
               help="LO-RANSAC max error (px); default 12 px on --matches, 1.5 map cells on NeurHal's argmax.")
 @click.option("--min-inliers", type=int, default=12, show_default=True, help="LO-RANSAC: fewer inliers is a failure.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @_executor_options
 def localize_command(dataset_root, references_root, queries_root, query_intrinsics, pairs_path, maps_path, matches_path,
-                     features_path, estimator, output, iterations, min_support, ransac_threshold, min_inliers, seed,
+                     features_path, estimator, output, iterations, min_support, min_support_fraction, ransac_threshold,
+                     min_inliers, seed,
                      executor, workers, address, max_attempts) -> None:
     """Estimate each query's pose; resumes an interrupted run."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -522,7 +525,8 @@ def localize_command(dataset_root, references_root, queries_root, query_intrinsi
     run_on = _executor(executor, workers, address, max_attempts)
     references, queries = _reference_and_query_sets(dataset_root, references_root, queries_root, query_intrinsics)
     pairs = read_pairs(pairs_path)
-    options = LocalizeOptions(estimator, iterations, min_support=min_support, ransac_max_error_px=ransac_threshold,
+    options = LocalizeOptions(estimator, iterations, min_support=min_support, min_support_fraction=min_support_fraction,
+                              ransac_max_error_px=ransac_threshold,
                               ransac_min_inliers=min_inliers, seed=seed, matches=matches_path, features=features_path)
     with Progress(TextColumn(f"[bold]localize ({estimator})"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console) as bar:

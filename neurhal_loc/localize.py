@@ -26,10 +26,12 @@ from .stores.results import ResultsWriter
 logger = logging.getLogger(__name__)
 
 ESTIMATORS = ("nre", "lo-ransac", "identity")
-# NRE: a pose needs this many keypoints at least e times likelier than uniform at the pose, and this
-# share of all keypoints (random maps reach about 1% at a P3P-optimised pose on synthetic scenes).
+# NRE: a pose needs this many supporting keypoints (pose/nre.py SUPPORT_NATS), and this share of all
+# keypoints. 0.4 was chosen on a synthetic scene (60 queries, shipped weights): it kept every right
+# pose and failed 22 of 31 wrong ones; on the real HoloLens frames it then kept 74 of 76 right poses
+# and failed 58 of 74 wrong ones. It belongs to the weights: recalibrate when they change.
 DEFAULT_MIN_SUPPORT = 12
-DEFAULT_MIN_SUPPORT_FRACTION = 0.03
+DEFAULT_MIN_SUPPORT_FRACTION = 0.4
 ARGMAX_THRESHOLD_CELLS = 1.5  # LO-RANSAC on NeurHal's argmax: threshold in map cells
 
 
@@ -187,12 +189,13 @@ def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estima
         corr = build_correspondences(pair_maps, frames, query.K)
         result = estimator.estimate(corr)
         details.update(cost=result.cost, support=result.support, keypoints=result.keypoints,
+                       support_fraction=round(result.support / max(result.keypoints, 1), 4),
                        timings={k: round(v, 4) for k, v in result.timings.items()})
         if result.cam_from_world is None:
             return None, {**details, "status": "failed", "reason": result.status}
         needed = max(options.min_support, int(np.ceil(options.min_support_fraction * result.keypoints)))
         if result.support < needed:
-            return None, {**details, "status": "failed", "reason": f"low support ({result.support} < {needed})"}
+            return None, {**details, "status": "failed", "reason": f"low support ({result.support} < {needed} keypoints)"}
         return result.cam_from_world, {**details, "status": "ok"}
     pts2d, pts3d = argmax_correspondences(pair_maps, frames)
     # an argmax is only known to a map cell: the threshold is in cells unless one is given

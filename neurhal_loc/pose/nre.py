@@ -31,6 +31,10 @@ from ..geometry import invert_pose, lift, make_pose, transform_points
 
 SIGMAS = (2.0, 1.0, 0.9, 0.8, 0.7, 0.6)  # the public estimator's schedule from 2.0 to 0.6
 LAMBDA_MIN, LAMBDA_MAX, ETA = 1e-8, 1e7, 0.1
+# A keypoint supports a pose when its NRE there is this far below ln|Omega| (e^3 = 20 times the
+# uniform likelihood). At 1 nat, diffuse maps of wrong poses supported them as much as sharp maps of
+# right ones; 3 nats separates right from wrong poses best (AUC 0.93 synthetic, 0.98 HoloLens).
+SUPPORT_NATS = 3.0
 
 
 @dataclass
@@ -91,7 +95,7 @@ def build_correspondences(pair_maps: Sequence, references: Sequence, K_query: np
 class NREResult:
     cam_from_world: np.ndarray | None
     cost: float  # final truncated NRE summed over all keypoints
-    support: int  # keypoints whose NRE at the pose is at least 1 below ln|Omega| (e times the uniform likelihood)
+    support: int  # keypoints whose NRE at the pose is at least SUPPORT_NATS below ln|Omega|
     keypoints: int
     initial_cost: float = float("nan")
     timings: dict[str, float] = field(default_factory=dict)
@@ -269,7 +273,7 @@ class NREEstimator:
     def evaluate(self, c: Correspondences, pose: np.ndarray) -> tuple[float, int]:
         cells, z = project_cells(pose[:3, :3], pose[:3, 3], c.points3d, c.Kp)
         nre = truncated_nre(c.nll, np.arange(len(c.points3d)), cells, z, c.log_omega)
-        return float(nre.sum()), int((nre <= c.log_omega - 1.0).sum())
+        return float(nre.sum()), int((nre <= c.log_omega - SUPPORT_NATS).sum())
 
     def estimate(self, c: Correspondences, initial_pose: np.ndarray | None = None) -> NREResult:
         timings = {}
