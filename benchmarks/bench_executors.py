@@ -5,6 +5,7 @@ number of workers at which the one writer would become the bottleneck.
     python benchmarks/bench_executors.py [--pairs 24] [--size 320x240] [--weights PATH]
 
 Ray's start-up (a few seconds) is inside the measured time, as a user pays it once per command.
+"sharded": each worker writes its own shard of the store (match --sharded).
 """
 
 from __future__ import annotations
@@ -55,12 +56,13 @@ def main() -> None:
         ds = load_dataset(tmp / "scene")
         pairs, _ = overlap_bin_pairs(ds.frames, ds.frames, args.pairs, (0.02, 0.2, 0.5), seed=0)
         runs = [("local", ExecutorOptions("local")), ("ray, 1 worker", ExecutorOptions("ray", 1)),
-                ("ray, 2 workers", ExecutorOptions("ray", 2))]
+                ("ray, 2 workers", ExecutorOptions("ray", 2)), ("ray, 2, sharded", ExecutorOptions("ray", 2))]
         match_rate, localize_rate = {}, {}
         for n, (name, executor) in enumerate(runs):
             out = tmp / f"maps-{n}.h5"
             t0 = time.perf_counter()
-            s = match_pairs(ds, ds, pairs, out, args.weights, network_size=(w, h), executor=executor)
+            s = match_pairs(ds, ds, pairs, out, args.weights, network_size=(w, h), executor=executor,
+                            sharded="sharded" in name)
             match_rate[name] = s.done / (time.perf_counter() - t0)
             t0 = time.perf_counter()
             loc = localize_queries(ds, ds, pairs, tmp / f"results-{n}.txt", out,
@@ -80,7 +82,8 @@ def main() -> None:
         commit = writer_rate(tmp / "maps-0.h5", tmp)
         per_worker = match_rate["local"]  # one process computing pairs back to back
         print(f"single writer commits {commit:.1f} pairs/s; one worker computes {per_worker:.3f} pairs/s, so the writer "
-              f"becomes the bottleneck at about {commit / per_worker:.0f} workers of this speed")
+              f"becomes the bottleneck at about {commit / per_worker:.0f} workers of this speed; with --sharded each "
+              "worker commits its own pairs and the driver writes nothing")
 
 
 if __name__ == "__main__":

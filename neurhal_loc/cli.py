@@ -361,9 +361,12 @@ def _executor(executor: str, workers: int, address: str | None, max_attempts: in
               help="Local matchers: features.h5 (default: OUTPUT-features.h5 beside it).")
 @click.option("--max-keypoints", type=int, default=2048, show_default=True, help="Local matchers: keypoint budget.")
 @_executor_options
+@click.option("--sharded", is_flag=True,
+              help="NeurHal with --executor ray: each worker writes its own shard (OUTPUT.shards/), read with OUTPUT "
+                   "as one store; 'maps merge OUTPUT' makes one file.")
 def match_command(dataset_root, references_root, queries_root, query_intrinsics, pairs_path, output, weights, resize,
                   grid_cell, max_cells, device, method, features, max_keypoints, executor, workers, address,
-                  max_attempts) -> None:
+                  max_attempts, sharded) -> None:
     """NeurHal correspondence maps (maps.h5), or local-feature matches (matches.h5), for every pair."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
@@ -385,8 +388,10 @@ def match_command(dataset_root, references_root, queries_root, query_intrinsics,
         size = _parse_size(resize) if resize else None
         if method == "neurhal":
             summary = match_pairs(references, queries, pairs, output, weights, size, grid_cell, max_cells, device, progress,
-                                  run_on)
+                                  run_on, sharded)
         else:
+            if sharded:
+                raise click.UsageError("--sharded is for --method neurhal")
             from .match import match_pairs_local
             from .matchers import MatcherSpec
 
@@ -632,6 +637,16 @@ def maps_show(maps_path, query, reference, dataset_root, queries_root, keypoints
         pm = reader.read(query, reference)
     picks = [int(k) for k in keypoints.split(",")] if keypoints else None
     console.print(f"wrote {pair_figure(pm, refs[reference], qds[query], output, picks)}")
+
+
+@maps_group.command("merge")
+@click.argument("maps_path", type=click.Path(path_type=Path))
+def maps_merge(maps_path) -> None:
+    """Copy the shards of a sharded match run (MAPS.shards/) into MAPS itself, then remove them."""
+    from .stores.maps import merge_shards
+
+    copied, removed = merge_shards(maps_path)
+    console.print(f"{copied} pairs copied from {removed} shard files into {maps_path}", highlight=False)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -22,7 +22,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable, Hashable, Iterable, Iterator
 
-from .errors import DatasetError
+from .errors import DatasetError, StoreWriteError
 
 logger = logging.getLogger(__name__)
 
@@ -39,6 +39,7 @@ class Outcome:
     value: Any = None
     error: str | None = None  # why the item failed; None when it succeeded
     attempts: int = 1
+    store_full: bool = False  # the worker could not write its own store (sharded match): stop the batch
 
     @property
     def ok(self) -> bool:
@@ -76,9 +77,12 @@ def execute(factory: Callable[[], Callable[[Any], Any]], items: Iterable[Hashabl
 
 
 def _call(worker: Callable[[Any], Any], item: Hashable) -> tuple[str, Any]:
-    """('ok', value) | ('bad', reason) for bad input | ('error', reason) for anything else."""
+    """('ok', value) | ('bad', reason) for bad input | ('store', reason) when the worker's own store
+    cannot be written | ('error', reason) for anything else."""
     try:
         return "ok", worker(item)
+    except StoreWriteError as err:
+        return "store", str(err)
     except DatasetError as err:
         return "bad", str(err)
     except Exception as exc:  # a bug or a transient fault: worth another attempt, then recorded
@@ -94,10 +98,13 @@ def _run_local(factory, items: list, max_attempts: int) -> Iterator[Outcome]:
             if status != "error":
                 break
             logger.warning("item %s failed (attempt %d of %d): %s", item, attempt, max_attempts, value)
-        if status == "ok":
-            yield Outcome(item, value, attempts=attempt)
-        else:
-            yield Outcome(item, error=value, attempts=attempt)
+        yield _outcome(item, status, value, attempt)
+
+
+def _outcome(item, status: str, value, attempt: int) -> Outcome:
+    if status == "ok":
+        return Outcome(item, value, attempts=attempt)
+    return Outcome(item, error=value, attempts=attempt, store_full=status == "store")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -230,8 +237,6 @@ def _schedule(actors, items, max_attempts, ray, RayActorError, RayError) -> Iter
         if status == "error" and attempt < max_attempts:
             logger.warning("item %s: %s; retrying (attempt %d of %d)", item, value, attempt + 1, max_attempts)
             retries.append((item, attempt + 1))
-        elif status == "ok":
-            yield Outcome(item, value, attempts=attempt)
         else:
-            yield Outcome(item, error=value, attempts=attempt)
+            yield _outcome(item, status, value, attempt)
         submit()

@@ -11,7 +11,9 @@ from __future__ import annotations
 import json
 import logging
 import os
+import socket
 import time
+import uuid
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +29,8 @@ from .execution import ExecutorOptions, execute
 from .geometry import Size, scale_intrinsics
 from .matchers import MatcherSpec
 from .model.weights import load_model
-from .stores.maps import EncodedPair, MapsWriter, encode_pair
+from .stores.maps import (SETTINGS, EncodedPair, MapsReader, MapsWriter, encode_pair, names_to_pair, shard_files,
+                          shards_dir)
 
 logger = logging.getLogger(__name__)
 
@@ -82,6 +85,8 @@ def run_pairs(pairs: list[tuple[str, str]], done: Callable[[str, str], bool], fa
             q, r = outcome.item
             key = f"{q} {r}"
             attempts[key] = outcome.attempts
+            if outcome.store_full:
+                raise StoreWriteError(None, outcome.error)
             if outcome.ok:
                 try:
                     commit(q, r, outcome.value)
@@ -134,8 +139,13 @@ def match_pairs(
     device: str = "cpu",
     progress: Callable[[int, int], None] | None = None,
     executor: ExecutorOptions | None = None,
+    sharded: bool = False,
 ) -> MatchSummary:
-    """Write the maps of every (query, reference) pair into ``output``; returns what was done."""
+    """Write the maps of every (query, reference) pair into ``output``; returns what was done.
+
+    ``sharded`` (Ray executor only): each worker writes its own store in OUTPUT.shards/ instead of
+    sending its maps to this process, for when one writer would hold many workers back; readers
+    see the store and its shards as one, and ``merge_shards`` makes them one file."""
     model, meta = load_model(weights, device)
     stride = model.config.stride
     first_ref = references[pairs[0][1]] if pairs and pairs[0][1] in references else references.frames[0]
@@ -152,11 +162,51 @@ def match_pairs(
         "grid_cell": grid_cell,
     }
     worker = NeurHalPairWorker(references, queries, weights, size, grid_cell, max_cells, device, settings["log_omega"])
+    if sharded:
+        return _match_sharded(pairs, worker, Path(output), settings, executor, progress)
     if executor is None or executor.kind == "local":
         worker.model = model  # already loaded: no second copy in this process
     with MapsWriter(output, settings) as store:
         return run_pairs(pairs, lambda q, r: (q, r) in store, worker.factory, store.write_encoded, Path(output), executor,
                          progress)
+
+
+def _match_sharded(pairs, worker: "NeurHalPairWorker", output: Path, settings: dict, executor: ExecutorOptions | None,
+                   progress) -> MatchSummary:
+    if executor is None or executor.kind != "ray":
+        raise DatasetError(output, "a sharded store is written by Ray workers: use --executor ray")
+    done: set[str] = set()
+    if output.is_file() or shard_files(output):
+        with MapsReader(output) as reader:
+            diff = [k for k in SETTINGS if reader.attrs.get(k) != settings.get(k)]
+            if diff:
+                raise DatasetError(output, f"was written with other settings ({', '.join(diff)}); use another --output")
+            done = set(reader.index)
+    shards_dir(output).mkdir(parents=True, exist_ok=True)
+    shard_worker = ShardWriterWorker(worker, shards_dir(output), settings)
+    return run_pairs(pairs, lambda q, r: names_to_pair(q, r) in done, shard_worker.factory, lambda q, r, _: None,
+                     output, executor, progress)
+
+
+class ShardWriterWorker:
+    """A pair worker that commits into its own shard store (one per worker process, named by host and
+    process, so a restarted worker starts a new shard and never shares a file)."""
+
+    def __init__(self, pair_worker: "NeurHalPairWorker", folder: Path, settings: dict):
+        self.pair_worker, self.folder, self.settings = pair_worker, folder, settings
+        self.writer = None
+
+    def factory(self) -> "ShardWriterWorker":
+        return self
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "writer": None}
+
+    def __call__(self, pair: tuple[str, str]) -> None:
+        if self.writer is None:
+            name = f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}.h5"
+            self.writer = MapsWriter(self.folder / name, self.settings)  # committed pair by pair, like any store
+        self.writer.write_encoded(*pair, self.pair_worker(pair))
 
 
 class NeurHalPairWorker:

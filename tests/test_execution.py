@@ -130,3 +130,32 @@ def test_ray_worker_killed_mid_run_loses_no_pair(ray_runtime, scene_pairs, tiny_
     assert not failures_path(out).exists()
     with MapsReader(out) as reader:
         assert sorted(reader.pairs) == sorted(pairs)  # every pair, none twice
+
+
+def test_sharded_store_reads_as_one_and_merges_into_one_file(ray_runtime, scene_pairs, tiny_weights, tmp_path):
+    from click.testing import CliRunner
+
+    from neurhal_loc.cli import main
+    from neurhal_loc.stores.maps import shard_files, shards_dir
+
+    ds, pairs = scene_pairs
+    out = tmp_path / "maps.h5"
+    first = match_pairs(ds, ds, pairs[:6], out, tiny_weights, network_size=(96, 72), executor=ExecutorOptions("ray", 2),
+                        sharded=True)
+    assert first.done == 6 and not out.exists() and 1 <= len(shard_files(out)) <= 2  # one shard per worker
+    resumed = match_pairs(ds, ds, pairs[:10], out, tiny_weights, network_size=(96, 72),
+                          executor=ExecutorOptions("ray", 2), sharded=True)
+    assert resumed.skipped == 6 and resumed.done == 4
+    with MapsReader(out) as reader:  # the shards read as one store
+        assert sorted(reader.pairs) == sorted(pairs[:10])
+        before = {p: reader.read(*p).dense_nll() for p in pairs[:10]}
+    result = CliRunner().invoke(main, ["maps", "merge", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "10 pairs copied" in result.output and out.is_file() and not shards_dir(out).exists()
+    with MapsReader(out) as reader:
+        assert len(reader.files) == 1 and sorted(reader.pairs) == sorted(pairs[:10])
+        for p, nll in before.items():
+            np.testing.assert_array_equal(reader.read(*p).dense_nll(), nll)  # merging loses nothing
+
+    with pytest.raises(DatasetError, match="use --executor ray"):
+        match_pairs(ds, ds, pairs, out, tiny_weights, network_size=(96, 72), sharded=True)

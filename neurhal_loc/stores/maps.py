@@ -288,26 +288,55 @@ class MapsWriter:
         self.close()
 
 
+def shards_dir(path: str | Path) -> Path:
+    """Where a sharded match run keeps its per-worker stores: MAPS.shards/ beside MAPS."""
+    return Path(str(path) + ".shards")
+
+
+def shard_files(path: str | Path) -> list[Path]:
+    folder = shards_dir(path)
+    return sorted(folder.glob("*.h5")) if folder.is_dir() else []
+
+
 class MapsReader:
-    """Reads pairs from a maps store without loading the file; works on a store whose writer was killed."""
+    """Reads pairs from a maps store without loading the file; works on a store whose writer was
+    killed. A store's shards (``MAPS.shards/*.h5``, from ``match --sharded``) are read with it as one
+    store; a pair found in several files is read from the first."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        if not self.path.is_file():
+        paths = ([self.path] if self.path.is_file() else []) + shard_files(self.path)
+        if not paths:
             raise DatasetError(self.path, "missing maps store")
-        self.f = _open_committed(self.path)
-        self.attrs = _read_attrs(self.f, self.path)
-        n, _, _ = _committed_sizes(self.f)
-        rows = self.f["pairs"][:n]
-        self.index = {r["key"].decode(): i for i, r in enumerate(rows)}
-        self._rows = rows
+        self.files, self._rows, self.index = [], [], {}
+        try:
+            for p in paths:
+                f = _open_committed(p)
+                self.files.append(f)
+                attrs = _read_attrs(f, p)
+                if len(self.files) == 1:
+                    self.attrs = attrs
+                elif any(attrs.get(k) != self.attrs.get(k) for k in SETTINGS):
+                    raise DatasetError(p, f"was written with other settings than {paths[0]}")
+                n, _, _ = _committed_sizes(f)
+                rows = f["pairs"][:n]
+                for i, r in enumerate(rows):
+                    self.index.setdefault(r["key"].decode(), (len(self.files) - 1, i))
+                self._rows.append(rows)
+        except BaseException:
+            self.close()
+            raise
 
     def __len__(self) -> int:
         return len(self.index)
 
     @property
     def pairs(self) -> list[tuple[str, str]]:
-        return [(r["query"].decode(), r["reference"].decode()) for r in self._rows]
+        out = []
+        for fi, i in self.index.values():
+            row = self._rows[fi][i]
+            out.append((row["query"].decode(), row["reference"].decode()))
+        return out
 
     def __contains__(self, pair: tuple[str, str]) -> bool:
         return names_to_pair(*pair) in self.index
@@ -316,32 +345,66 @@ class MapsReader:
         key = names_to_pair(query, reference)
         if key not in self.index:
             raise DatasetError(self.path, f"has no maps for pair {query} {reference}")
-        i = self.index[key]
-        row = self._rows[i]
+        fi, i = self.index[key]
+        f, row = self.files[fi], self._rows[fi][i]
         k0, k1 = int(row["start"]), int(row["start"]) + int(row["count"])
-        starts = self.f["cell_start"][k0:k1]
-        counts = self.f["cell_count"][k0:k1]
+        starts = f["cell_start"][k0:k1]
+        counts = f["cell_count"][k0:k1]
         c0 = int(starts[0]) if len(starts) else 0
         c1 = int(starts[-1] + counts[-1]) if len(starts) else 0
-        idx = self.f["cells_index"][c0:c1]
-        nll_q = self.f["cells_nll"][c0:c1]
+        idx = f["cells_index"][c0:c1]
+        nll_q = f["cells_nll"][c0:c1]
         log_omega = float(self.attrs["log_omega"])
         cells_index, cells_nll = [], []
         for s, n in zip(starts - c0, counts):
             cells_index.append(idx[s : s + n])
             cells_nll.append(nll_q[s : s + n].astype(np.float32) * (log_omega / 255))
-        return PairMaps(key, row["query"].decode(), row["reference"].decode(), self.f["keypoints"][k0:k1],
-                        self.f["depth"][k0:k1], self.f["K_C"][i], tuple(self.attrs["plane_size"]), log_omega,
+        return PairMaps(key, row["query"].decode(), row["reference"].decode(), f["keypoints"][k0:k1],
+                        f["depth"][k0:k1], f["K_C"][i], tuple(self.attrs["plane_size"]), log_omega,
                         cells_index, cells_nll)
+
+    def encoded(self, query: str, reference: str) -> EncodedPair:
+        """A pair exactly as stored (uint8 NLL), to copy it into another store without loss."""
+        pm = self.read(query, reference)
+        step = float(self.attrs["log_omega"]) / 255
+        return EncodedPair(pm.keypoints, pm.depth, pm.K_C, pm.cells_index,
+                           [np.rint(v / step).astype(np.uint8) for v in pm.cells_nll])
 
     def read_batch(self, pairs: list[tuple[str, str]]) -> list[PairMaps]:
         return [self.read(q, r) for q, r in pairs]
 
     def close(self) -> None:
-        self.f.close()
+        for f in self.files:
+            f.close()
+        self.files = []
 
     def __enter__(self) -> "MapsReader":
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def merge_shards(path: str | Path) -> tuple[int, int]:
+    """Copy a store's shards into the store file itself, then remove them; (pairs copied, shard files
+    removed). Resumable: a killed merge leaves the shards in place and the rerun goes on."""
+    path = Path(path)
+    shards = shard_files(path)
+    if not shards:
+        return 0, 0
+    with MapsReader(path) as reader:
+        settings = dict(reader.attrs)
+        with MapsWriter(path, settings) as writer:
+            copied = 0
+            for q, r in reader.pairs:
+                if (q, r) not in writer:
+                    writer.write_encoded(q, r, reader.encoded(q, r))
+                    copied += 1
+    for shard in shards:
+        shard.unlink()
+        Path(str(shard) + ".lock").unlink(missing_ok=True)
+    try:
+        shards_dir(path).rmdir()
+    except OSError:
+        pass  # something else in it: leave it
+    return copied, len(shards)
