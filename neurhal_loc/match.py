@@ -71,7 +71,8 @@ def run_pairs(pairs: list[tuple[str, str]], done: Callable[[str, str], bool], fa
     summary = MatchSummary()
     started = time.perf_counter()
     todo = []
-    for q, r in dict.fromkeys(pairs):  # a pair listed twice is done once
+    unique = list(dict.fromkeys(pairs))  # a pair listed twice is done once
+    for q, r in unique:
         if done(q, r):
             summary.skipped += 1
         else:
@@ -79,7 +80,7 @@ def run_pairs(pairs: list[tuple[str, str]], done: Callable[[str, str], bool], fa
     finished = summary.skipped
     attempts: dict[str, int] = {}
     if progress:
-        progress(finished, len(pairs))
+        progress(finished, len(unique))
     try:
         for outcome in execute(factory, todo, executor):
             q, r = outcome.item
@@ -101,7 +102,7 @@ def run_pairs(pairs: list[tuple[str, str]], done: Callable[[str, str], bool], fa
                 logger.warning("skipping pair %s: %s", key, summary.failed[key])
             finished += 1
             if progress:
-                progress(finished, len(pairs))
+                progress(finished, len(unique))
     finally:
         _write_failures(output, summary, attempts)
         summary.seconds = time.perf_counter() - started

@@ -5,7 +5,8 @@ reference alone, the second alone, and both (one NRE optimisation over the maps 
 
     python scripts/multi_reference.py DATASET PAIRS OUT_DIR [--queries 60]
 
-Then match OUT_DIR/both.txt once (its maps serve all three) and localize each file.
+Then match OUT_DIR/both.txt once (its maps serve all three), localize each file as
+OUT_DIR/{nre,lr}-{first,second,both}.txt and compare with scripts/multi_reference_report.py.
 """
 
 import argparse
