@@ -397,8 +397,9 @@ def match_command(dataset_root, references_root, queries_root, query_intrinsics,
 
             summary = match_pairs_local(references, queries, pairs, output, MatcherSpec(method, max_keypoints), features,
                                         size, progress, run_on)
-    console.print(f"{summary.done} pairs matched, {summary.skipped} already in {output}, {len(summary.failed)} failed "
-                  f"({summary.seconds:.1f} s)", highlight=False)
+    retried = f", {summary.retried} retried" if summary.retried else ""
+    console.print(f"{summary.done} pairs matched, {summary.skipped} already in {output}, {len(summary.failed)} failed"
+                  f"{retried} ({summary.seconds:.1f} s)", highlight=False)
     for reason, n in summary.failure_reasons():
         console.print(f"  [yellow]failed[/] {n}x: {reason}", highlight=False)
     if summary.failed:

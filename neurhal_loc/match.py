@@ -40,6 +40,7 @@ class MatchSummary:
     done: int = 0
     skipped: int = 0  # already in the store
     failed: dict[str, str] = field(default_factory=dict)  # pair key -> reason
+    retried: int = 0  # pairs that needed more than one attempt (a worker died or errored)
     seconds: float = 0.0
 
     def failure_reasons(self) -> list[tuple[str, int]]:
@@ -86,6 +87,7 @@ def run_pairs(pairs: list[tuple[str, str]], done: Callable[[str, str], bool], fa
             q, r = outcome.item
             key = f"{q} {r}"
             attempts[key] = outcome.attempts
+            summary.retried += outcome.attempts > 1
             if outcome.store_full:
                 raise StoreWriteError(None, outcome.error)
             if outcome.ok:

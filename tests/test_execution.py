@@ -106,11 +106,13 @@ def test_ray_and_local_give_the_same_maps_and_poses(ray_runtime, scene_pairs, ti
 
 
 def _worker_pids() -> list[int]:
-    out = subprocess.run(["pgrep", "-f", "ray::_WorkerActor"], capture_output=True, text=True).stdout
+    """The worker actors of this test's Ray runtime: children of its raylet (not another run's)."""
+    raylet = ray._private.worker._global_node.all_processes["raylet"][0].process.pid
+    out = subprocess.run(["pgrep", "-P", str(raylet), "-f", "ray::_WorkerActor"], capture_output=True, text=True).stdout
     return [int(p) for p in out.split()]
 
 
-def test_ray_worker_killed_mid_run_loses_no_pair(ray_runtime, scene_pairs, tiny_weights, tmp_path, caplog):
+def test_ray_worker_killed_mid_run_loses_no_pair(ray_runtime, scene_pairs, tiny_weights, tmp_path):
     ds, pairs = scene_pairs
     killed = []
 
@@ -125,7 +127,7 @@ def test_ray_worker_killed_mid_run_loses_no_pair(ray_runtime, scene_pairs, tiny_
     summary = match_pairs(ds, ds, pairs, out, tiny_weights, network_size=(96, 72), progress=kill_a_worker_after_two_pairs,
                           executor=ExecutorOptions("ray", 2))
     assert killed
-    assert "worker died" in caplog.text  # its pairs in flight were lost, then retried
+    assert summary.retried >= 1  # the killed worker's pairs in flight were lost, then retried
     assert summary.done == len(pairs) and not summary.failed
     assert not failures_path(out).exists()
     with MapsReader(out) as reader:
