@@ -161,3 +161,21 @@ def test_sharded_store_reads_as_one_and_merges_into_one_file(ray_runtime, scene_
 
     with pytest.raises(DatasetError, match="use --executor ray"):
         match_pairs(ds, ds, pairs, out, tiny_weights, network_size=(96, 72), sharded=True)
+
+
+def test_local_feature_matches_on_ray_equal_local(ray_runtime, scene_pairs, tmp_path):
+    from neurhal_loc.match import match_pairs_local
+    from neurhal_loc.matchers import MatcherSpec
+    from neurhal_loc.stores.matches import read_matches
+
+    ds, pairs = scene_pairs
+    pairs = pairs[:8]
+    for kind in ("local", "ray"):
+        summary = match_pairs_local(ds, ds, pairs, tmp_path / f"{kind}.h5", MatcherSpec("sift"),
+                                    executor=ExecutorOptions(kind, 2))
+        assert summary.done == len(pairs) and not summary.failed
+    for q, r in pairs:
+        a = read_matches(tmp_path / "local.h5", tmp_path / "local-features.h5", q, r)
+        b = read_matches(tmp_path / "ray.h5", tmp_path / "ray-features.h5", q, r)
+        for x, y in zip(a, b):
+            np.testing.assert_allclose(x, y, atol=1e-3)  # features.h5 complete: every image written once
