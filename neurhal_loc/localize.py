@@ -45,6 +45,9 @@ class LocalizeOptions:
     ransac_max_error_px: float | None = None  # default: 12 px on local features, 1.5 map cells on NeurHal argmax
     ransac_min_inliers: int = DEFAULT_MIN_INLIERS
     seed: int = 0
+    # NRE: also refine from the LO-RANSAC pose on the maps' argmax and keep the lower NRE (the
+    # P3P-MSAC start alone missed it on 3 of 60 synthetic queries that LO-RANSAC got right)
+    ransac_start: bool = True
     matches: Path | None = None  # local-feature matches.h5 instead of maps, for lo-ransac
     features: Path | None = None
 
@@ -187,8 +190,12 @@ def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estima
     details = {"references_used": [r for r, _ in available]}
     if options.estimator == "nre":
         corr = build_correspondences(pair_maps, frames, query.K)
-        result = estimator.estimate(corr)
-        details.update(cost=result.cost, support=result.support, keypoints=result.keypoints,
+        extra = []
+        if options.ransac_start:
+            start, _ = _argmax_ransac(pair_maps, frames, query, options)
+            extra = [start.cam_from_world] if start.cam_from_world is not None else []
+        result = estimator.estimate(corr, extra_starts=extra)
+        details.update(cost=result.cost, support=result.support, keypoints=result.keypoints, start=result.start,
                        support_fraction=round(result.support / max(result.keypoints, 1), 4),
                        timings={k: round(v, 4) for k, v in result.timings.items()})
         if result.cam_from_world is None:
@@ -197,16 +204,21 @@ def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estima
         if result.support < needed:
             return None, {**details, "status": "failed", "reason": f"low support ({result.support} < {needed} keypoints)"}
         return result.cam_from_world, {**details, "status": "ok"}
-    pts2d, pts3d = argmax_correspondences(pair_maps, frames)
-    # an argmax is only known to a map cell: the threshold is in cells unless one is given
-    cell_px = 1.0 / pair_maps[0].K_C[0, 0]
-    threshold = options.ransac_max_error_px or ARGMAX_THRESHOLD_CELLS * cell_px
+    result, threshold = _argmax_ransac(pair_maps, frames, query, options)
     details["threshold_px"] = round(threshold, 3)
-    result = estimate_pose(pts2d, pts3d, query.K, query.image_size, threshold, options.ransac_min_inliers, options.seed)
     details.update(inliers=result.inliers, correspondences=result.correspondences, timings={"total_s": round(result.seconds, 4)})
     if result.cam_from_world is None:
         return None, {**details, "status": "failed", "reason": result.status}
     return result.cam_from_world, {**details, "status": "ok"}
+
+
+def _argmax_ransac(pair_maps: list[PairMaps], frames: list, query, options: LocalizeOptions):
+    """NeurHal + LO-RANSAC: pycolmap on the maps' argmax; (result, threshold in query pixels)."""
+    pts2d, pts3d = argmax_correspondences(pair_maps, frames)
+    # an argmax is only known to a map cell: the threshold is in cells unless one is given
+    cell_px = 1.0 / pair_maps[0].K_C[0, 0]
+    threshold = options.ransac_max_error_px or ARGMAX_THRESHOLD_CELLS * cell_px
+    return estimate_pose(pts2d, pts3d, query.K, query.image_size, threshold, options.ransac_min_inliers, options.seed), threshold
 
 
 def sample_depth(depth: np.ndarray, points: np.ndarray) -> np.ndarray:

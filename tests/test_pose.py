@@ -110,6 +110,19 @@ def test_gnc_converges_from_a_perturbed_pose(scene, PAIRS, tmp_path):
     assert rot < rot0 / 3 and trans < trans0 / 3, (rot, trans)
 
 
+def test_an_extra_start_is_refined_and_wins_when_p3p_has_nothing(scene, PAIRS, tmp_path):
+    q, r = PAIRS[1]
+    store = write_oracle_store(scene, [(q, r)], tmp_path / "maps.h5", seed=3)
+    with MapsReader(store) as reader:
+        corr = build_correspondences([reader.read(q, r)], [scene[r]], scene[q].K)
+    truth = scene[q].cam_from_world
+    start = make_pose(qvec_to_rotmat([1.0, 0.02, -0.015, 0.01]), [0.08, -0.05, 0.06]) @ truth
+    result = NREEstimator(iterations=0).estimate(corr, extra_starts=[start])  # no P3P sample at all
+    rot, trans = pose_errors(result.cam_from_world, truth)
+    assert result.start == "extra" and rot < 1.0 and trans < 0.03, (rot, trans)
+    assert NREEstimator(iterations=0).estimate(corr).status == "p3p found no pose"
+
+
 def test_wrong_maps_do_not_give_a_confident_wrong_pose(scene, PAIRS, tmp_path):
     store = write_oracle_store(scene, PAIRS, tmp_path / "maps.h5", wrong=True, seed=2)
     out = tmp_path / "results.txt"

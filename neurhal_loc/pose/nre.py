@@ -100,6 +100,7 @@ class NREResult:
     initial_cost: float = float("nan")
     timings: dict[str, float] = field(default_factory=dict)
     status: str = "ok"
+    start: str = "p3p"  # which start the returned pose was refined from: "p3p", "given" or "extra"
 
 
 def project_cells(R: np.ndarray, t: np.ndarray, X: np.ndarray, Kp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -275,7 +276,10 @@ class NREEstimator:
         nre = truncated_nre(c.nll, np.arange(len(c.points3d)), cells, z, c.log_omega)
         return float(nre.sum()), int((nre <= c.log_omega - SUPPORT_NATS).sum())
 
-    def estimate(self, c: Correspondences, initial_pose: np.ndarray | None = None) -> NREResult:
+    def estimate(self, c: Correspondences, initial_pose: np.ndarray | None = None,
+                 extra_starts: Sequence[np.ndarray] = ()) -> NREResult:
+        """P3P-MSAC (or ``initial_pose``), then GNC. Each of ``extra_starts`` (e.g. the LO-RANSAC pose on
+        the maps' argmax) is refined too, and the pose of lowest final NRE wins: the objective picks."""
         timings = {}
         t0 = time.perf_counter()
         if initial_pose is None:
@@ -283,11 +287,19 @@ class NREEstimator:
         else:
             pose, init_cost = initial_pose, float("nan")
         timings["init_s"] = time.perf_counter() - t0
-        if pose is None:
+        starts = ([pose] if pose is not None else []) + [p for p in extra_starts if p is not None]
+        labels = ["p3p" if initial_pose is None else "given"] * (pose is not None)
+        labels += ["extra"] * (len(starts) - len(labels))
+        if not starts:
             return NREResult(None, float("inf"), 0, len(c.points3d), status="p3p found no pose", timings=timings)
         t1 = time.perf_counter()
-        pose = self.refine(c, pose)
+        best = None
+        for i, start in enumerate(starts):
+            refined = self.refine(c, start)
+            cost, support = self.evaluate(c, refined)
+            if best is None or cost < best[1]:
+                best = (refined, cost, support, i)
         timings["refine_s"] = time.perf_counter() - t1
-        cost, support = self.evaluate(c, pose)
         timings["total_s"] = time.perf_counter() - t0
-        return NREResult(pose, cost, support, len(c.points3d), init_cost, timings)
+        pose, cost, support, start_index = best
+        return NREResult(pose, cost, support, len(c.points3d), init_cost, timings, start=labels[start_index])
