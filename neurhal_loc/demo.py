@@ -19,7 +19,7 @@ from .plots import pair_figure
 from .stores.maps import MapsReader
 
 DEMO_BINS = (0.02, 0.1, 0.2, 0.3, 0.4, 0.5)  # the low-overlap range where hallucination matters
-MATCHER_NAMES = {"sift": "SIFT", "xfeat": "XFeat"}
+MATCHER_NAMES = {"sift": "SIFT", "xfeat": "XFeat", "disk-lightglue": "DISK+LightGlue"}
 
 
 @dataclass

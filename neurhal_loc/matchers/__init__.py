@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-LOCAL_MATCHERS = ("sift", "xfeat")
+LOCAL_MATCHERS = ("sift", "xfeat", "disk-lightglue")
 
 
 @dataclass(frozen=True)
@@ -24,4 +24,8 @@ class MatcherSpec:
             from .xfeat import XFeatMatcher
 
             return XFeatMatcher(self.max_keypoints)
+        if self.name == "disk-lightglue":
+            from .disk_lightglue import DiskLightGlueMatcher
+
+            return DiskLightGlueMatcher(self.max_keypoints)
         raise ValueError(f"unknown matcher {self.name!r}; known: {', '.join(LOCAL_MATCHERS)}")
