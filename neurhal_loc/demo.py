@@ -78,7 +78,7 @@ def compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None = None
     with MapsReader(out / "maps.h5") as reader:
         q, r = reader.pairs[0]
         figure = pair_figure(reader.read(q, r), ds[r], ds[q], out / "report" / "qualitative.png")
-    return {"metrics": metrics, "report": out / "report" / "report.md", "figure": figure}
+    return {"metrics": metrics, "report": out / "report" / "report.md", "figure": figure, "results": results}
 
 
 def _local_matcher(name: str):

@@ -1,0 +1,83 @@
+"""7-Scenes, scene by scene: queries from each scene's test sequences (TestSplit.txt), references
+from its training sequences (TrainSplit.txt), pairs by overlap bins between them as in the paper;
+NeurHal (NRE and LO-RANSAC) against the installed local matchers and the identity pose; a report
+per scene and one over all scenes. Reruns resume.
+
+    python pipelines/seven_scenes.py 7SCENES_ROOT OUT [--scenes chess,fire] [--pairs-per-scene 500]
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+
+from neurhal_loc.data import load_dataset
+from neurhal_loc.errors import DatasetError
+from neurhal_loc.pairs import DEFAULT_BINS
+
+from scenes import Scene, compare_scenes, every_nth, installed_matchers
+
+SEVEN_SCENES_INTRINSICS = "585,585,320,240"  # its depth camera; 7-Scenes ships no intrinsics file
+
+
+def split_sequences(scene_dir: Path, split_file: str) -> set[str] | None:
+    """Sequence folder names ('seq-01') listed in a split file ('sequence1' per line), None if absent."""
+    path = scene_dir / split_file
+    if not path.is_file():
+        return None
+    names = set()
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        found = re.fullmatch(r"\s*sequence(\d+)\s*", line)
+        if not found:
+            raise DatasetError(path, f"line {number}: expected 'sequenceN', got {line.strip()!r}")
+        names.add(f"seq-{int(found.group(1)):02d}")
+    return names
+
+
+def load_scene(scene_dir: Path, intrinsics: tuple[float, ...], frame_step: int) -> Scene:
+    ds = load_dataset(scene_dir, "7scenes", intrinsics)
+    test, train = split_sequences(scene_dir, "TestSplit.txt"), split_sequences(scene_dir, "TrainSplit.txt")
+    if test is None or train is None:
+        raise DatasetError(scene_dir, "TestSplit.txt and TrainSplit.txt are needed to tell queries from references")
+    sequence = lambda frame: frame.name.split("/")[0]  # noqa: E731
+    queries = [f for f in ds.frames if sequence(f) in test]
+    references = [f for f in ds.frames if sequence(f) in train]
+    if not queries or not references:
+        raise DatasetError(scene_dir, f"no frames in the test sequences {sorted(test)} or the training ones {sorted(train)}")
+    return Scene(scene_dir.name, ds, every_nth(queries, frame_step), every_nth(references, frame_step))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("root", type=Path, help="folder holding the scene folders (chess/, fire/, ...)")
+    parser.add_argument("out", type=Path)
+    parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: every scene folder)")
+    parser.add_argument("--pairs-per-scene", type=int, default=500)
+    parser.add_argument("--frame-step", type=int, default=10, help="keep every n-th frame of each sequence")
+    parser.add_argument("--intrinsics", default=SEVEN_SCENES_INTRINSICS, help="fx,fy,cx,cy")
+    parser.add_argument("--bins", default=",".join(str(b) for b in DEFAULT_BINS))
+    parser.add_argument("--weights", type=Path, default=None)
+    parser.add_argument("--iterations", type=int, default=5000, help="NRE P3P-MSAC iterations")
+    args = parser.parse_args()
+    intrinsics = tuple(float(v) for v in args.intrinsics.split(","))
+    if args.scenes:
+        scene_dirs = [args.root / name for name in args.scenes.split(",")]
+    else:
+        scene_dirs = sorted(d for d in args.root.iterdir() if (d / "TestSplit.txt").is_file())
+    if not scene_dirs:
+        raise SystemExit(f"{args.root}: no scene folder with a TestSplit.txt")
+    try:
+        scenes = [load_scene(d, intrinsics, args.frame_step) for d in scene_dirs]
+    except DatasetError as err:
+        raise SystemExit(f"error: {err}") from None
+    report = compare_scenes(scenes, args.out, args.pairs_per_scene, [float(b) for b in args.bins.split(",")],
+                            args.weights, installed_matchers(), args.iterations)
+    print(report.read_text())
+    print(f"report over all scenes: {report}")
+
+
+if __name__ == "__main__":
+    main()
