@@ -64,10 +64,8 @@ class DiskLightGlueMatcher:
                              out["descriptors"][0].numpy().astype(np.float32), size)
 
     def match(self, f0: LocalFeatures, f1: LocalFeatures) -> tuple[np.ndarray, np.ndarray]:
-        matches0 = np.full(len(f0.keypoints), -1, np.int32)
-        scores0 = np.zeros(len(f0.keypoints), np.float32)
         if len(f0.keypoints) < 2 or len(f1.keypoints) < 2:
-            return matches0, scores0
+            return np.full(len(f0.keypoints), -1, np.int32), np.zeros(len(f0.keypoints), np.float32)
         t = self.torch
 
         def image(f: LocalFeatures) -> dict:
@@ -76,6 +74,4 @@ class DiskLightGlueMatcher:
 
         with t.no_grad():
             out = self.matcher({"image0": image(f0), "image1": image(f1)})
-        matches0[:] = out["matches0"][0].numpy().astype(np.int32)
-        scores0[:] = out["matching_scores0"][0].numpy().astype(np.float32)
-        return matches0, scores0
+        return out["matches0"][0].numpy().astype(np.int32), out["matching_scores0"][0].numpy().astype(np.float32)
