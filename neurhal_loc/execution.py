@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import logging
 import os
-import traceback
+import pickle
 import time
+import traceback
 from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable, Hashable, Iterable, Iterator
@@ -31,6 +32,7 @@ DEFAULT_MAX_ATTEMPTS = 3
 TASKS_IN_FLIGHT_PER_WORKER = 2  # one running, one queued, so a worker never waits for the driver
 PING_INTERVAL_S = 0.5  # how often a failed worker is asked whether Ray has restarted it
 WORKER_GONE_AFTER_S = 300.0  # with every worker failing this long, the batch stops
+INLINE_FACTORY_BYTES = 50_000  # below Ray's limit for arguments it carries inside a task (100 KiB)
 
 
 @dataclass
@@ -134,6 +136,8 @@ def start_ray(options: ExecutorOptions) -> bool:
     if ray.is_initialized():
         return False
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no network calls from a localization batch
+    # Ray announces on every start that its (secure) default token authentication is on: noise here
+    logging.getLogger("ray._private.authentication.authentication_token_setup").setLevel(logging.ERROR)
     if options.address:
         ray.init(address=options.address, logging_level=logging.WARNING, log_to_driver=False)
     else:
@@ -151,12 +155,23 @@ def _run_ray(factory, items: list, options: ExecutorOptions) -> Iterator[Outcome
         # max_restarts=-1: Ray brings a dead worker back (rebuilding it from the factory); its lost
         # calls fail with RayActorError and the driver resubmits them.
         actor_class = ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=0)(_WorkerActor)
-        factory_ref = ray.put(factory)
-        actors = [actor_class.remote(factory_ref) for _ in range(options.workers)]
+        actors = [actor_class.remote(_constructor_argument(factory, ray)) for _ in range(options.workers)]
         yield from _schedule(actors, items, options.max_attempts, ray, RayActorError, RayError)
     finally:
         if started_here:
             ray.shutdown()
+
+
+def _constructor_argument(factory, ray):
+    """The factory itself when it is small: Ray then carries it inside each actor's creation task,
+    which a restart can always replay. A large one (a dataset of many frames) goes into the object
+    store once, referenced from every actor; Ray warns that a restart needs that object, which the
+    driver holds for the whole batch."""
+    try:
+        small = len(pickle.dumps(factory)) < INLINE_FACTORY_BYTES
+    except Exception:  # not plain-picklable: let Ray's own serializer handle it
+        small = False
+    return factory if small else ray.put(factory)
 
 
 def _schedule(actors, items, max_attempts, ray, RayActorError, RayError) -> Iterator[Outcome]:

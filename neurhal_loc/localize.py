@@ -21,7 +21,7 @@ from .geometry import invert_pose, lift, transform_points
 from .pose.nre import NREEstimator, build_correspondences
 from .pose.ransac import DEFAULT_MAX_ERROR_PX, DEFAULT_MIN_INLIERS, estimate_pose
 from .stores.maps import MapsReader, PairMaps
-from .stores.results import ResultsWriter
+from .stores.results import ResultsWriter, pose_vector
 
 logger = logging.getLogger(__name__)
 
@@ -201,8 +201,9 @@ def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estima
         if result.cam_from_world is None:
             return None, {**details, "status": "failed", "reason": result.status}
         needed = max(options.min_support, int(np.ceil(options.min_support_fraction * result.keypoints)))
-        if result.support < needed:
-            return None, {**details, "status": "failed", "reason": f"low support ({result.support} < {needed} keypoints)"}
+        if result.support < needed:  # the pose stays in the record, so a looser threshold needs no rerun
+            return None, {**details, "status": "failed", "reason": f"low support ({result.support} < {needed} keypoints)",
+                          "rejected_pose": [round(v, 8) for v in pose_vector(result.cam_from_world)]}
         return result.cam_from_world, {**details, "status": "ok"}
     result, threshold = _argmax_ransac(pair_maps, frames, query, options)
     details["threshold_px"] = round(threshold, 3)

@@ -135,6 +135,7 @@ def test_wrong_maps_do_not_give_a_confident_wrong_pose(scene, PAIRS, tmp_path):
             assert rot < 5 and trans < 0.2, records[q]
         else:
             assert "low support" in records[q]["reason"]
+            assert len(records[q]["rejected_pose"]) == 7  # kept in the record: a looser threshold needs no rerun
 
 
 def test_ransac_fails_below_three_points_and_on_noise():

@@ -21,10 +21,13 @@ def records_path(results: str | Path) -> Path:
     return Path(str(results) + ".jsonl")
 
 
+def pose_vector(cam_from_world: np.ndarray) -> list[float]:
+    """qw qx qy qz tx ty tz, the results file's order."""
+    return [float(v) for v in (*rotmat_to_qvec(cam_from_world[:3, :3]), *cam_from_world[:3, 3])]
+
+
 def format_pose_line(name: str, cam_from_world: np.ndarray) -> str:
-    q = rotmat_to_qvec(cam_from_world[:3, :3])
-    t = cam_from_world[:3, 3]
-    return f"{name} " + " ".join(f"{v:.10g}" for v in (*q, *t))
+    return f"{name} " + " ".join(f"{v:.10g}" for v in pose_vector(cam_from_world))
 
 
 def read_results(path: str | Path) -> dict[str, np.ndarray]:
