@@ -27,11 +27,12 @@ logger = logging.getLogger(__name__)
 
 ESTIMATORS = ("nre", "lo-ransac", "identity")
 # NRE: a pose needs this many supporting keypoints (pose/nre.py SUPPORT_NATS), and this share of all
-# keypoints. 0.4 was chosen on a synthetic scene (60 queries, shipped weights): it kept every right
-# pose and failed 22 of 31 wrong ones; on the real HoloLens frames it then kept 74 of 76 right poses
-# and failed 58 of 74 wrong ones. It belongs to the weights: recalibrate when they change.
+# keypoints. With the shipped weights, 0.3 kept every right pose of 76 on the real HoloLens frames
+# (failing 35 of 74 wrong ones) and 9 of 10 on the demo's synthetic scene (failing 10 of 20 wrong);
+# 0.4 failed more wrong poses but also 2 and 4 right ones. It belongs to the weights: recalibrate
+# when they change (every record keeps support_fraction, and a rejected pose, for that).
 DEFAULT_MIN_SUPPORT = 12
-DEFAULT_MIN_SUPPORT_FRACTION = 0.4
+DEFAULT_MIN_SUPPORT_FRACTION = 0.3
 ARGMAX_THRESHOLD_CELLS = 1.5  # LO-RANSAC on NeurHal's argmax: threshold in map cells
 
 
@@ -45,9 +46,10 @@ class LocalizeOptions:
     ransac_max_error_px: float | None = None  # default: 12 px on local features, 1.5 map cells on NeurHal argmax
     ransac_min_inliers: int = DEFAULT_MIN_INLIERS
     seed: int = 0
-    # NRE: also refine from the LO-RANSAC pose on the maps' argmax and keep the lower NRE (the
-    # P3P-MSAC start alone missed it on 3 of 60 synthetic queries that LO-RANSAC got right)
-    ransac_start: bool = True
+    # NRE: also refine from the LO-RANSAC pose on the maps' argmax and keep the lower NRE. Off by
+    # default: with the shipped weights it changed recall by +1 query of 150 (HoloLens) and -1 of 30
+    # (demo scene), and took 1.9x the time on the demo scene.
+    ransac_start: bool = False
     matches: Path | None = None  # local-feature matches.h5 instead of maps, for lo-ransac
     features: Path | None = None
 

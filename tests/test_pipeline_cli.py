@@ -36,3 +36,17 @@ def test_pairs_match_localize_chain(small_scene_dir, tiny_weights, tmp_path):
     r = run(main, ["localize", "--dataset", str(small_scene_dir), "--pairs", str(pairs), "--estimator", "nre",
                    "--output", str(tmp_path / "x.txt")])
     assert r.exit_code == 2 and "needs --maps" in r.output
+
+
+def test_localize_command_defaults_are_the_library_defaults():
+    """The CLI spells its defaults out (for --help); they must not drift from LocalizeOptions'."""
+    from neurhal_loc.localize import LocalizeOptions
+
+    params = {p.name: p.default for p in main.commands["localize"].params}
+    library = LocalizeOptions()
+    assert params["iterations"] == library.p3p_iterations
+    assert params["min_support"] == library.min_support
+    assert params["min_support_fraction"] == library.min_support_fraction
+    assert params["ransac_start"] == library.ransac_start
+    assert params["min_inliers"] == library.ransac_min_inliers
+    assert params["seed"] == library.seed
