@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -41,6 +42,17 @@ class FlakyWorker:
         if item == "crash":
             os._exit(1)
         return 2 * item
+
+
+class SlowWorker:
+    """Takes 0.3 s an item and answers with its process id."""
+
+    def factory(self):
+        return self
+
+    def __call__(self, item):
+        time.sleep(0.3)
+        return os.getpid()
 
 
 def test_local_executor_retries_unexpected_errors_only():
@@ -105,6 +117,22 @@ def test_ray_and_local_give_the_same_maps_and_poses(ray_runtime, scene_pairs, ti
         np.testing.assert_allclose(results["ray"][name], pose, atol=1e-9)
 
 
+def test_ray_retries_the_items_of_a_worker_killed_while_running_one(ray_runtime):
+    # Each worker holds two items (one running, one queued). When the first result comes back,
+    # its worker has already started its second item: killing it then always loses work.
+    items = list(range(8))
+    outcomes, killed = [], []
+    for outcome in execute(SlowWorker().factory, items, ExecutorOptions("ray", 2)):
+        if not killed:
+            os.kill(outcome.value, signal.SIGKILL)
+            killed.append(outcome.value)
+        outcomes.append(outcome)
+    assert sorted(o.item for o in outcomes) == items  # every item comes back once
+    assert all(o.ok for o in outcomes)
+    assert any(o.attempts > 1 for o in outcomes)  # the killed worker's running item was retried
+    assert all(o.value != killed[0] for o in outcomes if o.attempts > 1)  # retried in a live process
+
+
 def _worker_pids() -> list[int]:
     """The worker actors of this test's Ray runtime: children of its raylet (not another run's)."""
     raylet = ray._private.worker._global_node.all_processes["raylet"][0].process.pid
@@ -127,7 +155,8 @@ def test_ray_worker_killed_mid_run_loses_no_pair(ray_runtime, scene_pairs, tiny_
     summary = match_pairs(ds, ds, pairs, out, tiny_weights, network_size=(96, 72), progress=kill_a_worker_after_two_pairs,
                           executor=ExecutorOptions("ray", 2))
     assert killed
-    assert summary.retried >= 1  # the killed worker's pairs in flight were lost, then retried
+    # whether the killed worker had a pair in flight is a race here (a pair takes milliseconds):
+    # test_ray_retries_the_items_of_a_worker_killed_while_running_one shows the retry itself
     assert summary.done == len(pairs) and not summary.failed
     assert not failures_path(out).exists()
     with MapsReader(out) as reader:
