@@ -14,7 +14,7 @@ import os
 import socket
 import time
 import uuid
-from collections import Counter
+from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -33,6 +33,10 @@ from .stores.maps import (SETTINGS, EncodedPair, MapsReader, MapsWriter, encode_
                           shards_dir)
 
 logger = logging.getLogger(__name__)
+
+# Local matchers: features of this many images stay in a worker's memory (2,048 keypoints with
+# 128-d descriptors are about 1 MB an image), so that pairs sharing an image describe it once.
+FEATURE_CACHE_IMAGES = 512
 
 
 @dataclass
@@ -310,7 +314,7 @@ class LocalMatchWorker:
         self.references, self.queries, self.resize = references, queries, resize
         self.spec = matcher if isinstance(matcher, MatcherSpec) else None
         self.matcher = None if self.spec else matcher
-        self.cache: dict = {}
+        self.cache: OrderedDict = OrderedDict()  # the most recently used images' features
         self.sent: set[str] = set()  # images whose features this worker has returned to the writer
 
     def factory(self) -> "LocalMatchWorker":
@@ -325,8 +329,12 @@ class LocalMatchWorker:
         """The features the matcher saw (cached) and what features.h5 stores of them (frame pixels)."""
         if self.matcher is None:
             self.matcher = self.spec.build()
-        if name not in self.cache:
+        if name in self.cache:
+            self.cache.move_to_end(name)
+        else:
             self.cache[name] = self.matcher.extract(frame.load_color(self.resize))
+            if len(self.cache) > FEATURE_CACHE_IMAGES:
+                self.cache.popitem(last=False)  # extraction is deterministic: recomputed if needed again
         feats = self.cache[name]
         kps = feats.keypoints
         if self.resize:

@@ -99,3 +99,25 @@ def test_disk_lightglue_matches_on_a_real_pair_agree_with_the_geometry(sun3d_dir
 
     err = reprojection_errors(sun3d_dir, tmp_path, DiskLightGlueMatcher(1024), resize=(320, 240))
     assert np.median(err) < 4.0 and (err < 8).mean() > 0.7, (np.median(err), (err < 8).mean())
+
+
+def test_a_small_feature_cache_gives_the_same_matches(small_scene_dir, tmp_path, monkeypatch):
+    """Workers keep a bounded number of images' features; an image evicted and needed again is
+    described again, identically, and stored once."""
+    import neurhal_loc.match as match_module
+
+    ds = load_dataset(small_scene_dir)
+    names = ds.names[:3]
+    pairs = [(a, b) for a in names for b in names if a != b]
+    match_pairs_local(ds, ds, pairs, tmp_path / "a.h5", SiftMatcher(500))
+    monkeypatch.setattr(match_module, "FEATURE_CACHE_IMAGES", 1)
+    match_pairs_local(ds, ds, pairs, tmp_path / "b.h5", SiftMatcher(500))
+    for q, r in pairs:
+        a = read_matches(tmp_path / "a.h5", tmp_path / "a-features.h5", q, r)
+        b = read_matches(tmp_path / "b.h5", tmp_path / "b-features.h5", q, r)
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)
+    with h5py.File(tmp_path / "b-features.h5", "r") as f:
+        stored = []
+        f.visititems(lambda key, obj: stored.append(key) if key.endswith("keypoints") else None)
+    assert len(stored) == len(names)  # each image's features written once
