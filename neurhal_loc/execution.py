@@ -32,6 +32,7 @@ DEFAULT_MAX_ATTEMPTS = 3
 TASKS_IN_FLIGHT_PER_WORKER = 2  # one running, one queued, so a worker never waits for the driver
 PING_INTERVAL_S = 0.5  # how often a failed worker is asked whether Ray has restarted it
 WORKER_GONE_AFTER_S = 300.0  # with every worker failing this long, the batch stops
+STOP_TIMEOUT_S = 30.0  # for the workers to close their stores at the end of a batch
 INLINE_FACTORY_BYTES = 50_000  # below Ray's limit for arguments it carries inside a task (100 KiB)
 
 
@@ -125,6 +126,11 @@ class _WorkerActor:
     def pid(self) -> int:
         return os.getpid()
 
+    def close(self) -> None:
+        close = getattr(self.worker, "close", None)
+        if close is not None:
+            close()
+
 
 def start_ray(options: ExecutorOptions) -> bool:
     """Connect to ``options.address`` or start a local runtime with ``options.workers`` CPUs; True if
@@ -151,6 +157,7 @@ def _run_ray(factory, items: list, options: ExecutorOptions) -> Iterator[Outcome
     from ray.exceptions import RayActorError, RayError
 
     started_here = start_ray(options)
+    actors = []
     try:
         # max_restarts=-1: Ray brings a dead worker back (rebuilding it from the factory); its lost
         # calls fail with RayActorError and the driver resubmits them.
@@ -158,8 +165,20 @@ def _run_ray(factory, items: list, options: ExecutorOptions) -> Iterator[Outcome
         actors = [actor_class.remote(_constructor_argument(factory, ray)) for _ in range(options.workers)]
         yield from _schedule(actors, items, options.max_attempts, ray, RayActorError, RayError)
     finally:
+        _stop_workers(actors, ray, RayError)
         if started_here:
             ray.shutdown()
+
+
+def _stop_workers(actors: list, ray, RayError) -> None:
+    """Let each worker close what it holds open (a shard writer its store and lock), then end it, so
+    that on a long-lived cluster nothing of this batch stays behind."""
+    try:
+        ray.get([actor.close.remote() for actor in actors], timeout=STOP_TIMEOUT_S)
+    except RayError as exc:  # a dead or stuck worker: its stores are crash-safe anyway
+        logger.warning("a Ray worker did not close cleanly: %s", _unexpected(exc))
+    for actor in actors:
+        ray.kill(actor)
 
 
 def _constructor_argument(factory, ray):

@@ -215,6 +215,11 @@ class ShardWriterWorker:
             self.writer = MapsWriter(self.folder / name, self.settings)  # committed pair by pair, like any store
         self.writer.write_encoded(*pair, self.pair_worker(pair))
 
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+
 
 class NeurHalPairWorker:
     """Computes one pair's maps, sparsified for the store (so a remote worker sends ~1 MB, not the

@@ -180,6 +180,12 @@ def test_sharded_store_reads_as_one_and_merges_into_one_file(ray_runtime, scene_
     with MapsReader(out) as reader:  # the shards read as one store
         assert sorted(reader.pairs) == sorted(pairs[:10])
         before = {p: reader.read(*p).dense_nll() for p in pairs[:10]}
+    from neurhal_loc.stores.maps import _Lock
+
+    writing = _Lock(shard_files(out)[0])  # as a match run still writing that shard holds it
+    refused = CliRunner().invoke(main, ["maps", "merge", str(out)])
+    assert refused.exit_code == 2 and "being written by another process" in refused.output
+    writing.release()
     result = CliRunner().invoke(main, ["maps", "merge", str(out)])
     assert result.exit_code == 0, result.output
     assert "10 pairs copied" in result.output and out.is_file() and not shards_dir(out).exists()

@@ -392,17 +392,25 @@ def merge_shards(path: str | Path) -> tuple[int, int]:
     shards = shard_files(path)
     if not shards:
         return 0, 0
-    with MapsReader(path) as reader:
-        settings = dict(reader.attrs)
-        with MapsWriter(path, settings) as writer:
-            copied = 0
-            for q, r in reader.pairs:
-                if (q, r) not in writer:
-                    writer.write_encoded(q, r, reader.encoded(q, r))
-                    copied += 1
-    for shard in shards:
-        shard.unlink()
-        Path(str(shard) + ".lock").unlink(missing_ok=True)
+    locks = []
+    try:
+        for shard in shards:  # a shard that a match run is still writing is refused, not merged
+            locks.append(_Lock(shard))
+        with MapsReader(path) as reader:
+            settings = dict(reader.attrs)
+            with MapsWriter(path, settings) as writer:
+                copied = 0
+                for q, r in reader.pairs:
+                    if (q, r) not in writer:
+                        writer.write_encoded(q, r, reader.encoded(q, r))
+                        copied += 1
+        for shard in shards:
+            shard.unlink()
+    finally:
+        for lock in locks:
+            lock.release()
+    for lock in locks:
+        lock.path.unlink(missing_ok=True)
     try:
         shards_dir(path).rmdir()
     except OSError:
