@@ -16,6 +16,7 @@ from rich.table import Table
 
 from . import __version__
 from .errors import DatasetError
+from .matchers import LOCAL_MATCHERS
 
 console = Console()
 logger = logging.getLogger("neurhal_loc")
@@ -355,7 +356,7 @@ def _executor(executor: str, workers: int, address: str | None, max_attempts: in
 @click.option("--grid-cell", type=int, default=8, show_default=True, help="Keypoint grid cell at the network size.")
 @click.option("--max-cells", type=int, default=256, show_default=True, help="Map cells kept per keypoint.")
 @click.option("--device", default="cpu", show_default=True)
-@click.option("--method", type=click.Choice(["neurhal", "sift", "xfeat", "disk-lightglue"]), default="neurhal", show_default=True,
+@click.option("--method", type=click.Choice(["neurhal", *LOCAL_MATCHERS]), default="neurhal", show_default=True,
               help="neurhal: maps.h5; a local matcher: hloc-layout matches.h5 (+ features.h5).")
 @click.option("--features", type=click.Path(path_type=Path), default=None,
               help="Local matchers: features.h5 (default: OUTPUT-features.h5 beside it).")
