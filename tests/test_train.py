@@ -101,11 +101,20 @@ def test_fine_tuning_starts_from_the_named_checkpoint(small_scene_dir, tmp_path)
         train(other, tmp_path / "mismatch")
     assert str(first) in str(err.value)
 
+    foreign = tmp_path / "notes.pt"
+    foreign.write_text("not a checkpoint")
+    config.init_from = str(foreign)
+    with pytest.raises(DatasetError, match="not a NeurHal checkpoint") as err:
+        train(config, tmp_path / "foreign")
+    assert str(foreign) in str(err.value)
+
 
 def test_shipped_config_parses():
     cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "neurhal-cpu.toml")
     assert cfg.model.gamma == 0.5 and cfg.data.image_size == (256, 192)
     assert all("hololens" not in spec.path for spec in cfg.data.train)
+    tuned = load_config(Path(__file__).resolve().parents[1] / "configs" / "neurhal-cpu-ft.toml")
+    assert Path(tuned.init_from).is_file() and tuned.model == cfg.model  # fine-tunes the shipped weights
 
 
 def test_validate_command_on_a_trained_checkpoint(small_scene_dir, tmp_path):

@@ -16,11 +16,12 @@ import numpy as np
 import torch
 
 from ..data import load_dataset
-from ..errors import DatasetError
 from ..data.synthetic import SceneConfig, SyntheticScene
+from ..errors import DatasetError
 from ..model.loss import nre_loss
 from ..model.metrics import MapStatistics
 from ..model.neurhal import NeurHal
+from ..model.weights import load_model
 from .config import DatasetSpec, TrainConfig
 from .data import PairSampler, PairSource, collate
 
@@ -171,11 +172,11 @@ def _load_initial_weights(model: NeurHal, path: Path, device) -> None:
     """Fine-tuning: copy a checkpoint's weights into ``model``; its architecture must match the config's."""
     if not path.is_file():
         raise DatasetError(path, "missing checkpoint named by init_from")
-    ckpt = torch.load(path, map_location=device, weights_only=False)
-    if ckpt.get("model_config") != model.config.to_dict():
-        raise DatasetError(path, f"init_from checkpoint has model {ckpt.get('model_config')}, the config asks for {model.config.to_dict()}")
-    model.load_state_dict(ckpt["model"])
-    logger.info("initialised from %s (step %s)", path, (ckpt.get("state") or {}).get("step"))
+    initial, meta = load_model(path, device)  # a foreign or truncated file is a clear error there
+    if meta["model_config"] != model.config.to_dict():
+        raise DatasetError(path, f"init_from checkpoint has model {meta['model_config']}, the config asks for {model.config.to_dict()}")
+    model.load_state_dict(initial.state_dict())
+    logger.info("initialised from %s (step %s)", path, meta["step"])
 
 
 def train(config: TrainConfig, output: Path, resume: bool = False, progress=None) -> Path:
