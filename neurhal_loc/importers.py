@@ -110,7 +110,11 @@ class _MatchSink:
         self.report.imported += 1
 
     def write(self, output: Path, features: Path) -> ImportReport:
-        writer = FeatureMatchWriter(features, output)
+        # Built anew and published whole: rewriting an image's keypoints into an existing file would
+        # break the matches other pairs already hold against them, and a half-done import must not
+        # replace a finished one.
+        writer = FeatureMatchWriter(features, output, fresh=True)
+        complete = False
         try:
             for name in list(self.registry.points):
                 frame = self.queries[name] if name in self.queries else self.refs[name]
@@ -122,8 +126,9 @@ class _MatchSink:
                 matches0[iq] = ir
                 scores0[iq] = s
                 writer.write_matches(q, r, matches0, scores0)
+            complete = True
         finally:
-            writer.close(complete=True)
+            writer.close(complete=complete)
         return self.report
 
 

@@ -103,3 +103,46 @@ def test_hloc_files(setup, small_scene_dir, tmp_path):
     kq, kr, _ = read_matches(tmp_path / "m.h5", tmp_path / "m-features.h5", q, r)
     np.testing.assert_allclose(kq, TRUE_Q, atol=1e-4)
     np.testing.assert_allclose(kr, TRUE_R, atol=1e-4)
+
+
+def test_an_interrupted_import_leaves_the_finished_file_and_a_rerun_rebuilds_it(setup, small_scene_dir, tmp_path,
+                                                                                monkeypatch):
+    from neurhal_loc.stores.matches import FeatureMatchWriter
+
+    ds, q, r, other, pairs = setup
+    out_dir = tmp_path / "dump_match_pairs"
+    out_dir.mkdir()
+    k0, k1 = to_resized(TRUE_Q).astype(np.float32), to_resized(TRUE_R).astype(np.float32)
+
+    def dump(confidence: float) -> None:
+        for ref in ("frame-000001", "frame-000002"):  # both pairs of the pairs file
+            np.savez(out_dir / f"frame-000000.color_{ref}.color_matches.npz", keypoints0=k0, keypoints1=k1,
+                     matches=np.array([0, 1, 2]), match_confidence=np.full(3, confidence, np.float32))
+
+    args = ["import", "superglue", str(out_dir), "--dataset", str(small_scene_dir), "--pairs", str(pairs),
+            "--output", str(tmp_path / "m.h5")]
+    dump(0.9)
+    assert run(args).exit_code == 0
+    before = (tmp_path / "m.h5").read_bytes(), (tmp_path / "m-features.h5").read_bytes()
+
+    dump(0.5)  # a new import of other matches, interrupted after its first pair
+    write_matches, calls = FeatureMatchWriter.write_matches, []
+
+    def interrupted_on_the_second_pair(self, *a):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # as Ctrl-C in the middle of the import
+        write_matches(self, *a)
+
+    with monkeypatch.context() as m:
+        m.setattr(FeatureMatchWriter, "write_matches", interrupted_on_the_second_pair)
+        assert run(args).exit_code != 0
+    assert len(calls) == 2
+    assert ((tmp_path / "m.h5").read_bytes(), (tmp_path / "m-features.h5").read_bytes()) == before  # untouched
+
+    assert run(args).exit_code == 0  # the rerun builds the files anew
+    for ref in (r, other):
+        kq, kr, s = read_matches(tmp_path / "m.h5", tmp_path / "m-features.h5", q, ref)
+        np.testing.assert_allclose(kq, TRUE_Q, atol=1e-4)
+        np.testing.assert_allclose(s, [0.5, 0.5, 0.5], atol=1e-3)
+    assert not (tmp_path / "m.h5.partial").exists()

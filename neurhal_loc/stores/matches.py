@@ -35,14 +35,18 @@ def _group(f: h5py.File, name: str) -> h5py.Group:
 class FeatureMatchWriter:
     """Writes features and matches of a matching run; ``close(complete=True)`` publishes both files."""
 
-    def __init__(self, features: str | Path, matches: str | Path):
+    def __init__(self, features: str | Path, matches: str | Path, fresh: bool = False):
+        """``fresh``: build the pair of files anew (a finished one is replaced only by ``close(complete=True)``);
+        otherwise resume a ``.partial`` run, or extend the finished files."""
         self.paths = {"features": Path(features), "matches": Path(matches)}
         self.partial = {k: Path(str(p) + ".partial") for k, p in self.paths.items()}
         self.files = {}
         for kind, path in self.paths.items():
             part = self.partial[kind]
             part.parent.mkdir(parents=True, exist_ok=True)
-            if not part.exists() and path.exists():
+            if fresh:
+                part.unlink(missing_ok=True)
+            elif not part.exists() and path.exists():
                 part.write_bytes(path.read_bytes())  # extend a finished store
             try:
                 self.files[kind] = h5py.File(part, "a")
