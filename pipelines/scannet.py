@@ -22,6 +22,8 @@ def scene_names(root: Path, scenes: str | None, scene_list: Path | None) -> list
     if scenes:
         return scenes.split(",")
     if scene_list:
+        if not scene_list.is_file():
+            raise SystemExit(f"error: {scene_list}: missing scene list")
         return [line.strip() for line in scene_list.read_text().splitlines() if line.strip()]
     return sorted(d.name for d in root.iterdir() if (d / "pose").is_dir())
 
@@ -38,6 +40,8 @@ def main() -> None:
     parser.add_argument("--weights", type=Path, default=None)
     parser.add_argument("--iterations", type=int, default=5000, help="NRE P3P-MSAC iterations")
     args = parser.parse_args()
+    if not args.root.is_dir():
+        raise SystemExit(f"error: {args.root}: not a folder")
     names = scene_names(args.root, args.scenes, args.scene_list)
     if not names:
         raise SystemExit(f"{args.root}: no exported scene (a folder with pose/)")

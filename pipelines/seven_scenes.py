@@ -62,6 +62,8 @@ def main() -> None:
     parser.add_argument("--weights", type=Path, default=None)
     parser.add_argument("--iterations", type=int, default=5000, help="NRE P3P-MSAC iterations")
     args = parser.parse_args()
+    if not args.root.is_dir():
+        raise SystemExit(f"error: {args.root}: not a folder")
     intrinsics = tuple(float(v) for v in args.intrinsics.split(","))
     if args.scenes:
         scene_dirs = [args.root / name for name in args.scenes.split(",")]

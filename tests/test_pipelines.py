@@ -84,3 +84,9 @@ def test_scannet_pipeline_pools_its_scenes_and_skips_an_unreadable_one(small_sce
     assert {r["query"].split("/")[0] for r in rows} == {"scene0707_00", "scene0708_00"}
     metrics = json.loads((out / "report" / "metrics.json").read_text())
     assert metrics["methods"]["identity"]["queries"] == len({r["query"] for r in rows})
+
+
+def test_pipelines_name_a_missing_dataset_folder(tmp_path):
+    for script in ("seven_scenes.py", "scannet.py"):
+        done = run_pipeline(script, tmp_path / "nowhere", tmp_path / "out")
+        assert done.returncode != 0 and "nowhere: not a folder" in done.stderr and "Traceback" not in done.stderr
