@@ -13,9 +13,8 @@ from pathlib import Path
 
 from neurhal_loc.data import load_dataset
 from neurhal_loc.errors import DatasetError
-from neurhal_loc.pairs import DEFAULT_BINS
 
-from scenes import Scene, compare_scenes, every_nth, installed_matchers
+from scenes import Scene, add_common_arguments, compare_scenes, every_nth, installed_matchers, parse_root
 
 
 def scene_names(root: Path, scenes: str | None, scene_list: Path | None) -> list[str]:
@@ -35,13 +34,8 @@ def main() -> None:
     parser.add_argument("--scenes", default=None, help="comma-separated scene names")
     parser.add_argument("--scene-list", type=Path, default=None, help="a file with one scene name per line (e.g. scannetv2_test.txt)")
     parser.add_argument("--pairs", type=int, default=2500, help="pairs in all, split evenly over the scenes")
-    parser.add_argument("--frame-step", type=int, default=10, help="keep every n-th frame of each scene")
-    parser.add_argument("--bins", default=",".join(str(b) for b in DEFAULT_BINS))
-    parser.add_argument("--weights", type=Path, default=None)
-    parser.add_argument("--iterations", type=int, default=5000, help="NRE P3P-MSAC iterations")
-    args = parser.parse_args()
-    if not args.root.is_dir():
-        raise SystemExit(f"error: {args.root}: not a folder")
+    add_common_arguments(parser)
+    args = parse_root(parser)
     names = scene_names(args.root, args.scenes, args.scene_list)
     if not names:
         raise SystemExit(f"{args.root}: no exported scene (a folder with pose/)")
@@ -56,8 +50,8 @@ def main() -> None:
         scenes.append(Scene(name, ds, frames, frames))
     if not scenes:
         raise SystemExit("no readable scene")
-    report = compare_scenes(scenes, args.out, max(1, args.pairs // len(scenes)), [float(b) for b in args.bins.split(",")],
-                            args.weights, installed_matchers(), args.iterations)
+    report = compare_scenes(scenes, args.out, max(1, args.pairs // len(scenes)), args.bins, args.weights,
+                            installed_matchers(), args.iterations)
     print(report.read_text())
     print(f"report over all scenes: {report}")
 

@@ -4,6 +4,7 @@ Every stage resumes, so rerunning a pipeline continues where it stopped."""
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import json
 from dataclasses import dataclass
@@ -12,7 +13,7 @@ from pathlib import Path
 from neurhal_loc.data import Dataset, Frame
 from neurhal_loc.demo import compare_methods
 from neurhal_loc.evaluation import compute_metrics, evaluate_methods, plot_curves, write_per_query, write_report
-from neurhal_loc.pairs import overlap_bin_pairs, read_pairs, write_pairs
+from neurhal_loc.pairs import DEFAULT_BINS, overlap_bin_pairs, read_pairs, write_pairs
 
 
 @dataclass
@@ -21,6 +22,22 @@ class Scene:
     dataset: Dataset
     queries: list[Frame]
     references: list[Frame]
+
+
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options every multi-scene pipeline takes, after its own."""
+    parser.add_argument("--frame-step", type=int, default=10, help="keep every n-th frame of each sequence or scene")
+    parser.add_argument("--bins", type=lambda text: [float(b) for b in text.split(",")], default=list(DEFAULT_BINS),
+                        help="overlap bin edges, comma-separated (default: %(default)s)")
+    parser.add_argument("--weights", type=Path, default=None, help="NeurHal checkpoint (default: the shipped weights)")
+    parser.add_argument("--iterations", type=int, default=5000, help="NRE P3P-MSAC iterations")
+
+
+def parse_root(parser: argparse.ArgumentParser) -> argparse.Namespace:
+    args = parser.parse_args()
+    if not args.root.is_dir():
+        raise SystemExit(f"error: {args.root}: not a folder")
+    return args
 
 
 def installed_matchers() -> tuple[str, ...]:

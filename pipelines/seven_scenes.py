@@ -14,9 +14,8 @@ from pathlib import Path
 
 from neurhal_loc.data import load_dataset
 from neurhal_loc.errors import DatasetError
-from neurhal_loc.pairs import DEFAULT_BINS
 
-from scenes import Scene, compare_scenes, every_nth, installed_matchers
+from scenes import Scene, add_common_arguments, compare_scenes, every_nth, installed_matchers, parse_root
 
 SEVEN_SCENES_INTRINSICS = "585,585,320,240"  # its depth camera; 7-Scenes ships no intrinsics file
 
@@ -56,14 +55,9 @@ def main() -> None:
     parser.add_argument("out", type=Path)
     parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: every scene folder)")
     parser.add_argument("--pairs-per-scene", type=int, default=500)
-    parser.add_argument("--frame-step", type=int, default=10, help="keep every n-th frame of each sequence")
     parser.add_argument("--intrinsics", default=SEVEN_SCENES_INTRINSICS, help="fx,fy,cx,cy")
-    parser.add_argument("--bins", default=",".join(str(b) for b in DEFAULT_BINS))
-    parser.add_argument("--weights", type=Path, default=None)
-    parser.add_argument("--iterations", type=int, default=5000, help="NRE P3P-MSAC iterations")
-    args = parser.parse_args()
-    if not args.root.is_dir():
-        raise SystemExit(f"error: {args.root}: not a folder")
+    add_common_arguments(parser)
+    args = parse_root(parser)
     intrinsics = tuple(float(v) for v in args.intrinsics.split(","))
     if args.scenes:
         scene_dirs = [args.root / name for name in args.scenes.split(",")]
@@ -75,8 +69,8 @@ def main() -> None:
         scenes = [load_scene(d, intrinsics, args.frame_step) for d in scene_dirs]
     except DatasetError as err:
         raise SystemExit(f"error: {err}") from None
-    report = compare_scenes(scenes, args.out, args.pairs_per_scene, [float(b) for b in args.bins.split(",")],
-                            args.weights, installed_matchers(), args.iterations)
+    report = compare_scenes(scenes, args.out, args.pairs_per_scene, args.bins, args.weights, installed_matchers(),
+                            args.iterations)
     print(report.read_text())
     print(f"report over all scenes: {report}")
 
