@@ -95,12 +95,17 @@ def test_identity_baseline_and_resume(scene, PAIRS, tmp_path):
     assert len(records_path(out).read_text().splitlines()) == 3
 
 
-def test_gnc_converges_from_a_perturbed_pose(scene, PAIRS, tmp_path):
-    q, r = PAIRS[1]
-    store = write_oracle_store(scene, [(q, r)], tmp_path / "maps.h5", seed=1)
+def oracle_correspondences(scene, pair, tmp_path, seed):
+    """The NRE estimator's input for one pair of oracle maps, and the query's true pose."""
+    q, r = pair
+    store = write_oracle_store(scene, [(q, r)], tmp_path / "maps.h5", seed=seed)
     with MapsReader(store) as reader:
         corr = build_correspondences([reader.read(q, r)], [scene[r]], scene[q].K)
-    truth = scene[q].cam_from_world
+    return corr, scene[q].cam_from_world
+
+
+def test_gnc_converges_from_a_perturbed_pose(scene, PAIRS, tmp_path):
+    corr, truth = oracle_correspondences(scene, PAIRS[1], tmp_path, seed=1)
     nudge = make_pose(qvec_to_rotmat([1.0, 0.02, -0.015, 0.01]), [0.08, -0.05, 0.06])
     start = nudge @ truth
     rot0, trans0 = pose_errors(start, truth)
@@ -111,11 +116,7 @@ def test_gnc_converges_from_a_perturbed_pose(scene, PAIRS, tmp_path):
 
 
 def test_an_extra_start_is_refined_and_wins_when_p3p_has_nothing(scene, PAIRS, tmp_path):
-    q, r = PAIRS[1]
-    store = write_oracle_store(scene, [(q, r)], tmp_path / "maps.h5", seed=3)
-    with MapsReader(store) as reader:
-        corr = build_correspondences([reader.read(q, r)], [scene[r]], scene[q].K)
-    truth = scene[q].cam_from_world
+    corr, truth = oracle_correspondences(scene, PAIRS[1], tmp_path, seed=3)
     start = make_pose(qvec_to_rotmat([1.0, 0.02, -0.015, 0.01]), [0.08, -0.05, 0.06]) @ truth
     result = NREEstimator(iterations=0).estimate(corr, extra_starts=[start])  # no P3P sample at all
     rot, trans = pose_errors(result.cam_from_world, truth)
