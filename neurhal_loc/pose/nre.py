@@ -205,13 +205,22 @@ class NREEstimator:
 
     # ------------------------------------------------------------------ refinement
 
-    def _smoothed_cost(self, c: Correspondences, R, t, sigma) -> float:
+    def _smoothed_terms(self, c: Correspondences, R, t, sigma) -> tuple[float, np.ndarray, np.ndarray]:
+        """(cost, each cell's Gaussian weight at the keypoint's projection (0 behind the camera),
+        cell minus projection): what an IRLS step at this pose needs, so an accepted trial's terms
+        serve the next step without a second pass over the cells."""
         cells, z = project_cells(R, t, c.points3d, c.Kp)
-        u = cells[c.cell_kp]
-        d2 = ((c.cell_xy - u) ** 2).sum(1)
-        g = np.exp(-0.5 * d2 / sigma**2) / (2 * np.pi * sigma**2)
-        g[~(z[c.cell_kp] > 1e-4)] = 0.0
-        return float(-(g * c.cell_w).sum())
+        diff = c.cell_xy - cells[c.cell_kp]
+        d2 = diff[:, 0] ** 2 + diff[:, 1] ** 2  # not .sum(1): numpy's reduce over 2 columns is slow
+        d2 *= -0.5 / sigma**2
+        gauss = np.exp(d2, out=d2)
+        gauss *= 1.0 / (2 * np.pi * sigma**2)
+        front = z > 1e-4
+        if not front.all():
+            behind = ~front[c.cell_kp]
+            gauss[behind] = 0.0
+            diff[behind] = 0.0  # a point on the camera plane projects to inf: keep NaN out of the IRLS sums
+        return -float(gauss @ c.cell_w), gauss, diff
 
     def refine(self, c: Correspondences, pose: np.ndarray) -> np.ndarray:
         """Coarse GNC over all keypoints: LM-damped IRLS at each sigma of the schedule."""
@@ -219,13 +228,11 @@ class NREEstimator:
         X = c.points3d
         for si, sigma in enumerate(self.sigmas):
             lam = LAMBDA_MIN
-            cost = self._smoothed_cost(c, R, t, sigma)
+            cost, gauss, diff = self._smoothed_terms(c, R, t, sigma)
             for _ in range(self.max_iters_per_sigma):
                 Xc = X @ R.T + t
                 z = Xc[:, 2]
-                front = z > 1e-4
-                zs = np.where(front, z, 1.0)
-                u = np.stack([Xc[:, 0] / zs * c.Kp[:, 0] + c.Kp[:, 2], Xc[:, 1] / zs * c.Kp[:, 1] + c.Kp[:, 3]], 1)
+                zs = np.where(z > 1e-4, z, 1.0)
                 # du/dX_cam (N, 2, 3) and dX_cam/d(w, v) = [-[R X]x | I] (N, 3, 6)
                 Ju = np.zeros((len(X), 2, 3))
                 Ju[:, 0, 0] = c.Kp[:, 0] / zs
@@ -239,9 +246,7 @@ class NREEstimator:
                 skew[:, 2, 0], skew[:, 2, 1] = -RX[:, 1], RX[:, 0]
                 Jx = np.concatenate([-skew, np.broadcast_to(np.eye(3), (len(X), 3, 3))], 2)
                 J = Ju @ Jx  # (N, 2, 6)
-                diff = c.cell_xy - u[c.cell_kp]
-                tq = np.exp(-0.5 * (diff**2).sum(1) / sigma**2) / (2 * np.pi * sigma**2) * c.cell_w / sigma**2
-                tq[~front[c.cell_kp]] = 0.0
+                tq = gauss * c.cell_w / sigma**2  # zero behind the camera, as gauss
                 wsum = np.bincount(c.cell_kp, tq, minlength=len(X))
                 wdiff = np.stack([np.bincount(c.cell_kp, tq * diff[:, k], minlength=len(X)) for k in range(2)], 1)
                 H0 = np.einsum("n,nki,nkj->ij", wsum, J, J)
@@ -252,12 +257,12 @@ class NREEstimator:
                 while lam <= LAMBDA_MAX:
                     delta = np.linalg.solve(H0 + lam * np.eye(6), g)
                     R_new, t_new = _rodrigues(delta[:3]) @ R, t + delta[3:]
-                    cost_new = self._smoothed_cost(c, R_new, t_new, sigma)
+                    cost_new, gauss_new, diff_new = self._smoothed_terms(c, R_new, t_new, sigma)
                     if cost_new < cost:
                         predicted = 0.5 * delta @ (lam * delta + g)
                         rho = (cost - cost_new) / max(predicted, 1e-30)
                         small = cost - cost_new < 1e-5 * max(1.0, abs(cost))
-                        R, t, cost = R_new, t_new, cost_new
+                        R, t, cost, gauss, diff = R_new, t_new, cost_new, gauss_new, diff_new
                         accepted = True
                         if rho <= ETA or small:
                             lam = LAMBDA_MAX * 2  # converged at this sigma: next one
