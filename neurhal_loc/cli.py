@@ -204,6 +204,8 @@ def _selection_options(f):
         click.option("--reference-prefix", multiple=True, help="Keep references whose name starts with this (repeatable)."),
         click.option("--query-list", type=click.Path(path_type=Path), default=None, help="File of query names, one per line."),
         click.option("--reference-list", type=click.Path(path_type=Path), default=None, help="File of reference names."),
+        click.option("--frame-step", type=click.IntRange(min=1), default=1, show_default=True,
+                     help="Keep every n-th selected query and reference (video frames next to each other overlap almost fully)."),
         click.option("--output", required=True, type=click.Path(path_type=Path), help="Pairs file to write."),
     ]
     for option in reversed(options):
@@ -219,7 +221,7 @@ def _read_name_list(path: Path | None) -> list[str] | None:
     return [line.split()[0] for line in path.read_text().splitlines() if line.strip() and not line.startswith("#")]
 
 
-def _select_frames(dataset_root, queries_root, query_prefix, reference_prefix, query_list, reference_list):
+def _select_frames(dataset_root, queries_root, query_prefix, reference_prefix, query_list, reference_list, frame_step):
     from .data import load_dataset
     from .pairs import select_names
 
@@ -231,7 +233,7 @@ def _select_frames(dataset_root, queries_root, query_prefix, reference_prefix, q
         raise DatasetError(queries_root or dataset_root, "no query left after the prefix/list selection")
     if not rnames:
         raise DatasetError(dataset_root, "no reference left after the prefix/list selection")
-    return [qds[n] for n in qnames], [refs[n] for n in rnames]
+    return [qds[n] for n in qnames[::frame_step]], [refs[n] for n in rnames[::frame_step]]
 
 
 @pairs.command("exhaustive")

@@ -3,7 +3,7 @@ export, TUM sequence, DeepVideoMVS folder, manifest): pairs by overlap bins as i
 (NRE and LO-RANSAC) against SIFT (and XFeat, DISK+LightGlue when installed) and the identity
 pose, then the report. Every stage resumes, so rerunning the same command continues.
 
-    python pipelines/compare.py DATASET OUT [--pairs 2500] [--bins 0.02,0.1,...,0.8] [--weights W] [--layout L]
+    python pipelines/compare.py DATASET OUT [--pairs 2500] [--bins 0.02,0.1,...,0.8] [--frame-step N] [--weights W] [--layout L]
 """
 
 from __future__ import annotations
@@ -13,9 +13,10 @@ from pathlib import Path
 
 from neurhal_loc.data import load_dataset
 from neurhal_loc.demo import compare_methods
-from neurhal_loc.pairs import DEFAULT_BINS, overlap_bin_pairs, write_pairs
+from neurhal_loc.errors import DatasetError
+from neurhal_loc.pairs import overlap_bin_pairs, write_pairs
 
-from scenes import installed_matchers
+from scenes import add_common_arguments, automatic_frame_step, every_nth, installed_matchers
 
 
 def main() -> None:
@@ -25,19 +26,22 @@ def main() -> None:
     parser.add_argument("--layout", default=None)
     parser.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy (e.g. 585,585,320,240 for 7-Scenes)")
     parser.add_argument("--pairs", type=int, default=2500)
-    parser.add_argument("--bins", default=",".join(str(b) for b in DEFAULT_BINS))
-    parser.add_argument("--weights", type=Path, default=None)
-    parser.add_argument("--iterations", type=int, default=5000, help="NRE P3P-MSAC iterations")
+    add_common_arguments(parser, frame_step=None)
     args = parser.parse_args()
     intrinsics = tuple(float(v) for v in args.intrinsics.split(",")) if args.intrinsics else None
-    ds = load_dataset(args.dataset, args.layout, intrinsics)
+    try:
+        ds = load_dataset(args.dataset, args.layout, intrinsics)
+    except DatasetError as err:
+        raise SystemExit(f"error: {err}") from None
     args.out.mkdir(parents=True, exist_ok=True)
     pairs_path = args.out / "pairs.txt"
     if not pairs_path.exists():
-        bins = [float(b) for b in args.bins.split(",")]
-        pairs, overlaps = overlap_bin_pairs(ds.frames, ds.frames, args.pairs, bins)
+        step = args.frame_step or automatic_frame_step(len(ds.frames))
+        frames = every_nth(ds.frames, step)
+        print(f"scoring the overlap of {len(frames)} x {len(frames)} pairs (every {step}. of {len(ds.frames)} frames)")
+        pairs, overlaps = overlap_bin_pairs(frames, frames, args.pairs, args.bins)
         write_pairs(pairs_path, pairs, overlaps)
-        print(f"{len(pairs)} pairs over overlap bins {bins}")
+        print(f"{len(pairs)} pairs over overlap bins {args.bins}")
     result = compare_methods(ds, args.out, pairs_path, args.weights, installed_matchers(), args.iterations)
     print((args.out / "report" / "report.md").read_text())
     print(f"report: {result['report']}")

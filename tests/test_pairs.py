@@ -100,6 +100,11 @@ def test_cli_exhaustive_with_prefixes(sun3d_dir, tmp_path):
     result = CliRunner().invoke(main, ["pairs", "exhaustive", "--dataset", str(sun3d_dir), "--query-prefix", "nope",
                                        "--output", str(out)])
     assert result.exit_code == 2 and "no query left" in result.output
+    result = CliRunner().invoke(main, ["pairs", "exhaustive", "--dataset", str(sun3d_dir), "--query-prefix", "fragment-1",
+                                       "--reference-prefix", "fragment-2", "--frame-step", "5", "--output", str(out)])
+    assert result.exit_code == 0, result.output
+    frames_1 = sorted({q for q, _ in pairs})[::5]
+    assert sorted({q for q, _ in read_pairs(out)}) == frames_1 and len(read_pairs(out)) == 10 * 10
 
 
 def test_retrieval_finds_the_best_overlap_reference_on_real_data(hololens_dir, tmp_path):
