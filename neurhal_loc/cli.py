@@ -280,6 +280,9 @@ def pairs_retrieval(output, top_k, clusters, cache, seed, **selection) -> None:
     console.print(f"wrote {len(result)} pairs ({top_k} per query) to {output}")
 
 
+OVERLAP_WARN_PAIRS = 1_000_000
+
+
 @pairs.command("overlap")
 @_selection_options
 @click.option("--total", type=int, default=2500, show_default=True, help="Pairs to sample (each query used once).")
@@ -296,6 +299,13 @@ def pairs_overlap(output, total, bins, seed, **selection) -> None:
     if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])):
         raise click.BadParameter("bin edges must be increasing, at least two", param_hint="--bins")
     queries, refs = _select_frames(**selection)
+    if len(queries) * len(refs) > OVERLAP_WARN_PAIRS:
+        from .pairs import overlap_frame_step
+
+        extra = overlap_frame_step(max(len(queries), len(refs)))
+        fewer = -(-len(queries) // extra) * -(-len(refs) // extra)
+        console.print(f"[yellow]warning:[/] scoring {len(queries)} x {len(refs)} pairs takes a while (about 2,000 pairs/s "
+                      f"on 2 cores); --frame-step {extra * selection['frame_step']} would score {fewer}", highlight=False)
     with console.status(f"scoring the overlap of {len(queries)} x {len(refs)} pairs"):
         result, overlaps = overlap_bin_pairs(queries, refs, total, edges, seed)
     write_pairs(output, result, overlaps)

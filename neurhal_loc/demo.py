@@ -14,7 +14,7 @@ from .evaluation import run_evaluation
 from .localize import LocalizeOptions, localize_queries
 from .match import match_pairs, match_pairs_local
 from .matchers import MatcherSpec
-from .pairs import overlap_bin_pairs, read_pairs, write_pairs
+from .pairs import overlap_bin_pairs, overlap_frame_step, read_pairs, write_pairs
 from .plots import pair_figure
 from .stores.maps import MapsReader
 
@@ -46,7 +46,8 @@ def run_demo(out: Path, dataset: Path | None = None, weights: Path | None = None
     pairs_path = out / "pairs.txt"
     if not pairs_path.exists():
         say(f"sampling {config.pairs} pairs with overlap {DEMO_BINS[0]:.0%}-{DEMO_BINS[-1]:.0%}")
-        pairs, overlaps = overlap_bin_pairs(ds.frames, ds.frames, config.pairs, DEMO_BINS, config.seed)
+        frames = ds.frames[::overlap_frame_step(len(ds.frames))]  # a user's long sequence: a manageable share
+        pairs, overlaps = overlap_bin_pairs(frames, frames, config.pairs, DEMO_BINS, config.seed)
         write_pairs(pairs_path, pairs, overlaps)
     return compare_methods(ds, out, pairs_path, weights, ("sift",), config.p3p_iterations, say)
 

@@ -14,9 +14,9 @@ from pathlib import Path
 from neurhal_loc.data import load_dataset
 from neurhal_loc.demo import compare_methods
 from neurhal_loc.errors import DatasetError
-from neurhal_loc.pairs import overlap_bin_pairs, write_pairs
+from neurhal_loc.pairs import overlap_bin_pairs, overlap_frame_step, write_pairs
 
-from scenes import add_common_arguments, automatic_frame_step, every_nth, installed_matchers
+from scenes import add_common_arguments, every_nth, installed_matchers
 
 
 def main() -> None:
@@ -36,7 +36,7 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     pairs_path = args.out / "pairs.txt"
     if not pairs_path.exists():
-        step = args.frame_step or automatic_frame_step(len(ds.frames))
+        step = args.frame_step or overlap_frame_step(len(ds.frames))
         frames = every_nth(ds.frames, step)
         print(f"scoring the overlap of {len(frames)} x {len(frames)} pairs (every {step}. of {len(ds.frames)} frames)")
         pairs, overlaps = overlap_bin_pairs(frames, frames, args.pairs, args.bins)
