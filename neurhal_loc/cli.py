@@ -574,22 +574,38 @@ def localize_command(dataset_root, references_root, queries_root, query_intrinsi
               help="A method's results (repeatable).")
 @click.option("--maps", "maps_path", type=click.Path(path_type=Path), default=None,
               help="maps.h5: also the per-task correspondence-map metrics (the paper's Fig. 3).")
+@click.option("--matches", "matches", multiple=True, metavar="NAME=matches.h5",
+              help="A local matcher's matches (features in MATCHES-features.h5): also its per-task correspondence "
+                   "metrics beside the maps' (repeatable).")
 @click.option("--output-dir", required=True, type=click.Path(path_type=Path))
-def evaluate_command(dataset_root, pairs_path, results, maps_path, output_dir) -> None:
+def evaluate_command(dataset_root, pairs_path, results, maps_path, matches, output_dir) -> None:
     """Recall of correct poses by overlap, median errors and the worst-25% analysis, methods side by side."""
     from .data import load_dataset
     from .evaluation import run_evaluation
     from .pairs import read_pairs
 
-    named = {}
-    for item in results:
-        if "=" not in item:
-            raise click.BadParameter(f"expected NAME=results.txt, got {item!r}", param_hint="--results")
-        name, path = item.split("=", 1)
-        named[name] = Path(path)
-    metrics = run_evaluation(load_dataset(dataset_root), read_pairs(pairs_path), pairs_path, named, output_dir, maps_path)
+    from .match import features_path_for
+
+    named = _named_paths(results, "--results", "results.txt")
+    matchers = {name: (path, features_path_for(path)) for name, path in _named_paths(matches, "--matches", "matches.h5").items()}
+    for path, features in matchers.values():
+        for needed in (path, features):
+            if not needed.is_file():
+                raise DatasetError(needed, "missing (given by --matches)")
+    metrics = run_evaluation(load_dataset(dataset_root), read_pairs(pairs_path), pairs_path, named, output_dir, maps_path,
+                             matchers)
     _print_metrics(metrics)
     console.print(f"report: {Path(output_dir) / 'report.md'}", highlight=False)
+
+
+def _named_paths(items: tuple[str, ...], option: str, example: str) -> dict[str, Path]:
+    named = {}
+    for item in items:
+        if "=" not in item:
+            raise click.BadParameter(f"expected NAME={example}, got {item!r}", param_hint=option)
+        name, path = item.split("=", 1)
+        named[name] = Path(path)
+    return named
 
 
 def _print_metrics(metrics: dict) -> None:

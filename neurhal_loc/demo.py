@@ -12,7 +12,7 @@ from .data import load_dataset
 from .data.synthetic import SceneConfig, SyntheticScene
 from .evaluation import run_evaluation
 from .localize import LocalizeOptions, localize_queries
-from .match import match_pairs, match_pairs_local
+from .match import features_path_for, match_pairs, match_pairs_local
 from .matchers import MatcherSpec
 from .pairs import overlap_bin_pairs, overlap_frame_step, read_pairs, write_pairs
 from .plots import pair_figure
@@ -62,11 +62,13 @@ def compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None = None
     match_pairs(ds, ds, pairs, out / "maps.h5", weights)
     runs = [("NeurHal+NRE", LocalizeOptions("nre", p3p_iterations), out / "maps.h5"),
             ("NeurHal+LO-RANSAC", LocalizeOptions("lo-ransac"), out / "maps.h5")]
+    matcher_files = {}
     for name in matchers:
         say(f"match: {name}")
         matches = out / f"matches-{name}.h5"
         match_pairs_local(ds, ds, pairs, matches, _local_matcher(name))
         runs.append((f"{MATCHER_NAMES[name]}+LO-RANSAC", LocalizeOptions("lo-ransac", matches=matches), None))
+        matcher_files[MATCHER_NAMES[name]] = (matches, features_path_for(matches))
     runs.append(("identity", LocalizeOptions("identity"), None))
     results = {}
     for name, options, maps in runs:
@@ -75,7 +77,7 @@ def compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None = None
         localize_queries(ds, ds, pairs, path, maps, options)
         results[name] = path
     say("evaluate")
-    metrics = run_evaluation(ds, pairs, pairs_path, results, out / "report", maps=out / "maps.h5")
+    metrics = run_evaluation(ds, pairs, pairs_path, results, out / "report", maps=out / "maps.h5", matches=matcher_files)
     with MapsReader(out / "maps.h5") as reader:
         q, r = reader.pairs[0]
         figure = pair_figure(reader.read(q, r), ds[r], ds[q], out / "report" / "qualitative.png")

@@ -192,6 +192,21 @@ def write_report(metrics: dict, plots: list[Path], out_dir: Path) -> Path:
             if t:
                 lines.append(f"| {task} | {t['keypoints']} | {t['nre_mean']:.2f} | {t['nre_median']:.2f} | {t['uniform_nre']:.2f} | "
                              f"{t['argmax_px_mean']:.1f} | {t['random_px_mean']:.1f} |")
+    matchers = metrics.get("matcher_correspondences")
+    if matchers:
+        right = next(iter(matchers.values()))["right_px"]
+        lines += ["", "Local matchers on the same pairs, per task of the reference keypoints: share matched, median "
+                  f"error of the matches (px) and share of them within {right:g} px of where the keypoint's 3D point "
+                  "projects (for an inpainted keypoint that pixel shows the occluder; an outpainted one has no such "
+                  "pixel, so its matches are all wrong)", "",
+                  "| matcher | task | keypoints | matched | median error (px) | right |", "|---|---|---|---|---|---|"]
+        for name, m in matchers.items():
+            for task, t in m["tasks"].items():
+                if t["keypoints"]:
+                    share = "-" if t["matched_share"] is None else f"{100 * t['matched_share']:.1f}%"
+                    med = "-" if t["error_px_median"] is None else f"{t['error_px_median']:.1f}"
+                    ok = "-" if t["right_share"] is None else f"{100 * t['right_share']:.0f}%"
+                    lines.append(f"| {name} | {task} | {t['keypoints']} | {share} | {med} | {ok} |")
     lines += [""] + [f"![{p.stem}]({p.name})" for p in plots]
     path = out_dir / "report.md"
     path.write_text("\n".join(lines) + "\n")
@@ -241,14 +256,83 @@ def hallucination_metrics(dataset: Dataset, pairs: list[tuple[str, str]], maps: 
     return {"pairs": used, "tasks": stats.summary() if stats else {}}
 
 
+MATCH_RIGHT_PX = 8.0  # a local match within this many query pixels of the true correspondent is right
+
+
+def matcher_correspondence_metrics(dataset: Dataset, pairs: list[tuple[str, str]], matches: Path,
+                                   features: Path) -> dict:
+    """The argmax analysis of the paper's Fig. 3 for a local matcher, on the same pairs: per task of
+    the reference keypoints (identified / inpainted / outpainted), the share of them matched and
+    the matches' error against the projection of the keypoint's 3D point (query pixels; a match
+    there is a right 2D-3D constraint even when an occluder is what it shows). An outpainted
+    keypoint projects outside the image: a local matcher can only match it wrongly. Pairs
+    without matches in the file, or whose query has no depth, are skipped."""
+    from .covisibility import Label, label_keypoints
+    from .geometry import relative_pose, warp
+    from .stores.matches import read_keypoints, read_matches
+
+    counts = {label: 0 for label in Label}
+    errors: dict = {label: [] for label in Label}
+    used = 0
+    for q, r in pairs:
+        if q not in dataset or r not in dataset or not dataset[q].has_depth or not dataset[r].has_depth:
+            continue
+        try:
+            kq, kr, _ = read_matches(matches, features, q, r)
+            all_kr = read_keypoints(features, r)
+        except DatasetError:
+            continue  # not matched (a failed pair): nothing to measure
+        ref, query = dataset[r], dataset[q]
+        T = relative_pose(query.cam_from_world, ref.cam_from_world)
+        depth = ref.load_depth()
+        query_depth, query_K = query.load_depth(ref.image_size), query.intrinsics(ref.image_size)
+
+        def with_depth(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            ix = np.clip(np.rint(points[:, 0]), 0, ref.image_size[0] - 1).astype(int)
+            iy = np.clip(np.rint(points[:, 1]), 0, ref.image_size[1] - 1).astype(int)
+            d = depth[iy, ix]
+            ok = np.isfinite(d) & (d > 0)
+            return np.stack([ix, iy], 1)[ok].astype(np.float64), d[ok], ok
+
+        pixels, _, _ = with_depth(all_kr)
+        all_labels = label_keypoints(pixels, depth, ref.K, query_depth, query_K, T) if len(pixels) else np.zeros(0)
+        for label in Label:
+            counts[label] += int((all_labels == label).sum())
+        pixels, d, ok = with_depth(kr)
+        if len(pixels):
+            labels = label_keypoints(pixels, depth, ref.K, query_depth, query_K, T)
+            uv, z = warp(kr[ok].astype(np.float64), d, ref.K, query.K, T)
+            err = np.linalg.norm(uv - kq[ok], axis=1)
+            err[~(z > 1e-6)] = np.inf  # behind the query camera: no correspondent at all
+            for label in Label:
+                errors[label].append(err[labels == label])
+        used += 1
+    tasks = {}
+    for label in Label:
+        err = np.concatenate(errors[label]) if errors[label] else np.zeros(0)
+        tasks[label.name.lower()] = {
+            "keypoints": counts[label],
+            "matched": int(err.size),
+            "matched_share": float(err.size / counts[label]) if counts[label] else None,
+            "error_px_median": float(np.median(err)) if err.size else None,
+            "right_share": float((err <= MATCH_RIGHT_PX).mean()) if err.size else None,
+        }
+    return {"pairs": used, "right_px": MATCH_RIGHT_PX, "tasks": tasks}
+
+
 def run_evaluation(dataset: Dataset, pairs: list[tuple[str, str]], pairs_path: Path, results: dict[str, Path], out_dir: Path,
-                   maps: Path | None = None) -> dict:
+                   maps: Path | None = None, matches: dict[str, tuple[Path, Path]] | None = None) -> dict:
+    """``matches``: method name -> (matches.h5, features.h5) of local matchers, for their per-task
+    correspondence metrics beside NeurHal's maps."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = evaluate_methods(dataset, pairs, Path(pairs_path), results)
     metrics = compute_metrics(rows)
     if maps is not None:
         metrics["hallucination"] = hallucination_metrics(dataset, pairs, Path(maps))
+    if matches:
+        metrics["matcher_correspondences"] = {name: matcher_correspondence_metrics(dataset, pairs, Path(m), Path(f))
+                                              for name, (m, f) in matches.items()}
     write_per_query(rows, out_dir / "per_query.csv")
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
     plots = plot_curves(metrics, out_dir)

@@ -19,6 +19,11 @@ def test_demo_small(tmp_path, tiny_weights):
     assert all(name in report for name in metrics["methods"])
     assert (out / "report" / "qualitative.png").stat().st_size > 10_000
     assert metrics["hallucination"]["pairs"] == 5 and "identified" in metrics["hallucination"]["tasks"]
+    sift = metrics["matcher_correspondences"]["SIFT"]["tasks"]  # the local matcher on the same pairs
+    assert sift["identified"]["matched"] > 0 and sift["identified"]["right_share"] > 0.5, sift
+    outpainted = sift["outpainted"]["right_share"]
+    assert outpainted is None or outpainted < 0.1, sift  # nothing to find in view (but the image border)
+    assert "Local matchers on the same pairs" in report
     # a second run resumes: nothing is redone, the same report comes back
     again = CliRunner().invoke(main, ["demo", "--output", str(out), "--weights", str(tiny_weights), "--frames", "12",
                                       "--size", "160x120", "--pairs", "5"])

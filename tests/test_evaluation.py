@@ -69,3 +69,35 @@ def test_malformed_results_line_is_named(tmp_path):
     bad.write_text("img.png 1 0 0 0 0 0 0\nimg2.png 1 0 0\n")
     with pytest.raises(DatasetError, match="r.txt: line 2 is not 'name qw qx qy qz tx ty tz'"):
         read_results(bad)
+
+
+def test_local_matcher_correspondences_per_task_are_exact(small_scene_dir, tmp_path):
+    from neurhal_loc.covisibility import Label, label_keypoints
+    from neurhal_loc.evaluation import matcher_correspondence_metrics
+    from neurhal_loc.geometry import relative_pose, warp
+    from neurhal_loc.stores.matches import FeatureMatchWriter
+
+    ds = load_dataset(small_scene_dir)
+    q, r = ds.names[0], ds.names[1]
+    ref, query = ds[r], ds[q]
+    T = relative_pose(query.cam_from_world, ref.cam_from_world)
+    grid = np.stack(np.meshgrid(np.arange(8, 160, 16), np.arange(8, 120, 16)), -1).reshape(-1, 2).astype(np.float64)
+    depth = ref.load_depth()
+    labels = label_keypoints(grid, depth, ref.K, query.load_depth(ref.image_size), query.intrinsics(ref.image_size), T)
+    kr = grid[labels == Label.IDENTIFIED][:5]  # five reference keypoints visible in the query
+    assert len(kr) == 5
+    uv, _ = warp(kr, depth[kr[:, 1].astype(int), kr[:, 0].astype(int)], ref.K, query.K, T)
+    kq = uv[:3] + np.array([[0.0, 0.0], [3.0, 4.0], [20.0, 0.0]])  # matches 5 px and 20 px off but the first
+    writer = FeatureMatchWriter(tmp_path / "m-features.h5", tmp_path / "m.h5")
+    writer.write_features(q, kq, np.ones(3), np.zeros((3, 4)), query.image_size)
+    writer.write_features(r, kr, np.ones(5), np.zeros((5, 4)), ref.image_size)
+    writer.write_matches(q, r, np.array([0, 1, 2], np.int32), np.ones(3, np.float32))  # query keypoint i <-> reference i
+    writer.close()
+    m = matcher_correspondence_metrics(ds, [(q, r), (ds.names[2], r)], tmp_path / "m.h5", tmp_path / "m-features.h5")
+    assert m["pairs"] == 1  # the second pair has no matches in the file: skipped
+    identified = m["tasks"]["identified"]
+    assert identified["keypoints"] == 5 and identified["matched"] == 3
+    assert identified["matched_share"] == pytest.approx(0.6)
+    assert identified["error_px_median"] == pytest.approx(5.0, abs=1e-4)
+    assert identified["right_share"] == pytest.approx(2 / 3)  # within 8 px: 0 and 5 px, not 20
+    assert m["tasks"]["outpainted"]["keypoints"] == 0 and m["tasks"]["outpainted"]["matched_share"] is None
