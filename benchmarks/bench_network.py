@@ -3,7 +3,7 @@ naive attention baseline (dense softmax(g QK^T) V) measured in the same run.
 
 Each configuration runs in its own subprocess so that peak RSS is its own.
 
-    python benchmarks/bench_network.py [--quick] [--weights PATH]
+    python benchmarks/bench_network.py [--quick] [--no-bf16] [--weights PATH]
 """
 
 from __future__ import annotations
@@ -59,6 +59,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="320x240 only")
     parser.add_argument("--weights", default=None, help="a checkpoint (default: the paper configuration, random weights)")
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--no-bf16", action="store_true", help="skip bfloat16 autocast (emulated, so very slow, on CPUs "
+                        "without AVX512-BF16/AMX)")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -67,7 +69,8 @@ def main() -> None:
     configs = CONFIGS[1:] if args.quick else CONFIGS
     rows = []
     for w, h, n in configs:
-        for dtype, attention in [("fp32", "sdpa"), ("bf16", "sdpa"), ("fp32", "naive")]:
+        runs = [("fp32", "sdpa"), ("bf16", "sdpa"), ("fp32", "naive")]
+        for dtype, attention in [r for r in runs if not (args.no_bf16 and r[0] == "bf16")]:
             child = json.dumps({"width": w, "height": h, "keypoints": n, "dtype": dtype, "attention": attention,
                                 "weights": args.weights, "repeats": args.repeats})
             out = subprocess.run([sys.executable, __file__, "--child", child], capture_output=True, text=True)
