@@ -531,11 +531,13 @@ def import_hloc_cmd(hloc_features, hloc_matches, **kw) -> None:
 @click.option("--ransac-threshold", type=float, default=None,
               help="LO-RANSAC max error (px); default 12 px on --matches, 1.5 map cells on NeurHal's argmax.")
 @click.option("--min-inliers", type=int, default=12, show_default=True, help="LO-RANSAC: fewer inliers is a failure.")
+@click.option("--min-inlier-ratio", type=float, default=None,
+              help="LO-RANSAC: a smaller share of inliers is a failure (default 0.2 on NeurHal's argmax, none on --matches).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @_executor_options
 def localize_command(dataset_root, references_root, queries_root, query_intrinsics, pairs_path, maps_path, matches_path,
                      features_path, estimator, output, iterations, min_support, min_support_fraction, ransac_start,
-                     ransac_threshold, min_inliers, seed,
+                     ransac_threshold, min_inliers, min_inlier_ratio, seed,
                      executor, workers, address, max_attempts) -> None:
     """Estimate each query's pose; resumes an interrupted run."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -548,7 +550,7 @@ def localize_command(dataset_root, references_root, queries_root, query_intrinsi
     pairs = read_pairs(pairs_path)
     options = LocalizeOptions(estimator, iterations, min_support=min_support, min_support_fraction=min_support_fraction,
                               ransac_max_error_px=ransac_threshold,
-                              ransac_min_inliers=min_inliers, seed=seed, ransac_start=ransac_start, matches=matches_path,
+                              ransac_min_inliers=min_inliers, ransac_min_inlier_ratio=min_inlier_ratio, seed=seed, ransac_start=ransac_start, matches=matches_path,
                               features=features_path)
     with Progress(TextColumn(f"[bold]localize ({estimator})"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console) as bar:

@@ -34,6 +34,12 @@ ESTIMATORS = ("nre", "lo-ransac", "identity")
 DEFAULT_MIN_SUPPORT = 12
 DEFAULT_MIN_SUPPORT_FRACTION = 0.3
 ARGMAX_THRESHOLD_CELLS = 1.5  # LO-RANSAC on NeurHal's argmax: threshold in map cells
+# LO-RANSAC on NeurHal's argmax (every keypoint gives a correspondence, most of them wrong when the
+# maps are diffuse): a pose needs this share of inliers. With the shipped weights 0.2 kept all 79
+# right poses of 150 HoloLens queries and failed 37 of the 71 wrong ones; on the demo scene it kept
+# 14 of 15 right and failed 10 of 15 wrong. Local-feature matches have no such default: their
+# matcher already drops unmatched keypoints.
+DEFAULT_ARGMAX_MIN_INLIER_RATIO = 0.2
 
 
 @dataclass
@@ -45,6 +51,7 @@ class LocalizeOptions:
     min_support_fraction: float = DEFAULT_MIN_SUPPORT_FRACTION
     ransac_max_error_px: float | None = None  # default: 12 px on local features, 1.5 map cells on NeurHal argmax
     ransac_min_inliers: int = DEFAULT_MIN_INLIERS
+    ransac_min_inlier_ratio: float | None = None  # default: 0.2 on NeurHal argmax, none on local-feature matches
     seed: int = 0
     # NRE: also refine from the LO-RANSAC pose on the maps' argmax and keep the lower NRE. Off by
     # default: with the shipped weights it changed recall by +1 query of 150 (HoloLens) and -1 of 30
@@ -208,11 +215,9 @@ def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estima
                           "rejected_pose": [round(v, 8) for v in pose_vector(result.cam_from_world)]}
         return result.cam_from_world, {**details, "status": "ok"}
     result, threshold = _argmax_ransac(pair_maps, frames, query, options)
-    details["threshold_px"] = round(threshold, 3)
-    details.update(inliers=result.inliers, correspondences=result.correspondences, timings={"total_s": round(result.seconds, 4)})
-    if result.cam_from_world is None:
-        return None, {**details, "status": "failed", "reason": result.status}
-    return result.cam_from_world, {**details, "status": "ok"}
+    details.update(threshold_px=round(threshold, 3), timings={"total_s": round(result.seconds, 4)})
+    min_ratio = options.ransac_min_inlier_ratio
+    return _ransac_outcome(result, details, DEFAULT_ARGMAX_MIN_INLIER_RATIO if min_ratio is None else min_ratio)
 
 
 def _argmax_ransac(pair_maps: list[PairMaps], frames: list, query, options: LocalizeOptions):
@@ -267,8 +272,19 @@ def _localize_from_matches(q, query, refs, ref_frames, options):
         raise DatasetError(options.matches, f"has no matches for query {q}")
     result = estimate_pose(np.concatenate(pts2d), np.concatenate(pts3d), query.K, query.image_size,
                            options.ransac_max_error_px or DEFAULT_MAX_ERROR_PX, options.ransac_min_inliers, options.seed)
-    details = {"references_used": used, "inliers": result.inliers, "correspondences": result.correspondences,
-               "timings": {"total_s": round(result.seconds, 4)}}
+    details = {"references_used": used, "timings": {"total_s": round(result.seconds, 4)}}
+    return _ransac_outcome(result, details, options.ransac_min_inlier_ratio or 0.0)
+
+
+def _ransac_outcome(result, details: dict, min_inlier_ratio: float) -> tuple[np.ndarray | None, dict]:
+    """The pose and record of a LO-RANSAC run; too small a share of inliers is a failure, its pose kept
+    in the record."""
+    ratio = result.inliers / max(result.correspondences, 1)
+    details = {**details, "inliers": result.inliers, "correspondences": result.correspondences,
+               "inlier_ratio": round(ratio, 4)}
     if result.cam_from_world is None:
         return None, {**details, "status": "failed", "reason": result.status}
+    if ratio < min_inlier_ratio:
+        return None, {**details, "status": "failed", "reason": f"low inlier share ({ratio:.3f} < {min_inlier_ratio:g})",
+                      "rejected_pose": [round(v, 8) for v in pose_vector(result.cam_from_world)]}
     return result.cam_from_world, {**details, "status": "ok"}

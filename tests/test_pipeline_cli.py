@@ -49,4 +49,5 @@ def test_localize_command_defaults_are_the_library_defaults():
     assert params["min_support_fraction"] == library.min_support_fraction
     assert params["ransac_start"] == library.ransac_start
     assert params["min_inliers"] == library.ransac_min_inliers
+    assert params["min_inlier_ratio"] == library.ransac_min_inlier_ratio
     assert params["seed"] == library.seed

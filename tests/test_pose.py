@@ -124,19 +124,22 @@ def test_an_extra_start_is_refined_and_wins_when_p3p_has_nothing(scene, PAIRS, t
     assert NREEstimator(iterations=0).estimate(corr).status == "p3p found no pose"
 
 
-def test_wrong_maps_do_not_give_a_confident_wrong_pose(scene, PAIRS, tmp_path):
+@pytest.mark.parametrize("estimator", ["nre", "lo-ransac"])
+def test_wrong_maps_do_not_give_a_confident_wrong_pose(scene, PAIRS, tmp_path, estimator):
     store = write_oracle_store(scene, PAIRS, tmp_path / "maps.h5", wrong=True, seed=2)
     out = tmp_path / "results.txt"
-    localize_queries(scene, scene, PAIRS, out, store, LocalizeOptions("nre", p3p_iterations=1000))
+    localize_queries(scene, scene, PAIRS, out, store, LocalizeOptions(estimator, p3p_iterations=1000))
     records = {json.loads(l)["query"]: json.loads(l) for l in records_path(out).read_text().splitlines()}
     poses = read_results(out)
     for q, _ in PAIRS:
         if records[q]["status"] == "ok":  # if a pose is given at all, it is not a confident wrong one
             rot, trans = pose_errors(poses[q], scene[q].cam_from_world)
             assert rot < 5 and trans < 0.2, records[q]
-        else:
+        elif estimator == "nre":
             assert "low support" in records[q]["reason"]
             assert len(records[q]["rejected_pose"]) == 7  # kept in the record: a looser threshold needs no rerun
+        else:  # LO-RANSAC on the argmax: too few inliers, or too small a share of them
+            assert "inlier" in records[q]["reason"], records[q]
 
 
 def test_ransac_fails_below_three_points_and_on_noise():
