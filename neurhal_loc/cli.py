@@ -65,12 +65,32 @@ class NeurhalGroup(click.Group):
             sys.exit(2)
 
 
+LAYOUT_CHOICE = click.Choice(["7scenes", "scannet", "tum", "dvmvs", "manifest"])
+
+
 @click.group(cls=NeurhalGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="neurhal-loc")
 @click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
-def main(verbose: int) -> None:
-    """neurhal-loc: relocalize low-overlap queries against RGB-D references."""
+@click.option("--layout", type=LAYOUT_CHOICE, default=None,
+              help="Layout of the RGB-D datasets the command reads (default: detected).")
+@click.option("--intrinsics", default=None, metavar="FX,FY,CX,CY",
+              help="Intrinsics overriding the RGB-D datasets' own (7-Scenes ships none: 585,585,320,240).")
+@click.pass_context
+def main(ctx: click.Context, verbose: int, layout: str | None, intrinsics: str | None) -> None:
+    """neurhal-loc: relocalize low-overlap queries against RGB-D references.
+
+    --layout and --intrinsics go before the command (neurhal-loc --intrinsics 585,585,320,240 match ...)
+    and apply to every RGB-D dataset it reads."""
     _setup_logging(verbose)
+    ctx.obj = {"layout": layout, "intrinsics": _parse_intrinsics(intrinsics)}
+
+
+def _load_dataset(root: Path):
+    """An RGB-D dataset, read with the --layout and --intrinsics given before the command."""
+    from .data import load_dataset
+
+    given = click.get_current_context().find_root().obj or {}
+    return load_dataset(root, given.get("layout"), given.get("intrinsics"))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -80,9 +100,6 @@ def main(verbose: int) -> None:
 @main.group()
 def dataset() -> None:
     """Inspect RGB-D datasets and make synthetic ones."""
-
-
-LAYOUT_CHOICE = click.Choice(["7scenes", "scannet", "tum", "dvmvs", "manifest"])
 
 
 @dataset.command("info")
@@ -100,7 +117,8 @@ def dataset_info(root: Path, layout, intrinsics, max_frames, overlap_size, as_js
     from .data import load_dataset
     from .data.inspect import inspect_dataset
 
-    ds = load_dataset(root, layout, _parse_intrinsics(intrinsics))
+    given = click.get_current_context().find_root().obj or {}  # as before the command, unless given here
+    ds = load_dataset(root, layout or given.get("layout"), _parse_intrinsics(intrinsics) or given.get("intrinsics"))
     report = inspect_dataset(ds, max_frames)
     histogram = _overlap_histogram(ds, _parse_size(overlap_size)) if overlap_size else None
     if as_json:
@@ -222,11 +240,10 @@ def _read_name_list(path: Path | None) -> list[str] | None:
 
 
 def _select_frames(dataset_root, queries_root, query_prefix, reference_prefix, query_list, reference_list, frame_step):
-    from .data import load_dataset
     from .pairs import select_names
 
-    refs = load_dataset(dataset_root)
-    qds = load_dataset(queries_root) if queries_root else refs
+    refs = _load_dataset(dataset_root)
+    qds = _load_dataset(queries_root) if queries_root else refs
     qnames = select_names(qds.names, query_prefix, _read_name_list(query_list))
     rnames = select_names(refs.names, reference_prefix, _read_name_list(reference_list))
     if not qnames:
@@ -422,17 +439,17 @@ def match_command(dataset_root, references_root, queries_root, query_intrinsics,
 
 
 def _reference_and_query_sets(dataset_root, references_root, queries_root, query_intrinsics):
-    from .data import load_dataset, load_queries
+    from .data import load_queries
 
     if dataset_root is not None:
         if references_root or queries_root:
             raise click.UsageError("use either --dataset or --references/--queries")
-        ds = load_dataset(dataset_root)
+        ds = _load_dataset(dataset_root)
         return ds, ds
     if references_root is None or queries_root is None:
         raise click.UsageError("give --dataset, or both --references and --queries")
-    references = load_dataset(references_root)
-    queries = load_queries(queries_root, query_intrinsics) if query_intrinsics else load_dataset(queries_root)
+    references = _load_dataset(references_root)
+    queries = load_queries(queries_root, query_intrinsics) if query_intrinsics else _load_dataset(queries_root)
     return references, queries
 
 
@@ -582,7 +599,6 @@ def localize_command(dataset_root, references_root, queries_root, query_intrinsi
 @click.option("--output-dir", required=True, type=click.Path(path_type=Path))
 def evaluate_command(dataset_root, pairs_path, results, maps_path, matches, output_dir) -> None:
     """Recall of correct poses by overlap, median errors and the worst-25% analysis, methods side by side."""
-    from .data import load_dataset
     from .evaluation import run_evaluation
     from .pairs import read_pairs
 
@@ -594,7 +610,7 @@ def evaluate_command(dataset_root, pairs_path, results, maps_path, matches, outp
         for needed in (path, features):
             if not needed.is_file():
                 raise DatasetError(needed, "missing (given by --matches)")
-    metrics = run_evaluation(load_dataset(dataset_root), read_pairs(pairs_path), pairs_path, named, output_dir, maps_path,
+    metrics = run_evaluation(_load_dataset(dataset_root), read_pairs(pairs_path), pairs_path, named, output_dir, maps_path,
                              matchers)
     _print_metrics(metrics)
     console.print(f"report: {Path(output_dir) / 'report.md'}", highlight=False)
@@ -641,7 +657,9 @@ def demo_command(dataset_root, output, weights, n_pairs, frames, size) -> None:
 
     config = DemoConfig(frames=frames, size=_parse_size(size), pairs=n_pairs)
     started = time.perf_counter()
-    result = run_demo(output, dataset_root, weights, config, say=lambda m: console.print(f"[bold cyan]>[/] {m}", highlight=False))
+    given = click.get_current_context().find_root().obj or {}
+    result = run_demo(output, dataset_root, weights, config, say=lambda m: console.print(f"[bold cyan]>[/] {m}", highlight=False),
+                      layout=given.get("layout"), intrinsics=given.get("intrinsics"))
     _print_metrics(result["metrics"])
     console.print(f"report: {result['report']}\nqualitative figure: {result['figure']}\n"
                   f"({time.perf_counter() - started:.0f} s)", highlight=False)
@@ -662,12 +680,11 @@ def maps_group() -> None:
 @click.option("--output", type=click.Path(path_type=Path), default=Path("pair.png"), show_default=True)
 def maps_show(maps_path, query, reference, dataset_root, queries_root, keypoints, output) -> None:
     """Render the qualitative figure of pair QUERY REFERENCE (PNG)."""
-    from .data import load_dataset
     from .plots import pair_figure
     from .stores.maps import MapsReader
 
-    refs = load_dataset(dataset_root)
-    qds = load_dataset(queries_root) if queries_root else refs
+    refs = _load_dataset(dataset_root)
+    qds = _load_dataset(queries_root) if queries_root else refs
     with MapsReader(maps_path) as reader:
         pm = reader.read(query, reference)
     picks = [int(k) for k in keypoints.split(",")] if keypoints else None
@@ -745,7 +762,6 @@ def model_validate(datasets, weights, size, pairs, overlap, seed, output) -> Non
     """Per-task NRE and argmax error of a checkpoint on DATASETS (the paper's Fig. 3 figures)."""
     import json
 
-    from .data import load_dataset
     from .model.validation import validate_on_dataset
     from .model.weights import load_model
 
@@ -753,7 +769,7 @@ def model_validate(datasets, weights, size, pairs, overlap, seed, output) -> Non
     lo, hi = (float(v) for v in overlap.split(","))
     results = {"weights": meta, "datasets": {}}
     for root in datasets:
-        ds = load_dataset(root)
+        ds = _load_dataset(root)
         image_size = _parse_size(size) if size else _network_size(ds.frames[0].image_size, meta)
         with console.status(f"validating on {root} at {image_size[0]}x{image_size[1]}"):
             res = validate_on_dataset(net, ds, image_size, pairs, (lo, hi), seed)

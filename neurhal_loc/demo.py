@@ -32,7 +32,9 @@ class DemoConfig:
 
 
 def run_demo(out: Path, dataset: Path | None = None, weights: Path | None = None, config: DemoConfig | None = None,
-             say: Callable[[str], None] = print) -> dict:
+             say: Callable[[str], None] = print, layout: str | None = None, intrinsics=None) -> dict:
+    """Every stage on ``dataset`` (read with ``layout`` and ``intrinsics`` when given), or on a synthetic
+    scene rendered into OUT/scene."""
     config = config or DemoConfig()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -42,7 +44,7 @@ def run_demo(out: Path, dataset: Path | None = None, weights: Path | None = None
             say(f"rendering a synthetic scene ({config.frames} frames, {config.size[0]}x{config.size[1]}) into {dataset}")
             SyntheticScene.generate(config.seed, SceneConfig(frames=config.frames, width=config.size[0],
                                                              height=config.size[1])).write(dataset)
-    ds = load_dataset(dataset)
+    ds = load_dataset(dataset, layout, intrinsics)
     pairs_path = out / "pairs.txt"
     if not pairs_path.exists():
         say(f"sampling {config.pairs} pairs with overlap {DEMO_BINS[0]:.0%}-{DEMO_BINS[-1]:.0%}")

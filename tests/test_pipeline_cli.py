@@ -51,3 +51,25 @@ def test_localize_command_defaults_are_the_library_defaults():
     assert params["min_inliers"] == library.ransac_min_inliers
     assert params["min_inlier_ratio"] == library.ransac_min_inlier_ratio
     assert params["seed"] == library.seed
+
+
+def test_intrinsics_before_the_command_reach_every_dataset_it_reads(small_scene_dir, tmp_path):
+    """7-Scenes ships no intrinsics file: --intrinsics before the command stands in for it."""
+    import shutil
+
+    import numpy as np
+
+    scene = tmp_path / "chess"
+    shutil.copytree(small_scene_dir, scene)
+    K = np.loadtxt(scene / "camera-intrinsics.txt")
+    (scene / "camera-intrinsics.txt").unlink()
+    out = tmp_path / "pairs.txt"
+    refused = CliRunner().invoke(main, ["pairs", "exhaustive", "--dataset", str(scene), "--output", str(out)])
+    assert refused.exit_code == 2 and "intrinsics" in refused.output
+    given = f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
+    done = CliRunner().invoke(main, ["--intrinsics", given, "pairs", "exhaustive", "--dataset", str(scene),
+                                     "--query-prefix", "frame-000000", "--output", str(out)])
+    assert done.exit_code == 0, done.output
+    assert len(out.read_text().split("\n")) > 2
+    info = CliRunner().invoke(main, ["--intrinsics", given, "dataset", "info", str(scene), "--json"])
+    assert info.exit_code == 0, info.output

@@ -70,7 +70,8 @@ def read_sevenscenes(root: Path, intrinsics=None) -> Dataset:
             elif path is None:
                 raise DatasetError(
                     folder / "camera-intrinsics.txt",
-                    "missing intrinsics (7-Scenes ships none: pass them explicitly, e.g. 585,585,320,240)",
+                    "missing intrinsics (7-Scenes ships none: give them, e.g. "
+                    "neurhal-loc --intrinsics 585,585,320,240 COMMAND ..., or intrinsics=(fx, fy, cx, cy) to load_dataset)",
                 )
             else:
                 intrinsics_cache[folder] = checked_intrinsics(io.read_matrix(path, (3, 3), "intrinsics file"), path)
