@@ -85,12 +85,17 @@ def main(ctx: click.Context, verbose: int, layout: str | None, intrinsics: str |
     ctx.obj = {"layout": layout, "intrinsics": _parse_intrinsics(intrinsics)}
 
 
+def _dataset_options() -> tuple[str | None, tuple[float, ...] | None]:
+    """(layout, intrinsics) given before the command."""
+    given = click.get_current_context().find_root().obj or {}
+    return given.get("layout"), given.get("intrinsics")
+
+
 def _load_dataset(root: Path):
     """An RGB-D dataset, read with the --layout and --intrinsics given before the command."""
     from .data import load_dataset
 
-    given = click.get_current_context().find_root().obj or {}
-    return load_dataset(root, given.get("layout"), given.get("intrinsics"))
+    return load_dataset(root, *_dataset_options())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -117,8 +122,8 @@ def dataset_info(root: Path, layout, intrinsics, max_frames, overlap_size, as_js
     from .data import load_dataset
     from .data.inspect import inspect_dataset
 
-    given = click.get_current_context().find_root().obj or {}  # as before the command, unless given here
-    ds = load_dataset(root, layout or given.get("layout"), _parse_intrinsics(intrinsics) or given.get("intrinsics"))
+    given_layout, given_intrinsics = _dataset_options()  # as before the command, unless given here
+    ds = load_dataset(root, layout or given_layout, _parse_intrinsics(intrinsics) or given_intrinsics)
     report = inspect_dataset(ds, max_frames)
     histogram = _overlap_histogram(ds, _parse_size(overlap_size)) if overlap_size else None
     if as_json:
@@ -566,9 +571,9 @@ def localize_command(dataset_root, references_root, queries_root, query_intrinsi
     references, queries = _reference_and_query_sets(dataset_root, references_root, queries_root, query_intrinsics)
     pairs = read_pairs(pairs_path)
     options = LocalizeOptions(estimator, iterations, min_support=min_support, min_support_fraction=min_support_fraction,
-                              ransac_max_error_px=ransac_threshold,
-                              ransac_min_inliers=min_inliers, ransac_min_inlier_ratio=min_inlier_ratio, seed=seed, ransac_start=ransac_start, matches=matches_path,
-                              features=features_path)
+                              ransac_max_error_px=ransac_threshold, ransac_min_inliers=min_inliers,
+                              ransac_min_inlier_ratio=min_inlier_ratio, seed=seed, ransac_start=ransac_start,
+                              matches=matches_path, features=features_path)
     with Progress(TextColumn(f"[bold]localize ({estimator})"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console) as bar:
         task = bar.add_task("localize", total=None)
@@ -600,9 +605,8 @@ def localize_command(dataset_root, references_root, queries_root, query_intrinsi
 def evaluate_command(dataset_root, pairs_path, results, maps_path, matches, output_dir) -> None:
     """Recall of correct poses by overlap, median errors and the worst-25% analysis, methods side by side."""
     from .evaluation import run_evaluation
-    from .pairs import read_pairs
-
     from .match import features_path_for
+    from .pairs import read_pairs
 
     named = _named_paths(results, "--results", "results.txt")
     matchers = {name: (path, features_path_for(path)) for name, path in _named_paths(matches, "--matches", "matches.h5").items()}
@@ -657,9 +661,9 @@ def demo_command(dataset_root, output, weights, n_pairs, frames, size) -> None:
 
     config = DemoConfig(frames=frames, size=_parse_size(size), pairs=n_pairs)
     started = time.perf_counter()
-    given = click.get_current_context().find_root().obj or {}
+    layout, intrinsics = _dataset_options()
     result = run_demo(output, dataset_root, weights, config, say=lambda m: console.print(f"[bold cyan]>[/] {m}", highlight=False),
-                      layout=given.get("layout"), intrinsics=given.get("intrinsics"))
+                      layout=layout, intrinsics=intrinsics)
     _print_metrics(result["metrics"])
     console.print(f"report: {result['report']}\nqualitative figure: {result['figure']}\n"
                   f"({time.perf_counter() - started:.0f} s)", highlight=False)

@@ -285,27 +285,27 @@ def matcher_correspondence_metrics(dataset: Dataset, pairs: list[tuple[str, str]
         ref, query = dataset[r], dataset[q]
         T = relative_pose(query.cam_from_world, ref.cam_from_world)
         depth = ref.load_depth()
-        query_depth, query_K = query.load_depth(ref.image_size), query.intrinsics(ref.image_size)
-
-        def with_depth(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            ix = np.clip(np.rint(points[:, 0]), 0, ref.image_size[0] - 1).astype(int)
-            iy = np.clip(np.rint(points[:, 1]), 0, ref.image_size[1] - 1).astype(int)
-            d = depth[iy, ix]
-            ok = np.isfinite(d) & (d > 0)
-            return np.stack([ix, iy], 1)[ok].astype(np.float64), d[ok], ok
-
-        pixels, _, _ = with_depth(all_kr)
-        all_labels = label_keypoints(pixels, depth, ref.K, query_depth, query_K, T) if len(pixels) else np.zeros(0)
+        # every reference keypoint labelled once, at its pixel; a matched one is looked up by position
+        ix = np.clip(np.rint(all_kr[:, 0]), 0, ref.image_size[0] - 1).astype(int)
+        iy = np.clip(np.rint(all_kr[:, 1]), 0, ref.image_size[1] - 1).astype(int)
+        d = depth[iy, ix]
+        valid = np.isfinite(d) & (d > 0)
+        labels = np.full(len(all_kr), -1)
+        if valid.any():
+            labels[valid] = label_keypoints(np.stack([ix, iy], 1)[valid].astype(np.float64), depth, ref.K,
+                                            query.load_depth(ref.image_size), query.intrinsics(ref.image_size), T)
         for label in Label:
-            counts[label] += int((all_labels == label).sum())
-        pixels, d, ok = with_depth(kr)
-        if len(pixels):
-            labels = label_keypoints(pixels, depth, ref.K, query_depth, query_K, T)
-            uv, z = warp(kr[ok].astype(np.float64), d, ref.K, query.K, T)
-            err = np.linalg.norm(uv - kq[ok], axis=1)
+            counts[label] += int((labels == label).sum())
+        row = {tuple(p): i for i, p in enumerate(all_kr)}
+        matched = np.array([row[tuple(p)] for p in kr], int).reshape(-1)  # each match's reference keypoint
+        keep = valid[matched]
+        matched, kq = matched[keep], kq[keep]
+        if len(matched):
+            uv, z = warp(all_kr[matched].astype(np.float64), d[matched], ref.K, query.K, T)
+            err = np.linalg.norm(uv - kq, axis=1)
             err[~(z > 1e-6)] = np.inf  # behind the query camera: no correspondent at all
             for label in Label:
-                errors[label].append(err[labels == label])
+                errors[label].append(err[labels[matched] == label])
         used += 1
     tasks = {}
     for label in Label:

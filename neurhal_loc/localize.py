@@ -210,9 +210,8 @@ def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estima
         if result.cam_from_world is None:
             return None, {**details, "status": "failed", "reason": result.status}
         needed = max(options.min_support, int(np.ceil(options.min_support_fraction * result.keypoints)))
-        if result.support < needed:  # the pose stays in the record, so a looser threshold needs no rerun
-            return None, {**details, "status": "failed", "reason": f"low support ({result.support} < {needed} keypoints)",
-                          "rejected_pose": [round(v, 8) for v in pose_vector(result.cam_from_world)]}
+        if result.support < needed:
+            return _rejected(details, f"low support ({result.support} < {needed} keypoints)", result.cam_from_world)
         return result.cam_from_world, {**details, "status": "ok"}
     result, threshold = _argmax_ransac(pair_maps, frames, query, options)
     details.update(threshold_px=round(threshold, 3), timings={"total_s": round(result.seconds, 4)})
@@ -285,6 +284,12 @@ def _ransac_outcome(result, details: dict, min_inlier_ratio: float) -> tuple[np.
     if result.cam_from_world is None:
         return None, {**details, "status": "failed", "reason": result.status}
     if ratio < min_inlier_ratio:
-        return None, {**details, "status": "failed", "reason": f"low inlier share ({ratio:.3f} < {min_inlier_ratio:g})",
-                      "rejected_pose": [round(v, 8) for v in pose_vector(result.cam_from_world)]}
+        return _rejected(details, f"low inlier share ({ratio:.3f} < {min_inlier_ratio:g})", result.cam_from_world)
     return result.cam_from_world, {**details, "status": "ok"}
+
+
+def _rejected(details: dict, reason: str, cam_from_world: np.ndarray) -> tuple[None, dict]:
+    """A pose too weakly supported: a failure whose record keeps the pose, so that a looser threshold
+    needs no rerun."""
+    return None, {**details, "status": "failed", "reason": reason,
+                  "rejected_pose": [round(v, 8) for v in pose_vector(cam_from_world)]}

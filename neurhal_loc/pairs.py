@@ -20,12 +20,12 @@ DEFAULT_BINS = (0.02, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 # Overlap sampling scores every query against every reference; of a longer sequence, keep every
 # n-th frame so that about this many remain (consecutive video frames overlap almost fully anyway).
 OVERLAP_MAX_FRAMES = 800
+OVERLAP_DEPTH_SIZE_WIDTH = 160  # overlaps are scored at this depth width (same result as full size within 0.01)
 
 
 def overlap_frame_step(frames: int) -> int:
     """The smallest step that keeps at most about OVERLAP_MAX_FRAMES of ``frames``."""
     return max(1, -(-frames // OVERLAP_MAX_FRAMES))
-OVERLAP_DEPTH_SIZE_WIDTH = 160  # overlaps are scored at this depth width (same result as full size within 0.01)
 
 
 def overlap_path(pairs_path: str | Path) -> Path:

@@ -70,9 +70,10 @@ def compare_scenes(scenes: list[Scene], out: Path, pairs_per_scene: int, bins: l
                 print(f"{scene.name}: no pair with overlap in {bins[0]:.0%}-{bins[-1]:.0%}; skipped")
                 continue
             write_pairs(pairs_path, pairs, overlaps)
-        print(f"== {scene.name}: {len(read_pairs(pairs_path))} pairs")
+        pairs = read_pairs(pairs_path)
+        print(f"== {scene.name}: {len(pairs)} pairs")
         results = compare_methods(scene.dataset, scene_out, pairs_path, weights, matchers, p3p_iterations)["results"]
-        scene_rows = evaluate_methods(scene.dataset, read_pairs(pairs_path), pairs_path, results)
+        scene_rows = evaluate_methods(scene.dataset, pairs, pairs_path, results)  # its per-query rows, to pool
         for row in scene_rows:
             row.query = f"{scene.name}/{row.query}"
             row.references = [f"{scene.name}/{r}" for r in row.references]

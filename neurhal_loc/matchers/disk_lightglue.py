@@ -43,7 +43,7 @@ def _lightglue_modules() -> tuple[types.ModuleType, types.ModuleType]:
 class DiskLightGlueMatcher:
     name = "disk-lightglue"
 
-    def __init__(self, max_keypoints: int = 2048, device: str = "cpu"):
+    def __init__(self, max_keypoints: int = 2048):
         import torch
 
         disk, lightglue = _lightglue_modules()
