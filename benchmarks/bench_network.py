@@ -27,6 +27,7 @@ def run_one(width: int, height: int, keypoints: int, dtype: str, attention: str,
 
     import neurhal_loc.model.attention as attn
     from neurhal_loc.model.neurhal import NeurHal, NeurHalConfig
+    from neurhal_loc.model.precision import autocast
 
     if attention == "naive":
         def naive(q, k, v, chunk=0):
@@ -45,7 +46,7 @@ def run_one(width: int, height: int, keypoints: int, dtype: str, attention: str,
     kps = torch.rand(1, keypoints, 2) * torch.tensor([width - 1.0, height - 1.0])
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     times = []
-    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == "bf16"):
+    with torch.no_grad(), autocast(dtype, "cpu"):
         for _ in range(repeats + 1):
             t0 = time.perf_counter()
             model(src, tgt, kps, keypoint_chunk=400)
@@ -58,15 +59,21 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="320x240 only")
     parser.add_argument("--weights", default=None, help="a checkpoint (default: the paper configuration, random weights)")
-    parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--no-bf16", action="store_true", help="skip bfloat16 autocast (emulated, so very slow, on CPUs "
-                        "without AVX512-BF16/AMX)")
+    parser.add_argument("--repeats", type=int, default=4, help="timed runs after one warm-up; the fastest is kept")
+    parser.add_argument("--no-bf16", action="store_true", help="skip bfloat16 autocast (emulated, so about 20x slower, "
+                        "on CPUs without AMX/AVX512-BF16)")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         print(json.dumps(run_one(**json.loads(args.child))))
         return
     configs = CONFIGS[1:] if args.quick else CONFIGS
+    import torch
+
+    from neurhal_loc.model.precision import cpu_has_native_bf16, resolve_precision
+
+    print(f"native bfloat16 on this CPU: {'yes' if cpu_has_native_bf16() else 'no'}; match's --precision auto runs "
+          f"{resolve_precision('auto', 'cpu')}; threads: {torch.get_num_threads()}")
     rows = []
     for w, h, n in configs:
         runs = [("fp32", "sdpa"), ("bf16", "sdpa"), ("fp32", "naive")]

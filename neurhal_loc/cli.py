@@ -17,6 +17,7 @@ from rich.table import Table
 from . import __version__
 from .errors import DatasetError
 from .matchers import LOCAL_MATCHERS
+from .model.precision import PRECISIONS
 
 console = Console()
 logger = logging.getLogger("neurhal_loc")
@@ -390,6 +391,9 @@ def _executor(executor: str, workers: int, address: str | None, max_attempts: in
 @click.option("--grid-cell", type=int, default=8, show_default=True, help="Keypoint grid cell at the network size.")
 @click.option("--max-cells", type=int, default=256, show_default=True, help="Map cells kept per keypoint.")
 @click.option("--device", default="cpu", show_default=True)
+@click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True,
+              help="NeurHal: auto is bfloat16 autocast where the device runs it natively (CPUs with AMX or AVX512-BF16, "
+                   "recent GPUs; about 2x faster), else float32.")
 @click.option("--method", type=click.Choice(["neurhal", *LOCAL_MATCHERS]), default="neurhal", show_default=True,
               help="neurhal: maps.h5; a local matcher: hloc-layout matches.h5 (+ features.h5).")
 @click.option("--features", type=click.Path(path_type=Path), default=None,
@@ -400,7 +404,7 @@ def _executor(executor: str, workers: int, address: str | None, max_attempts: in
               help="NeurHal with --executor ray: each worker writes its own shard (OUTPUT.shards/), read with OUTPUT "
                    "as one store; 'maps merge OUTPUT' makes one file.")
 def match_command(dataset_root, references_root, queries_root, query_intrinsics, pairs_path, output, weights, resize,
-                  grid_cell, max_cells, device, method, features, max_keypoints, executor, workers, address,
+                  grid_cell, max_cells, device, precision, method, features, max_keypoints, executor, workers, address,
                   max_attempts, sharded) -> None:
     """NeurHal correspondence maps (maps.h5), or local-feature matches (matches.h5), for every pair."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -423,7 +427,7 @@ def match_command(dataset_root, references_root, queries_root, query_intrinsics,
         size = _parse_size(resize) if resize else None
         if method == "neurhal":
             summary = match_pairs(references, queries, pairs, output, weights, size, grid_cell, max_cells, device, progress,
-                                  run_on, sharded)
+                                  run_on, sharded, precision)
         else:
             if sharded:
                 raise click.UsageError("--sharded is for --method neurhal")
@@ -762,21 +766,26 @@ def model_params(dim: int, cross_layers: int) -> None:
 @click.option("--overlap", default="0.02,0.5", show_default=True, help="Overlap range of the pairs drawn.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--output", type=click.Path(path_type=Path), default=None, help="Write the figures as JSON here.")
-def model_validate(datasets, weights, size, pairs, overlap, seed, output) -> None:
+@click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True,
+              help="auto: bfloat16 autocast where the CPU runs it natively, else float32.")
+def model_validate(datasets, weights, size, pairs, overlap, seed, output, precision) -> None:
     """Per-task NRE and argmax error of a checkpoint on DATASETS (the paper's Fig. 3 figures)."""
     import json
 
     from .model.validation import validate_on_dataset
     from .model.weights import load_model
 
+    from .model.precision import resolve_precision
+
     net, meta = load_model(weights)
     lo, hi = (float(v) for v in overlap.split(","))
-    results = {"weights": meta, "datasets": {}}
+    precision = resolve_precision(precision, "cpu")
+    results = {"weights": meta, "precision": precision, "datasets": {}}
     for root in datasets:
         ds = _load_dataset(root)
         image_size = _parse_size(size) if size else _network_size(ds.frames[0].image_size, meta)
-        with console.status(f"validating on {root} at {image_size[0]}x{image_size[1]}"):
-            res = validate_on_dataset(net, ds, image_size, pairs, (lo, hi), seed)
+        with console.status(f"validating on {root} at {image_size[0]}x{image_size[1]} ({precision})"):
+            res = validate_on_dataset(net, ds, image_size, pairs, (lo, hi), seed, precision=precision)
         results["datasets"][str(root)] = res
         table = Table(title=f"{root}: {res['pairs']} pairs, overlap {lo:.2f}-{hi:.2f}, at {image_size[0]}x{image_size[1]}",
                       title_justify="left")

@@ -28,6 +28,7 @@ from .errors import DatasetError, StoreWriteError
 from .execution import ExecutorOptions, execute
 from .geometry import Size, scale_intrinsics
 from .matchers import MatcherSpec
+from .model.precision import autocast, resolve_precision
 from .model.weights import load_model
 from .stores.maps import (SETTINGS, EncodedPair, MapsReader, MapsWriter, encode_pair, names_to_pair, shard_files,
                           shards_dir)
@@ -147,12 +148,14 @@ def match_pairs(
     progress: Callable[[int, int], None] | None = None,
     executor: ExecutorOptions | None = None,
     sharded: bool = False,
+    precision: str = "auto",
 ) -> MatchSummary:
     """Write the maps of every (query, reference) pair into ``output``; returns what was done.
 
     ``sharded`` (Ray executor only): each worker writes its own store in OUTPUT.shards/ instead of
     sending its maps to this process, for when one writer would hold many workers back; readers
-    see the store and its shards as one, and ``merge_shards`` makes them one file."""
+    see the store and its shards as one, and ``merge_shards`` makes them one file. ``precision``: fp32, bf16
+    (autocast) or auto (bf16 where the device runs it natively; each worker asks its own hardware)."""
     model, meta = load_model(weights, device)
     stride = model.config.stride
     first_ref = references[pairs[0][1]] if pairs and pairs[0][1] in references else references.frames[0]
@@ -168,7 +171,8 @@ def match_pairs(
         "max_cells": max_cells,
         "grid_cell": grid_cell,
     }
-    worker = NeurHalPairWorker(references, queries, weights, size, grid_cell, max_cells, device, settings["log_omega"])
+    worker = NeurHalPairWorker(references, queries, weights, size, grid_cell, max_cells, device, settings["log_omega"],
+                               precision)
     if sharded:
         return _match_sharded(pairs, worker, Path(output), settings, executor, progress)
     if executor is None or executor.kind == "local":
@@ -226,9 +230,11 @@ class NeurHalPairWorker:
     dense maps). Picklable before its model is loaded; each worker loads the weights once."""
 
     def __init__(self, references: Dataset, queries: Dataset, weights, size: Size, grid_cell: int, max_cells: int,
-                 device: str, log_omega: float):
+                 device: str, log_omega: float, precision: str = "auto"):
         self.references, self.queries, self.weights = references, queries, weights
         self.size, self.grid_cell, self.max_cells, self.device, self.log_omega = size, grid_cell, max_cells, device, log_omega
+        resolve_precision(precision, device)  # a bad value fails here, before any work
+        self.precision = precision  # resolved where the model is loaded: a Ray worker asks its own hardware
         self.model = None
 
     def factory(self) -> "NeurHalPairWorker":
@@ -254,7 +260,8 @@ class NeurHalPairWorker:
         src = torch.from_numpy(ref.load_color(size)).permute(2, 0, 1)[None].float().div(255).to(self.device)
         tgt = torch.from_numpy(query.load_color(size)).permute(2, 0, 1)[None].float().div(255).to(self.device)
         kps = torch.from_numpy(points.astype(np.float32))[None].to(self.device)
-        log_maps = self.model(src, tgt, kps, keypoint_chunk=512)[0]
+        with autocast(resolve_precision(self.precision, self.device), self.device):
+            log_maps = self.model(src, tgt, kps, keypoint_chunk=512)[0]
         # keypoints back to reference pixels; K_C from query pixels through the network resize
         to_ref = np.linalg.inv(pixel_to_network(ref.image_size, size))
         keypoints = points @ to_ref[:2, :2].T + to_ref[:2, 2]

@@ -73,3 +73,29 @@ def test_intrinsics_before_the_command_reach_every_dataset_it_reads(small_scene_
     assert len(out.read_text().split("\n")) > 2
     info = CliRunner().invoke(main, ["--intrinsics", given, "dataset", "info", str(scene), "--json"])
     assert info.exit_code == 0, info.output
+
+
+def test_match_precision_bf16_stores_the_fp32_maps_within_rounding(small_scene_dir, tiny_weights, tmp_path):
+    import numpy as np
+
+    from neurhal_loc.data import load_dataset
+    from neurhal_loc.pairs import write_pairs
+
+    run = CliRunner().invoke
+    pairs = tmp_path / "pairs.txt"
+    names = [frame.name for frame in load_dataset(small_scene_dir).frames]
+    write_pairs(pairs, [(names[3], names[0]), (names[6], names[2])])
+    stores = {}
+    for precision in ("fp32", "bf16"):
+        stores[precision] = tmp_path / f"maps-{precision}.h5"
+        r = run(main, ["match", "--dataset", str(small_scene_dir), "--pairs", str(pairs), "--output",
+                       str(stores[precision]), "--weights", str(tiny_weights), "--resize", "96x72", "--precision", precision])
+        assert r.exit_code == 0, r.output
+    with MapsReader(stores["fp32"]) as a, MapsReader(stores["bf16"]) as b:
+        assert a.pairs == b.pairs and len(a.pairs) == 2
+        for q, ref in a.pairs:
+            fp32, bf16 = a.read(q, ref).dense_nll(), b.read(q, ref).dense_nll()
+            assert np.abs(fp32 - bf16).max() < 0.1  # nats, every cell (measured 0.02; the maps' head stays float32)
+    r = run(main, ["match", "--dataset", str(small_scene_dir), "--pairs", str(pairs), "--output", str(tmp_path / "x.h5"),
+                   "--weights", str(tiny_weights), "--precision", "fp16"])
+    assert r.exit_code == 2 and "fp16" in r.output

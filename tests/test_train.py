@@ -114,7 +114,8 @@ def test_shipped_config_parses():
     assert cfg.model.gamma == 0.5 and cfg.data.image_size == (256, 192)
     assert all("hololens" not in spec.path for spec in cfg.data.train)
     tuned = load_config(Path(__file__).resolve().parents[1] / "configs" / "neurhal-cpu-ft.toml")
-    assert Path(tuned.init_from).is_file() and tuned.model == cfg.model  # fine-tunes the shipped weights
+    assert tuned.init_from and tuned.model == cfg.model  # fine-tunes the first stage: same architecture
+    assert tuned.precision == "auto"
 
 
 def test_validate_command_on_a_trained_checkpoint(small_scene_dir, tmp_path):

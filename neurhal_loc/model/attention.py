@@ -14,7 +14,10 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
-GATE_CHUNK = 4096  # queries per chunk when computing the gate's max
+# Queries per chunk when computing the gate's max: small enough that a chunk's logits stay in the
+# CPU's caches (2x faster in bfloat16, 1.15x in float32, than chunks of 4,096 on the 19,200 queries
+# of a 640x480 target).
+GATE_CHUNK = 128
 
 
 def gated_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, chunk: int = GATE_CHUNK) -> torch.Tensor:
@@ -26,6 +29,13 @@ def gated_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, chunk: in
     )
     gate = torch.sigmoid(maxima * scale)
     return F.scaled_dot_product_attention(q * gate, k, v, scale=scale)
+
+
+def pooled_tokens(memory: torch.Tensor, pool: int) -> torch.Tensor:
+    """A 2D map (B, C, H, W), max-pooled with stride ``pool``, as tokens (B, M, C)."""
+    if pool > 1:
+        memory = F.max_pool2d(memory, pool, stride=pool, ceil_mode=True)
+    return memory.flatten(2).transpose(1, 2)
 
 
 class GatedAttentionLayer(nn.Module):
@@ -48,9 +58,10 @@ class GatedAttentionLayer(nn.Module):
         return x.view(B, N, self.heads, C // self.heads).transpose(1, 2)
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
-        if self.pool > 1:
-            memory = F.max_pool2d(memory, self.pool, stride=self.pool, ceil_mode=True)
-        mem = memory.flatten(2).transpose(1, 2)  # (B, M, C)
+        return self.attend(x, pooled_tokens(memory, self.pool))
+
+    def attend(self, x: torch.Tensor, mem: torch.Tensor) -> torch.Tensor:
+        """``forward`` on memory tokens already pooled (B, M, C): layers attending to one map pool it once."""
         out = gated_attention(self._split(self.q(x)), self._split(self.k(mem)), self._split(self.v(mem)))
         message = self.merge(out.transpose(1, 2).reshape(x.shape))
         return x + self.mlp(torch.cat([x, message], dim=-1))

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
-from .attention import GatedAttentionLayer
+from .attention import GatedAttentionLayer, pooled_tokens
 from .backbone import InceptionTrunk
 from .plane import MapPlane
 
@@ -91,7 +91,9 @@ class NeurHal(nn.Module):
         return MapPlane.for_image(target_size, self.config.stride, self.config.gamma)
 
     def features(self, images: torch.Tensor) -> torch.Tensor:
-        return self.compress(self.trunk(images))
+        # A channels-last input makes oneDNN run the whole trunk channels-last, 2x (float32) to 4x
+        # (bfloat16) faster on CPU; the attention layers want the default layout back.
+        return self.compress(self.trunk(images.contiguous(memory_format=torch.channels_last))).contiguous()
 
     def forward(
         self, source: torch.Tensor, target: torch.Tensor, keypoints: torch.Tensor, keypoint_chunk: int | None = None
@@ -123,15 +125,17 @@ class NeurHal(nn.Module):
         tokens_T = self.self_attention(H_T_pad.flatten(2).transpose(1, 2), H_T_pad)
         D_T_pad = tokens_T.transpose(1, 2).reshape(B, -1, hp, wp)
         desc = self.source_attention(desc, H_S)
+        memory_T = pooled_tokens(D_T_pad, self.config.pool)  # the same for the k layers: pooled once
         for layer in self.target_attention:
-            desc = layer(desc, D_T_pad)
+            desc = layer.attend(desc, memory_T)
 
+        # The maps in float32 even under bfloat16 autocast: their logits reach tens, where bfloat16's
+        # 8-bit mantissa would put errors of a tenth of a nat on every cell.
         scale = 1.0 / math.sqrt(self.config.dim)
         chunk = keypoint_chunk or desc.shape[1]
-        maps = [
-            torch.log_softmax((desc[:, i : i + chunk] @ tokens_T.transpose(1, 2)).float() * scale, dim=-1)
-            for i in range(0, desc.shape[1], chunk)
-        ]
+        with torch.autocast(desc.device.type, enabled=False):
+            desc, tokens_T = desc.float(), tokens_T.float().transpose(1, 2)
+            maps = [torch.log_softmax((desc[:, i : i + chunk] @ tokens_T) * scale, dim=-1) for i in range(0, desc.shape[1], chunk)]
         return torch.cat(maps, 1).view(B, -1, hp, wp)
 
 

@@ -13,6 +13,7 @@ from ..geometry import Size
 from ..train.data import PairSource, build_sample, collate
 from .metrics import MapStatistics
 from .neurhal import NeurHal
+from .precision import autocast
 
 
 @torch.no_grad()
@@ -25,10 +26,11 @@ def validate_on_dataset(
     seed: int = 0,
     max_keypoints: int = 400,
     cache_dir: Path | None = None,
+    precision: str = "fp32",
 ) -> dict:
     """Per-task statistics over ``pairs`` pairs drawn at random among those with overlap in range.
 
-    Errors are in pixels of the dataset's own resolution.
+    Errors are in pixels of the dataset's own resolution; ``precision`` is a resolved one (fp32 or bf16).
     """
     source = PairSource(dataset, overlap, cache_dir)
     rng = np.random.default_rng(seed)
@@ -41,6 +43,7 @@ def validate_on_dataset(
         sample = build_sample(source.frames[i], source.frames[j], image_size, plane, max_keypoints, rng,
                               overlap=source.overlaps[p])
         batch = {k: v.to(device) for k, v in collate([sample]).items()}
-        log_maps = model(batch["source"], batch["target"], batch["keypoints"])
+        with autocast(precision, device):
+            log_maps = model(batch["source"], batch["target"], batch["keypoints"])
         stats.add(log_maps, batch["cells"], batch["labels"], batch["valid"])
     return {"pairs": len(picks), "overlap": list(overlap), "image_size": list(image_size), "tasks": stats.summary()}

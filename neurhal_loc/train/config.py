@@ -10,6 +10,7 @@ from pathlib import Path
 
 from ..errors import DatasetError
 from ..model.neurhal import NeurHalConfig
+from ..model.precision import PRECISIONS
 
 
 @dataclass
@@ -52,6 +53,7 @@ class OptimConfig:
 class TrainConfig:
     seed: int = 0
     device: str = "auto"
+    precision: str = "auto"  # fp32 | bf16 (autocast; maps and loss in float32) | auto: bf16 where the device runs it natively
     checkpoint_every_steps: int = 50
     max_minutes: float | None = None  # stop (with a checkpoint) after this much wall time
     init_from: str | None = None  # start from this checkpoint's weights (fresh optimiser and schedule)
@@ -96,6 +98,8 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
     model = NeurHalConfig.from_dict(doc.pop("model", {}))
     optim = _build(OptimConfig, doc.pop("optim", {}), where)
     cfg = _build(TrainConfig, doc, where)
+    if cfg.precision not in PRECISIONS:
+        raise DatasetError(where, f"precision must be one of {', '.join(PRECISIONS)}, got {cfg.precision!r}")
     if cfg.init_from and not Path(cfg.init_from).is_absolute():
         cfg.init_from = str((base / cfg.init_from).resolve())
     cfg.model, cfg.data, cfg.optim = model, data_cfg, optim

@@ -21,6 +21,7 @@ from ..errors import DatasetError
 from ..model.loss import nre_loss
 from ..model.metrics import MapStatistics
 from ..model.neurhal import NeurHal
+from ..model.precision import autocast, resolve_precision
 from ..model.weights import load_model
 from .config import DatasetSpec, TrainConfig
 from .data import PairSampler, PairSource, collate
@@ -128,14 +129,15 @@ def _truncate_csv(path: Path, key: str, keep_at_most: float) -> None:
 
 
 @torch.no_grad()
-def validate(model: NeurHal, samples, device, batch_size: int) -> tuple[float, dict]:
+def validate(model: NeurHal, samples, device, batch_size: int, precision: str = "fp32") -> tuple[float, dict]:
     model.eval()
     plane = model.plane(samples[0].target.shape[1::-1])
     stats = MapStatistics(plane)
     losses, weights = [], []
     for i in range(0, len(samples), batch_size):
         batch = {k: v.to(device) for k, v in collate(samples[i : i + batch_size]).items()}
-        log_maps = model(batch["source"], batch["target"], batch["keypoints"])
+        with autocast(precision, device):
+            log_maps = model(batch["source"], batch["target"], batch["keypoints"])
         loss, n = nre_loss(log_maps, batch["cells"], batch["valid"])
         losses.append(float(loss) * n["used"])
         weights.append(n["used"])
@@ -188,6 +190,8 @@ def train(config: TrainConfig, output: Path, resume: bool = False, progress=None
     (output / "config.json").write_text(json.dumps(config.to_dict(), indent=1))
     torch.manual_seed(config.seed)
     device = resolve_device(config.device)
+    precision = resolve_precision(config.precision, device)
+    logger.info("training on %s in %s", device, precision)
     data, opt = config.data, config.optim
 
     model = NeurHal(config.model).to(device)
@@ -233,7 +237,8 @@ def train(config: TrainConfig, output: Path, resume: bool = False, progress=None
                 group["lr"] = lr
             t0 = time.perf_counter()
             batch = {k: v.to(device) for k, v in collate([sampler.sample(step, k) for k in range(opt.batch_size)]).items()}
-            log_maps = model(batch["source"], batch["target"], batch["keypoints"])
+            with autocast(precision, device):  # the maps come out float32, so the loss is float32
+                log_maps = model(batch["source"], batch["target"], batch["keypoints"])
             loss, n = nre_loss(log_maps, batch["cells"], batch["valid"])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -250,7 +255,7 @@ def train(config: TrainConfig, output: Path, resume: bool = False, progress=None
             end_of_epoch = state["step"] % opt.steps_per_epoch == 0
             out_of_time = config.max_minutes is not None and state["wall_s"] - wall_at_start > 60 * config.max_minutes
             if end_of_epoch and val_samples:
-                val_loss, tasks = validate(model, val_samples, device, opt.batch_size)
+                val_loss, tasks = validate(model, val_samples, device, opt.batch_size, precision)
                 done_epoch = state["step"] // opt.steps_per_epoch
                 vrow = {"epoch": done_epoch, "step": state["step"], "val_loss": val_loss}
                 for task, s in sorted(tasks.items()):
