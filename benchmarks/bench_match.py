@@ -1,6 +1,7 @@
 """match throughput and store size: NeurHal pairs/s and MB per pair in maps.h5, at 640x480 and
-320x240 network input, and the installed local matchers (XFeat, DISK+LightGlue) at 640x480, against
-SIFT matching (the baseline) on the same pairs in the same run.
+320x240 network input (float32, and bfloat16 where the CPU runs it natively), and the installed
+local matchers (XFeat, DISK+LightGlue) at 640x480, against SIFT matching (the baseline) on the
+same pairs in the same run.
 
     python benchmarks/bench_match.py [--pairs 6] [--weights PATH]   (default: the shipped weights)
 """
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import itertools
 import tempfile
 import time
 from pathlib import Path
@@ -18,6 +20,7 @@ from neurhal_loc.data.synthetic import SceneConfig, SyntheticScene
 from neurhal_loc.match import match_pairs, match_pairs_local
 from neurhal_loc.matchers import MatcherSpec
 from neurhal_loc.matchers.sift import SiftMatcher
+from neurhal_loc.model.precision import cpu_has_native_bf16
 from neurhal_loc.pairs import overlap_bin_pairs
 from neurhal_loc.stores.maps import MapsReader
 
@@ -45,16 +48,17 @@ def main() -> None:
             match_pairs_local(ds, ds, pairs, tmp / f"{name}.h5", matcher)
             rate = len(pairs) / (time.perf_counter() - t0)
             print(f"{name}: {rate:.2f} pairs/s; ratio to SIFT: {rate / sift_rate:.3f}x")
-        for size, cell in [((640, 480), 16), ((320, 240), 8)]:
-            out = tmp / f"maps-{size[0]}.h5"
+        precisions = ["fp32", "bf16"] if cpu_has_native_bf16() else ["fp32"]  # emulated bf16 is not worth timing
+        for (size, cell), precision in itertools.product([((640, 480), 16), ((320, 240), 8)], precisions):
+            out = tmp / f"maps-{size[0]}-{precision}.h5"
             t0 = time.perf_counter()
-            s = match_pairs(ds, ds, pairs, out, args.weights, network_size=size, grid_cell=cell)
+            s = match_pairs(ds, ds, pairs, out, args.weights, network_size=size, grid_cell=cell, precision=precision)
             rate = s.done / (time.perf_counter() - t0)
             with MapsReader(out) as r:
                 kps = sum(len(r.read(q, rr).keypoints) for q, rr in r.pairs) / len(r)
             mb = out.stat().st_size / 1e6 / s.done
-            print(f"NeurHal at {size[0]}x{size[1]} ({kps:.0f} keypoints/pair, grid {cell} px): {rate:.2f} pairs/s, "
-                  f"{mb:.2f} MB/pair in maps.h5; ratio to SIFT: {rate / sift_rate:.3f}x")
+            print(f"NeurHal at {size[0]}x{size[1]} {precision} ({kps:.0f} keypoints/pair, grid {cell} px): {rate:.2f} "
+                  f"pairs/s, {mb:.2f} MB/pair in maps.h5; ratio to SIFT: {rate / sift_rate:.3f}x")
 
 
 if __name__ == "__main__":

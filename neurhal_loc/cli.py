@@ -426,6 +426,10 @@ def match_command(dataset_root, references_root, queries_root, query_intrinsics,
 
         size = _parse_size(resize) if resize else None
         if method == "neurhal":
+            from .model.precision import resolve_precision
+
+            console.print(f"NeurHal on {device} in {resolve_precision(precision, device)} (--precision {precision})",
+                          highlight=False)
             summary = match_pairs(references, queries, pairs, output, weights, size, grid_cell, max_cells, device, progress,
                                   run_on, sharded, precision)
         else:
