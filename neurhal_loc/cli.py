@@ -725,10 +725,14 @@ def train_command(config_path: Path, output: Path, resume: bool) -> None:
     """Train NeurHal from random initialisation with the NRE loss."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+    from .model.precision import resolve_precision
     from .train.config import load_config
-    from .train.loop import train
+    from .train.loop import resolve_device, train
 
     config = load_config(config_path)
+    device = resolve_device(config.device)
+    console.print(f"training on {device} in {resolve_precision(config.precision, device)} (precision {config.precision!r})",
+                  highlight=False)
     columns = [TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                TimeRemainingColumn()]
     with Progress(*columns, console=console, transient=False) as bar:

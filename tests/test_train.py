@@ -148,3 +148,16 @@ def test_missing_or_foreign_weights_are_clear_errors(tmp_path):
     junk.write_bytes(b"not a checkpoint")
     with pytest.raises(DatasetError, match="junk.pt: not a NeurHal checkpoint"):
         load_model(junk)
+
+
+def test_training_in_bfloat16_and_a_bad_precision(small_scene_dir, tmp_path):
+    config = tiny_config(small_scene_dir)
+    config.precision = "bf16"
+    best = train(config, tmp_path / "bf16")
+    with (tmp_path / "bf16" / "train_log.csv").open() as f:
+        losses = [float(r["loss"]) for r in csv.DictReader(f)]
+    assert len(losses) == 4 and all(0 < loss < 20 for loss in losses)
+    assert torch.load(best, weights_only=False)["train_config"]["precision"] == "bf16"
+    with pytest.raises(DatasetError, match="precision must be one of") as err:
+        config_from_dict({"precision": "fp16", "data": {"train": [{"path": str(small_scene_dir)}]}}, tmp_path / "c.toml")
+    assert "c.toml" in str(err.value)
