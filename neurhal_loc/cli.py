@@ -780,10 +780,9 @@ def model_validate(datasets, weights, size, pairs, overlap, seed, output, precis
     """Per-task NRE and argmax error of a checkpoint on DATASETS (the paper's Fig. 3 figures)."""
     import json
 
+    from .model.precision import resolve_precision
     from .model.validation import validate_on_dataset
     from .model.weights import load_model
-
-    from .model.precision import resolve_precision
 
     net, meta = load_model(weights)
     lo, hi = (float(v) for v in overlap.split(","))
