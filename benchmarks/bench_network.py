@@ -67,13 +67,13 @@ def main() -> None:
     if args.child:
         print(json.dumps(run_one(**json.loads(args.child))))
         return
-    configs = CONFIGS[1:] if args.quick else CONFIGS
     import torch
 
     from neurhal_loc.model.precision import cpu_has_native_bf16, resolve_precision
 
     print(f"native bfloat16 on this CPU: {'yes' if cpu_has_native_bf16() else 'no'}; match's --precision auto runs "
           f"{resolve_precision('auto', 'cpu')}; threads: {torch.get_num_threads()}")
+    configs = CONFIGS[1:] if args.quick else CONFIGS
     rows = []
     for w, h, n in configs:
         runs = [("fp32", "sdpa"), ("bf16", "sdpa"), ("fp32", "naive")]
