@@ -17,7 +17,7 @@ from rich.table import Table
 from . import __version__
 from .errors import DatasetError
 from .matchers import LOCAL_MATCHERS
-from .model.precision import PRECISIONS
+from .model.precision import PRECISIONS, resolve_precision
 
 console = Console()
 logger = logging.getLogger("neurhal_loc")
@@ -393,7 +393,7 @@ def _executor(executor: str, workers: int, address: str | None, max_attempts: in
 @click.option("--device", default="cpu", show_default=True)
 @click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True,
               help="NeurHal: auto is bfloat16 autocast where the device runs it natively (CPUs with AMX or AVX512-BF16, "
-                   "recent GPUs; about 2x faster), else float32.")
+                   "recent GPUs; 1.4x faster on an AMX CPU), else float32.")
 @click.option("--method", type=click.Choice(["neurhal", *LOCAL_MATCHERS]), default="neurhal", show_default=True,
               help="neurhal: maps.h5; a local matcher: hloc-layout matches.h5 (+ features.h5).")
 @click.option("--features", type=click.Path(path_type=Path), default=None,
@@ -426,8 +426,6 @@ def match_command(dataset_root, references_root, queries_root, query_intrinsics,
 
         size = _parse_size(resize) if resize else None
         if method == "neurhal":
-            from .model.precision import resolve_precision
-
             console.print(f"NeurHal on {device} in {resolve_precision(precision, device)} (--precision {precision})",
                           highlight=False)
             summary = match_pairs(references, queries, pairs, output, weights, size, grid_cell, max_cells, device, progress,
@@ -725,7 +723,6 @@ def train_command(config_path: Path, output: Path, resume: bool) -> None:
     """Train NeurHal from random initialisation with the NRE loss."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from .model.precision import resolve_precision
     from .train.config import load_config
     from .train.loop import resolve_device, train
 
@@ -780,7 +777,6 @@ def model_validate(datasets, weights, size, pairs, overlap, seed, output, precis
     """Per-task NRE and argmax error of a checkpoint on DATASETS (the paper's Fig. 3 figures)."""
     import json
 
-    from .model.precision import resolve_precision
     from .model.validation import validate_on_dataset
     from .model.weights import load_model
 

@@ -129,8 +129,8 @@ class NeurHal(nn.Module):
         for layer in self.target_attention:
             desc = layer.attend(desc, memory_T)
 
-        # The maps in float32 even under bfloat16 autocast: their logits reach tens, where bfloat16's
-        # 8-bit mantissa would put errors of a tenth of a nat on every cell.
+        # The maps in float32 even under bfloat16 autocast: their logits reach 13-17 with the shipped
+        # weights, where rounding them to bfloat16 alone moves log-probabilities by up to 0.05 nats.
         scale = 1.0 / math.sqrt(self.config.dim)
         chunk = keypoint_chunk or desc.shape[1]
         with torch.autocast(desc.device.type, enabled=False):

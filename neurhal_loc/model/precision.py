@@ -1,7 +1,7 @@
 """Numeric precision of the network: float32, or bfloat16 autocast where the hardware runs it natively.
 
-bfloat16 halves the forward pass on CPUs with AMX or AVX512-BF16 (and on recent GPUs) but is
-emulated, and about 20x slower, on CPUs without them: so "auto" asks the hardware, never guesses.
+bfloat16 makes the forward pass 1.4x faster on a CPU with AMX (640x480, benchmarks/bench_network.py;
+recent GPUs run it natively too) but is emulated, and about 20x slower, on CPUs without it: so "auto" asks the hardware, never guesses.
 The correspondence maps' last product and log-softmax stay float32 either way (see NeurHal.forward).
 """
 

@@ -190,8 +190,7 @@ def train(config: TrainConfig, output: Path, resume: bool = False, progress=None
     (output / "config.json").write_text(json.dumps(config.to_dict(), indent=1))
     torch.manual_seed(config.seed)
     device = resolve_device(config.device)
-    precision = resolve_precision(config.precision, device)
-    logger.info("training on %s in %s", device, precision)
+    precision = resolve_precision(config.precision, device)  # the train command says which
     data, opt = config.data, config.optim
 
     model = NeurHal(config.model).to(device)
