@@ -61,6 +61,18 @@ def test_training_resumes_exactly(small_scene_dir, tmp_path):
     assert straight.name == "best.pt" and straight.exists()
 
 
+def test_a_run_killed_before_its_first_checkpoint_restarts_with_clean_logs(small_scene_dir, tmp_path):
+    def stop_at_step_0(row):
+        raise Interrupt  # killed during the first step: logs hold a row, no checkpoint exists
+
+    with pytest.raises(Interrupt):
+        train(tiny_config(small_scene_dir), tmp_path / "run", progress=stop_at_step_0)
+    assert not (tmp_path / "run" / LAST).exists()
+    train(tiny_config(small_scene_dir), tmp_path / "run")  # nothing to resume: a fresh start
+    with (tmp_path / "run" / "train_log.csv").open() as f:
+        assert [int(r["step"]) for r in csv.DictReader(f)] == [0, 1, 2, 3]
+
+
 def test_learning_rate_schedule():
     assert lr_factor(0, 3, 8) == pytest.approx(0.1)
     assert lr_factor(1.5, 3, 8) == pytest.approx(0.55)
@@ -90,6 +102,11 @@ def test_fine_tuning_starts_from_the_named_checkpoint(small_scene_dir, tmp_path)
     a = torch.load(first, weights_only=False)["model"]
     b = torch.load(tmp_path / "tuned" / LAST, weights_only=False)
     assert b["state"]["step"] == 2
+    # Epoch 0 of a fine-tune scores the starting weights on the same validation pairs as the first run.
+    with (tmp_path / "tuned" / "val_log.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["epoch"]) for r in rows] == [0, 1]
+    assert float(rows[0]["val_loss"]) == pytest.approx(torch.load(first, weights_only=False)["state"]["best_val"], rel=1e-5)
     for key in a:
         if "running_" not in key and "num_batches" not in key:  # BatchNorm statistics still move in train mode
             torch.testing.assert_close(a[key], b["model"][key])

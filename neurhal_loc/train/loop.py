@@ -214,14 +214,36 @@ def train(config: TrainConfig, output: Path, resume: bool = False, progress=None
         [{"params": decay, "weight_decay": opt.weight_decay}, {"params": no_decay, "weight_decay": 0.0}], lr=opt.lr
     )
     state = {"step": 0, "best_val": float("inf"), "best_epoch": -1, "epochs_without_improvement": 0, "wall_s": 0.0}
-    if resume and (output / LAST).exists():
+    resumed = resume and (output / LAST).exists()
+    if resumed:
         ckpt = torch.load(output / LAST, map_location=device, weights_only=False)
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         state = ckpt["state"]
-        _truncate_csv(output / "train_log.csv", "step", state["step"] - 1)  # rows hold the 0-based step done
-        _truncate_csv(output / "val_log.csv", "step", state["step"])  # rows hold the step count validated at
         logger.info("resumed at step %d", state["step"])
+    # Rows past the checkpoint resumed from, or on a fresh start every row of a run that stopped before
+    # its first checkpoint, are dropped, so the logs never hold a step twice.
+    _truncate_csv(output / "train_log.csv", "step", state["step"] - 1)  # rows hold the 0-based step done
+    _truncate_csv(output / "val_log.csv", "step", state["step"] if resumed else -1)  # the step count validated at
+
+    def validate_epoch(done_epoch: int) -> None:
+        """Log the validation figures; keep the checkpoint as best.pt when it is the best so far."""
+        val_loss, tasks = validate(model, val_samples, device, opt.batch_size, precision)
+        vrow = {"epoch": done_epoch, "step": state["step"], "val_loss": val_loss}
+        for task, s in sorted(tasks.items()):
+            vrow[f"{task}_nre"] = s["nre_mean"]
+            vrow[f"{task}_argmax_px"] = s["argmax_px_mean"]
+        _append_csv(output / "val_log.csv", vrow)
+        logger.info("epoch %d: validation NRE %.3f", done_epoch, val_loss)
+        if val_loss < state["best_val"]:
+            state.update(best_val=val_loss, best_epoch=done_epoch, epochs_without_improvement=0)
+            save_checkpoint(output / BEST, model, None, state, config)
+        else:
+            state["epochs_without_improvement"] += 1
+
+    if config.init_from and val_samples and state["step"] == 0:
+        # Epoch 0 = the starting weights: a fine-tune's best.pt is never worse than what it started from.
+        validate_epoch(0)
 
     total_steps = opt.epochs * opt.steps_per_epoch
     started = time.perf_counter()
@@ -254,19 +276,7 @@ def train(config: TrainConfig, output: Path, resume: bool = False, progress=None
             end_of_epoch = state["step"] % opt.steps_per_epoch == 0
             out_of_time = config.max_minutes is not None and state["wall_s"] - wall_at_start > 60 * config.max_minutes
             if end_of_epoch and val_samples:
-                val_loss, tasks = validate(model, val_samples, device, opt.batch_size, precision)
-                done_epoch = state["step"] // opt.steps_per_epoch
-                vrow = {"epoch": done_epoch, "step": state["step"], "val_loss": val_loss}
-                for task, s in sorted(tasks.items()):
-                    vrow[f"{task}_nre"] = s["nre_mean"]
-                    vrow[f"{task}_argmax_px"] = s["argmax_px_mean"]
-                _append_csv(output / "val_log.csv", vrow)
-                logger.info("epoch %d: validation NRE %.3f", done_epoch, val_loss)
-                if val_loss < state["best_val"]:
-                    state.update(best_val=val_loss, best_epoch=done_epoch, epochs_without_improvement=0)
-                    save_checkpoint(output / BEST, model, None, state, config)
-                else:
-                    state["epochs_without_improvement"] += 1
+                validate_epoch(state["step"] // opt.steps_per_epoch)
             if end_of_epoch or state["step"] % config.checkpoint_every_steps == 0 or flag.stop or out_of_time:
                 save_checkpoint(output / LAST, model, optimizer, state, config)
             if flag.stop or out_of_time:
