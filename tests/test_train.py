@@ -4,6 +4,7 @@ import csv
 import dataclasses
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -181,3 +182,15 @@ def test_training_in_bfloat16_and_a_bad_precision(small_scene_dir, tmp_path):
     with pytest.raises(DatasetError, match="precision must be one of") as err:
         config_from_dict({"precision": "fp16", "data": {"train": [{"path": str(small_scene_dir)}]}}, tmp_path / "c.toml")
     assert "c.toml" in str(err.value)
+
+
+def test_pair_overlaps_are_cached_once_whatever_the_path_spelling(small_scene_dir, tmp_path):
+    from neurhal_loc.data import load_dataset
+    from neurhal_loc.train.data import pair_overlaps
+
+    other_spelling = small_scene_dir.parent / ".." / small_scene_dir.parent.name / small_scene_dir.name
+    a = pair_overlaps(load_dataset(small_scene_dir), tmp_path / "cache")
+    b = pair_overlaps(load_dataset(other_spelling), tmp_path / "cache")
+    assert len(list((tmp_path / "cache").glob("overlap-*.npy"))) == 1
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (len(load_dataset(small_scene_dir).frames),) * 2

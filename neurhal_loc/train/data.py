@@ -38,7 +38,8 @@ class PairSample:
 def pair_overlaps(dataset: Dataset, cache_dir: Path | None = None) -> np.ndarray:
     """Visual-overlap matrix of a dataset's frames, cached on disk by dataset content."""
     frames = dataset.frames
-    key = hashlib.sha1("\n".join(f"{f.color_path}:{f.cam_from_world.tobytes().hex()}" for f in frames).encode()).hexdigest()[:16]
+    # Resolved paths: the same frames named from another folder ("../outputs" vs "outputs") hit the same file.
+    key = hashlib.sha1("\n".join(f"{f.color_path.resolve()}:{f.cam_from_world.tobytes().hex()}" for f in frames).encode()).hexdigest()[:16]
     cache = cache_dir / f"overlap-{key}.npy" if cache_dir else None
     if cache is not None and cache.is_file():
         return np.load(cache)
