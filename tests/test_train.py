@@ -194,3 +194,48 @@ def test_pair_overlaps_are_cached_once_whatever_the_path_spelling(small_scene_di
     assert len(list((tmp_path / "cache").glob("overlap-*.npy"))) == 1
     np.testing.assert_array_equal(a, b)
     assert a.shape == (len(load_dataset(small_scene_dir).frames),) * 2
+
+
+def _photo_error(sample, plane) -> float:
+    """Mean colour difference between identified keypoints and the target pixel their ground truth names."""
+    from neurhal_loc.covisibility import Label
+
+    keep = sample.valid & (sample.labels == Label.IDENTIFIED)
+    uv = plane.cell_to_pixel(sample.cells[keep])
+    src = sample.source[sample.keypoints[keep, 1].round().astype(int), sample.keypoints[keep, 0].round().astype(int)]
+    h, w = sample.target.shape[:2]
+    x, y = np.clip(uv[:, 0].round().astype(int), 0, w - 1), np.clip(uv[:, 1].round().astype(int), 0, h - 1)
+    return float(np.abs(src.astype(float) - sample.target[y, x].astype(float)).mean())
+
+
+def test_cropped_pairs_keep_true_ground_truth_and_lose_overlap(small_scene_dir):
+    from neurhal_loc.covisibility import Label
+    from neurhal_loc.data import load_dataset
+    from neurhal_loc.model.plane import MapPlane
+    from neurhal_loc.train.data import Window, build_sample
+
+    ds = load_dataset(small_scene_dir)
+    size = (96, 72)
+    plane = MapPlane.for_image(size, stride=8, gamma=0.5)
+    source, target = ds.frames[0], ds.frames[2]
+    whole = build_sample(source, target, size, plane, 200, np.random.default_rng(0), grid_cell=8)
+    windows = (Window(0.6, (0.0, 0.5)), Window(0.6, (1.0, 0.5)))  # source's left edge, target's right edge
+    cut = build_sample(source, target, size, plane, 200, np.random.default_rng(0), grid_cell=8, windows=windows)
+
+    assert cut.source.shape == whole.source.shape == (72, 96, 3)
+    # the window is the frame at 160x120 cut at its left edge
+    np.testing.assert_array_equal(cut.source, source.load_color((160, 120))[24:96, :96])
+    share = {s: np.mean(x.labels[x.valid] == Label.OUTPAINTED) for s, x in (("whole", whole), ("cut", cut))}
+    assert share["cut"] > share["whole"] + 0.2, share
+    assert (cut.labels[cut.valid] == Label.IDENTIFIED).sum() >= 10
+    # ground truth still lands on the same surface: identified keypoints match their target pixel in colour
+    assert _photo_error(cut, plane) < 12 and _photo_error(whole, plane) < 12
+    shifted = dataclasses.replace(cut, cells=cut.cells + np.float32(1.5))  # 12 px off: the check can fail
+    assert _photo_error(shifted, plane) > _photo_error(cut, plane) + 5
+
+
+def test_a_crop_share_outside_0_1_is_a_config_error(tmp_path):
+    doc = {"data": {"train": [{"path": str(tmp_path), "crop": 1.5}]}}
+    with pytest.raises(DatasetError, match="crop") as err:
+        config_from_dict(doc, tmp_path / "bad.toml")
+    assert "bad.toml" in str(err.value)

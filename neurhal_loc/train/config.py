@@ -19,6 +19,9 @@ class DatasetSpec:
     kind: str = "folder"  # "folder" | "synthetic"
     weight: float = 1.0  # sampling weight
     overlap: tuple[float, float] = (0.02, 0.5)
+    # share of pairs cut to windows at opposite edges (55-80% of the frame each): lower overlap, outpainted
+    # keypoints on real images; for real datasets whose pairs all overlap much
+    crop: float = 0.0
     # synthetic only: scenes rendered into path/scene-<seed> when missing
     scenes: int = 0
     frames: int = 40
@@ -85,6 +88,8 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
             s.texture_images = str((base / s.texture_images).resolve())
         if s.kind not in ("folder", "synthetic"):
             raise DatasetError(where, f"dataset kind must be 'folder' or 'synthetic', got {s.kind!r}")
+        if not 0.0 <= s.crop <= 1.0:
+            raise DatasetError(where, f"crop is a share of pairs, between 0 and 1; got {s.crop!r} for {s.path}")
         return s
 
     data = dict(doc.pop("data", {}))

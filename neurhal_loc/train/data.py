@@ -53,8 +53,10 @@ def pair_overlaps(dataset: Dataset, cache_dir: Path | None = None) -> np.ndarray
 class PairSource:
     """The ordered pairs (source i, target j) of one dataset whose overlap lies in ``overlap_range``."""
 
-    def __init__(self, dataset: Dataset, overlap_range: tuple[float, float], cache_dir: Path | None = None):
+    def __init__(self, dataset: Dataset, overlap_range: tuple[float, float], cache_dir: Path | None = None,
+                 crop: float = 0.0):
         self.dataset = dataset
+        self.crop = crop  # probability that a pair is cut to windows on opposite sides (see Window.opposite_windows)
         self.frames = [f for f in dataset.frames if f.has_depth and f.has_pose]
         overlap = pair_overlaps(Dataset(dataset.root, dataset.layout, self.frames), cache_dir)
         lo, hi = overlap_range
@@ -69,6 +71,37 @@ class PairSource:
         return len(self.pairs)
 
 
+@dataclass(frozen=True)
+class Window:
+    """A crop of a frame: the frame resized to ``image_size / scale`` and cut at an anchor
+    (0 = left/top edge, 1 = right/bottom edge) to exactly ``image_size``; scale 1 = the whole frame."""
+
+    scale: float = 1.0
+    anchor: tuple[float, float] = (0.5, 0.5)
+
+    def load(self, frame: Frame, image_size: Size) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Colour, depth and intrinsics of the window, at ``image_size``."""
+        w, h = image_size
+        if self.scale >= 1.0:
+            return frame.load_color(image_size), frame.load_depth(image_size), frame.intrinsics(image_size)
+        big = (int(round(w / self.scale)), int(round(h / self.scale)))
+        x0, y0 = int(round(self.anchor[0] * (big[0] - w))), int(round(self.anchor[1] * (big[1] - h)))
+        K = frame.intrinsics(big)
+        K[0, 2] -= x0  # a crop only moves the principal point
+        K[1, 2] -= y0
+        color = frame.load_color(big)[y0 : y0 + h, x0 : x0 + w]
+        depth = frame.load_depth(big)[y0 : y0 + h, x0 : x0 + w]
+        return np.ascontiguousarray(color), np.ascontiguousarray(depth), K
+
+    @staticmethod
+    def opposite_windows(rng: np.random.Generator, scale: tuple[float, float] = (0.55, 0.8)) -> tuple["Window", "Window"]:
+        """Source and target windows at opposite horizontal edges: a real pair of high overlap becomes
+        one of lower overlap, whose lost keypoints are outpainted, with ground truth from real depth."""
+        f = float(rng.uniform(*scale))
+        side, ay = float(rng.integers(2)), float(rng.uniform())
+        return Window(f, (side, ay)), Window(f, (1.0 - side, ay))
+
+
 def build_sample(
     source: Frame,
     target: Frame,
@@ -79,11 +112,12 @@ def build_sample(
     grid_cell: int = 16,
     overlap: float = float("nan"),
     jitter: bool = False,
+    windows: tuple[Window, Window] = (Window(), Window()),
 ) -> PairSample:
     """Network inputs and ground truth for one pair at ``image_size``; keypoints on the grid,
     ``n_keypoints`` drawn at random (padded with invalid ones when the grid has fewer)."""
-    K_s, K_t = source.intrinsics(image_size), target.intrinsics(image_size)
-    depth_s, depth_t = source.load_depth(image_size), target.load_depth(image_size)
+    color_s, depth_s, K_s = windows[0].load(source, image_size)
+    color_t, depth_t, K_t = windows[1].load(target, image_size)
     points = grid_keypoints(depth_s, grid_cell)
     if len(points) == 0:
         raise DatasetError(source.depth_path, "no keypoint with valid, smooth depth")
@@ -98,7 +132,7 @@ def build_sample(
     cells = uv @ plane.K_C[:2, :2].T + plane.K_C[:2, 2]
     cells[~(z > 1e-6)] = np.nan
     labels = label_keypoints(points, depth_s, K_s, depth_t, K_t, T)
-    images = [source.load_color(image_size), target.load_color(image_size)]
+    images = [color_s, color_t]
     if jitter:
         images = [_jitter(im, rng) for im in images]
     return PairSample(
@@ -139,9 +173,12 @@ class PairSampler:
             src = self.sources[rng.choice(len(self.sources), p=self.weights)]
             p = rng.integers(len(src))
             i, j = src.pairs[p]
+            # No draw when crop is 0, so the pairs of configs without it stay what they were.
+            cropped = src.crop > 0 and rng.random() < src.crop
+            windows = Window.opposite_windows(rng) if cropped else (Window(), Window())
             try:
                 return build_sample(src.frames[i], src.frames[j], self.image_size, self.plane, self.n_keypoints, rng,
-                                    self.grid_cell, src.overlaps[p], jitter)
+                                    self.grid_cell, float("nan") if cropped else src.overlaps[p], jitter, windows)
             except DatasetError as err:  # a bad frame is skipped, never the end of training
                 logger.warning("skipping training pair: %s", err)
         raise RuntimeError("20 training pairs in a row failed to load; see the warnings above")

@@ -75,7 +75,7 @@ def pair_sources(specs: list[DatasetSpec], image_size, cache_dir: Path) -> tuple
     for spec in specs:
         folders = ensure_synthetic(spec, image_size) if spec.kind == "synthetic" else [Path(spec.path)]
         for folder in folders:
-            sources.append(PairSource(load_dataset(folder), spec.overlap, cache_dir))
+            sources.append(PairSource(load_dataset(folder), spec.overlap, cache_dir, spec.crop))
             weights.append(spec.weight / len(folders))
     return sources, weights
 
