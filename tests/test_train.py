@@ -135,8 +135,10 @@ def test_shipped_config_parses():
     assert tuned.init_from and tuned.model == cfg.model  # fine-tunes the first stage: same architecture
     assert tuned.precision == "auto"
     third = load_config(Path(__file__).resolve().parents[1] / "configs" / "neurhal-cpu-ft2.toml")
-    assert third.init_from and third.model == cfg.model
-    assert all("hololens" not in spec.path for spec in tuned.data.train + third.data.train)
+    fourth = load_config(Path(__file__).resolve().parents[1] / "configs" / "neurhal-cpu-ft3.toml")
+    assert third.init_from and fourth.init_from and third.model == fourth.model == cfg.model
+    assert all("hololens" not in spec.path for spec in tuned.data.train + third.data.train + fourth.data.train)
+    assert [spec.crop for spec in fourth.data.train if spec.kind == "folder"] == [0.7]
 
 
 def test_validate_command_on_a_trained_checkpoint(small_scene_dir, tmp_path):
