@@ -18,6 +18,7 @@ from . import __version__
 from .errors import DatasetError
 from .matchers import LOCAL_MATCHERS
 from .model.precision import PRECISIONS, resolve_precision
+from .pose_check import PoseCheckOptions
 
 console = Console()
 logger = logging.getLogger("neurhal_loc")
@@ -209,6 +210,48 @@ def dataset_synth(out_dir: Path, seed: int, frames: int, size: str) -> None:
     )
 
 
+@dataset.command("check-poses")
+@click.argument("root", type=click.Path(path_type=Path))
+@click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path), help="Pairs to check (\"query reference\" per line).")
+@click.option("--queries", "queries_root", type=click.Path(path_type=Path), default=None, help="A separate query dataset (with poses).")
+@click.option("--output", required=True, type=click.Path(path_type=Path),
+              help="Report: one line per pair (query reference matches agreeing share verdict); pairs overlap --exclude reads it.")
+@click.option("--matcher", type=click.Choice(LOCAL_MATCHERS), default=PoseCheckOptions.matcher, show_default=True)
+@click.option("--max-keypoints", type=int, default=PoseCheckOptions.max_keypoints, show_default=True)
+@click.option("--tolerance", type=click.FloatRange(min=0, min_open=True), default=PoseCheckOptions.tolerance_px, show_default=True,
+              help="Pixels (at the images' resolution) within which a match agrees with the depth+pose warp.")
+@click.option("--min-matches", type=click.IntRange(min=1), default=PoseCheckOptions.min_matches, show_default=True,
+              help="Fewer matches with depth: the pair is untestable.")
+@click.option("--min-share", type=click.FloatRange(0, 1), default=PoseCheckOptions.min_agreeing_share, show_default=True,
+              help="Below this share of agreeing matches the pair is inconsistent.")
+def dataset_check_poses(root, pairs_path, queries_root, output, matcher, max_keypoints, tolerance, min_matches, min_share) -> None:
+    """Check ROOT's ground truth: for each pair, the share of a local matcher's matches that agree with the
+    depth+pose warp; pairs where too few agree are flagged inconsistent (drifting tracking, wrong depth)."""
+    from collections import Counter
+
+    from .pairs import read_pairs
+    from .pose_check import INCONSISTENT, PoseChecker, write_checks
+
+    references = _load_dataset(root)
+    queries = _load_dataset(queries_root) if queries_root else references
+    pair_list = read_pairs(pairs_path)
+    options = PoseCheckOptions(matcher, max_keypoints, tolerance, min_matches, min_share)
+    checker = PoseChecker(queries, references, options)
+
+    def report(result, pair, error):
+        if error:
+            console.print(f"[yellow]skipped[/] {pair[0]} {pair[1]}: {error}", highlight=False)
+
+    with console.status(f"checking {len(pair_list)} pairs with {matcher}"):
+        checks = checker.check_all(pair_list, report)
+    write_checks(output, checks)
+    counts = Counter(c.verdict for c in checks)
+    console.print(f"{len(checks)} pairs checked ({', '.join(f'{n} {v}' for v, n in sorted(counts.items()))}); "
+                  f"report in {output}", highlight=False)
+    if counts[INCONSISTENT]:
+        console.print(f"exclude the inconsistent ones with: pairs overlap ... --exclude {output}", highlight=False)
+
+
 # ---------------------------------------------------------------------------------------------
 # pairs
 
@@ -312,7 +355,9 @@ OVERLAP_WARN_PAIRS = 1_000_000
 @click.option("--bins", default=",".join(str(b) for b in (0.02, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)), show_default=True,
               help="Overlap bin edges.")
 @click.option("--seed", type=int, default=0, show_default=True)
-def pairs_overlap(output, total, bins, seed, **selection) -> None:
+@click.option("--exclude", type=click.Path(path_type=Path), default=None,
+              help="Pairs never to sample: a dataset check-poses report (its inconsistent pairs) or a pairs file.")
+def pairs_overlap(output, total, bins, seed, exclude, **selection) -> None:
     """An evaluation set sampled near-uniformly over ground-truth overlap bins; overlaps go to OUTPUT.overlap."""
     import numpy as np
 
@@ -322,6 +367,12 @@ def pairs_overlap(output, total, bins, seed, **selection) -> None:
     if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])):
         raise click.BadParameter("bin edges must be increasing, at least two", param_hint="--bins")
     queries, refs = _select_frames(**selection)
+    excluded = set()
+    if exclude is not None:
+        from .pose_check import read_flagged
+
+        excluded = read_flagged(exclude)
+        console.print(f"excluding the {len(excluded)} pairs flagged in {exclude}", highlight=False)
     if len(queries) * len(refs) > OVERLAP_WARN_PAIRS:
         from .pairs import overlap_frame_step
 
@@ -330,7 +381,7 @@ def pairs_overlap(output, total, bins, seed, **selection) -> None:
         console.print(f"[yellow]warning:[/] scoring {len(queries)} x {len(refs)} pairs takes a while (about 2,000 pairs/s "
                       f"on 2 cores); --frame-step {extra * selection['frame_step']} would score {fewer}", highlight=False)
     with console.status(f"scoring the overlap of {len(queries)} x {len(refs)} pairs"):
-        result, overlaps = overlap_bin_pairs(queries, refs, total, edges, seed)
+        result, overlaps = overlap_bin_pairs(queries, refs, total, edges, seed, exclude=excluded)
     write_pairs(output, result, overlaps)
     counts, _ = np.histogram(overlaps, edges)
     console.print(f"wrote {len(result)} pairs to {output} (their overlaps to {overlap_path(output)})", highlight=False)
@@ -773,7 +824,11 @@ def model_params(dim: int, cross_layers: int) -> None:
 @click.option("--output", type=click.Path(path_type=Path), default=None, help="Write the figures as JSON here.")
 @click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True,
               help="auto: bfloat16 autocast where the CPU runs it natively, else float32.")
-def model_validate(datasets, weights, size, pairs, overlap, seed, output, precision) -> None:
+@click.option("--time-range", default="0,1", show_default=True, metavar="START,END",
+              help="Share of each sequence, in capture order, to draw frames from (e.g. 0.5,1 for its second half).")
+@click.option("--max-frame-gap", type=int, default=None,
+              help="Only pairs at most this many frames apart (tracking that drifts on revisits).")
+def model_validate(datasets, weights, size, pairs, overlap, seed, output, precision, time_range, max_frame_gap) -> None:
     """Per-task NRE and argmax error of a checkpoint on DATASETS (the paper's Fig. 3 figures)."""
     import json
 
@@ -782,23 +837,27 @@ def model_validate(datasets, weights, size, pairs, overlap, seed, output, precis
 
     net, meta = load_model(weights)
     lo, hi = (float(v) for v in overlap.split(","))
+    t0, t1 = (float(v) for v in time_range.split(","))
     precision = resolve_precision(precision, "cpu")
     results = {"weights": meta, "precision": precision, "datasets": {}}
     for root in datasets:
         ds = _load_dataset(root)
         image_size = _parse_size(size) if size else _network_size(ds.frames[0].image_size, meta)
         with console.status(f"validating on {root} at {image_size[0]}x{image_size[1]} ({precision})"):
-            res = validate_on_dataset(net, ds, image_size, pairs, (lo, hi), seed, precision=precision)
+            res = validate_on_dataset(net, ds, image_size, pairs, (lo, hi), seed, precision=precision,
+                                      time_range=(t0, t1), max_frame_gap=max_frame_gap)
         results["datasets"][str(root)] = res
         table = Table(title=f"{root}: {res['pairs']} pairs, overlap {lo:.2f}-{hi:.2f}, at {image_size[0]}x{image_size[1]}",
                       title_justify="left")
-        for col in ("task", "keypoints", "NRE mean", "NRE median", "uniform ln|Omega|", "argmax err (px)", "random err (px)"):
+        for col in ("task", "keypoints", "NRE mean", "NRE median", "uniform ln|Omega|", "argmax err mean / median (px)",
+                    "random err (px)", "argmax within 1 cell", "trunk NN within 1 cell"):
             table.add_column(col, justify="right")
         for task in ("identified", "inpainted", "outpainted"):
-            t = res["tasks"].get(task)
+            t, nn = res["tasks"].get(task), res["nearest_neighbour"].get(task)
             if t:
                 table.add_row(task, str(t["keypoints"]), f"{t['nre_mean']:.2f}", f"{t['nre_median']:.2f}", f"{t['uniform_nre']:.2f}",
-                              f"{t['argmax_px_mean']:.1f}", f"{t['random_px_mean']:.1f}")
+                              f"{t['argmax_px_mean']:.1f} / {t['argmax_px_median']:.1f}", f"{t['random_px_mean']:.1f}",
+                              f"{t['within_cell_share']:.3f}", f"{nn['within_cell_share']:.3f}")
         console.print(table)
     if output:
         Path(output).write_text(json.dumps(results, indent=1))

@@ -133,9 +133,11 @@ def overlap_bin_pairs(
     bins: Sequence[float] = DEFAULT_BINS,
     seed: int = 0,
     overlaps: np.ndarray | None = None,
+    exclude: frozenset[Pair] | set[Pair] = frozenset(),
 ) -> tuple[list[Pair], list[float]]:
     """An evaluation set of up to ``total`` pairs, near-uniform over the overlap ``bins``, each query
-    used once. Bins are filled round-robin so a bin short of pairs leaves room to the others."""
+    used once, none of the pairs in ``exclude`` (such as those ``dataset check-poses`` flags). Bins are
+    filled round-robin so a bin short of pairs leaves room to the others."""
     rng = np.random.default_rng(seed)
     overlaps = frame_overlaps(queries, references) if overlaps is None else overlaps
     qn = [q.name for q in queries]
@@ -143,7 +145,7 @@ def overlap_bin_pairs(
     candidates = []
     for lo, hi in zip(bins[:-1], bins[1:]):
         qi, ri = np.nonzero((overlaps >= lo) & (overlaps < hi))
-        keep = np.array([qn[a] != rn[b] for a, b in zip(qi, ri)], bool) if len(qi) else np.zeros(0, bool)
+        keep = np.array([qn[a] != rn[b] and (qn[a], rn[b]) not in exclude for a, b in zip(qi, ri)], bool) if len(qi) else np.zeros(0, bool)
         order = rng.permutation(int(keep.sum()))
         candidates.append(list(zip(qi[keep][order], ri[keep][order])))
     used: set[int] = set()

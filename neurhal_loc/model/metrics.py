@@ -48,6 +48,8 @@ class MapStatistics:
             task = label.name.lower()
             self.values[task]["nre"].append(nre[sel])
             self.values[task]["argmax_px"].append(err[sel])
+            # best cell in the 3x3 cells around the correspondent (the issue-14 measure of matching)
+            self.values[task]["within_cell"].append(np.abs(argmax[sel] - gt[sel]).max(-1) <= 1.0)
             # a random prediction: the mean distance from every plane cell to the correspondent
             pts = gt[sel]
             rand = np.array([np.linalg.norm(self._grid - p, axis=1).mean() for p in pts])
@@ -67,5 +69,6 @@ class MapStatistics:
                 "argmax_px_mean": float(err.mean()),
                 "argmax_px_median": float(np.median(err)),
                 "random_px_mean": float(rnd.mean()),
+                "within_cell_share": float(np.concatenate(v["within_cell"]).mean()),
             }
         return out

@@ -8,6 +8,12 @@ source image + keypoints, target image
   -> self-attention on H_T,pad; cross-attention keypoints -> H_S; k cross-attention keypoints -> H_T,pad
   -> correspondence maps: 1x1 convolution of D_T,pad with each keypoint descriptor, log-softmax over the plane.
 
+With ``residual_nn`` (not in the paper), the map logits also get s * cos(desc0, H_T) inside the target
+image, the cosine between the keypoint's compressed trunk descriptor before any attention and each
+target cell's, with a learned scale s: the attention layers correct a nearest-neighbour search on
+the trunk instead of replacing it, so identified keypoints keep what the trunk matches (trained on
+synthetic rooms only, the head without it lost 15-18 points of within-one-cell share on real pairs).
+
 Only the keypoints attend in the cross-attention layers; the target map is updated by its
 self-attention. Map logits are divided by sqrt(dim) (a fixed temperature) for stable training.
 """
@@ -35,6 +41,7 @@ class NeurHalConfig:
     gamma: float = 0.5
     pool: int = 2  # max-pooling of keys and values
     pe_widths: tuple[int, ...] = field(default=(32, 64, 128, 256))  # then dim
+    residual_nn: bool = False  # add the trunk's nearest-neighbour cosine to the map logits (module docstring)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -73,6 +80,11 @@ class PositionalEncoding(nn.Module):
         return self.mlp(self.grid(feature_size, pad, device))
 
 
+# Initial scale s of the residual cosine, measured with the stage-3 weights on 20 real HoloLens pairs:
+# identified keypoints' mean NRE 4.77 / 4.50 / 4.46 / 4.54 at s = 1 / 5 / 10 / 20 (4.39 without the path).
+NN_INITIAL_SCALE = 10.0
+
+
 class NeurHal(nn.Module):
     def __init__(self, config: NeurHalConfig | None = None):
         super().__init__()
@@ -86,6 +98,8 @@ class NeurHal(nn.Module):
         self.target_attention = nn.ModuleList(
             GatedAttentionLayer(config.dim, config.heads, config.pool) for _ in range(config.cross_layers)
         )
+        if config.residual_nn:
+            self.nn_log_scale = nn.Parameter(torch.tensor(math.log(NN_INITIAL_SCALE)))
 
     def plane(self, target_size: tuple[int, int]) -> MapPlane:
         return MapPlane.for_image(target_size, self.config.stride, self.config.gamma)
@@ -112,14 +126,14 @@ class NeurHal(nn.Module):
         inside[..., py : py + H_T.shape[2], px : px + H_T.shape[3]] = True
         H_T_pad = torch.where(inside, H_T_pad, self.pad_vector.view(1, -1, 1, 1).to(H_T_pad.dtype))
 
-        H_S = H_S + self.positional(H_S.shape[-1:-3:-1], (0, 0), H_S.device)
+        # keypoint descriptors: bilinear at the keypoints (pixel centres, align_corners=False), before the
+        # positional encoding (so the residual cosine compares appearance only), then encoded likewise
+        desc = sample_descriptors(H_S, keypoints, source.shape[-2:])
+        desc0 = desc
+        pe_S = self.positional(H_S.shape[-1:-3:-1], (0, 0), H_S.device)
+        H_S = H_S + pe_S
+        desc = desc + sample_descriptors(pe_S.expand(B, -1, -1, -1), keypoints, source.shape[-2:])
         H_T_pad = H_T_pad + self.positional(H_T.shape[-1:-3:-1], plane.pad, H_T.device)
-
-        # keypoint descriptors: bilinear at the keypoints (pixel centres, align_corners=False)
-        Hs, Ws = source.shape[-2:]
-        grid = torch.stack([(keypoints[..., 0] + 0.5) / Ws * 2 - 1, (keypoints[..., 1] + 0.5) / Hs * 2 - 1], -1)
-        desc = F.grid_sample(H_S, grid[:, :, None].to(H_S.dtype), mode="bilinear", align_corners=False)
-        desc = desc[..., 0].transpose(1, 2)  # (B, N, C)
 
         hp, wp = H_T_pad.shape[-2:]
         tokens_T = self.self_attention(H_T_pad.flatten(2).transpose(1, 2), H_T_pad)
@@ -135,8 +149,43 @@ class NeurHal(nn.Module):
         chunk = keypoint_chunk or desc.shape[1]
         with torch.autocast(desc.device.type, enabled=False):
             desc, tokens_T = desc.float(), tokens_T.float().transpose(1, 2)
-            maps = [torch.log_softmax((desc[:, i : i + chunk] @ tokens_T) * scale, dim=-1) for i in range(0, desc.shape[1], chunk)]
+            target_unit = F.normalize(H_T.float().flatten(2), dim=1) if self.config.residual_nn else None
+            maps = []
+            for i in range(0, desc.shape[1], chunk):
+                logits = (desc[:, i : i + chunk] @ tokens_T) * scale
+                if self.config.residual_nn:  # per chunk, as the maps: (B, N, cells) floats add up at 640x480
+                    logits = logits + self.nn_logits(desc0[:, i : i + chunk], target_unit, H_T.shape[-2:], plane)
+                maps.append(torch.log_softmax(logits, dim=-1))
         return torch.cat(maps, 1).view(B, -1, hp, wp)
+
+    def nn_logits(self, desc: torch.Tensor, target_unit: torch.Tensor, feature_hw: tuple[int, int], plane: MapPlane) -> torch.Tensor:
+        """s * cos(keypoint descriptor (B, N, C), unit target features (B, C, h*w)) over the padded plane,
+        flattened (B, N, Hp * Wp), float32; 0 on the padding, where the trunk sees nothing."""
+        with torch.autocast(desc.device.type, enabled=False):
+            cos = F.normalize(desc.float(), dim=-1) @ target_unit  # (B, N, h*w)
+            B, N = cos.shape[:2]
+            px, py = plane.pad
+            cos = F.pad(cos.view(B, N, *feature_hw), (px, px, py, py))
+            return self.nn_log_scale.float().exp() * cos.flatten(2)
+
+    @torch.no_grad()
+    def nearest_neighbour_maps(self, source: torch.Tensor, target: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
+        """Cosine similarity (B, N, Hp, Wp) of each keypoint's compressed trunk descriptor to every target
+        cell (-2 on the padding): the raw nearest-neighbour search the maps are measured against."""
+        plane = self.plane(target.shape[-1:-3:-1])
+        H_S, H_T = self.features(source), self.features(target)
+        desc = F.normalize(sample_descriptors(H_S, keypoints, source.shape[-2:]).float(), dim=-1)
+        cos = desc @ F.normalize(H_T.float().flatten(2), dim=1)
+        px, py = plane.pad
+        return F.pad(cos.view(*cos.shape[:2], *H_T.shape[-2:]), (px, px, py, py), value=-2.0)
+
+
+def sample_descriptors(features: torch.Tensor, keypoints: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
+    """Bilinear samples (B, N, C) of a feature map (B, C, h, w) at source pixels (B, N, 2), pixel centres."""
+    Hs, Ws = image_hw
+    grid = torch.stack([(keypoints[..., 0] + 0.5) / Ws * 2 - 1, (keypoints[..., 1] + 0.5) / Hs * 2 - 1], -1)
+    desc = F.grid_sample(features, grid[:, :, None].to(features.dtype), mode="bilinear", align_corners=False)
+    return desc[..., 0].transpose(1, 2)
 
 
 def parameter_counts(model: NeurHal) -> dict[str, int]:
@@ -148,5 +197,7 @@ def parameter_counts(model: NeurHal) -> dict[str, int]:
         "Self-Attention": count(model.self_attention),
         "Cross-Attention": count(model.source_attention) + count(model.target_attention),
     }
+    if model.config.residual_nn:
+        counts["Residual NN scale"] = model.nn_log_scale.numel()
     counts["Total"] = sum(counts.values())
     return counts

@@ -22,6 +22,13 @@ class DatasetSpec:
     # share of pairs cut to windows at opposite edges (55-80% of the frame each): lower overlap, outpainted
     # keypoints on real images; for real datasets whose pairs all overlap much
     crop: float = 0.0
+    # real sequences: the share of frames in capture order to use (split one walk into train and
+    # validation halves), and the most frames apart a pair may be (drifting tracking on revisits)
+    time_range: tuple[float, float] = (0.0, 1.0)
+    max_frame_gap: int | None = None
+    # share of pairs that are homographies of one real frame (identified and outpainted keypoints on
+    # real appearance, ground truth extrapolated by the homography outside the image)
+    homography: float = 0.0
     # synthetic only: scenes rendered into path/scene-<seed> when missing
     scenes: int = 0
     frames: int = 40
@@ -83,6 +90,11 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
     def spec(d: dict) -> DatasetSpec:
         s = _build(DatasetSpec, dict(d), where)
         s.overlap = tuple(s.overlap)
+        s.time_range = tuple(s.time_range)
+        if not (0.0 <= s.time_range[0] < s.time_range[1] <= 1.0):
+            raise DatasetError(where, f"time_range is a share of the sequence, 0 <= start < end <= 1; got {s.time_range!r} for {s.path}")
+        if not 0.0 <= s.homography <= 1.0:
+            raise DatasetError(where, f"homography is a share of pairs, between 0 and 1; got {s.homography!r} for {s.path}")
         s.path = str((base / s.path).resolve()) if not Path(s.path).is_absolute() else s.path
         if s.texture_images and not Path(s.texture_images).is_absolute():
             s.texture_images = str((base / s.texture_images).resolve())

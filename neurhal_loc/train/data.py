@@ -12,7 +12,9 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..covisibility import grid_keypoints, label_keypoints
+import cv2
+
+from ..covisibility import Label, grid_keypoints, label_keypoints
 from ..data.dataset import Dataset
 from ..data.frame import Frame
 from ..errors import DatasetError
@@ -54,18 +56,31 @@ class PairSource:
     """The ordered pairs (source i, target j) of one dataset whose overlap lies in ``overlap_range``."""
 
     def __init__(self, dataset: Dataset, overlap_range: tuple[float, float], cache_dir: Path | None = None,
-                 crop: float = 0.0):
+                 crop: float = 0.0, time_range: tuple[float, float] = (0.0, 1.0), max_frame_gap: int | None = None,
+                 homography: float = 0.0):
         self.dataset = dataset
         self.crop = crop  # probability that a pair is cut to windows on opposite sides (see Window.opposite_windows)
-        self.frames = [f for f in dataset.frames if f.has_depth and f.has_pose]
+        self.homography = homography  # probability that a sample is a homography pair of one frame
+        frames = [f for f in dataset.frames if f.has_depth and f.has_pose]
+        # A share of the sequence in capture order: one walk split in two by time trains on one half
+        # and validates on the other.
+        lo_t, hi_t = (int(round(t * len(frames))) for t in time_range)
+        self.frames = frames[lo_t:hi_t]
+        if not self.frames:
+            raise DatasetError(dataset.root, f"no frame with depth and pose in the time range {time_range}")
         overlap = pair_overlaps(Dataset(dataset.root, dataset.layout, self.frames), cache_dir)
         lo, hi = overlap_range
         i, j = np.nonzero((overlap >= lo) & (overlap <= hi))
         keep = i != j
+        if max_frame_gap is not None:
+            # Tracking that drifts on revisits gives pairs far apart in time poses that disagree with
+            # their images; near pairs agree (HoloLens: 19 of 20 pairs 2-12 frames apart).
+            keep &= np.abs(i - j) <= max_frame_gap
         self.pairs = np.stack([i[keep], j[keep]], 1)
         self.overlaps = overlap[i[keep], j[keep]]
         if len(self.pairs) == 0:
-            raise DatasetError(dataset.root, f"no pair of frames has an overlap in {lo:.2f}-{hi:.2f}")
+            raise DatasetError(dataset.root, f"no pair of frames has an overlap in {lo:.2f}-{hi:.2f}"
+                               + (f" within {max_frame_gap} frames" if max_frame_gap is not None else ""))
 
     def __len__(self) -> int:
         return len(self.pairs)
@@ -156,6 +171,69 @@ def _jitter(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(x, 0, 255).astype(np.uint8)
 
 
+def build_homography_sample(
+    frame: Frame,
+    image_size: Size,
+    plane: MapPlane,
+    n_keypoints: int,
+    rng: np.random.Generator,
+    grid_cell: int = 16,
+    jitter: bool = False,
+) -> PairSample:
+    """A pair cut from one real frame: the source a window at one side, the target a perspective-distorted
+    window at the other side, both inside the frame (no black borders). The ground truth of every
+    source keypoint is the homography between them, extrapolated outside the target: keypoints it
+    sends outside the target image are outpainted, the rest identified (a plane has nothing hidden)."""
+    w, h = image_size
+    full = frame.load_color((2 * w, 2 * h))  # twice the network size, so both windows keep detail
+    W, H = full.shape[1], full.shape[0]
+    f = float(rng.uniform(0.5, 0.75))  # window side as a share of the frame
+    side = int(rng.integers(2))
+    ay = float(rng.uniform())
+    ww, wh = f * W, f * H
+
+    def window(ax: float) -> np.ndarray:
+        x0, y0 = ax * (W - ww), ay * (H - wh)
+        return np.array([[x0, y0], [x0 + ww, y0], [x0 + ww, y0 + wh], [x0, y0 + wh]])
+
+    src_quad = window(float(side))
+    # The target window: at the other side, corners moved by up to 12% of its size (perspective),
+    # rotated and scaled a little, kept inside the frame.
+    centre = window(1.0 - side).mean(0)
+    angle = float(rng.uniform(-0.25, 0.25))
+    scale = float(rng.uniform(0.8, 1.0))
+    rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    tgt_quad = (window(1.0 - side) - centre) @ rot.T * scale + centre
+    tgt_quad += rng.uniform(-0.12, 0.12, (4, 2)) * [ww, wh]
+    tgt_quad = np.clip(tgt_quad, 0, [W - 1, H - 1])
+    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64) - 0.5  # pixel-centre convention
+    to_src = cv2.getPerspectiveTransform(corners.astype(np.float32), (src_quad - 0.5).astype(np.float32))
+    to_tgt = cv2.getPerspectiveTransform(corners.astype(np.float32), (tgt_quad - 0.5).astype(np.float32))
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    source = cv2.warpPerspective(full, to_src, (w, h), flags=flags, borderMode=cv2.BORDER_REFLECT)
+    target = cv2.warpPerspective(full, to_tgt, (w, h), flags=flags, borderMode=cv2.BORDER_REFLECT)
+
+    xs, ys = np.arange(grid_cell // 2, w, grid_cell), np.arange(grid_cell // 2, h, grid_cell)
+    points = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2).astype(np.float64)
+    if len(points) > n_keypoints:
+        points = points[np.sort(rng.choice(len(points), n_keypoints, replace=False))]
+    valid = np.zeros(n_keypoints, bool)
+    valid[: len(points)] = True
+    points = np.concatenate([points, np.repeat(points[:1], n_keypoints - len(points), 0)])
+    src_to_tgt = np.linalg.inv(to_tgt) @ to_src
+    uvw = np.c_[points, np.ones(len(points))] @ src_to_tgt.T
+    uv = uvw[:, :2] / uvw[:, 2:]
+    cells = uv @ plane.K_C[:2, :2].T + plane.K_C[:2, 2]
+    cells[~(uvw[:, 2] > 1e-9)] = np.nan
+    inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
+    labels = np.where(inside, Label.IDENTIFIED, Label.OUTPAINTED).astype(np.int8)
+    images = [source, target]
+    if jitter:
+        images = [_jitter(im, rng) for im in images]
+    return PairSample(images[0], images[1], points.astype(np.float32), cells.astype(np.float32), labels, valid,
+                      float("nan"), (frame.name, frame.name + "#homography"))
+
+
 class PairSampler:
     """Deterministic pair sampling: sample (step, k) depends only on the seed, so resuming repeats it."""
 
@@ -173,6 +251,13 @@ class PairSampler:
             src = self.sources[rng.choice(len(self.sources), p=self.weights)]
             p = rng.integers(len(src))
             i, j = src.pairs[p]
+            if src.homography > 0 and rng.random() < src.homography:
+                try:
+                    return build_homography_sample(src.frames[i], self.image_size, self.plane, self.n_keypoints, rng,
+                                                   self.grid_cell, jitter)
+                except DatasetError as err:
+                    logger.warning("skipping training pair: %s", err)
+                    continue
             # No draw when crop is 0, so the pairs of configs without it stay what they were.
             cropped = src.crop > 0 and rng.random() < src.crop
             windows = Window.opposite_windows(rng) if cropped else (Window(), Window())

@@ -75,7 +75,8 @@ def pair_sources(specs: list[DatasetSpec], image_size, cache_dir: Path) -> tuple
     for spec in specs:
         folders = ensure_synthetic(spec, image_size) if spec.kind == "synthetic" else [Path(spec.path)]
         for folder in folders:
-            sources.append(PairSource(load_dataset(folder), spec.overlap, cache_dir, spec.crop))
+            sources.append(PairSource(load_dataset(folder), spec.overlap, cache_dir, spec.crop, spec.time_range,
+                                      spec.max_frame_gap, spec.homography))
             weights.append(spec.weight / len(folders))
     return sources, weights
 
@@ -170,15 +171,25 @@ class _StopFlag:
             signal.signal(sig, handler)
 
 
+# Parameters a fine-tune may add to its starting checkpoint's architecture: they keep their initial values.
+ADDABLE_PARAMETERS = {"residual_nn": {"nn_log_scale"}}
+
+
 def _load_initial_weights(model: NeurHal, path: Path, device) -> None:
-    """Fine-tuning: copy a checkpoint's weights into ``model``; its architecture must match the config's."""
+    """Fine-tuning: copy a checkpoint's weights into ``model``; its architecture must match the config's,
+    but for the additions in ADDABLE_PARAMETERS that the config switches on (such as the residual cosine)."""
     if not path.is_file():
         raise DatasetError(path, "missing checkpoint named by init_from")
     initial, meta = load_model(path, device)  # a foreign or truncated file is a clear error there
-    if meta["model_config"] != model.config.to_dict():
-        raise DatasetError(path, f"init_from checkpoint has model {meta['model_config']}, the config asks for {model.config.to_dict()}")
-    model.load_state_dict(initial.state_dict())
-    logger.info("initialised from %s (step %s)", path, meta["step"])
+    wanted = model.config.to_dict()
+    added = {k for k in ADDABLE_PARAMETERS if wanted.get(k) and not meta["model_config"].get(k)}
+    if {**meta["model_config"], **{k: wanted[k] for k in added}} != wanted:
+        raise DatasetError(path, f"init_from checkpoint has model {meta['model_config']}, the config asks for {wanted}")
+    missing, unexpected = model.load_state_dict(initial.state_dict(), strict=False)
+    allowed = set().union(*(ADDABLE_PARAMETERS[k] for k in added)) if added else set()
+    if unexpected or set(missing) - allowed:
+        raise DatasetError(path, f"init_from checkpoint does not fit the model: missing {missing}, unexpected {unexpected}")
+    logger.info("initialised from %s (step %s)%s", path, meta["step"], f", adding {', '.join(sorted(added))}" if added else "")
 
 
 def train(config: TrainConfig, output: Path, resume: bool = False, progress=None) -> Path:

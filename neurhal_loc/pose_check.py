@@ -1,0 +1,156 @@
+"""Checking RGB-D ground truth against the images: do a pair's poses and depth agree with what a local
+matcher sees? Tracking that drifts (the HoloLens walk on its revisits) gives pairs whose poses
+disagree with their own images; every score and threshold measured on them is skewed.
+
+For a pair (query, reference), the reference's matched keypoints with valid depth are warped into
+the query with the ground-truth depth and poses; a match agrees when it lands within ``tolerance``
+pixels of the warp. A pair is *inconsistent* when enough matches exist and too few agree,
+*untestable* when the matcher finds too few, *consistent* otherwise.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from .data.dataset import Dataset
+from .data.frame import Frame
+from .errors import DatasetError
+from .geometry import relative_pose, warp
+from .matchers.base import LocalFeatures
+from .pairs import Pair
+
+logger = logging.getLogger(__name__)
+
+CONSISTENT, INCONSISTENT, UNTESTABLE = "consistent", "inconsistent", "untestable"
+
+
+@dataclass(frozen=True)
+class PoseCheckOptions:
+    matcher: str = "xfeat"
+    max_keypoints: int = 2048
+    tolerance_px: float = 8.0  # at the images' own resolution
+    min_matches: int = 20  # fewer matches with depth: the pair cannot be judged
+    min_agreeing_share: float = 0.2  # below this share of agreeing matches: inconsistent
+
+
+@dataclass(frozen=True)
+class PairCheck:
+    query: str
+    reference: str
+    matches: int  # matches whose reference keypoint has valid depth
+    agreeing: int
+    verdict: str
+
+    @property
+    def share(self) -> float:
+        return self.agreeing / self.matches if self.matches else float("nan")
+
+
+def agreeing_matches(query: Frame, reference: Frame, ref_points: np.ndarray, query_points: np.ndarray,
+                     tolerance_px: float) -> tuple[int, int]:
+    """(matches with valid reference depth, of them those whose warp lands within tolerance of their match).
+
+    Points are in pixels of each frame's own resolution."""
+    depth = reference.load_depth()
+    h, w = depth.shape
+    cols = np.clip(np.round(ref_points[:, 0]).astype(int), 0, w - 1)
+    rows = np.clip(np.round(ref_points[:, 1]).astype(int), 0, h - 1)
+    d = depth[rows, cols]
+    ok = np.isfinite(d) & (d > 0)
+    if not ok.any():
+        return 0, 0
+    T = relative_pose(query.cam_from_world, reference.cam_from_world)
+    uv, z = warp(ref_points[ok], d[ok], reference.intrinsics(), query.intrinsics(), T)
+    with np.errstate(invalid="ignore"):
+        close = (z > 1e-6) & (np.linalg.norm(uv - query_points[ok], axis=1) <= tolerance_px)
+    return int(ok.sum()), int(close.sum())
+
+
+def verdict(matches: int, agreeing: int, options: PoseCheckOptions) -> str:
+    if matches < options.min_matches:
+        return UNTESTABLE
+    return INCONSISTENT if agreeing < options.min_agreeing_share * matches else CONSISTENT
+
+
+class PoseChecker:
+    """Checks pairs of one query set against one reference set; features are extracted once per frame."""
+
+    def __init__(self, queries: Dataset, references: Dataset, options: PoseCheckOptions = PoseCheckOptions()):
+        from .matchers import MatcherSpec
+
+        for ds in {id(queries): queries, id(references): references}.values():
+            if any(not f.has_pose for f in ds.frames):
+                raise DatasetError(ds.root, "checking poses needs a pose for every frame")
+        self.queries, self.references, self.options = queries, references, options
+        self.matcher = MatcherSpec(options.matcher, options.max_keypoints).build()
+        self._features: OrderedDict[str, LocalFeatures] = OrderedDict()
+
+    def _extract(self, frame: Frame) -> LocalFeatures:
+        key = str(frame.color_path)
+        if key not in self._features:
+            self._features[key] = self.matcher.extract(frame.load_color())
+            if len(self._features) > 256:
+                self._features.popitem(last=False)  # deterministic: recomputed if needed again
+        return self._features[key]
+
+    def check(self, query_name: str, reference_name: str) -> PairCheck:
+        query, reference = self.queries[query_name], self.references[reference_name]
+        if not reference.has_depth:
+            raise DatasetError(reference.color_path, "reference has no depth to warp with")
+        fq, fr = self._extract(query), self._extract(reference)
+        matches0, _ = self.matcher.match(fr, fq)
+        m = matches0 >= 0
+        n, agree = agreeing_matches(query, reference, fr.keypoints[m].astype(np.float64),
+                                    fq.keypoints[matches0[m]].astype(np.float64), self.options.tolerance_px)
+        return PairCheck(query_name, reference_name, n, agree, verdict(n, agree, self.options))
+
+    def check_all(self, pairs: Iterable[Pair], on_done: Callable[[PairCheck | None, Pair, str | None], None] = lambda *a: None
+                  ) -> list[PairCheck]:
+        """Every pair checked; a pair whose frames cannot be read is reported through ``on_done`` and skipped."""
+        results = []
+        for pair in pairs:
+            try:
+                result = self.check(*pair)
+            except DatasetError as err:
+                on_done(None, pair, str(err))
+                continue
+            results.append(result)
+            on_done(result, pair, None)
+        return results
+
+
+HEADER = "# query reference matches agreeing share verdict\n"
+
+
+def write_checks(path: Path, checks: Sequence[PairCheck]) -> Path:
+    """One line per pair; written beside and renamed, so a kill never leaves half a report."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(HEADER + "".join(f"{c.query} {c.reference} {c.matches} {c.agreeing} {c.share:.3f} {c.verdict}\n" for c in checks))
+    tmp.replace(path)
+    return path
+
+
+def read_flagged(path: str | Path) -> set[Pair]:
+    """The pairs to exclude from a file: a check-poses report (its inconsistent pairs) or a plain pairs
+    file (every pair in it)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "missing file of pairs to exclude")
+    flagged = set()
+    for lineno, line in enumerate(path.read_text(encoding="utf-8-sig").splitlines(), 1):
+        parts = line.split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        if len(parts) == 2 or (len(parts) == 6 and parts[5] == INCONSISTENT):
+            flagged.add((parts[0], parts[1]))
+        elif len(parts) != 6:
+            raise DatasetError(path, f"line {lineno} is neither 'query reference' nor a check-poses line: {line!r}")
+    return flagged
