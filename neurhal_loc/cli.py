@@ -357,7 +357,9 @@ OVERLAP_WARN_PAIRS = 1_000_000
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--exclude", type=click.Path(path_type=Path), default=None,
               help="Pairs never to sample: a dataset check-poses report (its inconsistent pairs) or a pairs file.")
-def pairs_overlap(output, total, bins, seed, exclude, **selection) -> None:
+@click.option("--max-frame-gap", type=click.IntRange(min=1), default=None,
+              help="Only pairs at most this many frames apart in the dataset's order (a sequence whose tracking drifts on revisits).")
+def pairs_overlap(output, total, bins, seed, exclude, max_frame_gap, **selection) -> None:
     """An evaluation set sampled near-uniformly over ground-truth overlap bins; overlaps go to OUTPUT.overlap."""
     import numpy as np
 
@@ -373,6 +375,11 @@ def pairs_overlap(output, total, bins, seed, exclude, **selection) -> None:
 
         excluded = read_flagged(exclude)
         console.print(f"excluding the {len(excluded)} pairs flagged in {exclude}", highlight=False)
+    if max_frame_gap is not None:
+        if selection["queries_root"] is not None:
+            raise click.UsageError("--max-frame-gap needs queries and references from one sequence (no --queries)")
+        position = {n: i for i, n in enumerate(_load_dataset(selection["dataset_root"]).names)}
+        excluded |= {(q.name, r.name) for q in queries for r in refs if abs(position[q.name] - position[r.name]) > max_frame_gap}
     if len(queries) * len(refs) > OVERLAP_WARN_PAIRS:
         from .pairs import overlap_frame_step
 

@@ -116,3 +116,31 @@ def test_loss_decreases_when_overfitting_one_synthetic_pair(small_scene_dir):
         losses.append(loss.item())
     assert stats["used"] > 20
     assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:3]), losses
+
+
+def test_residual_path_puts_the_trunk_nearest_neighbour_into_the_maps(small_scene_dir):
+    """With the residual cosine dominant, each identified keypoint's map peaks where the raw nearest
+    neighbour of its trunk descriptor is; at its initial scale the maps stay normalised."""
+    ds = load_dataset(small_scene_dir)
+    torch.manual_seed(0)
+    model = NeurHal(NeurHalConfig(dim=32, cross_layers=1, pe_widths=(16, 32), residual_nn=True)).eval()
+    plane = model.plane((96, 72))
+    sample = build_sample(ds.frames[0], ds.frames[2], (96, 72), plane, 40, np.random.default_rng(0), grid_cell=8)
+    batch = collate([sample])
+    with torch.no_grad():
+        maps = model(batch["source"], batch["target"], batch["keypoints"])
+        torch.testing.assert_close(maps.exp().sum((-2, -1)), torch.ones(1, 40))
+        nn_maps = model.nearest_neighbour_maps(batch["source"], batch["target"], batch["keypoints"])
+        model.nn_log_scale.fill_(math.log(1e5))
+        dominated = model(batch["source"], batch["target"], batch["keypoints"], keypoint_chunk=7)
+    assert maps.shape == nn_maps.shape == dominated.shape
+    # an untrained trunk's cosines nearly tie, so compare the cosine at the map's peak with the best one
+    flat_nn = nn_maps.flatten(2)
+    at_peak = flat_nn.gather(-1, dominated.flatten(2).argmax(-1, keepdim=True))[..., 0]
+    torch.testing.assert_close(at_peak, flat_nn.amax(-1), atol=1e-4, rtol=0)
+    assert not torch.allclose(maps, dominated)
+    # the padding, where the trunk sees nothing, is never a nearest neighbour
+    px, py = plane.pad
+    best = nn_maps.flatten(2).argmax(-1)
+    x, y = best % plane.size[0], best // plane.size[0]
+    assert ((x >= px) & (x < plane.size[0] - px) & (y >= py) & (y < plane.size[1] - py)).all()

@@ -2,6 +2,7 @@
 
 import csv
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 import torch
 
 from neurhal_loc.errors import DatasetError
+from neurhal_loc.model.neurhal import NN_INITIAL_SCALE
 from neurhal_loc.train.config import config_from_dict, load_config
 from neurhal_loc.train.loop import LAST, lr_factor, train
 
@@ -241,3 +243,54 @@ def test_a_crop_share_outside_0_1_is_a_config_error(tmp_path):
     with pytest.raises(DatasetError, match="crop") as err:
         config_from_dict(doc, tmp_path / "bad.toml")
     assert "bad.toml" in str(err.value)
+
+
+def test_homography_pairs_of_real_frames_have_true_ground_truth_and_outpainted_keypoints(hololens_dir):
+    from neurhal_loc.covisibility import Label
+    from neurhal_loc.data import load_dataset
+    from neurhal_loc.model.plane import MapPlane
+    from neurhal_loc.train.data import build_homography_sample
+
+    frames = load_dataset(hololens_dir).frames
+    size = (256, 192)
+    plane = MapPlane.for_image(size, stride=8, gamma=0.5)
+    rng = np.random.default_rng(0)
+    samples = [build_homography_sample(frames[k], size, plane, 128, rng, grid_cell=16) for k in (5, 60, 120)]
+    for s in samples:
+        labels = s.labels[s.valid]
+        assert (labels == Label.IDENTIFIED).sum() >= 10 and (labels == Label.OUTPAINTED).sum() >= 10
+        assert not (labels == Label.INPAINTED).any()  # a plane hides nothing
+        assert s.source.shape == s.target.shape == (192, 256, 3)
+        # identified keypoints match their target pixel in colour; 8 px off they do not
+        assert _photo_error(s, plane) < 8
+        shifted = dataclasses.replace(s, cells=s.cells + np.float32(1.0))
+        assert _photo_error(shifted, plane) > _photo_error(s, plane) + 4
+
+
+def test_time_range_and_frame_gap_select_frames_and_pairs(hololens_dir, tmp_path):
+    from neurhal_loc.data import load_dataset
+    from neurhal_loc.train.data import PairSource
+
+    ds = load_dataset(hololens_dir)
+    first = PairSource(ds, (0.02, 0.9), tmp_path, time_range=(0.0, 0.5), max_frame_gap=15)
+    second = PairSource(ds, (0.02, 0.9), tmp_path, time_range=(0.5, 1.0), max_frame_gap=15)
+    assert [f.name for f in first.frames] == ds.names[:94] and [f.name for f in second.frames] == ds.names[94:]
+    assert np.abs(first.pairs[:, 0] - first.pairs[:, 1]).max() <= 15
+    assert len(PairSource(ds, (0.02, 0.9), tmp_path, time_range=(0.0, 0.5)).pairs) > len(first.pairs)
+    with pytest.raises(DatasetError, match="time_range"):
+        config_from_dict({"data": {"train": [{"path": str(tmp_path), "time_range": [0.6, 0.4]}]}}, tmp_path / "bad.toml")
+
+
+def test_fine_tuning_may_add_the_residual_nearest_neighbour_path(small_scene_dir, tmp_path):
+    first = train(tiny_config(small_scene_dir), tmp_path / "first")
+    config = tiny_config(small_scene_dir)
+    config.model = dataclasses.replace(config.model, residual_nn=True)
+    config.init_from = str(first)
+    config.optim.epochs, config.optim.lr = 1, 0.0  # lr 0: what the fine-tune starts from comes through unchanged
+    train(config, tmp_path / "tuned")
+    tuned = torch.load(tmp_path / "tuned" / LAST, weights_only=False)
+    assert tuned["model_config"]["residual_nn"]
+    assert float(tuned["model"]["nn_log_scale"]) == pytest.approx(math.log(NN_INITIAL_SCALE))
+    start = torch.load(first, weights_only=False)["model"]
+    torch.testing.assert_close(start["compress.weight"], tuned["model"]["compress.weight"])
+    torch.testing.assert_close(start["pad_vector"], tuned["model"]["pad_vector"])
