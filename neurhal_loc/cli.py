@@ -610,15 +610,17 @@ def import_hloc_cmd(hloc_features, hloc_matches, **kw) -> None:
 @click.option("--output", required=True, type=click.Path(path_type=Path), help="results.txt (records in results.txt.jsonl).")
 @click.option("--iterations", type=int, default=5000, show_default=True, help="NRE: P3P-MSAC iterations.")
 @click.option("--min-support", type=int, default=12, show_default=True, help="NRE: fewer supporting keypoints is a failure.")
-@click.option("--min-support-fraction", type=float, default=0.3, show_default=True,
-              help="NRE: a smaller share of supporting keypoints is a failure (0 keeps every pose).")
+@click.option("--min-support-fraction", type=float, default=None,
+              help="NRE: a smaller share of supporting keypoints is a failure (0 keeps every pose; default: the value "
+                   "calibrated on the weights, else 0.3).")
 @click.option("--ransac-start/--no-ransac-start", default=False, show_default=True,
               help="NRE: also refine from the LO-RANSAC pose on the maps' argmax; the lower NRE wins.")
 @click.option("--ransac-threshold", type=float, default=None,
               help="LO-RANSAC max error (px); default 12 px on --matches, 1.5 map cells on NeurHal's argmax.")
 @click.option("--min-inliers", type=int, default=12, show_default=True, help="LO-RANSAC: fewer inliers is a failure.")
 @click.option("--min-inlier-ratio", type=float, default=None,
-              help="LO-RANSAC: a smaller share of inliers is a failure (default 0.2 on NeurHal's argmax, none on --matches).")
+              help="LO-RANSAC: a smaller share of inliers is a failure (default on NeurHal's argmax: the value calibrated "
+                   "on the weights, else 0.2; none on --matches).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @_executor_options
 def localize_command(dataset_root, references_root, queries_root, query_intrinsics, pairs_path, maps_path, matches_path,

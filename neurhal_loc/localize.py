@@ -8,7 +8,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -40,6 +40,10 @@ ARGMAX_THRESHOLD_CELLS = 1.5  # LO-RANSAC on NeurHal's argmax: threshold in map 
 # 14 of 15 right and failed 10 of 15 wrong. Local-feature matches have no such default: their
 # matcher already drops unmatched keypoints.
 DEFAULT_ARGMAX_MIN_INLIER_RATIO = 0.2
+# The thresholds above belong to the weights: a checkpoint may carry its own calibrated values under
+# these names (its "localize_defaults"); match copies them into maps.h5, and localize uses them
+# unless the user gives a value.
+CALIBRATED_THRESHOLDS = ("min_support_fraction", "argmax_min_inlier_ratio")
 
 
 @dataclass
@@ -48,7 +52,7 @@ class LocalizeOptions:
     p3p_iterations: int = 5000
     top_fraction: float = 0.2
     min_support: int = DEFAULT_MIN_SUPPORT
-    min_support_fraction: float = DEFAULT_MIN_SUPPORT_FRACTION
+    min_support_fraction: float | None = None  # default: the weights' calibrated value, else DEFAULT_MIN_SUPPORT_FRACTION
     ransac_max_error_px: float | None = None  # default: 12 px on local features, 1.5 map cells on NeurHal argmax
     ransac_min_inliers: int = DEFAULT_MIN_INLIERS
     ransac_min_inlier_ratio: float | None = None  # default: 0.2 on NeurHal argmax, none on local-feature matches
@@ -115,7 +119,8 @@ def localize_queries(
     elif options.estimator != "identity" and maps is None:
         raise DatasetError(None, f"estimator {options.estimator} needs --maps (or --matches for lo-ransac)")
     if maps is not None:
-        MapsReader(maps).close()  # a missing or foreign store is one clear error before any work
+        with MapsReader(maps) as reader:  # a missing or foreign store is one clear error before any work
+            options = with_calibrated_thresholds(options, reader.attrs.get("localize_defaults") or {})
     groups = group_by_query(pairs)
     writer = ResultsWriter(output)
     other = {rec.get("estimator") for rec in writer.done.values()} - {options.estimator}
@@ -149,6 +154,17 @@ def localize_queries(
             progress(finished, len(groups))
     summary.seconds = time.perf_counter() - started
     return summary
+
+
+def with_calibrated_thresholds(options: LocalizeOptions, calibrated: dict) -> LocalizeOptions:
+    """``options`` with every threshold left unset taken from the weights' calibration, else the module default."""
+    support = options.min_support_fraction
+    if support is None:
+        support = float(calibrated.get("min_support_fraction", DEFAULT_MIN_SUPPORT_FRACTION))
+    ratio = options.ransac_min_inlier_ratio
+    if ratio is None and options.matches is None:  # local-feature matches have no inlier-share default
+        ratio = float(calibrated.get("argmax_min_inlier_ratio", DEFAULT_ARGMAX_MIN_INLIER_RATIO))
+    return replace(options, min_support_fraction=support, ransac_min_inlier_ratio=ratio)
 
 
 class QueryLocalizer:
@@ -209,7 +225,8 @@ def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estima
                        timings={k: round(v, 4) for k, v in result.timings.items()})
         if result.cam_from_world is None:
             return None, {**details, "status": "failed", "reason": result.status}
-        needed = max(options.min_support, int(np.ceil(options.min_support_fraction * result.keypoints)))
+        fraction = DEFAULT_MIN_SUPPORT_FRACTION if options.min_support_fraction is None else options.min_support_fraction
+        needed = max(options.min_support, int(np.ceil(fraction * result.keypoints)))
         if result.support < needed:
             return _rejected(details, f"low support ({result.support} < {needed} keypoints)", result.cam_from_world)
         return result.cam_from_world, {**details, "status": "ok"}

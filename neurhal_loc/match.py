@@ -170,6 +170,7 @@ def match_pairs(
         "log_omega": float(np.log(plane.cells + 1)),
         "max_cells": max_cells,
         "grid_cell": grid_cell,
+        "localize_defaults": meta["localize_defaults"],  # travel with the maps to localize
     }
     worker = NeurHalPairWorker(references, queries, weights, size, grid_cell, max_cells, device, settings["log_omega"],
                                precision)

@@ -170,3 +170,39 @@ def test_resuming_with_another_estimator_is_refused(scene, PAIRS, tmp_path):
     store = write_oracle_store(scene, PAIRS[:1], tmp_path / "maps.h5")
     with pytest.raises(DatasetError, match="holds results of estimator identity"):
         localize_queries(scene, scene, PAIRS, out, store, LocalizeOptions("nre"))
+
+
+def test_thresholds_calibrated_in_the_checkpoint_reach_localize(small_scene_dir, tiny_weights, tmp_path):
+    """A checkpoint's localize_defaults travel through maps.h5 and are localize's defaults; a value the
+    user gives still wins."""
+    import json
+
+    import torch
+
+    from neurhal_loc.data import load_dataset
+    from neurhal_loc.localize import LocalizeOptions, localize_queries
+    from neurhal_loc.match import match_pairs
+    from neurhal_loc.pairs import exhaustive_pairs
+    from neurhal_loc.stores.maps import MapsReader
+    from neurhal_loc.stores.results import records_path
+
+    ckpt = torch.load(tiny_weights, weights_only=False)
+    ckpt["localize_defaults"] = {"min_support_fraction": 1.01, "argmax_min_inlier_ratio": 1.01}  # nothing can pass
+    strict = tmp_path / "strict.pt"
+    torch.save(ckpt, strict)
+    ds = load_dataset(small_scene_dir)
+    pairs = exhaustive_pairs(ds.names[:3], ds.names[3:4])
+    maps = tmp_path / "maps.h5"
+    match_pairs(ds, ds, pairs, maps, strict, network_size=(96, 72))
+    with MapsReader(maps) as reader:
+        assert reader.attrs["localize_defaults"] == ckpt["localize_defaults"]
+
+    def reasons(name, options):
+        out = tmp_path / f"{name}.txt"
+        localize_queries(ds, ds, pairs, out, maps, options)
+        return [json.loads(line).get("reason", "") for line in records_path(out).read_text().splitlines()]
+
+    calibrated = reasons("nre", LocalizeOptions("nre", 200, min_support=0))
+    assert calibrated and all(r.startswith("low support") for r in calibrated), calibrated
+    assert all(r.startswith("low inlier share") and "< 1.01" in r for r in reasons("argmax", LocalizeOptions("lo-ransac"))), "argmax"
+    assert not any(r.startswith("low support") for r in reasons("given", LocalizeOptions("nre", 200, min_support=0, min_support_fraction=0.0)))

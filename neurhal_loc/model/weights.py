@@ -39,5 +39,7 @@ def load_model(path: str | Path | None = None, device: str | torch.device = "cpu
         "model_config": ckpt["model_config"],
         "step": (ckpt.get("state") or {}).get("step"),
         "image_size": ((ckpt.get("train_config") or {}).get("data") or {}).get("image_size"),
+        # localize thresholds calibrated on these weights (scripts/calibrate_thresholds.py); {} if never
+        "localize_defaults": dict(ckpt.get("localize_defaults") or {}),
     }
     return model.to(device).eval(), meta

@@ -1,0 +1,82 @@
+"""Calibrate the localize thresholds that belong to a set of weights, and store them in the checkpoint.
+
+From localize records on pairs whose ground truth was checked (dataset check-poses), each query's
+pose, accepted or rejected (records keep rejected poses), is scored against the ground truth; the
+threshold chosen is the highest that still keeps ``--keep`` of the right poses (right: within
+``--right`` metres and degrees). It is written into the checkpoint's "localize_defaults", which
+match copies into maps.h5 and localize uses unless the user gives a value.
+
+    python scripts/calibrate_thresholds.py DATASET --nre RESULTS.txt --argmax RESULTS.txt \
+        --weights IN.pt --output OUT.pt [--keep 0.95] [--right 0.25,5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from neurhal_loc.data import load_dataset
+from neurhal_loc.geometry import make_pose, pose_errors, qvec_to_rotmat
+from neurhal_loc.stores.results import read_results, records_path
+
+
+def scored(dataset, results: Path, key: str, right: tuple[float, float]) -> list[tuple[float, bool]]:
+    """(threshold statistic, pose right?) for every query with a pose, accepted or rejected."""
+    accepted = read_results(results)
+    out = []
+    for line in records_path(results).read_text().splitlines():
+        rec = json.loads(line)
+        if key not in rec:
+            continue
+        est = accepted.get(rec["query"])
+        if est is None and rec.get("rejected_pose"):
+            vector = rec["rejected_pose"]
+            est = make_pose(qvec_to_rotmat(vector[:4]), np.array(vector[4:]))
+        if est is None:
+            continue
+        rot, trans = pose_errors(est, dataset[rec["query"]].cam_from_world)
+        out.append((float(rec[key]), trans <= right[0] and rot <= right[1]))
+    return out
+
+
+def choose(stats: list[tuple[float, bool]], keep: float) -> tuple[float, dict]:
+    """The highest threshold keeping ``keep`` of the right poses, and what it keeps and fails."""
+    right = np.array(sorted(v for v, ok in stats if ok))
+    wrong = np.array([v for v, ok in stats if not ok])
+    if len(right) == 0:
+        raise SystemExit("no right pose among the records: nothing to calibrate on")
+    threshold = float(right[int(np.floor((1 - keep) * len(right)))])
+    return threshold, {"right": len(right), "right_kept": int((right >= threshold).sum()),
+                       "wrong": len(wrong), "wrong_failed": int((wrong < threshold).sum())}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("dataset", type=Path)
+    parser.add_argument("--nre", type=Path, required=True, help="results.txt of localize --estimator nre")
+    parser.add_argument("--argmax", type=Path, required=True, help="results.txt of localize --estimator lo-ransac on the maps")
+    parser.add_argument("--weights", type=Path, required=True)
+    parser.add_argument("--output", type=Path, required=True)
+    parser.add_argument("--keep", type=float, default=0.95)
+    parser.add_argument("--right", default="0.25,5", help="metres,degrees of a right pose")
+    args = parser.parse_args()
+    right = tuple(float(v) for v in args.right.split(","))
+    ds = load_dataset(args.dataset)
+    support, support_counts = choose(scored(ds, args.nre, "support_fraction", right), args.keep)
+    ratio, ratio_counts = choose(scored(ds, args.argmax, "inlier_ratio", right), args.keep)
+    ckpt = torch.load(args.weights, map_location="cpu", weights_only=False)
+    ckpt["localize_defaults"] = {"min_support_fraction": round(support, 3), "argmax_min_inlier_ratio": round(ratio, 3),
+                                 "calibration": {"dataset": str(args.dataset), "keep": args.keep, "right": list(right),
+                                                 "nre": support_counts, "argmax": ratio_counts}}
+    tmp = args.output.with_name(args.output.name + ".partial")
+    torch.save(ckpt, tmp)
+    tmp.replace(args.output)
+    print(json.dumps(ckpt["localize_defaults"], indent=1))
+
+
+if __name__ == "__main__":
+    main()
