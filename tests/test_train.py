@@ -294,3 +294,10 @@ def test_fine_tuning_may_add_the_residual_nearest_neighbour_path(small_scene_dir
     start = torch.load(first, weights_only=False)["model"]
     torch.testing.assert_close(start["compress.weight"], tuned["model"]["compress.weight"])
     torch.testing.assert_close(start["pad_vector"], tuned["model"]["pad_vector"])
+
+
+def test_an_unknown_trunk_or_model_key_is_a_config_error(tmp_path):
+    for model, word in (({"trunk": "resnet"}, "trunk"), ({"dims": 64}, "dims")):
+        with pytest.raises(DatasetError, match=word) as err:
+            config_from_dict({"model": model, "data": {"train": [{"path": str(tmp_path)}]}}, tmp_path / "bad.toml")
+        assert "bad.toml" in str(err.value)

@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 from ..errors import DatasetError
+from ..model.backbone import TRUNKS
 from ..model.neurhal import NeurHalConfig
 from ..model.precision import PRECISIONS
 
@@ -112,7 +113,10 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
     data_cfg.train, data_cfg.validation = train, validation
     if not train:
         raise DatasetError(where, "no training dataset ([[data.train]] entries)")
-    model = NeurHalConfig.from_dict(doc.pop("model", {}))
+    model = _build(NeurHalConfig, dict(doc.pop("model", {})), where)
+    model = NeurHalConfig.from_dict(model.to_dict())
+    if model.trunk not in TRUNKS:
+        raise DatasetError(where, f"model trunk must be one of {', '.join(TRUNKS)}, got {model.trunk!r}")
     optim = _build(OptimConfig, doc.pop("optim", {}), where)
     cfg = _build(TrainConfig, doc, where)
     if cfg.precision not in PRECISIONS:
