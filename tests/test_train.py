@@ -301,3 +301,17 @@ def test_an_unknown_trunk_or_model_key_is_a_config_error(tmp_path):
         with pytest.raises(DatasetError, match=word) as err:
             config_from_dict({"model": model, "data": {"train": [{"path": str(tmp_path)}]}}, tmp_path / "bad.toml")
         assert "bad.toml" in str(err.value)
+
+
+def test_the_residual_scale_learns_at_its_own_rate(small_scene_dir, tmp_path):
+    """One scalar in log space: at the base rate Adam moves it about lr per step, so it gets a multiplier."""
+    moved = {}
+    for factor in (1.0, 100.0):
+        config = tiny_config(small_scene_dir)
+        config.model = dataclasses.replace(config.model, residual_nn=True)
+        config.optim.lr, config.optim.warmup_epochs, config.optim.nn_scale_lr_factor = 1e-3, 0, factor
+        config.data.validation = []
+        train(config, tmp_path / f"x{factor:g}")
+        scale = float(torch.load(tmp_path / f"x{factor:g}" / LAST, weights_only=False)["model"]["nn_log_scale"])
+        moved[factor] = abs(scale - math.log(NN_INITIAL_SCALE))
+    assert moved[1.0] < 0.005 < 0.1 < moved[100.0], moved

@@ -29,14 +29,15 @@ def load_model(path: str | Path | None = None, device: str | torch.device = "cpu
         raise DatasetError(path, "missing NeurHal weights" + (" (the package ships none yet)" if path == SHIPPED else ""))
     try:
         ckpt = torch.load(path, map_location=device, weights_only=False)
-        model = NeurHal(NeurHalConfig.from_dict(ckpt["model_config"]))
+        config = NeurHalConfig.from_dict(ckpt["model_config"])
+        model = NeurHal(config)
         model.load_state_dict(ckpt["model"])
     except Exception as exc:  # a truncated or foreign file
         raise DatasetError(path, f"not a NeurHal checkpoint ({type(exc).__name__}: {exc})") from None
     meta = {
         "weights": str(path),
         "weights_id": weights_identity(path),
-        "model_config": ckpt["model_config"],
+        "model_config": config.to_dict(),  # with every field, defaults for those added since it was saved
         "step": (ckpt.get("state") or {}).get("step"),
         "image_size": ((ckpt.get("train_config") or {}).get("data") or {}).get("image_size"),
         # localize thresholds calibrated on these weights (scripts/calibrate_thresholds.py); {} if never

@@ -58,6 +58,9 @@ class OptimConfig:
     halve_every_epochs: int = 8
     patience_epochs: int = 5  # early stopping on the validation loss
     grad_clip: float = 1.0
+    # The residual cosine's scale (one scalar, in log space) learns this many times faster: at the base
+    # rate Adam moves it about lr per step, 0.08 in 750 steps of lr 1e-4 (measured: 10.0 -> 9.95).
+    nn_scale_lr_factor: float = 100.0
 
 
 @dataclass

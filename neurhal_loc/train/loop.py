@@ -218,12 +218,16 @@ def train(config: TrainConfig, output: Path, resume: bool = False, progress=None
         val_samples = [val_sampler.sample(0, k, jitter=False) for k in range(data.validation_pairs)]
     logger.info("training pairs: %s", ", ".join(f"{len(s)} in {Path(s.dataset.root).name}" for s in sources))
 
-    decay, no_decay = [], []
+    decay, no_decay, scale = [], [], []
     for name, p in model.named_parameters():
-        (no_decay if p.ndim <= 1 else decay).append(p)  # no weight decay on norms, biases and lambda
-    optimizer = torch.optim.AdamW(
-        [{"params": decay, "weight_decay": opt.weight_decay}, {"params": no_decay, "weight_decay": 0.0}], lr=opt.lr
-    )
+        if name == "nn_log_scale":
+            scale.append(p)
+        else:
+            (no_decay if p.ndim <= 1 else decay).append(p)  # no weight decay on norms, biases and lambda
+    groups = [{"params": decay, "weight_decay": opt.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    if scale:
+        groups.append({"params": scale, "weight_decay": 0.0, "lr_multiplier": opt.nn_scale_lr_factor})
+    optimizer = torch.optim.AdamW(groups, lr=opt.lr)
     state = {"step": 0, "best_val": float("inf"), "best_epoch": -1, "epochs_without_improvement": 0, "wall_s": 0.0}
     resumed = resume and (output / LAST).exists()
     if resumed:
@@ -266,7 +270,7 @@ def train(config: TrainConfig, output: Path, resume: bool = False, progress=None
             epoch = step / opt.steps_per_epoch
             lr = opt.lr * lr_factor(epoch, opt.warmup_epochs, opt.halve_every_epochs)
             for group in optimizer.param_groups:
-                group["lr"] = lr
+                group["lr"] = lr * group.get("lr_multiplier", 1.0)
             t0 = time.perf_counter()
             batch = {k: v.to(device) for k, v in collate([sampler.sample(step, k) for k in range(opt.batch_size)]).items()}
             with autocast(precision, device):  # the maps come out float32, so the loss is float32
