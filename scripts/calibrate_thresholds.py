@@ -7,7 +7,7 @@ threshold chosen is the highest that still keeps ``--keep`` of the right poses (
 match copies into maps.h5 and localize uses unless the user gives a value.
 
     python scripts/calibrate_thresholds.py DATASET --nre RESULTS.txt --argmax RESULTS.txt \
-        --weights IN.pt --output OUT.pt [--keep 0.95] [--right 0.25,5]
+        --weights IN.pt --output OUT.pt [--keep 0.95] [--right 0.25,5] [--pairs CHECKED_PAIRS]
 """
 
 from __future__ import annotations
@@ -21,16 +21,17 @@ import torch
 
 from neurhal_loc.data import load_dataset
 from neurhal_loc.geometry import make_pose, pose_errors, qvec_to_rotmat
+from neurhal_loc.pairs import read_pairs
 from neurhal_loc.stores.results import read_results, records_path
 
 
-def scored(dataset, results: Path, key: str, right: tuple[float, float]) -> list[tuple[float, bool]]:
-    """(threshold statistic, pose right?) for every query with a pose, accepted or rejected."""
+def scored(dataset, results: Path, key: str, right: tuple[float, float], queries: set[str] | None) -> list[tuple[float, bool]]:
+    """(threshold statistic, pose right?) for every query (of ``queries``) with a pose, accepted or rejected."""
     accepted = read_results(results)
     out = []
     for line in records_path(results).read_text().splitlines():
         rec = json.loads(line)
-        if key not in rec:
+        if key not in rec or (queries is not None and rec["query"] not in queries):
             continue
         est = accepted.get(rec["query"])
         if est is None and rec.get("rejected_pose"):
@@ -63,14 +64,16 @@ def main() -> None:
     parser.add_argument("--output", type=Path, required=True)
     parser.add_argument("--keep", type=float, default=0.95)
     parser.add_argument("--right", default="0.25,5", help="metres,degrees of a right pose")
+    parser.add_argument("--pairs", type=Path, default=None, help="only the queries of these pairs (e.g. those check-poses passed)")
     args = parser.parse_args()
+    queries = {q for q, _ in read_pairs(args.pairs)} if args.pairs else None
     right = tuple(float(v) for v in args.right.split(","))
     ds = load_dataset(args.dataset)
-    support, support_counts = choose(scored(ds, args.nre, "support_fraction", right), args.keep)
-    ratio, ratio_counts = choose(scored(ds, args.argmax, "inlier_ratio", right), args.keep)
+    support, support_counts = choose(scored(ds, args.nre, "support_fraction", right, queries), args.keep)
+    ratio, ratio_counts = choose(scored(ds, args.argmax, "inlier_ratio", right, queries), args.keep)
     ckpt = torch.load(args.weights, map_location="cpu", weights_only=False)
     ckpt["localize_defaults"] = {"min_support_fraction": round(support, 3), "argmax_min_inlier_ratio": round(ratio, 3),
-                                 "calibration": {"dataset": str(args.dataset), "keep": args.keep, "right": list(right),
+                                 "calibration": {"dataset": str(args.dataset), "pairs": str(args.pairs), "keep": args.keep, "right": list(right),
                                                  "nre": support_counts, "argmax": ratio_counts}}
     tmp = args.output.with_name(args.output.name + ".partial")
     torch.save(ckpt, tmp)
