@@ -19,3 +19,18 @@ def test_shipped_weights_beat_uniform_and_random_on_an_unseen_scene(tmp_path):
     assert identified["keypoints"] > 100
     assert identified["nre_mean"] < identified["uniform_nre"] - 0.5
     assert identified["argmax_px_median"] < 0.5 * identified["random_px_mean"]
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason=f"no shipped weights at {SHIPPED}")
+def test_shipped_weights_on_real_frames_never_trained_on(hololens_dir):
+    """The second half of the HoloLens walk (never trained on; pairs at most 15 frames apart, whose
+    poses agree with their images): identified keypoints far better than uniform, outpainted ones
+    better than uniform, and the maps' argmax near the trunk's own nearest neighbour."""
+    model, meta = load_model()
+    assert meta["localize_defaults"]["min_support_fraction"] > 0  # calibrated thresholds travel with the weights
+    figures = validate_on_dataset(model, load_dataset(hololens_dir), (288, 192), pairs=12, overlap=(0.02, 0.7), seed=2,
+                                  precision="fp32", time_range=(0.5, 1.0), max_frame_gap=15)
+    identified, outpainted = figures["tasks"]["identified"], figures["tasks"]["outpainted"]
+    assert identified["nre_mean"] < identified["uniform_nre"] - 3.0
+    assert outpainted["nre_mean"] < outpainted["uniform_nre"] - 0.3
+    assert identified["within_cell_share"] > 0.75 * figures["nearest_neighbour"]["identified"]["within_cell_share"]
