@@ -315,3 +315,15 @@ def test_the_residual_scale_learns_at_its_own_rate(small_scene_dir, tmp_path):
         scale = float(torch.load(tmp_path / f"x{factor:g}" / LAST, weights_only=False)["model"]["nn_log_scale"])
         moved[factor] = abs(scale - math.log(NN_INITIAL_SCALE))
     assert moved[1.0] < 0.005 < 0.1 < moved[100.0], moved
+
+
+def test_fifth_stage_configs_keep_validation_and_the_unseen_scene_out_of_training():
+    root = Path(__file__).resolve().parents[1] / "configs"
+    for name in ("neurhal-real.toml", "neurhal-real-b.toml"):
+        cfg = load_config(root / name)
+        assert cfg.model.residual_nn and cfg.init_from
+        holo_train = [s for s in cfg.data.train if "hololens" in s.path]
+        holo_val = [s for s in cfg.data.validation if "hololens" in s.path]
+        assert [s.time_range for s in holo_train] == [(0.0, 0.5)] and [s.time_range for s in holo_val] == [(0.5, 1.0)]
+        assert all(s.max_frame_gap == 15 for s in holo_train + holo_val)
+        assert not any("tum" in s.path for s in cfg.data.train + cfg.data.validation)
