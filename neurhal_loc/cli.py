@@ -835,7 +835,7 @@ def model_params(dim: int, cross_layers: int) -> None:
               help="auto: bfloat16 autocast where the CPU runs it natively, else float32.")
 @click.option("--time-range", default="0,1", show_default=True, metavar="START,END",
               help="Share of each sequence, in capture order, to draw frames from (e.g. 0.5,1 for its second half).")
-@click.option("--max-frame-gap", type=int, default=None,
+@click.option("--max-frame-gap", type=click.IntRange(min=1), default=None,
               help="Only pairs at most this many frames apart (tracking that drifts on revisits).")
 def model_validate(datasets, weights, size, pairs, overlap, seed, output, precision, time_range, max_frame_gap) -> None:
     """Per-task NRE and argmax error of a checkpoint on DATASETS (the paper's Fig. 3 figures)."""
@@ -846,7 +846,12 @@ def model_validate(datasets, weights, size, pairs, overlap, seed, output, precis
 
     net, meta = load_model(weights)
     lo, hi = (float(v) for v in overlap.split(","))
-    t0, t1 = (float(v) for v in time_range.split(","))
+    try:
+        t0, t1 = (float(v) for v in time_range.split(","))
+    except ValueError:
+        raise click.BadParameter(f"expected START,END shares of the sequence, got {time_range!r}", param_hint="--time-range") from None
+    if not 0.0 <= t0 < t1 <= 1.0:
+        raise click.BadParameter(f"need 0 <= START < END <= 1, got {time_range!r}", param_hint="--time-range")
     precision = resolve_precision(precision, "cpu")
     results = {"weights": meta, "precision": precision, "datasets": {}}
     for root in datasets:

@@ -40,10 +40,9 @@ ARGMAX_THRESHOLD_CELLS = 1.5  # LO-RANSAC on NeurHal's argmax: threshold in map 
 # 14 of 15 right and failed 10 of 15 wrong. Local-feature matches have no such default: their
 # matcher already drops unmatched keypoints.
 DEFAULT_ARGMAX_MIN_INLIER_RATIO = 0.2
-# The thresholds above belong to the weights: a checkpoint may carry its own calibrated values under
-# these names (its "localize_defaults"); match copies them into maps.h5, and localize uses them
-# unless the user gives a value.
-CALIBRATED_THRESHOLDS = ("min_support_fraction", "argmax_min_inlier_ratio")
+# The thresholds above belong to the weights: a checkpoint may carry its own calibrated values (its
+# "localize_defaults": min_support_fraction, argmax_min_inlier_ratio); match copies them into maps.h5,
+# and localize uses them unless the user gives a value (with_calibrated_thresholds).
 
 
 @dataclass
