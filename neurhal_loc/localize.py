@@ -224,15 +224,13 @@ def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estima
                        timings={k: round(v, 4) for k, v in result.timings.items()})
         if result.cam_from_world is None:
             return None, {**details, "status": "failed", "reason": result.status}
-        fraction = DEFAULT_MIN_SUPPORT_FRACTION if options.min_support_fraction is None else options.min_support_fraction
-        needed = max(options.min_support, int(np.ceil(fraction * result.keypoints)))
+        needed = max(options.min_support, int(np.ceil(options.min_support_fraction * result.keypoints)))
         if result.support < needed:
             return _rejected(details, f"low support ({result.support} < {needed} keypoints)", result.cam_from_world)
         return result.cam_from_world, {**details, "status": "ok"}
     result, threshold = _argmax_ransac(pair_maps, frames, query, options)
     details.update(threshold_px=round(threshold, 3), timings={"total_s": round(result.seconds, 4)})
-    min_ratio = options.ransac_min_inlier_ratio
-    return _ransac_outcome(result, details, DEFAULT_ARGMAX_MIN_INLIER_RATIO if min_ratio is None else min_ratio)
+    return _ransac_outcome(result, details, options.ransac_min_inlier_ratio)  # resolved by with_calibrated_thresholds
 
 
 def _argmax_ransac(pair_maps: list[PairMaps], frames: list, query, options: LocalizeOptions):

@@ -338,7 +338,7 @@ class LocalMatchWorker:
             raise TypeError("a ready matcher cannot be sent to other processes: give a MatcherSpec")
         return {**self.__dict__, "matcher": None}
 
-    def _describe(self, name: str, frame):
+    def describe(self, name: str, frame):
         """The features the matcher saw (cached) and what features.h5 stores of them (frame pixels)."""
         if self.matcher is None:
             self.matcher = self.spec.build()
@@ -358,9 +358,9 @@ class LocalMatchWorker:
     def __call__(self, pair: tuple[str, str]) -> PairMatches:
         q, r = pair
         _check_names(self.references, self.queries, q, r)
-        fq, stored_q = self._describe(q, self.queries[q])
-        fr, stored_r = self._describe(r, self.references[r])
-        matches0, scores0 = self.matcher.match(fq, fr)  # built by _describe
+        fq, stored_q = self.describe(q, self.queries[q])
+        fr, stored_r = self.describe(r, self.references[r])
+        matches0, scores0 = self.matcher.match(fq, fr)  # built by describe
         result = PairMatches(matches0, scores0, None if q in self.sent else stored_q, None if r in self.sent else stored_r)
         self.sent.update((q, r))  # only once returned: a pair that failed half-way sent nothing
         return result

@@ -11,7 +11,6 @@ pixels of the warp. A pair is *inconsistent* when enough matches exist and too f
 from __future__ import annotations
 
 import logging
-from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
@@ -22,7 +21,6 @@ from .data.dataset import Dataset
 from .data.frame import Frame
 from .errors import DatasetError
 from .geometry import relative_pose, warp
-from .matchers.base import LocalFeatures
 from .pairs import Pair
 
 logger = logging.getLogger(__name__)
@@ -57,6 +55,9 @@ def agreeing_matches(query: Frame, reference: Frame, ref_points: np.ndarray, que
     """(matches with valid reference depth, of them those whose warp lands within tolerance of their match).
 
     Points are in pixels of each frame's own resolution."""
+    # The depth measured at the nearest pixel, not localize.sample_depth: that one fills a hole from a
+    # valid neighbour, and on the HoloLens grid of holes it judges 5 more of the 150 README pairs
+    # (113 consistent / 12 inconsistent / 25 untestable against 111 / 9 / 30) on borrowed depth.
     depth = reference.load_depth()
     h, w = depth.shape
     cols = np.clip(np.round(ref_points[:, 0]).astype(int), 0, w - 1)
@@ -83,28 +84,21 @@ class PoseChecker:
 
     def __init__(self, queries: Dataset, references: Dataset, options: PoseCheckOptions = PoseCheckOptions()):
         from .matchers import MatcherSpec
+        from .match import LocalMatchWorker
 
         for ds in {id(queries): queries, id(references): references}.values():
             if any(not f.has_pose for f in ds.frames):
                 raise DatasetError(ds.root, "checking poses needs a pose for every frame")
         self.queries, self.references, self.options = queries, references, options
-        self.matcher = MatcherSpec(options.matcher, options.max_keypoints).build()
-        self._features: OrderedDict[str, LocalFeatures] = OrderedDict()
-
-    def _extract(self, frame: Frame) -> LocalFeatures:
-        key = str(frame.color_path)
-        if key not in self._features:
-            self._features[key] = self.matcher.extract(frame.load_color())
-            if len(self._features) > 256:
-                self._features.popitem(last=False)  # deterministic: recomputed if needed again
-        return self._features[key]
+        # match's worker: its matcher and per-image feature cache, at the images' own resolution
+        self.worker = LocalMatchWorker(references, queries, MatcherSpec(options.matcher, options.max_keypoints), None)
 
     def check(self, query_name: str, reference_name: str) -> PairCheck:
         query, reference = self.queries[query_name], self.references[reference_name]
         if not reference.has_depth:
             raise DatasetError(reference.color_path, "reference has no depth to warp with")
-        fq, fr = self._extract(query), self._extract(reference)
-        matches0, _ = self.matcher.match(fr, fq)
+        (fq, _), (fr, _) = self.worker.describe(query_name, query), self.worker.describe(reference_name, reference)
+        matches0, _ = self.worker.matcher.match(fr, fq)  # reference -> query: the reference has the depth
         m = matches0 >= 0
         n, agree = agreeing_matches(query, reference, fr.keypoints[m].astype(np.float64),
                                     fq.keypoints[matches0[m]].astype(np.float64), self.options.tolerance_px)

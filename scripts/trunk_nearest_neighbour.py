@@ -18,19 +18,23 @@ import torch.nn.functional as F
 
 from neurhal_loc.covisibility import Label
 from neurhal_loc.data import load_dataset
-from neurhal_loc.model.neurhal import sample_descriptors
+from neurhal_loc.model.neurhal import cosine_plane, sample_descriptors
 from neurhal_loc.model.weights import load_model
 from neurhal_loc.train.data import PairSource, build_sample, collate
 
 
-def within_one_cell(source_feats, target_feats, keypoints, image_hw, cells, pad) -> np.ndarray:
-    """For each keypoint: is the target cell most similar (cosine) to it within one cell of ``cells``?"""
-    desc = F.normalize(sample_descriptors(source_feats, keypoints, image_hw).float(), dim=-1)
-    cos = desc @ F.normalize(target_feats.float().flatten(2), dim=1)
-    w = target_feats.shape[-1]
-    best = cos.argmax(-1)[0].numpy()
-    xy = np.stack([best % w + pad[0], best // w + pad[1]], -1)
-    return np.abs(xy - cells).max(-1) <= 1.0
+def within_one_cell(scores: torch.Tensor, cells: np.ndarray) -> np.ndarray:
+    """For each keypoint: is the best cell of its plane of scores (1, N, H, W) within one cell of ``cells``?"""
+    best = scores[0].flatten(1).argmax(-1).numpy()
+    w = scores.shape[-1]
+    return np.abs(np.stack([best % w, best // w], -1) - cells).max(-1) <= 1.0
+
+
+def nearest_neighbour(source_feats, target_feats, keypoints, image_hw, pad) -> torch.Tensor:
+    """The raw nearest-neighbour scores of a trunk's features over the padded plane (padding never wins)."""
+    desc = sample_descriptors(source_feats, keypoints, image_hw)
+    unit = F.normalize(target_feats.float().flatten(2), dim=1)
+    return cosine_plane(desc, unit, target_feats.shape[-2:], pad, outside=-2.0)
 
 
 def xfeat_features():
@@ -72,14 +76,13 @@ def main() -> None:
                 continue
             b = collate([s])
             kp, cells, hw = b["keypoints"][:, keep], s.cells[keep], tuple(b["source"].shape[-2:])
-            maps = model(b["source"], b["target"], kp)[0].flatten(1).argmax(-1).numpy()
-            pw = plane.size[0]
-            hits["maps argmax"].setdefault(bin_name, []).append(np.abs(np.stack([maps % pw, maps // pw], -1) - cells).max(-1) <= 1)
+            maps = model(b["source"], b["target"], kp)
+            hits["maps argmax"].setdefault(bin_name, []).append(within_one_cell(maps, cells))
             raw = [model.trunk(x.contiguous(memory_format=torch.channels_last)).contiguous() for x in (b["source"], b["target"])]
             comp = [model.compress(r) for r in raw]
             xf = [xfeat(x) for x in (b["source"], b["target"])]
             for name, (fs, ft) in (("compressed trunk NN", comp), ("768-d trunk NN", raw), ("XFeat 1/8 NN", xf)):
-                hits[name].setdefault(bin_name, []).append(within_one_cell(fs, ft, kp, hw, cells, plane.pad))
+                hits[name].setdefault(bin_name, []).append(within_one_cell(nearest_neighbour(fs, ft, kp, hw, plane.pad), cells))
     print(f"{args.dataset}: {len(picks)} pairs at {size[0]}x{size[1]}, weights {meta['weights_id']}, identified keypoints on the 8 px grid")
     print("share of identified keypoints whose best cell is within one cell of the truth")
     bins = ("overlap < 0.3", "overlap >= 0.3")

@@ -10,6 +10,7 @@ from click.testing import CliRunner
 from neurhal_loc.cli import main
 from neurhal_loc.data import load_dataset
 from neurhal_loc.data.dataset import Dataset
+from neurhal_loc.errors import DatasetError
 from neurhal_loc.geometry import make_pose
 from neurhal_loc.pose_check import CONSISTENT, INCONSISTENT, PoseChecker, PoseCheckOptions, read_flagged
 
@@ -72,5 +73,5 @@ def test_check_poses_report_feeds_pairs_overlap_exclude(hololens_dir, tmp_path):
 def test_a_malformed_exclude_file_names_itself(tmp_path):
     bad = tmp_path / "flags.txt"
     bad.write_text("a b c\n")
-    with pytest.raises(Exception, match="flags.txt"):
+    with pytest.raises(DatasetError, match="flags.txt"):
         read_flagged(bad)

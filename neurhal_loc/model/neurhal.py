@@ -164,22 +164,25 @@ class NeurHal(nn.Module):
         """s * cos(keypoint descriptor (B, N, C), unit target features (B, C, h*w)) over the padded plane,
         flattened (B, N, Hp * Wp), float32; 0 on the padding, where the trunk sees nothing."""
         with torch.autocast(desc.device.type, enabled=False):
-            cos = F.normalize(desc.float(), dim=-1) @ target_unit  # (B, N, h*w)
-            B, N = cos.shape[:2]
-            px, py = plane.pad
-            cos = F.pad(cos.view(B, N, *feature_hw), (px, px, py, py))
-            return self.nn_log_scale.float().exp() * cos.flatten(2)
+            return self.nn_log_scale.float().exp() * cosine_plane(desc, target_unit, feature_hw, plane.pad).flatten(2)
 
     @torch.no_grad()
     def nearest_neighbour_maps(self, source: torch.Tensor, target: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
         """Cosine similarity (B, N, Hp, Wp) of each keypoint's compressed trunk descriptor to every target
         cell (-2 on the padding): the raw nearest-neighbour search the maps are measured against."""
-        plane = self.plane(target.shape[-1:-3:-1])
         H_S, H_T = self.features(source), self.features(target)
-        desc = F.normalize(sample_descriptors(H_S, keypoints, source.shape[-2:]).float(), dim=-1)
-        cos = desc @ F.normalize(H_T.float().flatten(2), dim=1)
-        px, py = plane.pad
-        return F.pad(cos.view(*cos.shape[:2], *H_T.shape[-2:]), (px, px, py, py), value=-2.0)
+        desc = sample_descriptors(H_S, keypoints, source.shape[-2:])
+        pad = self.plane(target.shape[-1:-3:-1]).pad
+        return cosine_plane(desc, F.normalize(H_T.float().flatten(2), dim=1), H_T.shape[-2:], pad, outside=-2.0)
+
+
+def cosine_plane(desc: torch.Tensor, target_unit: torch.Tensor, feature_hw: tuple[int, int], pad: tuple[int, int],
+                 outside: float = 0.0) -> torch.Tensor:
+    """cos(keypoint descriptors (B, N, C), unit target features (B, C, h*w)) over the padded plane
+    (B, N, h + 2 pad_y, w + 2 pad_x), float32, ``outside`` on the padding."""
+    cos = F.normalize(desc.float(), dim=-1) @ target_unit
+    px, py = pad
+    return F.pad(cos.view(*cos.shape[:2], *feature_hw), (px, px, py, py), value=outside)
 
 
 def sample_descriptors(features: torch.Tensor, keypoints: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:

@@ -44,6 +44,10 @@ class MapPlane:
         s = 1.0 / self.stride
         return np.array([[s, 0.0, (s - 1) / 2 + self.pad[0]], [0.0, s, (s - 1) / 2 + self.pad[1]], [0.0, 0.0, 1.0]])
 
+    def pixel_to_cell(self, pixels: np.ndarray) -> np.ndarray:
+        """K_C on (N, 2) query pixels."""
+        return pixels @ self.K_C[:2, :2].T + self.K_C[:2, 2]
+
     def cell_to_pixel(self, cells: np.ndarray) -> np.ndarray:
         """Inverse of K_C on (N, 2) points."""
         return (cells - np.array(self.pad) + 0.5) * self.stride - 0.5

@@ -18,7 +18,7 @@ from ..covisibility import Label, grid_keypoints, label_keypoints
 from ..data.dataset import Dataset
 from ..data.frame import Frame
 from ..errors import DatasetError
-from ..geometry import Size, relative_pose, warp
+from ..geometry import Size, in_image, relative_pose, warp
 from ..model.plane import MapPlane
 from ..pairs import frame_overlaps
 
@@ -136,15 +136,11 @@ def build_sample(
     points = grid_keypoints(depth_s, grid_cell)
     if len(points) == 0:
         raise DatasetError(source.depth_path, "no keypoint with valid, smooth depth")
-    if len(points) > n_keypoints:
-        points = points[np.sort(rng.choice(len(points), n_keypoints, replace=False))]
-    valid = np.zeros(n_keypoints, bool)
-    valid[: len(points)] = True
-    points = np.concatenate([points, np.repeat(points[:1], n_keypoints - len(points), 0)])
+    points, valid = draw_keypoints(points, n_keypoints, rng)
     d = depth_s[points[:, 1].astype(int), points[:, 0].astype(int)]
     T = relative_pose(target.cam_from_world, source.cam_from_world)
     uv, z = warp(points, d, K_s, K_t, T)
-    cells = uv @ plane.K_C[:2, :2].T + plane.K_C[:2, 2]
+    cells = plane.pixel_to_cell(uv)
     cells[~(z > 1e-6)] = np.nan
     labels = label_keypoints(points, depth_s, K_s, depth_t, K_t, T)
     images = [color_s, color_t]
@@ -160,6 +156,16 @@ def build_sample(
         overlap=float(overlap),
         names=(source.name, target.name),
     )
+
+
+def draw_keypoints(points: np.ndarray, n_keypoints: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """``n_keypoints`` of ``points`` drawn at random (order kept), padded with invalid copies of the first
+    when there are fewer; (points, valid)."""
+    if len(points) > n_keypoints:
+        points = points[np.sort(rng.choice(len(points), n_keypoints, replace=False))]
+    valid = np.zeros(n_keypoints, bool)
+    valid[: len(points)] = True
+    return np.concatenate([points, np.repeat(points[:1], n_keypoints - len(points), 0)]), valid
 
 
 def _jitter(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -213,20 +219,13 @@ def build_homography_sample(
     source = cv2.warpPerspective(full, to_src, (w, h), flags=flags, borderMode=cv2.BORDER_REFLECT)
     target = cv2.warpPerspective(full, to_tgt, (w, h), flags=flags, borderMode=cv2.BORDER_REFLECT)
 
-    xs, ys = np.arange(grid_cell // 2, w, grid_cell), np.arange(grid_cell // 2, h, grid_cell)
-    points = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2).astype(np.float64)
-    if len(points) > n_keypoints:
-        points = points[np.sort(rng.choice(len(points), n_keypoints, replace=False))]
-    valid = np.zeros(n_keypoints, bool)
-    valid[: len(points)] = True
-    points = np.concatenate([points, np.repeat(points[:1], n_keypoints - len(points), 0)])
+    points, valid = draw_keypoints(grid_keypoints(np.ones((h, w)), grid_cell), n_keypoints, rng)  # a plane: every cell
     src_to_tgt = np.linalg.inv(to_tgt) @ to_src
     uvw = np.c_[points, np.ones(len(points))] @ src_to_tgt.T
     uv = uvw[:, :2] / uvw[:, 2:]
-    cells = uv @ plane.K_C[:2, :2].T + plane.K_C[:2, 2]
+    cells = plane.pixel_to_cell(uv)
     cells[~(uvw[:, 2] > 1e-9)] = np.nan
-    inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
-    labels = np.where(inside, Label.IDENTIFIED, Label.OUTPAINTED).astype(np.int8)
+    labels = np.where(in_image(uv, image_size), Label.IDENTIFIED, Label.OUTPAINTED).astype(np.int8)
     images = [source, target]
     if jitter:
         images = [_jitter(im, rng) for im in images]

@@ -186,8 +186,7 @@ def _load_initial_weights(model: NeurHal, path: Path, device) -> None:
     if {**meta["model_config"], **{k: wanted[k] for k in added}} != wanted:
         raise DatasetError(path, f"init_from checkpoint has model {meta['model_config']}, the config asks for {wanted}")
     missing, unexpected = model.load_state_dict(initial.state_dict(), strict=False)
-    allowed = set().union(*(ADDABLE_PARAMETERS[k] for k in added)) if added else set()
-    if unexpected or set(missing) - allowed:
+    if unexpected or set(missing) - set().union(*(ADDABLE_PARAMETERS[k] for k in added)):
         raise DatasetError(path, f"init_from checkpoint does not fit the model: missing {missing}, unexpected {unexpected}")
     logger.info("initialised from %s (step %s)%s", path, meta["step"], f", adding {', '.join(sorted(added))}" if added else "")
 
