@@ -16,7 +16,9 @@ from rich.table import Table
 
 from . import __version__
 from .errors import DatasetError
+from .localize import (DEFAULT_AUTO_MIN_INLIERS, DEFAULT_MAP_WEIGHT, DEFAULT_MIN_MATCH_SUPPORT, ESTIMATORS, FALLBACKS)
 from .matchers import LOCAL_MATCHERS
+from .pose.match_terms import DEFAULT_MATCH_SIGMA_PX
 from .model.precision import PRECISIONS, resolve_precision
 from .pose_check import PoseCheckOptions
 
@@ -603,10 +605,15 @@ def import_hloc_cmd(hloc_features, hloc_matches, **kw) -> None:
 @click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path))
 @click.option("--maps", "maps_path", type=click.Path(path_type=Path), default=None, help="maps.h5 from match.")
 @click.option("--matches", "matches_path", type=click.Path(path_type=Path), default=None,
-              help="Local-feature matches.h5 (hloc layout) for --estimator lo-ransac.")
+              help="Local-feature matches.h5 (hloc layout): alone for lo-ransac; with or without --maps for nre and auto.")
 @click.option("--features", "features_path", type=click.Path(path_type=Path), default=None,
               help="features.h5 of --matches (default: MATCHES-features.h5).")
-@click.option("--estimator", type=click.Choice(["nre", "lo-ransac", "identity"]), default="nre", show_default=True)
+@click.option("--estimator", type=click.Choice(list(ESTIMATORS)), default="nre", show_default=True,
+              help="nre: NRE over --maps and/or --matches; auto: LO-RANSAC on --matches when confident, else NRE over "
+                   "both; lo-ransac: on --matches, or on the maps' argmax; identity: the first reference's pose.")
+@click.option("--fallback", type=click.Choice(list(FALLBACKS)), default="none", show_default=True,
+              help="reference-pose: a query that fails gets its first reference's pose, marked prior in its record "
+                   "(evaluate scores it apart).")
 @click.option("--output", required=True, type=click.Path(path_type=Path), help="results.txt (records in results.txt.jsonl).")
 @click.option("--iterations", type=int, default=5000, show_default=True, help="NRE: P3P-MSAC iterations.")
 @click.option("--min-support", type=int, default=12, show_default=True, help="NRE: fewer supporting keypoints is a failure.")
@@ -621,12 +628,21 @@ def import_hloc_cmd(hloc_features, hloc_matches, **kw) -> None:
 @click.option("--min-inlier-ratio", type=float, default=None,
               help="LO-RANSAC: a smaller share of inliers is a failure (default on NeurHal's argmax: the value calibrated "
                    "on the weights, else 0.2; none on --matches).")
+@click.option("--match-sigma-px", type=float, default=DEFAULT_MATCH_SIGMA_PX, show_default=True,
+              help="NRE with --matches: a match's noise, the sigma of its Gaussian map (measured on XFeat).")
+@click.option("--map-weight", type=float, default=DEFAULT_MAP_WEIGHT, show_default=True,
+              help="NRE with --matches: the maps' NLL is scaled by this beside the matches'.")
+@click.option("--min-match-support", type=int, default=DEFAULT_MIN_MATCH_SUPPORT, show_default=True,
+              help="NRE with --matches: this many supporting matches pass the support test alone (with fewer, "
+                   "supporting keypoints make up the rest).")
+@click.option("--auto-min-inliers", type=int, default=DEFAULT_AUTO_MIN_INLIERS, show_default=True,
+              help="auto: the matches' LO-RANSAC pose is confident with this many inliers.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @_executor_options
 def localize_command(dataset_root, references_root, queries_root, query_intrinsics, pairs_path, maps_path, matches_path,
                      features_path, estimator, output, iterations, min_support, min_support_fraction, ransac_start,
-                     ransac_threshold, min_inliers, min_inlier_ratio, seed,
-                     executor, workers, address, max_attempts) -> None:
+                     ransac_threshold, min_inliers, min_inlier_ratio, fallback, match_sigma_px, map_weight,
+                     min_match_support, auto_min_inliers, seed, executor, workers, address, max_attempts) -> None:
     """Estimate each query's pose; resumes an interrupted run."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -639,14 +655,17 @@ def localize_command(dataset_root, references_root, queries_root, query_intrinsi
     options = LocalizeOptions(estimator, iterations, min_support=min_support, min_support_fraction=min_support_fraction,
                               ransac_max_error_px=ransac_threshold, ransac_min_inliers=min_inliers,
                               ransac_min_inlier_ratio=min_inlier_ratio, seed=seed, ransac_start=ransac_start,
-                              matches=matches_path, features=features_path)
+                              matches=matches_path, features=features_path, fallback=fallback,
+                              match_sigma_px=match_sigma_px, map_weight=map_weight, min_match_support=min_match_support,
+                              auto_min_inliers=auto_min_inliers)
     with Progress(TextColumn(f"[bold]localize ({estimator})"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console) as bar:
         task = bar.add_task("localize", total=None)
         summary = localize_queries(references, queries, pairs, output, maps_path, options,
                                    lambda done, total: bar.update(task, completed=done, total=total), run_on)
-    console.print(f"{summary.localized} queries localized, {len(summary.failed)} failed, {summary.skipped} already in "
-                  f"{output} ({summary.seconds:.1f} s)", highlight=False)
+    priors = f" ({summary.priors} given their reference's pose)" if summary.priors else ""
+    console.print(f"{summary.localized} queries localized, {len(summary.failed)} failed{priors}, {summary.skipped} already "
+                  f"in {output} ({summary.seconds:.1f} s)", highlight=False)
     from collections import Counter
 
     for reason, n in Counter(summary.failed.values()).most_common(5):

@@ -56,8 +56,9 @@ def run_demo(out: Path, dataset: Path | None = None, weights: Path | None = None
 
 def compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None = None, matchers: tuple[str, ...] = ("sift",),
                     p3p_iterations: int = 5000, say: Callable[[str], None] = print) -> dict:
-    """NeurHal (NRE and LO-RANSAC on its argmax), the local ``matchers`` (LO-RANSAC) and the identity
-    pose on one pairs file, then the evaluation; every stage resumes."""
+    """NeurHal (NRE and LO-RANSAC on its argmax), the local ``matchers`` (LO-RANSAC), NRE over NeurHal's
+    maps and the last matcher's matches and ``auto`` on both, and the identity pose on one pairs file,
+    then the evaluation; every stage resumes."""
     out = Path(out)
     pairs = read_pairs(pairs_path)
     say(f"match: NeurHal maps for {len(pairs)} pairs")
@@ -71,11 +72,16 @@ def compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None = None
         match_pairs_local(ds, ds, pairs, matches, _local_matcher(name))
         runs.append((f"{MATCHER_NAMES[name]}+LO-RANSAC", LocalizeOptions("lo-ransac", matches=matches), None))
         matcher_files[MATCHER_NAMES[name]] = (matches, features_path_for(matches))
+    if matchers:  # the fused estimators beside their parts, on XFeat (whose noise the match maps use) if given
+        name = "xfeat" if "xfeat" in matchers else matchers[-1]
+        matches = out / f"matches-{name}.h5"
+        runs += [(f"NeurHal+{MATCHER_NAMES[name]} NRE", LocalizeOptions("nre", p3p_iterations, matches=matches), out / "maps.h5"),
+                 (f"auto NeurHal+{MATCHER_NAMES[name]}", LocalizeOptions("auto", p3p_iterations, matches=matches), out / "maps.h5")]
     runs.append(("identity", LocalizeOptions("identity"), None))
     results = {}
     for name, options, maps in runs:
         say(f"localize: {name}")
-        path = out / f"results-{name.lower().replace('+', '-')}.txt"
+        path = out / f"results-{name.lower().replace('+', '-').replace(' ', '-')}.txt"
         localize_queries(ds, ds, pairs, path, maps, options)
         results[name] = path
     say("evaluate")

@@ -16,7 +16,7 @@ from .errors import DatasetError
 from .geometry import pose_errors
 from .localize import group_by_query
 from .pairs import DEFAULT_BINS, frame_overlaps, overlap_path, read_overlaps
-from .stores.results import read_results
+from .stores.results import read_results, records_path
 
 # (metres, degrees): the paper's three and two finer ones for room-scale scenes.
 THRESHOLDS = ((1.5, 20.0), (1.0, 15.0), (0.5, 10.0), (0.25, 5.0), (0.10, 2.0))
@@ -62,12 +62,41 @@ def evaluate_methods(dataset: Dataset, pairs: list[tuple[str, str]], pairs_path:
     rows = []
     for method, path in results.items():
         poses = read_results(path)
-        for q, refs in groups.items():
-            if q in poses:
-                rot, trans = pose_errors(poses[q], dataset[q].cam_from_world)
-                rows.append(QueryRow(q, refs, overlaps[q], rot, trans, True, method))
-            else:
-                rows.append(QueryRow(q, refs, overlaps[q], float("inf"), float("inf"), False, method))
+        priors = prior_queries(path)
+        runs = [(method, {q: p for q, p in poses.items() if q not in priors})]
+        if priors:  # fallback poses never count silently: the method without them, and beside it with them
+            runs.append((f"{method} {WITH_PRIORS}", poses))
+        rows += [row for name, kept in runs for row in _rows(dataset, groups, overlaps, kept, name)]
+    return rows
+
+
+WITH_PRIORS = "+prior poses"
+
+
+def prior_queries(results: Path) -> set[str]:
+    """Queries whose pose in ``results`` is a fallback (localize --fallback reference-pose), from its records."""
+    path = records_path(results)
+    if not path.is_file():
+        return set()
+    priors = set()
+    for line in path.read_text(errors="replace").splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(rec, dict) and rec.get("status") == "prior":
+            priors.add(str(rec.get("query")))
+    return priors
+
+
+def _rows(dataset: Dataset, groups, overlaps: dict, poses: dict, method: str) -> list[QueryRow]:
+    rows = []
+    for q, refs in groups.items():
+        if q in poses:
+            rot, trans = pose_errors(poses[q], dataset[q].cam_from_world)
+            rows.append(QueryRow(q, refs, overlaps[q], rot, trans, True, method))
+        else:
+            rows.append(QueryRow(q, refs, overlaps[q], float("inf"), float("inf"), False, method))
     return rows
 
 

@@ -1,7 +1,10 @@
 """The localize stage: a pose per query from its pairs' correspondence maps (NRE or LO-RANSAC on
-the maps' argmax) or the identity baseline; results in COLMAP/hloc format plus one JSON record per
-query. Resumable; a query whose data is bad is recorded as failed with its reason. Queries run on an
-executor (execution.py); this process is the results files' only writer."""
+the maps' argmax), from local-feature matches (LO-RANSAC), from both (NRE over maps and matches, or
+``auto``: the matches' LO-RANSAC pose when it is confident, else NRE over both), or the identity
+baseline; results in COLMAP/hloc format plus one JSON record per query. Resumable; a query whose data
+is bad is recorded as failed with its reason, or given its best reference's pose marked ``prior`` with
+``fallback="reference-pose"``. Queries run on an executor (execution.py); this process is the results
+files' only writer."""
 
 from __future__ import annotations
 
@@ -18,14 +21,17 @@ from .data.dataset import Dataset
 from .errors import DatasetError
 from .execution import ExecutorOptions, execute
 from .geometry import invert_pose, lift, transform_points
-from .pose.nre import NREEstimator, build_correspondences
+from .model.plane import MapPlane
+from .pose.match_terms import DEFAULT_MATCH_OUTLIER_SHARE, DEFAULT_MATCH_SIGMA_PX, MatchTerms
+from .pose.nre import NREEstimator, build_correspondences, matches_only_correspondences
 from .pose.ransac import DEFAULT_MAX_ERROR_PX, DEFAULT_MIN_INLIERS, estimate_pose
 from .stores.maps import MapsReader, PairMaps
 from .stores.results import ResultsWriter, pose_vector
 
 logger = logging.getLogger(__name__)
 
-ESTIMATORS = ("nre", "lo-ransac", "identity")
+ESTIMATORS = ("nre", "auto", "lo-ransac", "identity")
+FALLBACKS = ("none", "reference-pose")
 # NRE: a pose needs this many supporting keypoints (pose/nre.py SUPPORT_NATS), and this share of all
 # keypoints. With the shipped weights, 0.3 kept every right pose of 76 on the real HoloLens frames
 # (failing 35 of 74 wrong ones) and 9 of 10 on the demo's synthetic scene (failing 10 of 20 wrong);
@@ -43,6 +49,20 @@ DEFAULT_ARGMAX_MIN_INLIER_RATIO = 0.2
 # The thresholds above belong to the weights: a checkpoint may carry its own calibrated values (its
 # "localize_defaults": min_support_fraction, argmax_min_inlier_ratio); match copies them into maps.h5,
 # and localize uses them unless the user gives a value (with_calibrated_thresholds).
+# auto: the matches' LO-RANSAC pose is confident with at least this many inliers and this share of
+# them. On XFeat + LighterGlue's poses (docs/fused-estimator.md), 50 inliers left 1 wrong pose of 81 on
+# the HoloLens validation half and 0 of 106 on the TUM desk, and left out no right pose on HoloLens
+# (5 of 111 on TUM); the share never separated right from wrong there, 0.2 is a guard.
+DEFAULT_AUTO_MIN_INLIERS = 50
+DEFAULT_AUTO_MIN_INLIER_RATIO = 0.2
+# NRE over maps and matches. A pose passes the support test when its supporting keypoints, as a share
+# of the maps' requirement (above), plus its supporting matches, as a share of this count, reach one:
+# each kind of evidence in units of its own threshold, so many maps do not raise the bar for matches.
+DEFAULT_MIN_MATCH_SUPPORT = 30
+DEFAULT_MAP_WEIGHT = 0.03
+# A query without maps (matches alone under NRE) gets the plane NeurHal would give it: cells of
+# 8 query pixels, padded by half the image on each side.
+MATCHES_ONLY_STRIDE, MATCHES_ONLY_GAMMA = 8, 0.5
 
 
 @dataclass
@@ -60,14 +80,22 @@ class LocalizeOptions:
     # default: with the shipped weights it changed recall by +1 query of 150 (HoloLens) and -1 of 30
     # (demo scene), and took 1.9x the time on the demo scene.
     ransac_start: bool = False
-    matches: Path | None = None  # local-feature matches.h5 instead of maps, for lo-ransac
+    matches: Path | None = None  # local-feature matches.h5: alone for lo-ransac, with or without maps for nre and auto
     features: Path | None = None
+    match_sigma_px: float = DEFAULT_MATCH_SIGMA_PX  # a match as a map (pose/match_terms.py): its noise
+    match_outlier_share: float = DEFAULT_MATCH_OUTLIER_SHARE  # and its uniform floor
+    map_weight: float = DEFAULT_MAP_WEIGHT  # NRE over maps and matches: the maps' NLL is scaled by this
+    min_match_support: int = DEFAULT_MIN_MATCH_SUPPORT
+    auto_min_inliers: int = DEFAULT_AUTO_MIN_INLIERS
+    auto_min_inlier_ratio: float = DEFAULT_AUTO_MIN_INLIER_RATIO
+    fallback: str = "none"  # "reference-pose": a failed query gets its first reference's pose, marked prior
 
 
 @dataclass
 class LocalizeSummary:
     localized: int = 0
     failed: dict[str, str] = field(default_factory=dict)
+    priors: int = 0  # failed queries given their reference's pose (fallback), also counted in failed
     skipped: int = 0
     seconds: float = 0.0
 
@@ -110,16 +138,21 @@ def localize_queries(
     options = options or LocalizeOptions()
     if options.estimator not in ESTIMATORS:
         raise ValueError(f"unknown estimator {options.estimator!r}; known: {', '.join(ESTIMATORS)}")
-    if options.matches is not None:
-        if options.estimator != "lo-ransac":
-            raise DatasetError(options.matches, "local-feature matches work with --estimator lo-ransac only")
-        if maps is not None:
-            raise DatasetError(options.matches, "give --maps or --matches, not both")
-    elif options.estimator != "identity" and maps is None:
-        raise DatasetError(None, f"estimator {options.estimator} needs --maps (or --matches for lo-ransac)")
+    if options.fallback not in FALLBACKS:
+        raise ValueError(f"unknown fallback {options.fallback!r}; known: {', '.join(FALLBACKS)}")
+    if options.matches is not None and options.estimator == "identity":
+        raise DatasetError(options.matches, "the identity estimator uses no matches")
+    if options.matches is not None and maps is not None and options.estimator == "lo-ransac":
+        raise DatasetError(options.matches, "lo-ransac takes --maps or --matches, not both: NRE and auto use both")
+    if options.estimator != "identity" and maps is None and options.matches is None:
+        raise DatasetError(None, f"estimator {options.estimator} needs --maps or --matches (or both)")
+    if options.estimator == "auto" and options.matches is None:
+        raise DatasetError(maps, "estimator auto needs --matches (with --maps, or alone)")
+    calibrated = {}
     if maps is not None:
         with MapsReader(maps) as reader:  # a missing or foreign store is one clear error before any work
-            options = with_calibrated_thresholds(options, reader.attrs.get("localize_defaults") or {})
+            calibrated = reader.attrs.get("localize_defaults") or {}
+    options = with_calibrated_thresholds(options, calibrated)
     groups = group_by_query(pairs)
     writer = ResultsWriter(output)
     other = {rec.get("estimator") for rec in writer.done.values()} - {options.estimator}
@@ -143,8 +176,13 @@ def localize_queries(
         record.update(details)
         if outcome.attempts > 1:
             record["attempts"] = outcome.attempts
+        if pose is None and options.fallback == "reference-pose" and refs[0] in references and references[refs[0]].has_pose:
+            # the batch delivers a pose for every query; evaluate keeps these apart (record "prior")
+            pose = references[refs[0]].cam_from_world.copy()
+            record.update(status="prior", prior=True, prior_reference=refs[0])
+            summary.priors += 1
         writer.add(record, pose)
-        if pose is None:
+        if record["status"] != "ok":
             summary.failed[q] = record.get("reason", "failed")
         else:
             summary.localized += 1
@@ -173,7 +211,8 @@ class QueryLocalizer:
     def __init__(self, references: Dataset, queries: Dataset, maps: str | Path | None, options: LocalizeOptions):
         self.references, self.queries, self.maps, self.options = references, queries, maps, options
         self.reader = None
-        self.estimator = NREEstimator(options.p3p_iterations, options.top_fraction, seed=options.seed)
+        self.estimator = NREEstimator(options.p3p_iterations, options.top_fraction, seed=options.seed,
+                                      map_weight=options.map_weight)
 
     def factory(self) -> "QueryLocalizer":
         return self
@@ -204,33 +243,158 @@ def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estima
     if options.estimator == "identity":
         return ref_frames[0].cam_from_world.copy(), {"status": "ok"}
     query = queries[q]
-    if options.matches is not None:
+    if options.estimator == "lo-ransac" and options.matches is not None:
         return _localize_from_matches(q, query, refs, ref_frames, options)
-    available = [(r, f) for r, f in zip(refs, ref_frames) if (q, r) in reader]
-    if not available:
+    available = [(r, f) for r, f in zip(refs, ref_frames) if reader is not None and (q, r) in reader]
+    if not available and options.matches is None:
         raise DatasetError(reader.path, f"has no maps for query {q} (run match first)")
-    pair_maps = reader.read_batch([(q, r) for r, _ in available])
+    pair_maps = reader.read_batch([(q, r) for r, _ in available]) if available else []
     frames = [f for _, f in available]
     details = {"references_used": [r for r, _ in available]}
-    if options.estimator == "nre":
-        corr = build_correspondences(pair_maps, frames, query.K)
-        extra = []
-        if options.ransac_start:
-            start, _ = _argmax_ransac(pair_maps, frames, query, options)
-            extra = [start.cam_from_world] if start.cam_from_world is not None else []
-        result = estimator.estimate(corr, extra_starts=extra)
-        details.update(cost=result.cost, support=result.support, keypoints=result.keypoints, start=result.start,
-                       support_fraction=round(result.support / max(result.keypoints, 1), 4),
-                       timings={k: round(v, 4) for k, v in result.timings.items()})
-        if result.cam_from_world is None:
-            return None, {**details, "status": "failed", "reason": result.status}
-        needed = max(options.min_support, int(np.ceil(options.min_support_fraction * result.keypoints)))
+    if options.estimator == "lo-ransac":
+        result, threshold = _argmax_ransac(pair_maps, frames, query, options)
+        details.update(threshold_px=round(threshold, 3), timings={"total_s": round(result.seconds, 4)})
+        return _ransac_outcome(result, details, options.ransac_min_inlier_ratio)  # resolved by with_calibrated_thresholds
+    matched = _matched_points(q, refs, ref_frames, options) if options.matches is not None else None
+    return _localize_nre(query, pair_maps, frames, matched, estimator, options, details)
+
+
+@dataclass
+class MatchedPoints:
+    """A query's local-feature matches over its references, lifted with the references' depth."""
+
+    pixels: np.ndarray  # (K, 2) query pixels of the matches whose reference keypoint has depth
+    points3d: np.ndarray  # (K, 3) world
+    references: list[str]  # references with a stored match list
+    without_depth: int  # matches dropped: no depth at the reference keypoint
+
+
+def _matched_points(q, refs, ref_frames, options) -> MatchedPoints:
+    from .match import features_path_for
+    from .stores.matches import read_matches
+
+    features = options.features or features_path_for(options.matches)
+    pts2d, pts3d, used, without_depth = [np.zeros((0, 2))], [np.zeros((0, 3))], [], 0
+    for r, ref in zip(refs, ref_frames):
+        try:
+            kq, kr, _ = read_matches(options.matches, features, q, r)
+        except DatasetError as err:
+            logger.debug("%s", err)
+            continue
+        used.append(r)
+        if not len(kr):
+            continue
+        d = sample_depth(ref.load_depth(), kr)
+        has_depth = np.isfinite(d) & (d > 0)
+        without_depth += int((~has_depth).sum())
+        X = transform_points(invert_pose(ref.cam_from_world), lift(kr[has_depth].astype(np.float64), d[has_depth], ref.K))
+        pts2d.append(kq[has_depth].astype(np.float64))
+        pts3d.append(X)
+    return MatchedPoints(np.concatenate(pts2d), np.concatenate(pts3d), used, without_depth)
+
+
+def _localize_from_matches(q, query, refs, ref_frames, options):
+    matched = _matched_points(q, refs, ref_frames, options)
+    if not matched.references:
+        raise DatasetError(options.matches, f"has no matches for query {q}")
+    result = _matches_ransac(matched, query, options)
+    details = {"references_used": matched.references, "timings": {"total_s": round(result.seconds, 4)}}
+    if matched.without_depth:
+        details["matches_without_depth"] = matched.without_depth
+    return _ransac_outcome(result, details, options.ransac_min_inlier_ratio or 0.0)
+
+
+def _matches_ransac(matched: MatchedPoints, query, options):
+    return estimate_pose(matched.pixels, matched.points3d, query.K, query.image_size,
+                         options.ransac_max_error_px or DEFAULT_MAX_ERROR_PX, options.ransac_min_inliers, options.seed)
+
+
+def _match_terms(matched: MatchedPoints, K_C: np.ndarray, K_query: np.ndarray, options) -> MatchTerms:
+    """The matches on the query's map plane (pose/match_terms.py), their noise converted to cells."""
+    Kp = K_C @ K_query
+    return MatchTerms(matched.points3d, np.tile([Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2]], (len(matched.points3d), 1)),
+                      matched.pixels @ K_C[:2, :2].T + K_C[:2, 2], options.match_sigma_px * float(K_C[0, 0]),
+                      options.match_outlier_share)
+
+
+def _localize_nre(query, pair_maps: list[PairMaps], frames: list, matched: MatchedPoints | None, estimator: NREEstimator,
+                  options, details: dict):
+    """NRE over the maps and the matches (either may be missing); ``auto`` first tries the matches' LO-RANSAC."""
+    if matched is not None:
+        details["references_matched"] = matched.references
+        details["matches_without_depth"] = matched.without_depth
+    has_matches = matched is not None and len(matched.pixels) >= 4
+    ransac = _matches_ransac(matched, query, options) if has_matches else None
+    if options.estimator == "auto":
+        confident = ransac is not None and ransac.cam_from_world is not None and \
+            ransac.inliers >= options.auto_min_inliers and ransac.inliers >= options.auto_min_inlier_ratio * ransac.correspondences
+        inliers = 0 if ransac is None else ransac.inliers
+        share = inliers / max(ransac.correspondences, 1) if ransac is not None else 0.0
+        details.update(path="matches" if confident else "nre",
+                       path_reason=f"{inliers} match inliers, share {share:.2f} "
+                                   f"({'>=' if confident else 'below'} {options.auto_min_inliers} and {options.auto_min_inlier_ratio:g})")
+    if pair_maps:
+        K_C, plane_size, log_omega = pair_maps[0].K_C, pair_maps[0].plane_size, float(pair_maps[0].log_omega)
+    else:
+        w, h = query.image_size
+        s = MATCHES_ONLY_STRIDE
+        plane = MapPlane((w, h), s, (int(round(MATCHES_ONLY_GAMMA * w / s)), int(round(MATCHES_ONLY_GAMMA * h / s))))
+        K_C, plane_size, log_omega = plane.K_C, plane.size, float(np.log(plane.cells + 1))
+    terms = _match_terms(matched, K_C, query.K, options) if has_matches else None
+    if pair_maps:
+        corr = build_correspondences(pair_maps, frames, query.K, terms)
+    elif terms is not None:
+        corr = matches_only_correspondences(terms, plane_size, log_omega)
+    else:
+        raise DatasetError(options.matches, "has no matches with reference depth for this query, and there are no maps")
+    if options.estimator == "auto" and details["path"] == "matches":
+        # A confident pose from the matches, accepted without the support test: refined jointly with the
+        # maps at the finest scale, the refinement kept only where the matches fit it no worse. Where the
+        # matches leave a direction loose (few, in one corner of a low-overlap view), the maps would
+        # otherwise pull the pose along it: 4 of 141 HoloLens poses moved from right to wrong so.
+        start = ransac.cam_from_world
+        refined = estimator.refine(corr, start, sigmas=estimator.sigmas[-1:])
+        at_start, at_refined = estimator.evaluate(corr, start), estimator.evaluate(corr, refined)
+        kept = at_refined.match_cost <= at_start.match_cost
+        pose, score = (refined, at_refined) if kept else (start, at_start)
+        details.update(inliers=ransac.inliers, correspondences=ransac.correspondences, joint_refinement_kept=kept,
+                       cost=score.cost, support=score.support, keypoints=len(corr.points3d),
+                       match_support=score.match_support, matches=corr.match_count,
+                       support_fraction=round(score.support / max(len(corr.points3d), 1), 4))
+        return pose, {**details, "status": "ok"}
+    extra = [ransac.cam_from_world] if ransac is not None and ransac.cam_from_world is not None else []
+    if options.ransac_start and pair_maps:
+        start, _ = _argmax_ransac(pair_maps, frames, query, options)
+        extra.append(start.cam_from_world)
+    result = estimator.estimate(corr, extra_starts=extra)
+    _nre_details(details, result)
+    if result.cam_from_world is None:
+        return None, {**details, "status": "failed", "reason": result.status}
+    needed = max(options.min_support, int(np.ceil(options.min_support_fraction * result.keypoints)))
+    if not result.matches:
         if result.support < needed:
             return _rejected(details, f"low support ({result.support} < {needed} keypoints)", result.cam_from_world)
         return result.cam_from_world, {**details, "status": "ok"}
-    result, threshold = _argmax_ransac(pair_maps, frames, query, options)
-    details.update(threshold_px=round(threshold, 3), timings={"total_s": round(result.seconds, 4)})
-    return _ransac_outcome(result, details, options.ransac_min_inlier_ratio)  # resolved by with_calibrated_thresholds
+    evidence = (result.support / needed if result.keypoints else 0.0) + result.match_support / options.min_match_support
+    if evidence >= 1.0:
+        return result.cam_from_world, {**details, "status": "ok"}
+    reason = (f"low support ({result.support} of {needed} keypoints and {result.match_support} of "
+              f"{options.min_match_support} matches add up to {evidence:.2f} < 1)")
+    if options.estimator == "auto" and ransac is not None and ransac.cam_from_world is not None:
+        # the matches' pose passed LO-RANSAC's own test (its minimum inliers): auto never gives less than the matcher
+        details.update(path="matches", path_reason=f"{details['path_reason']}; NRE over both: {reason}; LO-RANSAC's "
+                       f"{ransac.inliers} inliers pass its minimum {options.ransac_min_inliers}",
+                       inliers=ransac.inliers, correspondences=ransac.correspondences)
+        return ransac.cam_from_world, {**details, "status": "ok"}
+    return _rejected(details, reason, result.cam_from_world)
+
+
+def _nre_details(details: dict, result) -> None:
+    details.update(cost=result.cost, support=result.support, keypoints=result.keypoints, start=result.start,
+                   support_fraction=round(result.support / max(result.keypoints, 1), 4),
+                   timings={k: round(v, 4) for k, v in result.timings.items()})
+    if result.matches:
+        details.update(match_support=result.match_support, matches=result.matches)
 
 
 def _argmax_ransac(pair_maps: list[PairMaps], frames: list, query, options: LocalizeOptions):
@@ -260,33 +424,6 @@ def sample_depth(depth: np.ndarray, points: np.ndarray) -> np.ndarray:
     nearest = vals[np.arange(len(vals)), masked.argmax(1)]
     out[partial] = np.where(np.isfinite(vals[partial]).any(1), nearest[partial], np.nan)
     return out
-
-
-def _localize_from_matches(q, query, refs, ref_frames, options):
-    from .match import features_path_for
-    from .pose.ransac import estimate_pose
-    from .stores.matches import read_matches
-
-    features = options.features or features_path_for(options.matches)
-    pts2d, pts3d, used = [], [], []
-    for r, ref in zip(refs, ref_frames):
-        try:
-            kq, kr, _ = read_matches(options.matches, features, q, r)
-        except DatasetError as err:
-            logger.debug("%s", err)
-            continue
-        depth = ref.load_depth()
-        d = sample_depth(depth, kr)
-        X = transform_points(invert_pose(ref.cam_from_world), lift(kr.astype(np.float64), d, ref.K))
-        pts2d.append(kq.astype(np.float64))
-        pts3d.append(X)
-        used.append(r)
-    if not used:
-        raise DatasetError(options.matches, f"has no matches for query {q}")
-    result = estimate_pose(np.concatenate(pts2d), np.concatenate(pts3d), query.K, query.image_size,
-                           options.ransac_max_error_px or DEFAULT_MAX_ERROR_PX, options.ransac_min_inliers, options.seed)
-    details = {"references_used": used, "timings": {"total_s": round(result.seconds, 4)}}
-    return _ransac_outcome(result, details, options.ransac_min_inlier_ratio or 0.0)
 
 
 def _ransac_outcome(result, details: dict, min_inlier_ratio: float) -> tuple[np.ndarray | None, dict]:

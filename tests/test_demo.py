@@ -13,7 +13,8 @@ def test_demo_small(tmp_path, tiny_weights):
                                        "--size", "160x120", "--pairs", "5"])
     assert result.exit_code == 0, result.output
     metrics = json.loads((out / "report" / "metrics.json").read_text())
-    assert set(metrics["methods"]) == {"NeurHal+NRE", "NeurHal+LO-RANSAC", "SIFT+LO-RANSAC", "identity"}
+    assert set(metrics["methods"]) == {"NeurHal+NRE", "NeurHal+LO-RANSAC", "SIFT+LO-RANSAC", "NeurHal+SIFT NRE",
+                                       "auto NeurHal+SIFT", "identity"}
     assert all(m["queries"] == 5 for m in metrics["methods"].values())
     report = (out / "report" / "report.md").read_text()
     assert all(name in report for name in metrics["methods"])

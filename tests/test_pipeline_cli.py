@@ -51,6 +51,44 @@ def test_localize_command_defaults_are_the_library_defaults():
     assert params["min_inliers"] == library.ransac_min_inliers
     assert params["min_inlier_ratio"] == library.ransac_min_inlier_ratio
     assert params["seed"] == library.seed
+    assert params["fallback"] == library.fallback and params["match_sigma_px"] == library.match_sigma_px
+    assert params["map_weight"] == library.map_weight and params["min_match_support"] == library.min_match_support
+    assert params["auto_min_inliers"] == library.auto_min_inliers
+
+
+def test_fused_estimators_and_fallback_from_the_command_line(small_scene_dir, tiny_weights, tmp_path):
+    """match twice (NeurHal maps, SIFT matches), then localize over both: every query is posed (the
+    fallback marks the failures prior), each auto record says which path it took, and evaluate keeps the
+    prior poses in a row of their own."""
+    run = CliRunner().invoke
+    pairs = tmp_path / "pairs.txt"
+    assert run(main, ["pairs", "overlap", "--dataset", str(small_scene_dir), "--total", "4", "--bins", "0.1,0.4,0.8",
+                      "--output", str(pairs)]).exit_code == 0
+    maps, matches = tmp_path / "maps.h5", tmp_path / "sift.h5"
+    r = run(main, ["match", "--dataset", str(small_scene_dir), "--pairs", str(pairs), "--output", str(maps),
+                   "--weights", str(tiny_weights), "--resize", "96x72"])
+    assert r.exit_code == 0, r.output
+    r = run(main, ["match", "--dataset", str(small_scene_dir), "--pairs", str(pairs), "--output", str(matches),
+                   "--method", "sift"])
+    assert r.exit_code == 0, r.output
+    out = tmp_path / "auto.txt"
+    r = run(main, ["localize", "--dataset", str(small_scene_dir), "--pairs", str(pairs), "--estimator", "auto",
+                   "--maps", str(maps), "--matches", str(matches), "--output", str(out), "--iterations", "300",
+                   "--fallback", "reference-pose"])
+    assert r.exit_code == 0, r.output
+    records = [json.loads(line) for line in records_path(out).read_text().splitlines()]
+    assert len(records) == 4 and len(read_results(out)) == 4
+    assert all(rec["path"] in ("matches", "nre") and rec["path_reason"] for rec in records)
+    assert all(rec["status"] in ("ok", "prior") for rec in records)
+    report = tmp_path / "report"
+    r = run(main, ["evaluate", "--dataset", str(small_scene_dir), "--pairs", str(pairs), "--results", f"auto={out}",
+                   "--output-dir", str(report)])
+    assert r.exit_code == 0, r.output
+    methods = json.loads((report / "metrics.json").read_text())["methods"]
+    priors = sum(rec["status"] == "prior" for rec in records)
+    assert methods["auto"]["localized"] == 4 - priors
+    if priors:
+        assert methods["auto +prior poses"]["localized"] == 4
 
 
 def test_intrinsics_before_the_command_reach_every_dataset_it_reads(small_scene_dir, tmp_path):

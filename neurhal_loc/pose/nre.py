@@ -16,18 +16,24 @@ From the NeurHal paper's appendix and the public NRE estimator's algorithm
 
 Everything works in map-cell coordinates: each keypoint projects with K' = K_C K_query.
 Several references (one world frame) simply contribute their keypoints to one problem.
+
+Local-feature matches may join the maps (pose/match_terms.py: a match is a narrow Gaussian map mixed
+with a uniform floor, in the same nats): P3P samples are drawn from the matches too (their share of
+the samples is their share of the candidates, so many matches come first), every hypothesis and the
+final pose are scored over both, and the refinement sums both costs.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import cv2
 import numpy as np
 
 from ..geometry import invert_pose, lift, make_pose, transform_points
+from .match_terms import MatchTerms, match_nll, reward_moments
 
 SIGMAS = (2.0, 1.0, 0.9, 0.8, 0.7, 0.6)  # the public estimator's schedule from 2.0 to 0.6
 LAMBDA_MIN, LAMBDA_MAX, ETA = 1e-8, 1e7, 0.1
@@ -48,10 +54,15 @@ class Correspondences:
     cell_kp: np.ndarray  # (M,) keypoint of each non-truncated cell
     cell_xy: np.ndarray  # (M, 2) its position (x, y) in cells
     cell_w: np.ndarray  # (M,) ln|Omega| - NLL > 0
+    matches: MatchTerms | None = None  # local-feature matches on the same plane, or none
 
     @property
     def plane_size(self) -> tuple[int, int]:
         return self.nll.shape[2], self.nll.shape[1]
+
+    @property
+    def match_count(self) -> int:
+        return 0 if self.matches is None else len(self.matches)
 
 
 def correspondences_from_dense(points3d: np.ndarray, Kp: np.ndarray, nll: np.ndarray, log_omega: float) -> Correspondences:
@@ -62,8 +73,10 @@ def correspondences_from_dense(points3d: np.ndarray, Kp: np.ndarray, nll: np.nda
                            (log_omega - nll[kp, y, x]).astype(np.float64))
 
 
-def build_correspondences(pair_maps: Sequence, references: Sequence, K_query: np.ndarray) -> Correspondences:
-    """From PairMaps (stores.maps) and their reference Frames, for a query with intrinsics K_query."""
+def build_correspondences(pair_maps: Sequence, references: Sequence, K_query: np.ndarray,
+                          matches: MatchTerms | None = None) -> Correspondences:
+    """From PairMaps (stores.maps) and their reference Frames, for a query with intrinsics K_query;
+    ``matches`` (on the same plane) join them."""
     pts, Kps, maps, kp_ids, xys, ws = [], [], [], [], [], []
     offset = 0
     log_omega = float(pair_maps[0].log_omega)
@@ -88,15 +101,32 @@ def build_correspondences(pair_maps: Sequence, references: Sequence, K_query: np
         cell_kp=cat(kp_ids, (0,)).astype(np.intp),
         cell_xy=cat(xys, (0, 2)),
         cell_w=np.maximum(cat(ws, (0,)), 0.0),
+        matches=matches,
     )
+
+
+def matches_only_correspondences(matches: MatchTerms, plane_size: tuple[int, int], log_omega: float) -> Correspondences:
+    """A problem of matches alone (a query with no maps), on a plane of ``plane_size`` cells."""
+    W, H = plane_size
+    return Correspondences(np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, H, W), np.float32), log_omega,
+                           np.zeros(0, np.intp), np.zeros((0, 2)), np.zeros(0), matches)
+
+
+class PoseScore(NamedTuple):
+    cost: float  # truncated NRE summed over the maps (times the map weight) and the matches
+    support: int  # keypoints whose NRE is at least SUPPORT_NATS below ln|Omega|
+    match_support: int  # the same count over the matches
+    match_cost: float  # the matches' share of the cost
 
 
 @dataclass
 class NREResult:
     cam_from_world: np.ndarray | None
-    cost: float  # final truncated NRE summed over all keypoints
+    cost: float  # final truncated NRE summed over all keypoints and matches
     support: int  # keypoints whose NRE at the pose is at least SUPPORT_NATS below ln|Omega|
     keypoints: int
+    match_support: int = 0  # the same count over the matches
+    matches: int = 0
     initial_cost: float = float("nan")
     timings: dict[str, float] = field(default_factory=dict)
     status: str = "ok"
@@ -146,43 +176,55 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
 
 class NREEstimator:
     def __init__(self, iterations: int = 5000, top_fraction: float = 0.2, sigmas: Sequence[float] = SIGMAS,
-                 max_iters_per_sigma: int = 30, seed: int = 0):
+                 max_iters_per_sigma: int = 30, seed: int = 0, map_weight: float = 1.0):
         self.iterations, self.top_fraction, self.sigmas = iterations, top_fraction, tuple(sigmas)
         self.max_iters_per_sigma, self.seed = max_iters_per_sigma, seed
+        # With matches beside them, the maps' NLL is scaled by this: a network's errors are correlated
+        # across the keypoints of one pair, so summed as if independent they outvote the matches.
+        self.map_weight = map_weight
+
+    def _map_weight(self, c: Correspondences) -> float:
+        return self.map_weight if c.match_count else 1.0
 
     # ------------------------------------------------------------------ initialisation
 
-    def initialise(self, c: Correspondences) -> tuple[np.ndarray | None, float]:
-        """P3P-MSAC: (cam_from_world, cost over the top keypoints) or (None, inf)."""
-        rng = np.random.default_rng(self.seed)
+    def _top_keypoints(self, c: Correspondences) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(indices, sampling weights, argmax cells) of the most peaked maps; empty below 4 keypoints."""
         N = len(c.points3d)
+        if N < 4:
+            return np.zeros(0, np.intp), np.zeros(0), np.zeros((0, 2))
         flat = c.nll.reshape(N, -1)
-        peak = flat.min(1)
         n_top = max(4, int(round(N * self.top_fraction)))
-        top = np.argsort(peak, kind="stable")[: min(n_top, N)]
-        if len(top) < 4:
-            return None, float("inf")
+        top = np.argsort(flat.min(1), kind="stable")[: min(n_top, N)]
         # negative entropy of each (renormalised) map: peaked maps are drawn more often
         p = np.exp(-(flat[top] - flat[top].min(1, keepdims=True)).astype(np.float64))
         p /= p.sum(1, keepdims=True)
         entropy = -(p * np.log(np.maximum(p, 1e-30))).sum(1)
         weights = entropy.max() - entropy + 1e-6
-        weights /= weights.sum()
         W = c.plane_size[0]
         arg = flat[top].argmin(1)
-        uv = np.stack([arg % W, arg // W], 1).astype(np.float64)
-        X = np.ascontiguousarray(c.points3d[top], dtype=np.float64)
-        Kp = c.Kp[top]
-        # all samples drawn at once (three distinct keypoints each, weighted), only P3P runs in the loop
-        draws = np.searchsorted(np.cumsum(weights), rng.random((self.iterations * 2, 3)) * weights.sum())
-        draws = np.minimum(draws, len(top) - 1)
-        distinct = (draws[:, 0] != draws[:, 1]) & (draws[:, 0] != draws[:, 2]) & (draws[:, 1] != draws[:, 2])
-        samples = draws[distinct][: self.iterations]
-        # P3P takes one camera matrix: map every sample's cells to the first keypoint's K' through their rays
+        return top, weights / weights.sum(), np.stack([arg % W, arg // W], 1).astype(np.float64)
+
+    def initialise(self, c: Correspondences) -> tuple[np.ndarray | None, float]:
+        """P3P-MSAC over the maps' top keypoints and the matches: (cam_from_world, cost over both) or (None, inf)."""
+        rng = np.random.default_rng(self.seed)
+        top, top_weights, top_uv = self._top_keypoints(c)
+        K_matches = c.match_count if c.match_count >= 4 else 0
+        if len(top) + K_matches == 0:
+            return None, float("inf")
+        # One candidate list: the top keypoints, then the matches; each sample is three of one source.
+        X = np.concatenate([c.points3d[top], c.matches.points3d if K_matches else np.zeros((0, 3))]).astype(np.float64)
+        Kp = np.concatenate([c.Kp[top], c.matches.Kp if K_matches else np.zeros((0, 4))])
+        uv = np.concatenate([top_uv, c.matches.xy if K_matches else np.zeros((0, 2))])
+        n_from_matches = int(round(self.iterations * K_matches / (K_matches + len(top))))
+        samples = [_draw_triplets(rng, top_weights, self.iterations - n_from_matches)]
+        if K_matches:
+            samples.append(len(top) + _draw_triplets(rng, np.full(K_matches, 1.0 / K_matches), n_from_matches))
+        # P3P takes one camera matrix: map every candidate's cells to the first one's K' through their rays
         K = np.array([[Kp[0, 0], 0, Kp[0, 2]], [0, Kp[0, 1], Kp[0, 3]], [0, 0, 1]])
         img_all = (uv - Kp[:, 2:]) / Kp[:, :2] * Kp[0, :2] + Kp[0, 2:]
         Rs, ts = [], []
-        for s in samples:
+        for s in np.concatenate(samples):
             try:
                 n_sol, rvecs, tvecs = cv2.solveP3P(X[s], img_all[s], K, None, cv2.SOLVEPNP_P3P)
             except cv2.error:
@@ -194,61 +236,92 @@ class NREEstimator:
         if not Rs:
             return None, float("inf")
         R, t = np.stack(Rs).astype(np.float32), np.stack(ts).astype(np.float32)  # float32: scoring is the hot loop
-        X32, Kp32 = X.astype(np.float32), Kp.astype(np.float32)
         costs = np.empty(len(R))
         for i in range(0, len(R), 2048):  # score in chunks: (C, n_top) reads
-            cells, z = project_cells(R[i : i + 2048], t[i : i + 2048], X32, Kp32)
-            kp = np.broadcast_to(top, z.shape)
-            costs[i : i + 2048] = truncated_nre(c.nll, kp, cells, z, c.log_omega).sum(1)
+            costs[i : i + 2048] = self._costs(c, R[i : i + 2048], t[i : i + 2048], top)
         best = int(np.argmin(costs))
         return make_pose(R[best].astype(np.float64), t[best].astype(np.float64)), float(costs[best])
 
+    def _costs(self, c: Correspondences, R: np.ndarray, t: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+        """Truncated NRE of poses (C, 3, 3), (C, 3) summed over the maps of ``keypoints`` and all matches."""
+        cost = np.zeros(len(R))
+        if len(keypoints):
+            cells, z = project_cells(R, t, c.points3d[keypoints].astype(R.dtype), c.Kp[keypoints].astype(R.dtype))
+            cost += self._map_weight(c) * truncated_nre(c.nll, np.broadcast_to(keypoints, z.shape), cells, z, c.log_omega).sum(1)
+        if c.match_count:
+            m = c.matches
+            cells, z = project_cells(R, t, m.points3d.astype(R.dtype), m.Kp.astype(R.dtype))
+            cost += match_nll(cells, z, m, c.log_omega).sum(1)
+        return cost
+
     # ------------------------------------------------------------------ refinement
 
-    def _smoothed_terms(self, c: Correspondences, R, t, sigma) -> tuple[float, np.ndarray, np.ndarray]:
-        """(cost, each cell's Gaussian weight at the keypoint's projection (0 behind the camera),
-        cell minus projection): what an IRLS step at this pose needs, so an accepted trial's terms
-        serve the next step without a second pass over the cells."""
+    def _smoothed_terms(self, c: Correspondences, R, t, sigma, match_form) -> tuple[float, tuple, tuple]:
+        """(cost, map terms, match terms) at one pose. Each terms is (Gaussian weight of each cell or
+        match at its keypoint's projection (0 behind the camera), cell or match minus projection): what
+        an IRLS step needs, so an accepted trial's terms serve the next step without a second pass."""
         cells, z = project_cells(R, t, c.points3d, c.Kp)
         diff = c.cell_xy - cells[c.cell_kp]
         d2 = diff[:, 0] ** 2 + diff[:, 1] ** 2  # not .sum(1): numpy's reduce over 2 columns is slow
         d2 *= -0.5 / sigma**2
         gauss = np.exp(d2, out=d2)
-        gauss *= 1.0 / (2 * np.pi * sigma**2)
+        gauss *= self._map_weight(c) / (2 * np.pi * sigma**2)
         front = z > 1e-4
         if not front.all():
             behind = ~front[c.cell_kp]
             gauss[behind] = 0.0
             diff[behind] = 0.0  # a point on the camera plane projects to inf: keep NaN out of the IRLS sums
-        return -float(gauss @ c.cell_w), gauss, diff
+        cost = -float(gauss @ c.cell_w)
+        match_terms = (np.zeros(0), np.zeros((0, 2)))
+        if c.match_count:
+            mass, variance = match_form
+            m_cells, m_z = project_cells(R, t, c.matches.points3d, c.matches.Kp)
+            m_diff = c.matches.xy - m_cells
+            m_gauss = np.exp(-0.5 * (m_diff**2).sum(1) / variance) * (mass / (2 * np.pi * variance))
+            m_behind = ~(m_z > 1e-4)
+            m_gauss[m_behind] = 0.0
+            m_diff[m_behind] = 0.0
+            cost -= float(m_gauss.sum())
+            match_terms = (m_gauss, m_diff)
+        return cost, (gauss, diff), match_terms
 
-    def refine(self, c: Correspondences, pose: np.ndarray) -> np.ndarray:
-        """Coarse GNC over all keypoints: LM-damped IRLS at each sigma of the schedule."""
+    def refine(self, c: Correspondences, pose: np.ndarray, sigmas: Sequence[float] | None = None) -> np.ndarray:
+        """Coarse GNC over all keypoints and matches: LM-damped IRLS at each sigma of the schedule
+        (``sigmas``, default the estimator's)."""
         R, t = pose[:3, :3].copy(), pose[:3, 3].copy()
-        X = c.points3d
-        for si, sigma in enumerate(self.sigmas):
+        N = len(c.points3d)
+        X, Kp = c.points3d, c.Kp
+        if c.match_count:
+            X, Kp = np.concatenate([X, c.matches.points3d]), np.concatenate([Kp, c.matches.Kp])
+            mass, reward_var = reward_moments(c.matches.sigma, c.matches.outlier_share, c.log_omega)
+        for sigma in self.sigmas if sigmas is None else sigmas:
             lam = LAMBDA_MIN
-            cost, gauss, diff = self._smoothed_terms(c, R, t, sigma)
+            # a match's reward is a bump of variance reward_var: smoothed by sigma, its variance adds
+            match_form = (mass, sigma**2 + reward_var) if c.match_count else None
+            cost, (gauss, diff), (m_gauss, m_diff) = self._smoothed_terms(c, R, t, sigma, match_form)
             for _ in range(self.max_iters_per_sigma):
                 Xc = X @ R.T + t
                 z = Xc[:, 2]
                 zs = np.where(z > 1e-4, z, 1.0)
                 # du/dX_cam (N, 2, 3) and dX_cam/d(w, v) = [-[R X]x | I] (N, 3, 6)
                 Ju = np.zeros((len(X), 2, 3))
-                Ju[:, 0, 0] = c.Kp[:, 0] / zs
-                Ju[:, 0, 2] = -c.Kp[:, 0] * Xc[:, 0] / zs**2
-                Ju[:, 1, 1] = c.Kp[:, 1] / zs
-                Ju[:, 1, 2] = -c.Kp[:, 1] * Xc[:, 1] / zs**2
+                Ju[:, 0, 0] = Kp[:, 0] / zs
+                Ju[:, 0, 2] = -Kp[:, 0] * Xc[:, 0] / zs**2
+                Ju[:, 1, 1] = Kp[:, 1] / zs
+                Ju[:, 1, 2] = -Kp[:, 1] * Xc[:, 1] / zs**2
                 RX = Xc - t
                 skew = np.zeros((len(X), 3, 3))
                 skew[:, 0, 1], skew[:, 0, 2] = -RX[:, 2], RX[:, 1]
                 skew[:, 1, 0], skew[:, 1, 2] = RX[:, 2], -RX[:, 0]
                 skew[:, 2, 0], skew[:, 2, 1] = -RX[:, 1], RX[:, 0]
                 Jx = np.concatenate([-skew, np.broadcast_to(np.eye(3), (len(X), 3, 3))], 2)
-                J = Ju @ Jx  # (N, 2, 6)
+                J = Ju @ Jx  # (N + K, 2, 6)
                 tq = gauss * c.cell_w / sigma**2  # zero behind the camera, as gauss
-                wsum = np.bincount(c.cell_kp, tq, minlength=len(X))
-                wdiff = np.stack([np.bincount(c.cell_kp, tq * diff[:, k], minlength=len(X)) for k in range(2)], 1)
+                wsum = np.bincount(c.cell_kp, tq, minlength=N)
+                wdiff = np.stack([np.bincount(c.cell_kp, tq * diff[:, k], minlength=N) for k in range(2)], 1)
+                if c.match_count:
+                    tm = m_gauss / match_form[1]
+                    wsum, wdiff = np.concatenate([wsum, tm]), np.concatenate([wdiff, tm[:, None] * m_diff])
                 H0 = np.einsum("n,nki,nkj->ij", wsum, J, J)
                 g = np.einsum("nki,nk->i", J, wdiff)
                 if not np.any(wsum > 0):
@@ -257,12 +330,13 @@ class NREEstimator:
                 while lam <= LAMBDA_MAX:
                     delta = np.linalg.solve(H0 + lam * np.eye(6), g)
                     R_new, t_new = _rodrigues(delta[:3]) @ R, t + delta[3:]
-                    cost_new, gauss_new, diff_new = self._smoothed_terms(c, R_new, t_new, sigma)
+                    cost_new, terms_new, m_terms_new = self._smoothed_terms(c, R_new, t_new, sigma, match_form)
                     if cost_new < cost:
                         predicted = 0.5 * delta @ (lam * delta + g)
                         rho = (cost - cost_new) / max(predicted, 1e-30)
                         small = cost - cost_new < 1e-5 * max(1.0, abs(cost))
-                        R, t, cost, gauss, diff = R_new, t_new, cost_new, gauss_new, diff_new
+                        R, t, cost = R_new, t_new, cost_new
+                        (gauss, diff), (m_gauss, m_diff) = terms_new, m_terms_new
                         accepted = True
                         if rho <= ETA or small:
                             lam = LAMBDA_MAX * 2  # converged at this sigma: next one
@@ -276,15 +350,24 @@ class NREEstimator:
 
     # ------------------------------------------------------------------ both
 
-    def evaluate(self, c: Correspondences, pose: np.ndarray) -> tuple[float, int]:
-        cells, z = project_cells(pose[:3, :3], pose[:3, 3], c.points3d, c.Kp)
+    def evaluate(self, c: Correspondences, pose: np.ndarray) -> "PoseScore":
+        """The truncated NRE at ``pose`` summed over maps (scaled by the map weight) and matches, and its support."""
+        R, t = pose[:3, :3], pose[:3, 3]
+        cells, z = project_cells(R, t, c.points3d, c.Kp)
         nre = truncated_nre(c.nll, np.arange(len(c.points3d)), cells, z, c.log_omega)
-        return float(nre.sum()), int((nre <= c.log_omega - SUPPORT_NATS).sum())
+        map_cost, support = self._map_weight(c) * float(nre.sum()), int((nre <= c.log_omega - SUPPORT_NATS).sum())
+        match_cost, match_support = 0.0, 0
+        if c.match_count:
+            m_cells, m_z = project_cells(R, t, c.matches.points3d, c.matches.Kp)
+            m_nre = match_nll(m_cells, m_z, c.matches, c.log_omega)
+            match_cost, match_support = float(m_nre.sum()), int((m_nre <= c.log_omega - SUPPORT_NATS).sum())
+        return PoseScore(map_cost + match_cost, support, match_support, match_cost)
 
     def estimate(self, c: Correspondences, initial_pose: np.ndarray | None = None,
                  extra_starts: Sequence[np.ndarray] = ()) -> NREResult:
         """P3P-MSAC (or ``initial_pose``), then GNC. Each of ``extra_starts`` (e.g. the LO-RANSAC pose on
-        the maps' argmax) is refined too, and the pose of lowest final NRE wins: the objective picks."""
+        the maps' argmax or on the matches) is refined too, and the pose of lowest final NRE wins: the
+        objective picks."""
         timings = {}
         t0 = time.perf_counter()
         if initial_pose is None:
@@ -296,15 +379,27 @@ class NREEstimator:
         labels = ["p3p" if initial_pose is None else "given"] * (pose is not None)
         labels += ["extra"] * (len(starts) - len(labels))
         if not starts:
-            return NREResult(None, float("inf"), 0, len(c.points3d), status="p3p found no pose", timings=timings)
+            return NREResult(None, float("inf"), 0, len(c.points3d), matches=c.match_count, status="p3p found no pose",
+                             timings=timings)
         t1 = time.perf_counter()
         best = None
         for i, start in enumerate(starts):
             refined = self.refine(c, start)
-            cost, support = self.evaluate(c, refined)
+            cost, support, match_support, _ = self.evaluate(c, refined)
             if best is None or cost < best[1]:
-                best = (refined, cost, support, i)
+                best = (refined, cost, support, match_support, i)
         timings["refine_s"] = time.perf_counter() - t1
         timings["total_s"] = time.perf_counter() - t0
-        pose, cost, support, start_index = best
-        return NREResult(pose, cost, support, len(c.points3d), init_cost, timings, start=labels[start_index])
+        pose, cost, support, match_support, start_index = best
+        return NREResult(pose, cost, support, len(c.points3d), match_support, c.match_count, init_cost, timings,
+                         start=labels[start_index])
+
+
+def _draw_triplets(rng: np.random.Generator, weights: np.ndarray, count: int) -> np.ndarray:
+    """Up to ``count`` samples (S, 3) of three distinct candidates, drawn with ``weights`` (summing to 1)."""
+    if count <= 0 or len(weights) < 3:
+        return np.zeros((0, 3), np.intp)
+    draws = np.searchsorted(np.cumsum(weights), rng.random((count * 2, 3)) * weights.sum())
+    draws = np.minimum(draws, len(weights) - 1)
+    distinct = (draws[:, 0] != draws[:, 1]) & (draws[:, 0] != draws[:, 2]) & (draws[:, 1] != draws[:, 2])
+    return draws[distinct][:count]
