@@ -637,12 +637,14 @@ def import_hloc_cmd(hloc_features, hloc_matches, **kw) -> None:
                    "supporting keypoints make up the rest).")
 @click.option("--auto-min-inliers", type=int, default=DEFAULT_AUTO_MIN_INLIERS, show_default=True,
               help="auto: the matches' LO-RANSAC pose is confident with this many inliers.")
+@click.option("--auto-joint-refinement/--no-auto-joint-refinement", default=False, show_default=True,
+              help="auto: refine a confident pose jointly with the maps (kept only where the matches fit it no worse).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @_executor_options
 def localize_command(dataset_root, references_root, queries_root, query_intrinsics, pairs_path, maps_path, matches_path,
                      features_path, estimator, output, iterations, min_support, min_support_fraction, ransac_start,
                      ransac_threshold, min_inliers, min_inlier_ratio, fallback, match_sigma_px, map_weight,
-                     min_match_support, auto_min_inliers, seed, executor, workers, address, max_attempts) -> None:
+                     min_match_support, auto_min_inliers, auto_joint_refinement, seed, executor, workers, address, max_attempts) -> None:
     """Estimate each query's pose; resumes an interrupted run."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -657,7 +659,7 @@ def localize_command(dataset_root, references_root, queries_root, query_intrinsi
                               ransac_min_inlier_ratio=min_inlier_ratio, seed=seed, ransac_start=ransac_start,
                               matches=matches_path, features=features_path, fallback=fallback,
                               match_sigma_px=match_sigma_px, map_weight=map_weight, min_match_support=min_match_support,
-                              auto_min_inliers=auto_min_inliers)
+                              auto_min_inliers=auto_min_inliers, auto_joint_refinement=auto_joint_refinement)
     with Progress(TextColumn(f"[bold]localize ({estimator})"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console) as bar:
         task = bar.add_task("localize", total=None)

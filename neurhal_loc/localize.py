@@ -50,10 +50,12 @@ DEFAULT_ARGMAX_MIN_INLIER_RATIO = 0.2
 # "localize_defaults": min_support_fraction, argmax_min_inlier_ratio); match copies them into maps.h5,
 # and localize uses them unless the user gives a value (with_calibrated_thresholds).
 # auto: the matches' LO-RANSAC pose is confident with at least this many inliers and this share of
-# them. On XFeat + LighterGlue's poses (docs/fused-estimator.md), 50 inliers left 1 wrong pose of 81 on
-# the HoloLens validation half and 0 of 106 on the TUM desk, and left out no right pose on HoloLens
-# (5 of 111 on TUM); the share never separated right from wrong there, 0.2 is a guard.
-DEFAULT_AUTO_MIN_INLIERS = 50
+# them; else NRE over maps and matches decides. Measured with the shipped weights and XFeat + LighterGlue
+# (docs/fused-estimator.md): at 50 inliers, NRE over both took the 12-49-inlier queries and changed none
+# of 141 HoloLens poses for the better (none for the worse) and made 2 of 137 TUM poses worse; at 12,
+# LO-RANSAC's own minimum, auto never gives less than the matcher and the maps come in where it fails.
+# The share never separated right from wrong poses there; 0.2 is a guard.
+DEFAULT_AUTO_MIN_INLIERS = DEFAULT_MIN_INLIERS
 DEFAULT_AUTO_MIN_INLIER_RATIO = 0.2
 # NRE over maps and matches. A pose passes the support test when its supporting keypoints, as a share
 # of the maps' requirement (above), plus its supporting matches, as a share of this count, reach one:
@@ -88,6 +90,9 @@ class LocalizeOptions:
     min_match_support: int = DEFAULT_MIN_MATCH_SUPPORT
     auto_min_inliers: int = DEFAULT_AUTO_MIN_INLIERS
     auto_min_inlier_ratio: float = DEFAULT_AUTO_MIN_INLIER_RATIO
+    # auto: refine a confident pose jointly with the maps. Off: the shipped weights' maps moved 4 of 141
+    # HoloLens poses and 1 of 137 TUM poses from right to wrong at (0.25 m, 5 deg), and 1 the other way.
+    auto_joint_refinement: bool = False
     fallback: str = "none"  # "reference-pose": a failed query gets its first reference's pose, marked prior
 
 
@@ -348,20 +353,7 @@ def _localize_nre(query, pair_maps: list[PairMaps], frames: list, matched: Match
     else:
         raise DatasetError(options.matches, "has no matches with reference depth for this query, and there are no maps")
     if options.estimator == "auto" and details["path"] == "matches":
-        # A confident pose from the matches, accepted without the support test: refined jointly with the
-        # maps at the finest scale, the refinement kept only where the matches fit it no worse. Where the
-        # matches leave a direction loose (few, in one corner of a low-overlap view), the maps would
-        # otherwise pull the pose along it: 4 of 141 HoloLens poses moved from right to wrong so.
-        start = ransac.cam_from_world
-        refined = estimator.refine(corr, start, sigmas=estimator.sigmas[-1:])
-        at_start, at_refined = estimator.evaluate(corr, start), estimator.evaluate(corr, refined)
-        kept = at_refined.match_cost <= at_start.match_cost
-        pose, score = (refined, at_refined) if kept else (start, at_start)
-        details.update(inliers=ransac.inliers, correspondences=ransac.correspondences, joint_refinement_kept=kept,
-                       cost=score.cost, support=score.support, keypoints=len(corr.points3d),
-                       match_support=score.match_support, matches=corr.match_count,
-                       support_fraction=round(score.support / max(len(corr.points3d), 1), 4))
-        return pose, {**details, "status": "ok"}
+        return _confident_matches_pose(ransac, corr, estimator, options, details)
     extra = [ransac.cam_from_world] if ransac is not None and ransac.cam_from_world is not None else []
     if options.ransac_start and pair_maps:
         start, _ = _argmax_ransac(pair_maps, frames, query, options)
@@ -387,6 +379,26 @@ def _localize_nre(query, pair_maps: list[PairMaps], frames: list, matched: Match
                        inliers=ransac.inliers, correspondences=ransac.correspondences)
         return ransac.cam_from_world, {**details, "status": "ok"}
     return _rejected(details, reason, result.cam_from_world)
+
+
+def _confident_matches_pose(ransac, corr, estimator: NREEstimator, options, details: dict):
+    """auto's confident path: the matches' LO-RANSAC pose, accepted without the support test. With
+    ``auto_joint_refinement`` it is refined jointly with the maps at the finest scale, the refinement
+    kept only where the matches fit it no worse (where the matches leave a direction loose, few of them
+    in one corner of a low-overlap view, the maps would pull the pose along it)."""
+    pose = ransac.cam_from_world
+    score = estimator.evaluate(corr, pose)
+    refinement = "off"
+    if options.auto_joint_refinement:
+        refined = estimator.refine(corr, pose, sigmas=estimator.sigmas[-1:])
+        at_refined = estimator.evaluate(corr, refined)
+        refinement = "kept" if at_refined.match_cost <= score.match_cost else "dropped"
+        if refinement == "kept":
+            pose, score = refined, at_refined
+    details.update(inliers=ransac.inliers, correspondences=ransac.correspondences, joint_refinement=refinement,
+                   cost=score.cost, support=score.support, keypoints=len(corr.points3d), match_support=score.match_support,
+                   matches=corr.match_count, support_fraction=round(score.support / max(len(corr.points3d), 1), 4))
+    return pose, {**details, "status": "ok"}
 
 
 def _nre_details(details: dict, result) -> None:

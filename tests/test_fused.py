@@ -112,12 +112,13 @@ def test_matches_rescue_wrong_maps(scene, pair, tmp_path):
     alone, alone_records = localize(scene, [pair], tmp_path / "maps.txt", maps, LocalizeOptions("nre", p3p_iterations=1500))
     truth = scene[q].cam_from_world
     assert not right(alone.get(q), truth), alone_records[q]
-    for estimator in ("nre", "auto"):
-        fused, records = localize(scene, [pair], tmp_path / f"{estimator}.txt", maps,
-                                  LocalizeOptions(estimator, p3p_iterations=1500, matches=matches, auto_min_inliers=20))
+    for estimator, joint in (("nre", False), ("auto", False), ("auto", True)):
+        fused, records = localize(scene, [pair], tmp_path / f"{estimator}-{joint}.txt", maps,
+                                  LocalizeOptions(estimator, p3p_iterations=1500, matches=matches, auto_joint_refinement=joint))
         assert right(fused.get(q), truth), records[q]
         assert records[q]["match_support"] >= 20
     assert records[q]["path"] == "matches" and "match inliers" in records[q]["path_reason"]
+    assert records[q]["joint_refinement"] in ("kept", "dropped")
 
 
 def test_auto_falls_back_to_fused_nre_when_matches_are_few(scene, pair, tmp_path):

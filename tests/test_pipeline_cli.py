@@ -54,6 +54,7 @@ def test_localize_command_defaults_are_the_library_defaults():
     assert params["fallback"] == library.fallback and params["match_sigma_px"] == library.match_sigma_px
     assert params["map_weight"] == library.map_weight and params["min_match_support"] == library.min_match_support
     assert params["auto_min_inliers"] == library.auto_min_inliers
+    assert params["auto_joint_refinement"] == library.auto_joint_refinement
 
 
 def test_fused_estimators_and_fallback_from_the_command_line(small_scene_dir, tiny_weights, tmp_path):

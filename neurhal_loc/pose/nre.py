@@ -130,7 +130,7 @@ class NREResult:
     initial_cost: float = float("nan")
     timings: dict[str, float] = field(default_factory=dict)
     status: str = "ok"
-    start: str = "p3p"  # which start the returned pose was refined from: "p3p", "given" or "extra"
+    start: str = "p3p"  # which start the returned pose was refined from: "p3p", "given", "extra", or "extra-unrefined"
 
 
 def project_cells(R: np.ndarray, t: np.ndarray, X: np.ndarray, Kp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -383,16 +383,19 @@ class NREEstimator:
                              timings=timings)
         t1 = time.perf_counter()
         best = None
-        for i, start in enumerate(starts):
-            refined = self.refine(c, start)
-            cost, support, match_support, _ = self.evaluate(c, refined)
-            if best is None or cost < best[1]:
-                best = (refined, cost, support, match_support, i)
+        for label, start in zip(labels, starts):
+            # An extra start (a LO-RANSAC pose) also competes as it is: the coarse GNC may carry it off a
+            # precise optimum of the matches into a basin of the maps.
+            candidates = [(self.refine(c, start), label)] + [(start, "extra-unrefined")] * (label == "extra")
+            for pose, name in candidates:
+                cost, support, match_support, _ = self.evaluate(c, pose)
+                if best is None or cost < best[1]:
+                    best = (pose, cost, support, match_support, name)
         timings["refine_s"] = time.perf_counter() - t1
         timings["total_s"] = time.perf_counter() - t0
-        pose, cost, support, match_support, start_index = best
+        pose, cost, support, match_support, start = best
         return NREResult(pose, cost, support, len(c.points3d), match_support, c.match_count, init_cost, timings,
-                         start=labels[start_index])
+                         start=start)
 
 
 def _draw_triplets(rng: np.random.Generator, weights: np.ndarray, count: int) -> np.ndarray:
