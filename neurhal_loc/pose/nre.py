@@ -26,7 +26,7 @@ final pose are scored over both, and the refinement sums both costs.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import NamedTuple, Sequence
 
 import cv2
@@ -41,6 +41,10 @@ LAMBDA_MIN, LAMBDA_MAX, ETA = 1e-8, 1e7, 0.1
 # uniform likelihood). At 1 nat, diffuse maps of wrong poses supported them as much as sharp maps of
 # right ones; 3 nats separates right from wrong poses best (AUC 0.93 synthetic, 0.98 HoloLens).
 SUPPORT_NATS = 3.0
+# P3P-MSAC scores its hypotheses on at most this many matches (a fixed random sample): on 600 matches
+# beside 1,200 maps it took the fused estimator from 1.8x to 1.2x the time of the maps alone
+# (benchmarks/bench_fused.py).
+MAX_SCORED_MATCHES = 150
 
 
 @dataclass
@@ -236,9 +240,14 @@ class NREEstimator:
         if not Rs:
             return None, float("inf")
         R, t = np.stack(Rs).astype(np.float32), np.stack(ts).astype(np.float32)  # float32: scoring is the hot loop
+        scored = c
+        if c.match_count > MAX_SCORED_MATCHES:  # hypotheses are told apart by a sample; the final pose by all
+            keep = np.sort(rng.choice(c.match_count, MAX_SCORED_MATCHES, replace=False))
+            m = c.matches
+            scored = replace(c, matches=replace(m, points3d=m.points3d[keep], Kp=m.Kp[keep], xy=m.xy[keep]))
         costs = np.empty(len(R))
         for i in range(0, len(R), 2048):  # score in chunks: (C, n_top) reads
-            costs[i : i + 2048] = self._costs(c, R[i : i + 2048], t[i : i + 2048], top)
+            costs[i : i + 2048] = self._costs(scored, R[i : i + 2048], t[i : i + 2048], top)
         best = int(np.argmin(costs))
         return make_pose(R[best].astype(np.float64), t[best].astype(np.float64)), float(costs[best])
 
