@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import time
 from dataclasses import asdict
@@ -56,6 +57,38 @@ def _parse_size(value: str) -> tuple[int, int]:
     if w <= 0 or h <= 0:
         raise click.BadParameter(f"size must be positive, got {value!r}")
     return w, h
+
+
+def _check_device(value: str) -> str:
+    """A torch device this machine has, or a usage error naming the ones it has."""
+    import torch
+
+    try:
+        device = torch.device(value)
+    except RuntimeError:
+        raise click.BadParameter(f"{value!r} is not a device (cpu, cuda or cuda:N)") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise click.BadParameter(f"{value!r}: this machine has no CUDA device; use cpu")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise click.BadParameter(f"{value!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    if device.type not in ("cpu", "cuda"):
+        raise click.BadParameter(f"{value!r}: only cpu and cuda devices are supported")
+    return value
+
+
+def _output_file(ctx, param, value):
+    return _check_output(value) if value is not None else value
+
+
+def _check_output(path: Path) -> Path:
+    """An output file path that can be written: not a folder, in a folder this process may write."""
+    if path.is_dir():
+        raise click.BadParameter(f"{path} is a folder; --output names the file to write")
+    parent = path.parent if str(path.parent) else Path(".")
+    existing = next((p for p in (parent, *parent.parents) if p.exists()), Path("."))
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise click.BadParameter(f"{existing} is not writable, so {path} cannot be written there")
+    return path
 
 
 class NeurhalGroup(click.Group):
@@ -216,7 +249,7 @@ def dataset_synth(out_dir: Path, seed: int, frames: int, size: str) -> None:
 @click.argument("root", type=click.Path(path_type=Path))
 @click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path), help="Pairs to check (\"query reference\" per line).")
 @click.option("--queries", "queries_root", type=click.Path(path_type=Path), default=None, help="A separate query dataset (with poses).")
-@click.option("--output", required=True, type=click.Path(path_type=Path),
+@click.option("--output", required=True, type=click.Path(path_type=Path), callback=_output_file,
               help="Report: one line per pair (query reference matches agreeing share verdict); pairs overlap --exclude reads it.")
 @click.option("--matcher", type=click.Choice(LOCAL_MATCHERS), default=PoseCheckOptions.matcher, show_default=True)
 @click.option("--max-keypoints", type=int, default=PoseCheckOptions.max_keypoints, show_default=True)
@@ -275,7 +308,7 @@ def _selection_options(f):
         click.option("--reference-list", type=click.Path(path_type=Path), default=None, help="File of reference names."),
         click.option("--frame-step", type=click.IntRange(min=1), default=1, show_default=True,
                      help="Keep every n-th selected query and reference (video frames next to each other overlap almost fully)."),
-        click.option("--output", required=True, type=click.Path(path_type=Path), help="Pairs file to write."),
+        click.option("--output", required=True, type=click.Path(path_type=Path), callback=_output_file, help="Pairs file to write."),
     ]
     for option in reversed(options):
         f = option(f)
@@ -445,12 +478,14 @@ def _executor(executor: str, workers: int, address: str | None, max_attempts: in
 @click.option("--query-intrinsics", type=click.Path(path_type=Path), default=None,
               help="hloc-style list 'name MODEL w h params...' for --queries.")
 @click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path))
-@click.option("--output", required=True, type=click.Path(path_type=Path), help="maps.h5 store (resumed if it exists).")
+@click.option("--output", required=True, type=click.Path(path_type=Path), callback=_output_file, help="maps.h5 store (resumed if it exists).")
 @click.option("--weights", type=click.Path(path_type=Path), default=None, help="Checkpoint (default: the shipped weights).")
 @click.option("--resize", default=None, metavar="WxH", help="Network input size (default: training height at the images' aspect).")
-@click.option("--grid-cell", type=int, default=8, show_default=True, help="Keypoint grid cell at the network size.")
-@click.option("--max-cells", type=int, default=256, show_default=True, help="Map cells kept per keypoint.")
-@click.option("--device", default="cpu", show_default=True)
+@click.option("--grid-cell", type=click.IntRange(min=1), default=8, show_default=True,
+              help="Keypoint grid cell at the network size (pixels).")
+@click.option("--max-cells", type=click.IntRange(min=1), default=256, show_default=True, help="Map cells kept per keypoint.")
+@click.option("--device", default="cpu", show_default=True, callback=lambda ctx, param, value: _check_device(value),
+              help="cpu, cuda or cuda:N.")
 @click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True,
               help="NeurHal: auto is bfloat16 autocast where the device runs it natively (CPUs with AMX or AVX512-BF16, "
                    "recent GPUs; 1.4x faster on an AMX CPU), else float32.")
@@ -458,7 +493,8 @@ def _executor(executor: str, workers: int, address: str | None, max_attempts: in
               help="neurhal: maps.h5; a local matcher: hloc-layout matches.h5 (+ features.h5).")
 @click.option("--features", type=click.Path(path_type=Path), default=None,
               help="Local matchers: features.h5 (default: OUTPUT-features.h5 beside it).")
-@click.option("--max-keypoints", type=int, default=2048, show_default=True, help="Local matchers: keypoint budget.")
+@click.option("--max-keypoints", type=click.IntRange(min=1), default=2048, show_default=True,
+              help="Local matchers: keypoint budget.")
 @_executor_options
 @click.option("--sharded", is_flag=True,
               help="NeurHal with --executor ray: each worker writes its own shard (OUTPUT.shards/), read with OUTPUT "
@@ -540,7 +576,7 @@ def _import_options(f):
         click.option("--queries", "queries_root", type=click.Path(path_type=Path), default=None),
         click.option("--query-intrinsics", type=click.Path(path_type=Path), default=None),
         click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path)),
-        click.option("--output", required=True, type=click.Path(path_type=Path), help="matches.h5 to write."),
+        click.option("--output", required=True, type=click.Path(path_type=Path), callback=_output_file, help="matches.h5 to write."),
         click.option("--features", type=click.Path(path_type=Path), default=None, help="features.h5 (default: OUTPUT-features.h5)."),
     ]
     for option in reversed(options):
@@ -614,7 +650,7 @@ def import_hloc_cmd(hloc_features, hloc_matches, **kw) -> None:
 @click.option("--fallback", type=click.Choice(list(FALLBACKS)), default="none", show_default=True,
               help="reference-pose: a query that fails gets its first reference's pose, marked prior in its record "
                    "(evaluate scores it apart).")
-@click.option("--output", required=True, type=click.Path(path_type=Path), help="results.txt (records in results.txt.jsonl).")
+@click.option("--output", required=True, type=click.Path(path_type=Path), callback=_output_file, help="results.txt (records in results.txt.jsonl).")
 @click.option("--iterations", type=int, default=5000, show_default=True, help="NRE: P3P-MSAC iterations.")
 @click.option("--min-support", type=int, default=12, show_default=True, help="NRE: fewer supporting keypoints is a failure.")
 @click.option("--min-support-fraction", type=float, default=None,
@@ -768,7 +804,7 @@ def maps_group() -> None:
 @click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), required=True)
 @click.option("--queries", "queries_root", type=click.Path(path_type=Path), default=None)
 @click.option("--keypoints", default=None, help="Comma-separated keypoint indices (default: three peaked ones).")
-@click.option("--output", type=click.Path(path_type=Path), default=Path("pair.png"), show_default=True)
+@click.option("--output", type=click.Path(path_type=Path), callback=_output_file, default=Path("pair.png"), show_default=True)
 def maps_show(maps_path, query, reference, dataset_root, queries_root, keypoints, output) -> None:
     """Render the qualitative figure of pair QUERY REFERENCE (PNG)."""
     from .plots import pair_figure

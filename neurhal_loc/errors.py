@@ -21,3 +21,8 @@ class DatasetError(ValueError):
 class StoreWriteError(DatasetError):
     """An output store could not be written (disk full, I/O error): the batch stops, what was
     committed before stays readable, and rerunning the command resumes."""
+
+
+class MissingInputError(DatasetError):
+    """An input a stage needs is not there yet (maps or matches another stage still writes): the item
+    is recorded as failed for now and a later run tries it again; only bad input is final."""

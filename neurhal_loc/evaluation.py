@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +18,8 @@ from .geometry import pose_errors
 from .localize import group_by_query
 from .pairs import DEFAULT_BINS, frame_overlaps, overlap_path, read_overlaps
 from .stores.results import read_results, records_path
+
+logger = logging.getLogger(__name__)
 
 # (metres, degrees): the paper's three and two finer ones for room-scale scenes.
 THRESHOLDS = ((1.5, 20.0), (1.0, 15.0), (0.5, 10.0), (0.25, 5.0), (0.10, 2.0))
@@ -264,7 +267,11 @@ def hallucination_metrics(dataset: Dataset, pairs: list[tuple[str, str]], maps: 
         for q, r in pairs:
             if (q, r) not in reader or q not in dataset or not dataset[q].has_depth:
                 continue
-            pm = reader.read(q, r)
+            try:
+                pm = reader.read(q, r)
+            except DatasetError as err:  # a damaged pair is reported and left out of the figures
+                logger.warning("%s", err)
+                continue
             ref, query = dataset[r], dataset[q]
             T = relative_pose(query.cam_from_world, ref.cam_from_world)
             kps = pm.keypoints.astype(np.float64)

@@ -22,6 +22,7 @@ import numpy as np
 from .data.dataset import Dataset
 from .errors import DatasetError
 from .geometry import Size, scale_intrinsics
+from .plain_data import load_npy_plain
 from .stores.matches import FeatureMatchWriter, find_pair
 
 logger = logging.getLogger(__name__)
@@ -177,8 +178,8 @@ def import_loftr(npy_path: Path, pairs: list[tuple[str, str]], references: Datas
     mconf); pair names are matched to ours exactly, else by their unique path suffix."""
     npy_path = Path(npy_path)
     try:
-        entries = np.load(npy_path, allow_pickle=True)
-    except (ValueError, OSError, pickle.UnpicklingError) as exc:
+        entries = load_npy_plain(npy_path)  # LoFTR pickles its dump: read as plain data only, never as code
+    except (ValueError, OSError, EOFError, pickle.UnpicklingError) as exc:
         raise DatasetError(npy_path, f"is not a LoFTR dump ({exc})") from None
     ours = {(q, r) for q, r in pairs}
     names = {n for p in pairs for n in p}

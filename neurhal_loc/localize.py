@@ -11,14 +11,14 @@ from __future__ import annotations
 import logging
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from .data.dataset import Dataset
-from .errors import DatasetError
+from .errors import DatasetError, MissingInputError
 from .execution import ExecutorOptions, execute
 from .geometry import invert_pose, lift, transform_points
 from .model.plane import MapPlane
@@ -153,19 +153,39 @@ def localize_queries(
         raise DatasetError(None, f"estimator {options.estimator} needs --maps or --matches (or both)")
     if options.estimator == "auto" and options.matches is None:
         raise DatasetError(maps, "estimator auto needs --matches (with --maps, or alone)")
-    calibrated = {}
+    calibrated, maps_weights = {}, None
     if maps is not None:
         with MapsReader(maps) as reader:  # a missing or foreign store is one clear error before any work
             calibrated = reader.attrs.get("localize_defaults") or {}
+            maps_weights = reader.attrs.get("weights_id")
     options = with_calibrated_thresholds(options, calibrated)
     groups = group_by_query(pairs)
-    writer = ResultsWriter(output)
+    with ResultsWriter(output, results_settings(options, maps, maps_weights)) as writer:
+        return _localize_all(references, queries, groups, writer, maps, options, progress, executor)
+
+
+def results_settings(options: LocalizeOptions, maps: str | Path | None, maps_weights: str | None) -> dict:
+    """Everything that changes a pose, as the results' settings file records it (paths made absolute)."""
+    settings = {k: (str(Path(v).resolve()) if isinstance(v, Path) else v) for k, v in asdict(options).items()}
+    settings.update(maps=str(Path(maps).resolve()) if maps is not None else None, maps_weights_id=maps_weights)
+    return settings
+
+
+def _localize_all(references, queries, groups, writer: ResultsWriter, maps, options: LocalizeOptions, progress, executor):
+    output = writer.path
     other = {rec.get("estimator") for rec in writer.done.values()} - {options.estimator}
-    if other:
+    if other:  # results from before settings files were written
         raise DatasetError(output, f"holds results of estimator {sorted(other)[0]}; resuming it with {options.estimator} "
                            "would mix them: use another --output")
-    summary = LocalizeSummary(skipped=sum(q in writer.done for q in groups))
-    todo = [(q, tuple(refs)) for q, refs in groups.items() if q not in writer.done]
+    for q, refs in groups.items():
+        done = writer.done.get(q)
+        if done is not None and done.get("references") != list(refs):
+            raise DatasetError(output, f"localized query {q} against {done.get('references')}, the pairs now give "
+                               f"{list(refs)}; resuming would mix them: use another --output")
+    # a query that failed because its maps or matches were not written yet is tried again
+    final = {q for q, rec in writer.done.items() if not rec.get("retry")}
+    summary = LocalizeSummary(skipped=sum(q in final for q in groups))
+    todo = [(q, tuple(refs)) for q, refs in groups.items() if q not in final]
     worker = QueryLocalizer(references, queries, maps, options)
     started = time.perf_counter()
     finished = summary.skipped
@@ -181,7 +201,8 @@ def localize_queries(
         record.update(details)
         if outcome.attempts > 1:
             record["attempts"] = outcome.attempts
-        if pose is None and options.fallback == "reference-pose" and refs[0] in references and references[refs[0]].has_pose:
+        if pose is None and not record.get("retry") and options.fallback == "reference-pose" and refs[0] in references \
+                and references[refs[0]].has_pose:
             # the batch delivers a pose for every query; evaluate keeps these apart (record "prior")
             pose = references[refs[0]].cam_from_world.copy()
             record.update(status="prior", prior=True, prior_reference=refs[0])
@@ -232,6 +253,8 @@ class QueryLocalizer:
         t0 = time.perf_counter()
         try:
             pose, details = _localize_one(q, list(refs), self.references, self.queries, self.reader, self.estimator, self.options)
+        except MissingInputError as err:  # not final: a later run tries the query again
+            pose, details = None, {"status": "failed", "reason": str(err), "retry": True}
         except DatasetError as err:
             pose, details = None, {"status": "failed", "reason": str(err)}
         details["seconds"] = round(time.perf_counter() - t0, 4)
@@ -252,7 +275,7 @@ def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estima
         return _localize_from_matches(q, query, refs, ref_frames, options)
     available = [(r, f) for r, f in zip(refs, ref_frames) if reader is not None and (q, r) in reader]
     if not available and options.matches is None:
-        raise DatasetError(reader.path, f"has no maps for query {q} (run match first)")
+        raise MissingInputError(reader.path, f"has no maps for query {q} yet (run match first; a rerun tries it again)")
     pair_maps = reader.read_batch([(q, r) for r, _ in available]) if available else []
     frames = [f for _, f in available]
     details = {"references_used": [r for r, _ in available]}
@@ -301,7 +324,7 @@ def _matched_points(q, refs, ref_frames, options) -> MatchedPoints:
 def _localize_from_matches(q, query, refs, ref_frames, options):
     matched = _matched_points(q, refs, ref_frames, options)
     if not matched.references:
-        raise DatasetError(options.matches, f"has no matches for query {q}")
+        raise MissingInputError(options.matches, f"has no matches for query {q} yet (a rerun tries it again)")
     result = _matches_ransac(matched, query, options)
     details = {"references_used": matched.references, "timings": {"total_s": round(result.seconds, 4)}}
     if matched.without_depth:
@@ -350,6 +373,9 @@ def _localize_nre(query, pair_maps: list[PairMaps], frames: list, matched: Match
         corr = build_correspondences(pair_maps, frames, query.K, terms)
     elif terms is not None:
         corr = matches_only_correspondences(terms, plane_size, log_omega)
+    elif not matched.references:
+        raise MissingInputError(options.matches, "has no matches for this query yet, and there are no maps (a rerun tries "
+                                "it again)")
     else:
         raise DatasetError(options.matches, "has no matches with reference depth for this query, and there are no maps")
     if options.estimator == "auto" and details["path"] == "matches":

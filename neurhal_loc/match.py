@@ -160,6 +160,11 @@ def match_pairs(
     stride = model.config.stride
     first_ref = references[pairs[0][1]] if pairs and pairs[0][1] in references else references.frames[0]
     size = tuple(network_size) if network_size else default_network_size(first_ref.image_size, meta["image_size"], stride)
+    if size[0] % stride or size[1] % stride:
+        down = f"{size[0] // stride * stride}x{size[1] // stride * stride}"
+        up = f"{-(-size[0] // stride) * stride}x{-(-size[1] // stride) * stride}"
+        raise DatasetError(None, f"network size {size[0]}x{size[1]} (--resize) is not a multiple of the network stride "
+                           f"{stride}: use {down} or {up}")
     plane = model.plane(size)
     settings = {
         "weights_id": meta["weights_id"],
@@ -170,6 +175,7 @@ def match_pairs(
         "log_omega": float(np.log(plane.cells + 1)),
         "max_cells": max_cells,
         "grid_cell": grid_cell,
+        "precision": resolve_precision(precision, device),  # bf16 maps differ from fp32 ones within rounding
         "localize_defaults": meta["localize_defaults"],  # travel with the maps to localize
     }
     worker = NeurHalPairWorker(references, queries, weights, size, grid_cell, max_cells, device, settings["log_omega"],
@@ -292,7 +298,10 @@ def match_pairs_local(
     from .stores.matches import FeatureMatchWriter
 
     features = Path(features) if features else features_path_for(output)
-    writer = FeatureMatchWriter(features, output)
+    settings = {"resize": "x".join(map(str, resize)) if resize else "native"}
+    if isinstance(matcher, MatcherSpec):
+        settings.update(matcher=matcher.name, max_keypoints=matcher.max_keypoints)
+    writer = FeatureMatchWriter(features, output, settings=settings)
     worker = LocalMatchWorker(references, queries, matcher, resize)
 
     def commit(q: str, r: str, result: "PairMatches") -> None:

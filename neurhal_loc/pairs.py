@@ -3,6 +3,7 @@ exhaustive, by pose prior, and by ground-truth visual overlap bins (evaluation s
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Sequence
 
@@ -12,6 +13,8 @@ from .covisibility import covisibility_ratios, load_for_covisibility, overlap_ce
 from .data.frame import Frame
 from .errors import DatasetError
 from .geometry import camera_center
+
+logger = logging.getLogger(__name__)
 
 Pair = tuple[str, str]
 
@@ -50,16 +53,26 @@ def read_pairs(path: str | Path) -> list[Pair]:
     path = Path(path)
     if not path.is_file():
         raise DatasetError(path, "missing pairs file")
-    pairs = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    pairs, same = [], []
+    try:
+        text = path.read_text(encoding="utf-8-sig")  # an editor's byte-order mark is not part of the first name
+    except UnicodeDecodeError as exc:
+        raise DatasetError(path, f"is not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    for lineno, line in enumerate(text.splitlines(), 1):
         parts = line.split()
         if not parts or parts[0].startswith("#"):
             continue
         if len(parts) != 2:
             raise DatasetError(path, f"line {lineno} is not 'query reference': {line!r}")
+        if parts[0] == parts[1]:  # its ground truth would be its own pose: a 100% score that means nothing
+            same.append(lineno)
+            continue
         pairs.append((parts[0], parts[1]))
+    if same:
+        logger.warning("%s: skipped %d pair(s) whose reference is the query itself (line %s)", path, len(same),
+                       ", ".join(map(str, same[:10])) + (" ..." if len(same) > 10 else ""))
     if not pairs:
-        raise DatasetError(path, "pairs file is empty")
+        raise DatasetError(path, "pairs file is empty" + (" once pairs of a frame with itself are skipped" if same else ""))
     return pairs
 
 

@@ -71,7 +71,7 @@ def main() -> None:
     ds = load_dataset(args.dataset)
     support, support_counts = choose(scored(ds, args.nre, "support_fraction", right, queries), args.keep)
     ratio, ratio_counts = choose(scored(ds, args.argmax, "inlier_ratio", right, queries), args.keep)
-    ckpt = torch.load(args.weights, map_location="cpu", weights_only=False)
+    ckpt = torch.load(args.weights, map_location="cpu", weights_only=True)
     ckpt["localize_defaults"] = {"min_support_fraction": round(support, 3), "argmax_min_inlier_ratio": round(ratio, 3),
                                  "calibration": {"dataset": str(args.dataset), "pairs": str(args.pairs), "keep": args.keep, "right": list(right),
                                                  "nre": support_counts, "argmax": ratio_counts}}

@@ -180,9 +180,9 @@ def test_sharded_store_reads_as_one_and_merges_into_one_file(ray_runtime, scene_
     with MapsReader(out) as reader:  # the shards read as one store
         assert sorted(reader.pairs) == sorted(pairs[:10])
         before = {p: reader.read(*p).dense_nll() for p in pairs[:10]}
-    from neurhal_loc.stores.maps import _Lock
+    from neurhal_loc.stores.lock import OutputLock
 
-    writing = _Lock(shard_files(out)[0])  # as a match run still writing that shard holds it
+    writing = OutputLock(shard_files(out)[0])  # as a match run still writing that shard holds it
     refused = CliRunner().invoke(main, ["maps", "merge", str(out)])
     assert refused.exit_code == 2 and "being written by another process" in refused.output
     writing.release()

@@ -168,7 +168,7 @@ def test_resuming_with_another_estimator_is_refused(scene, PAIRS, tmp_path):
     out = tmp_path / "results.txt"
     localize_queries(scene, scene, PAIRS[:1], out, None, LocalizeOptions("identity"))
     store = write_oracle_store(scene, PAIRS[:1], tmp_path / "maps.h5")
-    with pytest.raises(DatasetError, match="holds results of estimator identity"):
+    with pytest.raises(DatasetError, match="made with estimator = .identity., this run has .nre."):
         localize_queries(scene, scene, PAIRS, out, store, LocalizeOptions("nre"))
 
 

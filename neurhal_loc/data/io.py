@@ -35,14 +35,33 @@ def read_image_size(path: Path) -> Size:
 def read_color(path: Path, size: Size | None = None) -> np.ndarray:
     """RGB uint8 image (H, W, 3), resized (area interpolation) to ``size`` if given."""
     require_file(path, "image file")
+    data = path.read_bytes()
     with warnings.catch_warnings():
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if image is None:
         raise DatasetError(path, "unreadable image (corrupt, truncated or not an image)")
+    if data[:2] == b"\xff\xd8" and not _jpeg_is_whole(data):
+        # libjpeg decodes a truncated JPEG with grey rows and only a warning on stderr
+        raise DatasetError(path, "truncated JPEG (its data ends before the end-of-image marker)")
     image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
     if size is not None and (image.shape[1], image.shape[0]) != tuple(size):
         image = cv2.resize(image, tuple(size), interpolation=cv2.INTER_AREA)
     return image
+
+
+def _jpeg_is_whole(data: bytes) -> bool:
+    """Whether a JPEG's entropy-coded data is complete: it ends with the end-of-image marker, or, when
+    something follows the image (some cameras append data), PIL decodes it without running out."""
+    if data.rstrip(b"\0\r\n ")[-2:] == b"\xff\xd9":
+        return True
+    import io
+
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            im.load()
+    except OSError:
+        return False
+    return True
 
 
 def read_depth(path: Path, depth_scale: float, size: Size | None = None) -> np.ndarray:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import pickle
 from pathlib import Path
 
 import torch
@@ -28,12 +29,16 @@ def load_model(path: str | Path | None = None, device: str | torch.device = "cpu
     if not path.is_file():
         raise DatasetError(path, "missing NeurHal weights" + (" (the package ships none yet)" if path == SHIPPED else ""))
     try:
-        ckpt = torch.load(path, map_location=device, weights_only=False)
+        # weights_only: tensors and plain data only, so a crafted file cannot run code while it is read
+        ckpt = torch.load(path, map_location=device, weights_only=True)
         config = NeurHalConfig.from_dict(ckpt["model_config"])
         model = NeurHal(config)
         model.load_state_dict(ckpt["model"])
+    except pickle.UnpicklingError:  # it holds Python objects: refused before any of them is built
+        raise DatasetError(path, "not a NeurHal checkpoint: it holds Python objects besides tensors and plain data, "
+                           "which are never loaded (they could run code)") from None
     except Exception as exc:  # a truncated or foreign file
-        raise DatasetError(path, f"not a NeurHal checkpoint ({type(exc).__name__}: {exc})") from None
+        raise DatasetError(path, f"not a NeurHal checkpoint ({type(exc).__name__}: {str(exc)[:200]})") from None
     meta = {
         "weights": str(path),
         "weights_id": weights_identity(path),

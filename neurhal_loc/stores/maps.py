@@ -23,7 +23,6 @@ the last committed pair are a half-written pair and are overwritten on resume.
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 from dataclasses import dataclass
@@ -33,6 +32,7 @@ import h5py
 import numpy as np
 
 from ..errors import DatasetError, StoreWriteError
+from .lock import OutputLock
 
 FORMAT = "neurhal-loc maps"
 VERSION = 1
@@ -40,7 +40,7 @@ NAME_BYTES = 256
 PAIR_DTYPE = np.dtype([("key", f"S{2 * NAME_BYTES + 1}"), ("query", f"S{NAME_BYTES}"), ("reference", f"S{NAME_BYTES}"),
                        ("start", "<i8"), ("count", "<i4")])
 # Settings a resumed run must share with the file, or mixing would corrupt the results.
-SETTINGS = ("weights_id", "gamma", "network_size", "plane_size", "max_cells")
+SETTINGS = ("weights_id", "gamma", "network_size", "plane_size", "max_cells", "grid_cell", "precision")
 
 
 def names_to_pair(query: str, reference: str) -> str:
@@ -104,26 +104,6 @@ def sparsify(nll: np.ndarray, log_omega: float, max_cells: int) -> tuple[list[np
         indices.append(cand[keep].astype(np.uint32))
         values.append(np.clip(np.rint(vals[keep] / log_omega * 255), 0, 255).astype(np.uint8))
     return indices, values
-
-
-class _Lock:
-    """An exclusive advisory lock beside the store; the kernel drops it when the holder dies."""
-
-    def __init__(self, path: Path):
-        self.path = Path(str(path) + ".lock")
-        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(self.fd, 64, 0).decode(errors="replace").strip() or "unknown"
-            os.close(self.fd)
-            raise DatasetError(path, f"is being written by another process (pid {holder}); wait for it or use another --output") from None
-        os.ftruncate(self.fd, 0)
-        os.pwrite(self.fd, str(os.getpid()).encode(), 0)
-
-    def release(self) -> None:
-        fcntl.flock(self.fd, fcntl.LOCK_UN)
-        os.close(self.fd)
 
 
 def _create_layout(f: h5py.File, attrs: dict) -> None:
@@ -196,7 +176,7 @@ class MapsWriter:
     def __init__(self, path: str | Path, settings: dict):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._lock = _Lock(self.path)
+        self._lock = OutputLock(self.path)
         try:
             self._open(settings)
         except BaseException:
@@ -323,6 +303,9 @@ class MapsReader:
                 for i, r in enumerate(rows):
                     self.index.setdefault(r["key"].decode(), (len(self.files) - 1, i))
                 self._rows.append(rows)
+        except OSError as exc:  # truncated or damaged after it was written
+            self.close()
+            raise DatasetError(p, f"is damaged and cannot be read ({exc}); match again into another --output") from None
         except BaseException:
             self.close()
             raise
@@ -346,6 +329,13 @@ class MapsReader:
         if key not in self.index:
             raise DatasetError(self.path, f"has no maps for pair {query} {reference}")
         fi, i = self.index[key]
+        try:
+            return self._read_row(fi, i, key)
+        except OSError as exc:  # a file truncated or damaged after it was written
+            raise DatasetError(self.files[fi].filename, f"is damaged: the maps of pair {query} {reference} cannot be read "
+                               f"({exc}); match them again into another --output") from None
+
+    def _read_row(self, fi: int, i: int, key: str) -> PairMaps:
         f, row = self.files[fi], self._rows[fi][i]
         k0, k1 = int(row["start"]), int(row["start"]) + int(row["count"])
         starts = f["cell_start"][k0:k1]
@@ -395,7 +385,7 @@ def merge_shards(path: str | Path) -> tuple[int, int]:
     locks = []
     try:
         for shard in shards:  # a shard that a match run is still writing is refused, not merged
-            locks.append(_Lock(shard))
+            locks.append(OutputLock(shard))
         with MapsReader(path) as reader:
             settings = dict(reader.attrs)
             with MapsWriter(path, settings) as writer:

@@ -17,6 +17,7 @@ import h5py
 import numpy as np
 
 from ..errors import DatasetError, StoreWriteError
+from .lock import OutputLock
 from .maps import names_to_pair
 
 
@@ -33,26 +34,54 @@ def _group(f: h5py.File, name: str) -> h5py.Group:
 
 
 class FeatureMatchWriter:
-    """Writes features and matches of a matching run; ``close(complete=True)`` publishes both files."""
+    """Writes features and matches of a matching run; ``close(complete=True)`` publishes both files.
+    One writer per matches.h5 (a lock beside it). ``settings`` (matcher, keypoint budget, resize) are
+    stored on the features file: a run that would extend files made with other settings is refused,
+    since its matches would index another keypoint list."""
 
-    def __init__(self, features: str | Path, matches: str | Path, fresh: bool = False):
+    def __init__(self, features: str | Path, matches: str | Path, fresh: bool = False, settings: dict | None = None):
         """``fresh``: build the pair of files anew (a finished one is replaced only by ``close(complete=True)``);
         otherwise resume a ``.partial`` run, or extend the finished files."""
         self.paths = {"features": Path(features), "matches": Path(matches)}
         self.partial = {k: Path(str(p) + ".partial") for k, p in self.paths.items()}
         self.files = {}
-        for kind, path in self.paths.items():
-            part = self.partial[kind]
-            part.parent.mkdir(parents=True, exist_ok=True)
-            if fresh:
-                part.unlink(missing_ok=True)
-            elif not part.exists() and path.exists():
-                part.write_bytes(path.read_bytes())  # extend a finished store
-            try:
-                self.files[kind] = h5py.File(part, "a")
-            except OSError:  # a partial file that a kill left unreadable: start it again
-                part.unlink()
-                self.files[kind] = h5py.File(part, "a")
+        self.paths["matches"].parent.mkdir(parents=True, exist_ok=True)
+        self._lock = OutputLock(self.paths["matches"])  # before any .partial is touched
+        try:
+            for kind, path in self.paths.items():
+                self.files[kind] = self._open_partial(kind, fresh)
+            if settings is not None:
+                self._check_settings(settings)
+        except BaseException:
+            self.close(complete=False)
+            raise
+
+    def _open_partial(self, kind: str, fresh: bool) -> h5py.File:
+        path, part = self.paths[kind], self.partial[kind]
+        part.parent.mkdir(parents=True, exist_ok=True)
+        if fresh:
+            part.unlink(missing_ok=True)
+        elif not part.exists() and path.exists():
+            part.write_bytes(path.read_bytes())  # extend a finished store
+        try:
+            return h5py.File(part, "a")
+        except OSError:  # a partial file that a kill left unreadable: start again from the finished store
+            part.unlink()
+            if path.exists() and not fresh:
+                part.write_bytes(path.read_bytes())
+            return h5py.File(part, "a")
+
+    def _check_settings(self, settings: dict) -> None:
+        attrs = self.files["features"].attrs
+        stored = {k: attrs[k] for k in settings if k in attrs}
+        for key, value in settings.items():
+            if key in stored and str(stored[key]) != str(value):
+                raise DatasetError(self.paths["features"], f"was made with {key} {stored[key]}, this run has {value}: "
+                                   "its matches would index another keypoint list; use another --output")
+        if not stored and len(self.files["features"]):  # files from before settings were recorded
+            return
+        for key, value in settings.items():
+            attrs[key] = str(value)
 
     def has_features(self, name: str) -> bool:
         return name in self.files["features"] and "keypoints" in self.files["features"][name]
@@ -105,6 +134,9 @@ class FeatureMatchWriter:
             if complete:
                 os.replace(self.partial[kind], self.paths[kind])
         self.files = {}
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
 
 
 def read_keypoints(features: str | Path, name: str) -> np.ndarray:

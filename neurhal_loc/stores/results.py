@@ -13,6 +13,7 @@ import numpy as np
 
 from ..errors import DatasetError, StoreWriteError
 from ..geometry import make_pose, qvec_to_rotmat, rotmat_to_qvec
+from .lock import OutputLock
 
 logger = logging.getLogger(__name__)
 
@@ -75,12 +76,55 @@ def _read_records(path: Path) -> tuple[dict[str, dict], list[int]]:
     return done, bad
 
 
-class ResultsWriter:
-    """Appends per-query results; ``done`` holds the queries already recorded (for resuming)."""
+def settings_path(results: str | Path) -> Path:
+    return Path(str(results) + ".settings.json")
 
-    def __init__(self, path: str | Path):
+
+class ResultsWriter:
+    """Appends per-query results; ``done`` holds the queries already recorded (for resuming). One writer
+    per results file (a lock beside it). ``settings`` (everything that changes a pose: estimator, inputs,
+    thresholds) are kept in RESULTS.settings.json; resuming with any of them different is refused."""
+
+    def __init__(self, path: str | Path, settings: dict | None = None):
         self.path = Path(path)
+        if self.path.is_dir():
+            raise DatasetError(self.path, "is a folder; --output names the results file (e.g. results.txt)")
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = OutputLock(self.path)
+        try:
+            self._open(settings)
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
+
+    def __enter__(self) -> "ResultsWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _check_settings(self, settings: dict) -> None:
+        path = settings_path(self.path)
+        if path.is_file():
+            try:
+                stored = json.loads(path.read_text())
+            except ValueError:
+                raise DatasetError(path, "is not JSON: it records the settings of the results beside it") from None
+            for key in sorted(set(stored) | set(settings)):
+                if stored.get(key) != settings.get(key):
+                    raise DatasetError(self.path, f"holds results made with {key} = {stored.get(key)!r}, this run has "
+                                       f"{settings.get(key)!r}; resuming would mix them: use another --output")
+            return
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(settings, indent=1, sort_keys=True))
+        os.replace(tmp, path)
+
+    def _open(self, settings: dict | None) -> None:
         self.records = records_path(self.path)
         if self.path.exists() and not self.records.exists() and self.path.read_text(errors="replace").strip():
             raise DatasetError(self.path, f"holds poses but no {self.records.name} beside it, so it was not written by "
@@ -109,6 +153,8 @@ class ResultsWriter:
         else:
             self.path.touch()  # a run whose queries all fail still leaves an (empty) results file
         self.records.touch()  # from the start, so a pose line always has its records file beside it
+        if settings is not None:
+            self._check_settings(settings)
 
     def add(self, record: dict, cam_from_world: np.ndarray | None) -> None:
         if cam_from_world is not None:

@@ -230,7 +230,10 @@ def train(config: TrainConfig, output: Path, resume: bool = False, progress=None
     state = {"step": 0, "best_val": float("inf"), "best_epoch": -1, "epochs_without_improvement": 0, "wall_s": 0.0}
     resumed = resume and (output / LAST).exists()
     if resumed:
-        ckpt = torch.load(output / LAST, map_location=device, weights_only=False)
+        try:  # tensors and plain data only: a file planted in the output folder cannot run code
+            ckpt = torch.load(output / LAST, map_location=device, weights_only=True)
+        except Exception as exc:
+            raise DatasetError(output / LAST, f"cannot be resumed from ({type(exc).__name__}: {str(exc)[:200]})") from None
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         state = ckpt["state"]

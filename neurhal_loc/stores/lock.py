@@ -1,0 +1,46 @@
+"""One writer per output: an exclusive advisory lock in a file beside it (OUTPUT.lock), which the kernel
+drops when its holder dies, so a killed run never leaves a stale lock. The lock file is opened with
+O_NOFOLLOW: a symbolic link planted there is refused, never followed and its target overwritten."""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import os
+from pathlib import Path
+
+from ..errors import DatasetError
+
+
+def lock_path(output: str | Path) -> Path:
+    return Path(str(output) + ".lock")
+
+
+class OutputLock:
+    """Held from construction to ``release()``; a second writer of the same output gets a DatasetError
+    naming the holder's pid."""
+
+    def __init__(self, output: str | Path):
+        self.output = Path(output)
+        self.path = lock_path(output)
+        try:
+            self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        except OSError as exc:
+            if exc.errno == errno.ELOOP:
+                raise DatasetError(self.path, "is a symbolic link; a lock file is never followed: remove it") from None
+            raise DatasetError(self.path, f"cannot be created ({exc.strerror}): is the folder writable?") from None
+        try:
+            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(self.fd, 64, 0).decode(errors="replace").strip() or "unknown"
+            os.close(self.fd)
+            raise DatasetError(self.output, f"is being written by another process (pid {holder}); wait for it or use "
+                               "another --output") from None
+        os.ftruncate(self.fd, 0)
+        os.pwrite(self.fd, str(os.getpid()).encode(), 0)
+
+    def release(self) -> None:
+        if self.fd is not None:
+            fcntl.flock(self.fd, fcntl.LOCK_UN)
+            os.close(self.fd)
+            self.fd = None

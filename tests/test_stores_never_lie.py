@@ -1,0 +1,244 @@
+"""Stores and inputs that never lie (issue 16): files a user hands in never run code, one writer per
+output (real second processes), a resume with other settings is refused naming the setting, a query
+skipped for a missing input is tried again, and a damaged partial file never costs finished work."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from neurhal_loc.cli import main
+from neurhal_loc.errors import DatasetError
+from neurhal_loc.localize import LocalizeOptions, localize_queries
+from neurhal_loc.stores.lock import lock_path
+from neurhal_loc.stores.matches import read_keypoints
+from neurhal_loc.stores.results import read_results, records_path
+
+from .test_pose import write_oracle_store
+
+
+class _WritesMarker:
+    """Unpickling this creates the marker file: proof that a loader ran code from the file."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+@pytest.fixture
+def pairs_file(small_scene_dir, tmp_path):
+    pairs = tmp_path / "pairs.txt"
+    r = CliRunner().invoke(main, ["pairs", "overlap", "--dataset", str(small_scene_dir), "--total", "4", "--bins",
+                                  "0.1,0.4,0.8", "--output", str(pairs)])
+    assert r.exit_code == 0, r.output
+    return pairs
+
+
+def test_crafted_weights_never_run_code(small_scene_dir, pairs_file, tmp_path):
+    marker, weights = tmp_path / "ran", tmp_path / "evil.pt"
+    torch.save({"model": _WritesMarker(marker), "model_config": {}}, weights)
+    r = CliRunner().invoke(main, ["match", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file), "--output",
+                                  str(tmp_path / "maps.h5"), "--weights", str(weights)])
+    assert r.exit_code == 2 and "not a NeurHal checkpoint" in r.output and "Python objects" in r.output, r.output
+    assert not marker.exists()
+
+
+def test_crafted_loftr_dump_never_runs_code(small_scene_dir, pairs_file, tmp_path):
+    marker, dump = tmp_path / "ran", tmp_path / "LoFTR_pred_eval.npy"
+    np.save(dump, np.array([{"pair_names": ("a", "b"), "mkpts0_f": _WritesMarker(marker)}], dtype=object), allow_pickle=True)
+    r = CliRunner().invoke(main, ["import", "loftr", str(dump), "--dataset", str(small_scene_dir), "--pairs",
+                                  str(pairs_file), "--output", str(tmp_path / "m.h5")])
+    assert r.exit_code == 2 and "is not a LoFTR dump" in r.output and "refusing to build" in r.output, r.output
+    assert not marker.exists()
+
+
+def test_a_lock_file_that_is_a_symlink_is_never_followed(small_scene_dir, pairs_file, tmp_path):
+    victim = tmp_path / "precious.txt"
+    victim.write_text("keep me")
+    out = tmp_path / "sift.h5"
+    os.symlink(victim, lock_path(out))
+    r = CliRunner().invoke(main, ["match", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file), "--output",
+                                  str(out), "--method", "sift"])
+    assert r.exit_code == 2 and "symbolic link" in r.output, r.output
+    assert victim.read_text() == "keep me"
+
+
+def _hold_lock(output):
+    """A second real process holding OUTPUT's writer lock until its stdin closes."""
+    code = textwrap.dedent(f"""
+        import sys
+        from neurhal_loc.stores.lock import OutputLock
+        lock = OutputLock({str(output)!r})
+        print("held", flush=True)
+        sys.stdin.read()
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "held"
+    return proc
+
+
+@pytest.mark.parametrize("stage", ["match", "localize"])
+def test_a_second_writer_is_refused_naming_the_other_process(stage, small_scene_dir, pairs_file, tmp_path):
+    out = tmp_path / ("sift.h5" if stage == "match" else "results.txt")
+    holder = _hold_lock(out)
+    try:
+        args = ["--dataset", str(small_scene_dir), "--pairs", str(pairs_file), "--output", str(out)]
+        args += ["--method", "sift"] if stage == "match" else ["--estimator", "identity"]
+        r = CliRunner().invoke(main, [stage, *args])
+        assert r.exit_code == 2 and f"another process (pid {holder.pid})" in r.output, r.output
+    finally:
+        holder.communicate("")
+    assert not (tmp_path / "sift.h5.partial").exists() and not records_path(tmp_path / "results.txt").exists()
+    r = CliRunner().invoke(main, [stage, *args])  # once the other process is gone, the same command runs
+    assert r.exit_code == 0, r.output
+
+
+def test_extending_a_local_feature_store_with_another_keypoint_budget_is_refused(small_scene_dir, pairs_file, tmp_path):
+    out = tmp_path / "sift.h5"
+    base = ["match", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file), "--output", str(out), "--method", "sift"]
+    assert CliRunner().invoke(main, base).exit_code == 0
+    before = out.read_bytes()
+    r = CliRunner().invoke(main, [*base, "--max-keypoints", "300"])
+    assert r.exit_code == 2 and "max_keypoints 2048, this run has 300" in r.output, r.output
+    assert out.read_bytes() == before
+
+
+def test_resuming_localize_with_other_settings_or_references_is_refused(small_scene, small_scene_dir, tmp_path):
+    from neurhal_loc.data import load_dataset
+    from neurhal_loc.pairs import overlap_bin_pairs
+
+    ds = load_dataset(small_scene_dir)
+    pairs, _ = overlap_bin_pairs(ds.frames, ds.frames, total=3, bins=(0.15, 0.3, 0.45, 0.6), seed=0)
+    maps = write_oracle_store(ds, pairs, tmp_path / "maps.h5")
+    out = tmp_path / "results.txt"
+    localize_queries(ds, ds, pairs[:2], out, maps, LocalizeOptions("nre", p3p_iterations=300))
+    with pytest.raises(DatasetError, match="made with min_support = 12, this run has 20"):
+        localize_queries(ds, ds, pairs, out, maps, LocalizeOptions("nre", p3p_iterations=300, min_support=20))
+    other_ref = next(f.name for f in ds.frames if f.name not in (pairs[0][0], pairs[0][1]))
+    with pytest.raises(DatasetError, match=f"localized query {pairs[0][0]} against"):
+        localize_queries(ds, ds, [(pairs[0][0], other_ref), *pairs[1:]], out, maps, LocalizeOptions("nre", p3p_iterations=300))
+    summary = localize_queries(ds, ds, pairs, out, maps, LocalizeOptions("nre", p3p_iterations=300))  # same settings
+    assert summary.skipped == 2 and summary.localized + len(summary.failed) == 1
+
+
+def test_a_query_without_maps_yet_is_tried_again(small_scene_dir, tmp_path):
+    """localize run while match has written only some pairs: the others are not final failures."""
+    from neurhal_loc.data import load_dataset
+    from neurhal_loc.pairs import overlap_bin_pairs
+
+    ds = load_dataset(small_scene_dir)
+    pairs, _ = overlap_bin_pairs(ds.frames, ds.frames, total=3, bins=(0.15, 0.3, 0.45, 0.6), seed=0)
+    out = tmp_path / "results.txt"
+    early = write_oracle_store(ds, pairs[:1], tmp_path / "maps.h5")
+    first = localize_queries(ds, ds, pairs, out, early, LocalizeOptions("nre", p3p_iterations=300))
+    assert len(first.failed) == 2 and all("yet" in why for why in first.failed.values())
+    records = [json.loads(line) for line in records_path(out).read_text().splitlines()]
+    assert sum(bool(r.get("retry")) for r in records) == 2
+    (tmp_path / "maps.h5").unlink()
+    write_oracle_store(ds, pairs, tmp_path / "maps.h5")  # match has finished
+    second = localize_queries(ds, ds, pairs, out, tmp_path / "maps.h5", LocalizeOptions("nre", p3p_iterations=300))
+    assert second.skipped == 1 and second.localized == 2, second.failed
+    assert len(read_results(out)) == 3
+
+
+def test_an_unreadable_partial_never_costs_the_finished_features(small_scene_dir, pairs_file, tmp_path):
+    from neurhal_loc.pairs import read_pairs
+
+    out = tmp_path / "sift.h5"
+    features = tmp_path / "sift-features.h5"
+    pairs = read_pairs(pairs_file)
+    (tmp_path / "first.txt").write_text("".join(f"{q} {r}\n" for q, r in pairs[:2]))
+    base = ["match", "--dataset", str(small_scene_dir), "--output", str(out), "--method", "sift"]
+    assert CliRunner().invoke(main, [*base, "--pairs", str(tmp_path / "first.txt")]).exit_code == 0
+    names = {n for p in pairs[:2] for n in p}
+    (tmp_path / "sift-features.h5.partial").write_bytes(b"garbage left by a kill")  # while extending
+    r = CliRunner().invoke(main, [*base, "--pairs", str(pairs_file)])
+    assert r.exit_code == 0, r.output
+    for name in names | {n for p in pairs for n in p}:
+        assert len(read_keypoints(features, name)) > 0
+
+
+# ---------------------------------------------------------------------------------------------- inputs
+
+
+def test_a_truncated_jpeg_is_refused_not_decoded_grey(tmp_path):
+    import cv2
+
+    from neurhal_loc.data.io import read_color
+
+    image = (np.random.default_rng(0).random((120, 160, 3)) * 255).astype(np.uint8)
+    whole = tmp_path / "whole.jpg"
+    cv2.imwrite(str(whole), image)
+    assert read_color(whole).shape == (120, 160, 3)
+    cut = tmp_path / "cut.jpg"
+    cut.write_bytes(whole.read_bytes()[: whole.stat().st_size * 9 // 10])  # libjpeg decodes it, grey at the bottom
+    with pytest.raises(DatasetError, match="cut.jpg: (truncated JPEG|unreadable image)"):
+        read_color(cut)
+
+
+def test_pairs_file_with_a_byte_order_mark_and_self_pairs(small_scene_dir, tmp_path, caplog):
+    from neurhal_loc.pairs import read_pairs
+
+    names = [f.name for f in __import__("neurhal_loc.data", fromlist=["load_dataset"]).load_dataset(small_scene_dir).frames]
+    path = tmp_path / "pairs.txt"
+    path.write_text(f"\ufeff{names[0]} {names[1]}\n{names[2]} {names[2]}\n", encoding="utf-8")
+    assert read_pairs(path) == [(names[0], names[1])]  # no BOM in the first name, the self-pair skipped
+    assert "reference is the query itself (line 2)" in caplog.text
+    path.write_text(f"{names[2]} {names[2]}\n")
+    with pytest.raises(DatasetError, match="once pairs of a frame with itself are skipped"):
+        read_pairs(path)
+
+
+@pytest.mark.parametrize("option, value, message", [
+    ("--grid-cell", "0", "0 is not in the range x>=1"),
+    ("--max-cells", "0", "0 is not in the range x>=1"),
+    ("--device", "banana", "'banana' is not a device"),
+    ("--resize", "300x200", "not a multiple of the network stride 8: use 296x200 or 304x200"),
+])
+def test_bad_match_options_are_one_line_before_any_work(option, value, message, small_scene_dir, pairs_file, tmp_path,
+                                                        tiny_weights):
+    out = tmp_path / "maps.h5"
+    r = CliRunner().invoke(main, ["match", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file), "--output",
+                                  str(out), "--weights", str(tiny_weights), option, value])
+    assert r.exit_code == 2 and message in " ".join(r.output.split()) and "Traceback" not in r.output, r.output
+    assert not out.exists()
+
+
+def test_an_output_that_is_a_folder_is_refused(small_scene_dir, pairs_file, tmp_path):
+    folder = tmp_path / "results"
+    folder.mkdir()
+    for stage, extra in (("localize", ["--estimator", "identity"]), ("match", ["--method", "sift"])):
+        r = CliRunner().invoke(main, [stage, "--dataset", str(small_scene_dir), "--pairs", str(pairs_file), "--output",
+                                      str(folder), *extra])
+        assert r.exit_code == 2 and "is a folder" in r.output, r.output
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders: run as a user to test this")
+def test_an_unwritable_output_folder_is_refused(small_scene_dir, pairs_file, tmp_path):
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    folder.chmod(0o500)
+    r = CliRunner().invoke(main, ["localize", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file), "--output",
+                                  str(folder / "r.txt"), "--estimator", "identity"])
+    assert r.exit_code == 2 and "is not writable" in r.output, r.output
+
+
+def test_a_damaged_maps_store_is_one_line_per_pair(small_scene_dir, tmp_path):
+    from neurhal_loc.data import load_dataset
+    from neurhal_loc.pairs import overlap_bin_pairs
+
+    ds = load_dataset(small_scene_dir)
+    pairs, _ = overlap_bin_pairs(ds.frames, ds.frames, total=3, bins=(0.15, 0.3, 0.45, 0.6), seed=0)
+    store = write_oracle_store(ds, pairs, tmp_path / "maps.h5")
+    data = store.read_bytes()
+    store.write_bytes(data[: len(data) * 2 // 3])  # the last pairs' cells are gone
+    with pytest.raises(DatasetError, match="maps.h5: is damaged and cannot be read"):
+        localize_queries(ds, ds, pairs, tmp_path / "r.txt", store, LocalizeOptions("nre", p3p_iterations=300))
