@@ -242,3 +242,42 @@ def test_a_damaged_maps_store_is_one_line_per_pair(small_scene_dir, tmp_path):
     store.write_bytes(data[: len(data) * 2 // 3])  # the last pairs' cells are gone
     with pytest.raises(DatasetError, match="maps.h5: is damaged and cannot be read"):
         localize_queries(ds, ds, pairs, tmp_path / "r.txt", store, LocalizeOptions("nre", p3p_iterations=300))
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 3 MB tmpfs (root only; skipped with the reason elsewhere), unmounted after the test."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(mount)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here ({r.stderr.strip() or 'mount failed'}): the disk-full test needs root")
+    yield mount
+    subprocess.run(["umount", str(mount)], capture_output=True)
+
+
+def test_disk_full_during_match_stops_cleanly_and_resumes(small_disk, small_scene_dir, tiny_weights, tmp_path):
+    """On a real full filesystem: exit 2 with one line, every pair the store lists is whole, and the same
+    command finishes the store once there is room."""
+    from neurhal_loc.stores.maps import MapsReader
+
+    pairs = tmp_path / "pairs.txt"
+    r = CliRunner().invoke(main, ["pairs", "overlap", "--dataset", str(small_scene_dir), "--total", "12", "--bins",
+                                  "0.1,0.5,0.9", "--output", str(pairs)])
+    assert r.exit_code == 0, r.output
+    out = small_disk / "maps.h5"
+    command = [sys.executable, "-m", "neurhal_loc.cli", "match", "--dataset", str(small_scene_dir), "--pairs", str(pairs),
+               "--output", str(out), "--weights", str(tiny_weights), "--resize", "160x120"]
+    first = subprocess.run(command, capture_output=True, text=True)
+    assert first.returncode == 2 and "free space and rerun" in first.stdout + first.stderr, first.stdout + first.stderr
+    assert "Traceback" not in first.stderr
+    with MapsReader(out) as reader:
+        stored = len(reader)
+        assert 0 < stored < 12
+        assert all(sum(len(i) for i in reader.read(q, ref).cells_index) > 0 for q, ref in reader.pairs)
+    subprocess.run(["mount", "-o", "remount,size=64m", str(small_disk)], check=True)
+    second = subprocess.run(command, capture_output=True, text=True)
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert f"{stored} already" in " ".join(second.stdout.split())
+    with MapsReader(out) as reader:
+        assert len(reader) == 12

@@ -33,6 +33,7 @@ import numpy as np
 
 from ..errors import DatasetError, StoreWriteError
 from .lock import OutputLock
+from .space import ensure_room
 
 FORMAT = "neurhal-loc maps"
 VERSION = 1
@@ -224,6 +225,8 @@ class MapsWriter:
         key = names_to_pair(query, reference)
         if key in self.keys:
             raise ValueError(f"pair {key} is already in {self.path}")
+        item_bytes = sum(a.nbytes for a in (*pair.cells_index, *pair.cells_nll, pair.keypoints, pair.depth)) + 12 * len(pair.keypoints)
+        ensure_room(self.path, item_bytes, f"the {len(self.keys)} pairs stored before are safe")
         try:
             self._append(key, query, reference, pair)
         except OSError as exc:  # disk full, quota, I/O error: what was committed stays readable
