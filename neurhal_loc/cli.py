@@ -931,7 +931,9 @@ def model_validate(datasets, weights, size, pairs, overlap, seed, output, precis
                               f"{t['within_cell_share']:.3f}", f"{nn['within_cell_share']:.3f}")
         console.print(table)
     if output:
-        Path(output).write_text(json.dumps(results, indent=1))
+        from .stores.atomic import write_text_atomic
+
+        write_text_atomic(output, json.dumps(results, indent=1))
 
 
 def _network_size(image_size: tuple[int, int], meta: dict) -> tuple[int, int]:

@@ -5,6 +5,7 @@ written as per_query.csv, metrics.json, PNG plots and report.md."""
 from __future__ import annotations
 
 import csv
+import io
 import json
 import logging
 from dataclasses import dataclass
@@ -17,6 +18,7 @@ from .errors import DatasetError
 from .geometry import pose_errors
 from .localize import group_by_query
 from .pairs import DEFAULT_BINS, frame_overlaps, overlap_path, read_overlaps
+from .stores.atomic import write_text_atomic
 from .stores.results import read_results, records_path
 
 logger = logging.getLogger(__name__)
@@ -152,12 +154,13 @@ def worst_quarter(rows: list[QueryRow], methods: list[str], overlap_range=WORST_
 
 
 def write_per_query(rows: list[QueryRow], path: Path) -> None:
-    with path.open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["query", "references", "overlap", "rot_err_deg", "trans_err_m", "localized", "method"])
-        for r in rows:
-            w.writerow([r.query, " ".join(r.references), f"{r.overlap:.4f}", f"{r.rot_err_deg:.4f}", f"{r.trans_err_m:.4f}",
-                        int(r.localized), r.method])
+    buffer = io.StringIO()
+    w = csv.writer(buffer)
+    w.writerow(["query", "references", "overlap", "rot_err_deg", "trans_err_m", "localized", "method"])
+    for r in rows:
+        w.writerow([r.query, " ".join(r.references), f"{r.overlap:.4f}", f"{r.rot_err_deg:.4f}", f"{r.trans_err_m:.4f}",
+                    int(r.localized), r.method])
+    write_text_atomic(path, buffer.getvalue())
 
 
 def plot_curves(metrics: dict, out_dir: Path) -> list[Path]:
@@ -241,8 +244,7 @@ def write_report(metrics: dict, plots: list[Path], out_dir: Path) -> Path:
                     lines.append(f"| {name} | {task} | {t['keypoints']} | {share} | {med} | {ok} |")
     lines += [""] + [f"![{p.stem}]({p.name})" for p in plots]
     path = out_dir / "report.md"
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return write_text_atomic(path, "\n".join(lines) + "\n")
 
 
 def hallucination_metrics(dataset: Dataset, pairs: list[tuple[str, str]], maps: Path) -> dict:
@@ -370,7 +372,7 @@ def run_evaluation(dataset: Dataset, pairs: list[tuple[str, str]], pairs_path: P
         metrics["matcher_correspondences"] = {name: matcher_correspondence_metrics(dataset, pairs, Path(m), Path(f))
                                               for name, (m, f) in matches.items()}
     write_per_query(rows, out_dir / "per_query.csv")
-    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    write_text_atomic(out_dir / "metrics.json", json.dumps(metrics, indent=1))
     plots = plot_curves(metrics, out_dir)
     write_report(metrics, plots, out_dir)
     return metrics

@@ -13,6 +13,7 @@ from .covisibility import covisibility_ratios, load_for_covisibility, overlap_ce
 from .data.frame import Frame
 from .errors import DatasetError
 from .geometry import camera_center
+from .stores.atomic import write_text_atomic
 
 logger = logging.getLogger(__name__)
 
@@ -42,9 +43,9 @@ def write_pairs(path: str | Path, pairs: Sequence[Pair], overlaps: Sequence[floa
     for q, r in pairs:
         if " " in q or " " in r:
             raise DatasetError(path, f"image names with spaces cannot go in a pairs file: {q!r} {r!r}")
-    path.write_text("".join(f"{q} {r}\n" for q, r in pairs))
-    if overlaps is not None:
-        overlap_path(path).write_text("".join(f"{q} {r} {o:.4f}\n" for (q, r), o in zip(pairs, overlaps)))
+    if overlaps is not None:  # first: a pairs file never stands beside the overlaps of another
+        write_text_atomic(overlap_path(path), "".join(f"{q} {r} {o:.4f}\n" for (q, r), o in zip(pairs, overlaps)))
+    write_text_atomic(path, "".join(f"{q} {r}\n" for q, r in pairs))
     return path
 
 

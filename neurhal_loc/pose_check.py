@@ -22,6 +22,7 @@ from .data.frame import Frame
 from .errors import DatasetError
 from .geometry import relative_pose, warp
 from .pairs import Pair
+from .stores.atomic import write_text_atomic
 
 logger = logging.getLogger(__name__)
 
@@ -124,12 +125,8 @@ HEADER = "# query reference matches agreeing share verdict\n"
 
 def write_checks(path: Path, checks: Sequence[PairCheck]) -> Path:
     """One line per pair; written beside and renamed, so a kill never leaves half a report."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(HEADER + "".join(f"{c.query} {c.reference} {c.matches} {c.agreeing} {c.share:.3f} {c.verdict}\n" for c in checks))
-    tmp.replace(path)
-    return path
+    return write_text_atomic(path, HEADER + "".join(f"{c.query} {c.reference} {c.matches} {c.agreeing} {c.share:.3f} "
+                                                   f"{c.verdict}\n" for c in checks))
 
 
 def read_flagged(path: str | Path) -> set[Pair]:

@@ -281,3 +281,18 @@ def test_disk_full_during_match_stops_cleanly_and_resumes(small_disk, small_scen
     assert f"{stored} already" in " ".join(second.stdout.split())
     with MapsReader(out) as reader:
         assert len(reader) == 12
+
+
+def test_a_pairs_file_is_written_whole_or_not_at_all(small_disk):
+    from neurhal_loc.errors import StoreWriteError
+    from neurhal_loc.pairs import read_pairs, write_pairs
+
+    path = small_disk / "pairs.txt"
+    write_pairs(path, [("q0.png", "r0.png")])
+    (small_disk / "filler").write_bytes(os.urandom(1 << 20))
+    free = os.statvfs(small_disk).f_bavail * os.statvfs(small_disk).f_frsize
+    many = [(f"query-{i:08d}.png", f"reference-{i:08d}.png") for i in range(free // 30 + 1000)]  # > the free space
+    with pytest.raises(StoreWriteError, match="pairs.txt: cannot be written"):
+        write_pairs(path, many)
+    assert read_pairs(path) == [("q0.png", "r0.png")]  # the earlier file, whole
+    assert not (small_disk / "pairs.txt.partial").exists()
