@@ -351,7 +351,7 @@ def pairs_exhaustive(output, **selection) -> None:
 
 @pairs.command("poses")
 @_selection_options
-@click.option("--top-k", type=int, default=10, show_default=True)
+@click.option("--top-k", type=click.IntRange(min=1), default=10, show_default=True)
 @click.option("--max-angle", type=float, default=60.0, show_default=True, help="Optical-axis angle limit (degrees).")
 def pairs_poses(output, top_k, max_angle, **selection) -> None:
     """For queries with a pose prior: the nearest references by camera centre within an axis-angle limit."""
@@ -365,8 +365,8 @@ def pairs_poses(output, top_k, max_angle, **selection) -> None:
 
 @pairs.command("retrieval")
 @_selection_options
-@click.option("--top-k", type=int, default=5, show_default=True)
-@click.option("--clusters", type=int, default=64, show_default=True, help="VLAD codebook size (fitted on the references).")
+@click.option("--top-k", type=click.IntRange(min=1), default=5, show_default=True)
+@click.option("--clusters", type=click.IntRange(min=1), default=64, show_default=True, help="VLAD codebook size (fitted on the references).")
 @click.option("--cache", type=click.Path(path_type=Path), default=None, help="HDF5 cache of codebook and global descriptors.")
 @click.option("--seed", type=int, default=0, show_default=True)
 def pairs_retrieval(output, top_k, clusters, cache, seed, **selection) -> None:
@@ -386,7 +386,7 @@ OVERLAP_WARN_PAIRS = 1_000_000
 
 @pairs.command("overlap")
 @_selection_options
-@click.option("--total", type=int, default=2500, show_default=True, help="Pairs to sample (each query used once).")
+@click.option("--total", type=click.IntRange(min=1), default=2500, show_default=True, help="Pairs to sample (each query used once).")
 @click.option("--bins", default=",".join(str(b) for b in (0.02, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)), show_default=True,
               help="Overlap bin edges.")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -651,27 +651,27 @@ def import_hloc_cmd(hloc_features, hloc_matches, **kw) -> None:
               help="reference-pose: a query that fails gets its first reference's pose, marked prior in its record "
                    "(evaluate scores it apart).")
 @click.option("--output", required=True, type=click.Path(path_type=Path), callback=_output_file, help="results.txt (records in results.txt.jsonl).")
-@click.option("--iterations", type=int, default=5000, show_default=True, help="NRE: P3P-MSAC iterations.")
-@click.option("--min-support", type=int, default=12, show_default=True, help="NRE: fewer supporting keypoints is a failure.")
-@click.option("--min-support-fraction", type=float, default=None,
+@click.option("--iterations", type=click.IntRange(min=1), default=5000, show_default=True, help="NRE: P3P-MSAC iterations.")
+@click.option("--min-support", type=click.IntRange(min=0), default=12, show_default=True, help="NRE: fewer supporting keypoints is a failure.")
+@click.option("--min-support-fraction", type=click.FloatRange(0.0, 1.0), default=None,
               help="NRE: a smaller share of supporting keypoints is a failure (0 keeps every pose; default: the value "
                    "calibrated on the weights, else 0.3).")
 @click.option("--ransac-start/--no-ransac-start", default=False, show_default=True,
               help="NRE: also refine from the LO-RANSAC pose on the maps' argmax; the lower NRE wins.")
-@click.option("--ransac-threshold", type=float, default=None,
+@click.option("--ransac-threshold", type=click.FloatRange(min=0.0, min_open=True), default=None,
               help="LO-RANSAC max error (px); default 12 px on --matches, 1.5 map cells on NeurHal's argmax.")
-@click.option("--min-inliers", type=int, default=12, show_default=True, help="LO-RANSAC: fewer inliers is a failure.")
-@click.option("--min-inlier-ratio", type=float, default=None,
+@click.option("--min-inliers", type=click.IntRange(min=3), default=12, show_default=True, help="LO-RANSAC: fewer inliers is a failure.")
+@click.option("--min-inlier-ratio", type=click.FloatRange(0.0, 1.0), default=None,
               help="LO-RANSAC: a smaller share of inliers is a failure (default on NeurHal's argmax: the value calibrated "
                    "on the weights, else 0.2; none on --matches).")
-@click.option("--match-sigma-px", type=float, default=DEFAULT_MATCH_SIGMA_PX, show_default=True,
+@click.option("--match-sigma-px", type=click.FloatRange(min=0.0, min_open=True), default=DEFAULT_MATCH_SIGMA_PX, show_default=True,
               help="NRE with --matches: a match's noise, the sigma of its Gaussian map (measured on XFeat).")
-@click.option("--map-weight", type=float, default=DEFAULT_MAP_WEIGHT, show_default=True,
+@click.option("--map-weight", type=click.FloatRange(min=0.0), default=DEFAULT_MAP_WEIGHT, show_default=True,
               help="NRE with --matches: the maps' NLL is scaled by this beside the matches'.")
-@click.option("--min-match-support", type=int, default=DEFAULT_MIN_MATCH_SUPPORT, show_default=True,
+@click.option("--min-match-support", type=click.IntRange(min=1), default=DEFAULT_MIN_MATCH_SUPPORT, show_default=True,
               help="NRE with --matches: this many supporting matches pass the support test alone (with fewer, "
                    "supporting keypoints make up the rest).")
-@click.option("--auto-min-inliers", type=int, default=DEFAULT_AUTO_MIN_INLIERS, show_default=True,
+@click.option("--auto-min-inliers", type=click.IntRange(min=3), default=DEFAULT_AUTO_MIN_INLIERS, show_default=True,
               help="auto: the matches' LO-RANSAC pose is confident with this many inliers.")
 @click.option("--auto-joint-refinement/--no-auto-joint-refinement", default=False, show_default=True,
               help="auto: refine a confident pose jointly with the maps (kept only where the matches fit it no worse).")
@@ -775,8 +775,8 @@ def _print_metrics(metrics: dict) -> None:
               help="Your RGB-D dataset (default: a synthetic scene rendered on the spot).")
 @click.option("--output", type=click.Path(path_type=Path), default=Path("neurhal-demo"), show_default=True)
 @click.option("--weights", type=click.Path(path_type=Path), default=None, help="Checkpoint (default: the shipped weights).")
-@click.option("--pairs", "n_pairs", type=int, default=30, show_default=True)
-@click.option("--frames", type=int, default=40, show_default=True, help="Synthetic scene frames.")
+@click.option("--pairs", "n_pairs", type=click.IntRange(min=1), default=30, show_default=True)
+@click.option("--frames", type=click.IntRange(min=2), default=40, show_default=True, help="Synthetic scene frames.")
 @click.option("--size", default="320x240", show_default=True, metavar="WxH", help="Synthetic scene resolution.")
 def demo_command(dataset_root, output, weights, n_pairs, frames, size) -> None:
     """Every stage on a synthetic scene: NeurHal (NRE, LO-RANSAC) against SIFT and the identity pose."""
@@ -884,7 +884,7 @@ def model_params(dim: int, cross_layers: int) -> None:
 @click.argument("datasets", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--weights", type=click.Path(path_type=Path), default=None, help="Checkpoint (default: the shipped weights).")
 @click.option("--size", "size", default=None, metavar="WxH", help="Network input size (default: the training size, keeping each dataset's aspect).")
-@click.option("--pairs", type=int, default=50, show_default=True)
+@click.option("--pairs", type=click.IntRange(min=1), default=50, show_default=True)
 @click.option("--overlap", default="0.02,0.5", show_default=True, help="Overlap range of the pairs drawn.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--output", type=click.Path(path_type=Path), default=None, help="Write the figures as JSON here.")

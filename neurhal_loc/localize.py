@@ -153,6 +153,11 @@ def localize_queries(
         raise DatasetError(None, f"estimator {options.estimator} needs --maps or --matches (or both)")
     if options.estimator == "auto" and options.matches is None:
         raise DatasetError(maps, "estimator auto needs --matches (with --maps, or alone)")
+    if options.matches is not None:
+        from .match import features_path_for
+        from .stores.matches import check_match_store
+
+        check_match_store(options.matches, options.features or features_path_for(options.matches))
     calibrated, maps_weights = {}, None
     if maps is not None:
         with MapsReader(maps) as reader:  # a missing or foreign store is one clear error before any work

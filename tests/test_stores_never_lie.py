@@ -296,3 +296,20 @@ def test_a_pairs_file_is_written_whole_or_not_at_all(small_disk):
         write_pairs(path, many)
     assert read_pairs(path) == [("q0.png", "r0.png")]  # the earlier file, whole
     assert not (small_disk / "pairs.txt.partial").exists()
+
+
+@pytest.mark.parametrize("command, extra, message", [
+    (["pairs", "overlap"], ["--total", "0"], "'--total': 0 is not in the range x>=1"),
+    (["pairs", "poses"], ["--top-k", "0"], "'--top-k': 0 is not in the range x>=1"),
+    (["localize"], ["--estimator", "nre", "--iterations", "0"], "'--iterations': 0 is not in the range x>=1"),
+    (["localize"], ["--estimator", "nre", "--min-support-fraction", "3"], "'--min-support-fraction': 3.0 is not in the range"),
+    (["localize"], ["--estimator", "lo-ransac", "--matches", "nothere.h5"], "nothere.h5: missing matches file"),
+])
+def test_numeric_options_and_missing_stores_fail_before_any_work(command, extra, message, small_scene_dir, pairs_file,
+                                                                  tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "out.txt"
+    pairs = [] if command[0] == "pairs" else ["--pairs", str(pairs_file)]
+    r = CliRunner().invoke(main, [*command, "--dataset", str(small_scene_dir), *pairs, "--output", str(out), *extra])
+    assert r.exit_code == 2 and message in " ".join(r.output.split()), r.output
+    assert not out.exists()

@@ -175,3 +175,15 @@ def read_matches(matches_path: str | Path, features_path: str | Path, q: str, r:
         raise DatasetError(matches_path, f"pair {key} indexes keypoints that {first} or {second} do not have in {features_path}")
     a, b, s = k0[valid], k1[matches0[valid]], scores[valid]
     return (b, a, s) if rev else (a, b, s)
+
+
+def check_match_store(matches_path: str | Path, features_path: str | Path) -> None:
+    """A clear error before any work unless both files exist and open as HDF5."""
+    for path, what in ((Path(matches_path), "matches file"), (Path(features_path), "features file of the matches")):
+        if not path.is_file():
+            raise DatasetError(path, f"missing {what}")
+        try:
+            with h5py.File(path, "r"):
+                pass
+        except OSError as exc:
+            raise DatasetError(path, f"is not a readable HDF5 {what} ({exc})") from None
