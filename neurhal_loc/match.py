@@ -176,6 +176,7 @@ def match_pairs(
         "max_cells": max_cells,
         "grid_cell": grid_cell,
         "precision": resolve_precision(precision, device),  # bf16 maps differ from fp32 ones within rounding
+        "device_kind": torch.device(device).type,  # cpu and cuda kernels differ in the last bits
         "localize_defaults": meta["localize_defaults"],  # travel with the maps to localize
     }
     worker = NeurHalPairWorker(references, queries, weights, size, grid_cell, max_cells, device, settings["log_omega"],

@@ -313,3 +313,16 @@ def test_numeric_options_and_missing_stores_fail_before_any_work(command, extra,
     r = CliRunner().invoke(main, [*command, "--dataset", str(small_scene_dir), *pairs, "--output", str(out), *extra])
     assert r.exit_code == 2 and message in " ".join(r.output.split()), r.output
     assert not out.exists()
+
+
+def test_resuming_match_with_another_grid_cell_or_precision_is_refused(small_scene_dir, pairs_file, tmp_path, tiny_weights):
+    out = tmp_path / "maps.h5"
+    base = ["match", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file), "--output", str(out), "--weights",
+            str(tiny_weights), "--resize", "96x72", "--precision", "fp32"]
+    assert CliRunner().invoke(main, base).exit_code == 0
+    for option, value, shown in (("--grid-cell", "16", "grid_cell: file 8, now 16"),
+                                 ("--precision", "bf16", "precision: file 'fp32', now 'bf16'")):
+        args = [a for a in base if a not in ("--precision", "fp32")] + ([option, value] if option == "--precision" else
+                                                                       ["--precision", "fp32", option, value])
+        r = CliRunner().invoke(main, args)
+        assert r.exit_code == 2 and shown in " ".join(r.output.split()), r.output

@@ -41,7 +41,7 @@ NAME_BYTES = 256
 PAIR_DTYPE = np.dtype([("key", f"S{2 * NAME_BYTES + 1}"), ("query", f"S{NAME_BYTES}"), ("reference", f"S{NAME_BYTES}"),
                        ("start", "<i8"), ("count", "<i4")])
 # Settings a resumed run must share with the file, or mixing would corrupt the results.
-SETTINGS = ("weights_id", "gamma", "network_size", "plane_size", "max_cells", "grid_cell", "precision")
+SETTINGS = ("weights_id", "gamma", "network_size", "plane_size", "max_cells", "grid_cell", "precision", "device_kind")
 
 
 def names_to_pair(query: str, reference: str) -> str:
