@@ -57,8 +57,8 @@ def run_demo(out: Path, dataset: Path | None = None, weights: Path | None = None
 def compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None = None, matchers: tuple[str, ...] = ("sift",),
                     p3p_iterations: int = 5000, say: Callable[[str], None] = print) -> dict:
     """NeurHal (NRE and LO-RANSAC on its argmax), the local ``matchers`` (LO-RANSAC), NRE over NeurHal's
-    maps and the last matcher's matches and ``auto`` on both, and the identity pose on one pairs file,
-    then the evaluation; every stage resumes."""
+    maps and one matcher's matches (XFeat if given, else the last) and ``auto`` on both, and the identity
+    pose on one pairs file, then the evaluation; every stage resumes."""
     out = Path(out)
     pairs = read_pairs(pairs_path)
     say(f"match: NeurHal maps for {len(pairs)} pairs")

@@ -157,7 +157,8 @@ def localize_queries(
         from .match import features_path_for
         from .stores.matches import check_match_store
 
-        check_match_store(options.matches, options.features or features_path_for(options.matches))
+        options = replace(options, features=Path(options.features or features_path_for(options.matches)))
+        check_match_store(options.matches, options.features)
     calibrated, maps_weights = {}, None
     if maps is not None:
         with MapsReader(maps) as reader:  # a missing or foreign store is one clear error before any work
@@ -208,7 +209,8 @@ def _localize_all(references, queries, groups, writer: ResultsWriter, maps, opti
             record["attempts"] = outcome.attempts
         if pose is None and not record.get("retry") and options.fallback == "reference-pose" and refs[0] in references \
                 and references[refs[0]].has_pose:
-            # the batch delivers a pose for every query; evaluate keeps these apart (record "prior")
+            # the batch delivers a pose for every query but those still waiting for their input; evaluate keeps
+            # these apart (record "prior")
             pose = references[refs[0]].cam_from_world.copy()
             record.update(status="prior", prior=True, prior_reference=refs[0])
             summary.priors += 1
@@ -279,7 +281,7 @@ def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estima
     if options.estimator == "lo-ransac" and options.matches is not None:
         return _localize_from_matches(q, query, refs, ref_frames, options)
     available = [(r, f) for r, f in zip(refs, ref_frames) if reader is not None and (q, r) in reader]
-    if not available and options.matches is None:
+    if not available and reader is not None:  # given maps, none for this query yet: wait, do not pose without them
         raise MissingInputError(reader.path, f"has no maps for query {q} yet (run match first; a rerun tries it again)")
     pair_maps = reader.read_batch([(q, r) for r, _ in available]) if available else []
     frames = [f for _, f in available]
@@ -289,6 +291,8 @@ def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estima
         details.update(threshold_px=round(threshold, 3), timings={"total_s": round(result.seconds, 4)})
         return _ransac_outcome(result, details, options.ransac_min_inlier_ratio)  # resolved by with_calibrated_thresholds
     matched = _matched_points(q, refs, ref_frames, options) if options.matches is not None else None
+    if matched is not None and not matched.references:  # given matches, none for this query yet: wait for them
+        raise MissingInputError(options.matches, f"has no matches for query {q} yet (a rerun tries it again)")
     return _localize_nre(query, pair_maps, frames, matched, estimator, options, details)
 
 
@@ -303,10 +307,9 @@ class MatchedPoints:
 
 
 def _matched_points(q, refs, ref_frames, options) -> MatchedPoints:
-    from .match import features_path_for
     from .stores.matches import read_matches
 
-    features = options.features or features_path_for(options.matches)
+    features = options.features  # resolved by localize_queries
     pts2d, pts3d, used, without_depth = [np.zeros((0, 2))], [np.zeros((0, 3))], [], 0
     for r, ref in zip(refs, ref_frames):
         try:
@@ -378,9 +381,6 @@ def _localize_nre(query, pair_maps: list[PairMaps], frames: list, matched: Match
         corr = build_correspondences(pair_maps, frames, query.K, terms)
     elif terms is not None:
         corr = matches_only_correspondences(terms, plane_size, log_omega)
-    elif not matched.references:
-        raise MissingInputError(options.matches, "has no matches for this query yet, and there are no maps (a rerun tries "
-                                "it again)")
     else:
         raise DatasetError(options.matches, "has no matches with reference depth for this query, and there are no maps")
     if options.estimator == "auto" and details["path"] == "matches":
@@ -398,7 +398,8 @@ def _localize_nre(query, pair_maps: list[PairMaps], frames: list, matched: Match
         if result.support < needed:
             return _rejected(details, f"low support ({result.support} < {needed} keypoints)", result.cam_from_world)
         return result.cam_from_world, {**details, "status": "ok"}
-    evidence = (result.support / needed if result.keypoints else 0.0) + result.match_support / options.min_match_support
+    maps_share = (result.support / needed if needed else 1.0) if result.keypoints else 0.0
+    evidence = maps_share + result.match_support / options.min_match_support
     if evidence >= 1.0:
         return result.cam_from_world, {**details, "status": "ok"}
     reason = (f"low support ({result.support} of {needed} keypoints and {result.match_support} of "
@@ -407,8 +408,8 @@ def _localize_nre(query, pair_maps: list[PairMaps], frames: list, matched: Match
         # the matches' pose passed LO-RANSAC's own test (its minimum inliers): auto never gives less than the matcher
         details.update(path="matches", path_reason=f"{details['path_reason']}; NRE over both: {reason}; LO-RANSAC's "
                        f"{ransac.inliers} inliers pass its minimum {options.ransac_min_inliers}",
-                       inliers=ransac.inliers, correspondences=ransac.correspondences)
-        return ransac.cam_from_world, {**details, "status": "ok"}
+                       rejected_pose=[round(v, 8) for v in pose_vector(result.cam_from_world)])
+        return _confident_matches_pose(ransac, corr, estimator, replace(options, auto_joint_refinement=False), details)
     return _rejected(details, reason, result.cam_from_world)
 
 
@@ -426,9 +427,12 @@ def _confident_matches_pose(ransac, corr, estimator: NREEstimator, options, deta
         refinement = "kept" if at_refined.match_cost <= score.match_cost else "dropped"
         if refinement == "kept":
             pose, score = refined, at_refined
-    details.update(inliers=ransac.inliers, correspondences=ransac.correspondences, joint_refinement=refinement,
+    details.update(inliers=ransac.inliers, correspondences=ransac.correspondences,
+                   inlier_ratio=round(ransac.inliers / max(ransac.correspondences, 1), 4), joint_refinement=refinement,
                    cost=score.cost, support=score.support, keypoints=len(corr.points3d), match_support=score.match_support,
-                   matches=corr.match_count, support_fraction=round(score.support / max(len(corr.points3d), 1), 4))
+                   matches=corr.match_count, support_fraction=round(score.support / max(len(corr.points3d), 1), 4),
+                   start="matches-lo-ransac")
+    details.pop("timings", None)  # those of the NRE run whose pose this is not, if any
     return pose, {**details, "status": "ok"}
 
 

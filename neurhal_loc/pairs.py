@@ -43,9 +43,12 @@ def write_pairs(path: str | Path, pairs: Sequence[Pair], overlaps: Sequence[floa
     for q, r in pairs:
         if " " in q or " " in r:
             raise DatasetError(path, f"image names with spaces cannot go in a pairs file: {q!r} {r!r}")
-    if overlaps is not None:  # first: a pairs file never stands beside the overlaps of another
-        write_text_atomic(overlap_path(path), "".join(f"{q} {r} {o:.4f}\n" for (q, r), o in zip(pairs, overlaps)))
+    # The overlaps of an earlier file go first: a failure between the two writes leaves pairs without
+    # overlaps (evaluate then computes them), never beside another file's.
+    overlap_path(path).unlink(missing_ok=True)
     write_text_atomic(path, "".join(f"{q} {r}\n" for q, r in pairs))
+    if overlaps is not None:
+        write_text_atomic(overlap_path(path), "".join(f"{q} {r} {o:.4f}\n" for (q, r), o in zip(pairs, overlaps)))
     return path
 
 

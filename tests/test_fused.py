@@ -119,6 +119,9 @@ def test_matches_rescue_wrong_maps(scene, pair, tmp_path):
         assert records[q]["match_support"] >= 20
     assert records[q]["path"] == "matches" and "match inliers" in records[q]["path_reason"]
     assert records[q]["joint_refinement"] in ("kept", "dropped")
+    keep_all = LocalizeOptions("nre", p3p_iterations=300, matches=matches, min_support=0, min_support_fraction=0.0)
+    fused, records = localize(scene, [pair], tmp_path / "keep-all.txt", maps, keep_all)  # no keypoint requirement
+    assert records[q]["status"] == "ok" and q in fused
 
 
 def test_auto_falls_back_to_fused_nre_when_matches_are_few(scene, pair, tmp_path):

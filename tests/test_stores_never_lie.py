@@ -127,6 +127,10 @@ def test_resuming_localize_with_other_settings_or_references_is_refused(small_sc
         localize_queries(ds, ds, [(pairs[0][0], other_ref), *pairs[1:]], out, maps, LocalizeOptions("nre", p3p_iterations=300))
     summary = localize_queries(ds, ds, pairs, out, maps, LocalizeOptions("nre", p3p_iterations=300))  # same settings
     assert summary.skipped == 2 and summary.localized + len(summary.failed) == 1
+    out.unlink()
+    records_path(out).unlink()  # results deleted by hand: their settings file binds nothing any more
+    summary = localize_queries(ds, ds, pairs, out, maps, LocalizeOptions("nre", p3p_iterations=300, min_support=20))
+    assert summary.skipped == 0 and summary.localized + len(summary.failed) == 3
 
 
 def test_a_query_without_maps_yet_is_tried_again(small_scene_dir, tmp_path):

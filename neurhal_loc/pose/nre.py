@@ -393,9 +393,10 @@ class NREEstimator:
         t1 = time.perf_counter()
         best = None
         for label, start in zip(labels, starts):
-            # An extra start (a LO-RANSAC pose) also competes as it is: the coarse GNC may carry it off a
-            # precise optimum of the matches into a basin of the maps.
-            candidates = [(self.refine(c, start), label)] + [(start, "extra-unrefined")] * (label == "extra")
+            # With matches, an extra start (their LO-RANSAC pose) also competes as it is: the coarse GNC may
+            # carry it off a precise optimum of the matches into a basin of the maps.
+            unrefined = label == "extra" and c.match_count > 0
+            candidates = [(self.refine(c, start), label)] + [(start, "extra-unrefined")] * unrefined
             for pose, name in candidates:
                 cost, support, match_support, _ = self.evaluate(c, pose)
                 if best is None or cost < best[1]:

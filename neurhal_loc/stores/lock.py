@@ -36,8 +36,13 @@ class OutputLock:
             os.close(self.fd)
             raise DatasetError(self.output, f"is being written by another process (pid {holder}); wait for it or use "
                                "another --output") from None
-        os.ftruncate(self.fd, 0)
-        os.pwrite(self.fd, str(os.getpid()).encode(), 0)
+        try:
+            os.ftruncate(self.fd, 0)
+            os.pwrite(self.fd, str(os.getpid()).encode(), 0)  # for the message of a second writer
+        except OSError as exc:  # a full disk: the lock holds without the pid; say so rather than fail
+            if exc.errno != errno.ENOSPC:
+                self.release()
+                raise DatasetError(self.path, f"cannot be written ({exc.strerror})") from None
 
     def release(self) -> None:
         if self.fd is not None:

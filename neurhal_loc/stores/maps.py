@@ -42,6 +42,8 @@ PAIR_DTYPE = np.dtype([("key", f"S{2 * NAME_BYTES + 1}"), ("query", f"S{NAME_BYT
                        ("start", "<i8"), ("count", "<i4")])
 # Settings a resumed run must share with the file, or mixing would corrupt the results.
 SETTINGS = ("weights_id", "gamma", "network_size", "plane_size", "max_cells", "grid_cell", "precision", "device_kind")
+# Settings recorded only since a later version: a store without them is resumed as it is.
+LATER_SETTINGS = ("precision", "device_kind")
 
 
 def names_to_pair(query: str, reference: str) -> str:
@@ -192,7 +194,7 @@ class MapsWriter:
                 _recover(self.path)  # the previous writer died: its lock is gone but HDF5's flag stays
                 f = h5py.File(self.path, "a", libver="latest")
             attrs = _read_attrs(f, self.path)
-            diff = [k for k in SETTINGS if attrs.get(k) != settings.get(k)]
+            diff = [k for k in SETTINGS if attrs.get(k) != settings.get(k) and (k in attrs or k not in LATER_SETTINGS)]
             if diff:
                 f.close()
                 detail = "; ".join(f"{k}: file {attrs.get(k)!r}, now {settings.get(k)!r}" for k in diff)

@@ -36,7 +36,7 @@ def _group(f: h5py.File, name: str) -> h5py.Group:
 
 class FeatureMatchWriter:
     """Writes features and matches of a matching run; ``close(complete=True)`` publishes both files.
-    One writer per matches.h5 (a lock beside it). ``settings`` (matcher, keypoint budget, resize) are
+    One writer per matches.h5 and per features.h5 (a lock beside each). ``settings`` (matcher, keypoint budget, resize) are
     stored on the features file: a run that would extend files made with other settings is refused,
     since its matches would index another keypoint list."""
 
@@ -46,31 +46,39 @@ class FeatureMatchWriter:
         self.paths = {"features": Path(features), "matches": Path(matches)}
         self.partial = {k: Path(str(p) + ".partial") for k, p in self.paths.items()}
         self.files = {}
-        self.paths["matches"].parent.mkdir(parents=True, exist_ok=True)
-        self._lock = OutputLock(self.paths["matches"])  # before any .partial is touched
+        self._locks = []
         try:
-            for kind, path in self.paths.items():
-                self.files[kind] = self._open_partial(kind, fresh)
+            for path in self.paths.values():  # both files: before any .partial is touched
+                path.parent.mkdir(parents=True, exist_ok=True)
+                self._locks.append(OutputLock(path))
+            if fresh or not self._open_partials(fresh):
+                # a partial file that a kill left unreadable: both start again from the finished store, or
+                # the readable one would list pairs whose keypoints are gone
+                self._open_partials(fresh, restart=True)
             if settings is not None:
                 self._check_settings(settings)
         except BaseException:
             self.close(complete=False)
             raise
 
-    def _open_partial(self, kind: str, fresh: bool) -> h5py.File:
-        path, part = self.paths[kind], self.partial[kind]
-        part.parent.mkdir(parents=True, exist_ok=True)
-        if fresh:
-            part.unlink(missing_ok=True)
-        elif not part.exists() and path.exists():
-            part.write_bytes(path.read_bytes())  # extend a finished store
-        try:
-            return h5py.File(part, "a")
-        except OSError:  # a partial file that a kill left unreadable: start again from the finished store
-            part.unlink()
-            if path.exists() and not fresh:
-                part.write_bytes(path.read_bytes())
-            return h5py.File(part, "a")
+    def _open_partials(self, fresh: bool, restart: bool = False) -> bool:
+        """Open both .partial files (resumed, or copies of the finished files); False if one is unreadable."""
+        for f in self.files.values():
+            f.close()
+        self.files = {}
+        for kind, path in self.paths.items():
+            part = self.partial[kind]
+            if fresh or restart:
+                part.unlink(missing_ok=True)
+            if not fresh and not part.exists() and path.exists():
+                part.write_bytes(path.read_bytes())  # extend a finished store
+            try:
+                self.files[kind] = h5py.File(part, "a")
+            except OSError:
+                if restart:
+                    raise
+                return False
+        return True
 
     def _check_settings(self, settings: dict) -> None:
         attrs = self.files["features"].attrs
@@ -133,14 +141,16 @@ class FeatureMatchWriter:
         return self.files["features"][name]["keypoints"][()]
 
     def close(self, complete: bool = True) -> None:
-        for kind, f in self.files.items():
-            f.close()
-            if complete:
-                os.replace(self.partial[kind], self.paths[kind])
-        self.files = {}
-        if self._lock is not None:
-            self._lock.release()
-            self._lock = None
+        try:
+            for kind, f in self.files.items():
+                f.close()
+                if complete:
+                    os.replace(self.partial[kind], self.paths[kind])
+        finally:
+            self.files = {}
+            for lock in self._locks:
+                lock.release()
+            self._locks = []
 
 
 def read_keypoints(features: str | Path, name: str) -> np.ndarray:

@@ -13,6 +13,7 @@ import numpy as np
 
 from ..errors import DatasetError, StoreWriteError
 from ..geometry import make_pose, qvec_to_rotmat, rotmat_to_qvec
+from .atomic import write_text_atomic
 from .lock import OutputLock
 
 logger = logging.getLogger(__name__)
@@ -110,7 +111,7 @@ class ResultsWriter:
 
     def _check_settings(self, settings: dict) -> None:
         path = settings_path(self.path)
-        if path.is_file():
+        if path.is_file() and self.done:  # a settings file beside no results (they were deleted) binds nothing
             try:
                 stored = json.loads(path.read_text())
             except ValueError:
@@ -120,9 +121,7 @@ class ResultsWriter:
                     raise DatasetError(self.path, f"holds results made with {key} = {stored.get(key)!r}, this run has "
                                        f"{settings.get(key)!r}; resuming would mix them: use another --output")
             return
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(settings, indent=1, sort_keys=True))
-        os.replace(tmp, path)
+        write_text_atomic(path, json.dumps(settings, indent=1, sort_keys=True))
 
     def _open(self, settings: dict | None) -> None:
         self.records = records_path(self.path)
