@@ -76,6 +76,16 @@ def _check_device(value: str) -> str:
     return value
 
 
+def _check_folder(path: Path) -> Path:
+    """An output folder that can be made and written: not a file, under a folder this process may write."""
+    if path.exists() and not path.is_dir():
+        raise click.BadParameter(f"{path} is a file; this option names a folder to write into")
+    existing = next((p for p in (path, *path.parents) if p.exists()), Path("."))
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise click.BadParameter(f"{existing} is not writable, so {path} cannot be written there")
+    return path
+
+
 def _output_file(ctx, param, value):
     return _check_output(value) if value is not None else value
 
@@ -724,7 +734,8 @@ def localize_command(dataset_root, references_root, queries_root, query_intrinsi
 @click.option("--matches", "matches", multiple=True, metavar="NAME=matches.h5",
               help="A local matcher's matches (features in MATCHES-features.h5): also its per-task correspondence "
                    "metrics beside the maps' (repeatable).")
-@click.option("--output-dir", required=True, type=click.Path(path_type=Path))
+@click.option("--output-dir", required=True, type=click.Path(path_type=Path), callback=lambda ctx, param, value: _check_folder(value),
+              help="Report folder (created if missing).")
 def evaluate_command(dataset_root, pairs_path, results, maps_path, matches, output_dir) -> None:
     """Recall of correct poses by overlap, median errors and the worst-25% analysis, methods side by side."""
     from .evaluation import run_evaluation
@@ -773,7 +784,8 @@ def _print_metrics(metrics: dict) -> None:
 @main.command("demo")
 @click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), default=None,
               help="Your RGB-D dataset (default: a synthetic scene rendered on the spot).")
-@click.option("--output", type=click.Path(path_type=Path), default=Path("neurhal-demo"), show_default=True)
+@click.option("--output", type=click.Path(path_type=Path), default=Path("neurhal-demo"), show_default=True,
+              callback=lambda ctx, param, value: _check_folder(value), help="Demo folder (created if missing).")
 @click.option("--weights", type=click.Path(path_type=Path), default=None, help="Checkpoint (default: the shipped weights).")
 @click.option("--pairs", "n_pairs", type=click.IntRange(min=1), default=30, show_default=True)
 @click.option("--frames", type=click.IntRange(min=2), default=40, show_default=True, help="Synthetic scene frames.")
@@ -834,7 +846,8 @@ def maps_merge(maps_path) -> None:
 
 @main.command("train")
 @click.option("--config", "config_path", required=True, type=click.Path(path_type=Path), help="Training config (.toml or .yaml).")
-@click.option("--output", required=True, type=click.Path(path_type=Path), help="Run folder: checkpoints, logs, cache.")
+@click.option("--output", required=True, type=click.Path(path_type=Path), callback=lambda ctx, param, value: _check_folder(value),
+              help="Run folder: checkpoints, logs, cache.")
 @click.option("--resume", is_flag=True, help="Continue the run in --output from its last checkpoint.")
 def train_command(config_path: Path, output: Path, resume: bool) -> None:
     """Train NeurHal from random initialisation with the NRE loss."""

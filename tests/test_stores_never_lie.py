@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -330,3 +331,22 @@ def test_resuming_match_with_another_grid_cell_or_precision_is_refused(small_sce
                                                                        ["--precision", "fp32", option, value])
         r = CliRunner().invoke(main, args)
         assert r.exit_code == 2 and shown in " ".join(r.output.split()), r.output
+
+
+def test_folder_outputs_that_are_files_and_a_second_training_run_are_refused(small_scene_dir, pairs_file, tmp_path):
+    from neurhal_loc.stores.lock import OutputLock
+
+    a_file = tmp_path / "report"
+    a_file.write_text("not a folder")
+    r = CliRunner().invoke(main, ["evaluate", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file), "--results",
+                                  f"a={tmp_path / 'none.txt'}", "--output-dir", str(a_file)])
+    assert r.exit_code == 2 and "is a file; this option names a folder" in " ".join(r.output.split()), r.output
+    run = tmp_path / "run"
+    run.mkdir()
+    holder = OutputLock(run / "train")  # as a training run in progress holds it
+    try:
+        config = Path(__file__).resolve().parents[1] / "configs" / "smoke.toml"
+        r = CliRunner().invoke(main, ["train", "--config", str(config), "--output", str(run)])
+        assert r.exit_code == 2 and "another process" in r.output, r.output
+    finally:
+        holder.release()

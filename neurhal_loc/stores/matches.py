@@ -18,7 +18,7 @@ import numpy as np
 
 from ..errors import DatasetError, StoreWriteError
 from .lock import OutputLock
-from .space import ensure_room
+from .space import CONTIGUOUS_MARGIN_BYTES, ensure_room
 from .maps import names_to_pair
 
 
@@ -102,12 +102,13 @@ class FeatureMatchWriter:
     def write_features(self, name: str, keypoints: np.ndarray, scores: np.ndarray, descriptors: np.ndarray,
                        image_size: tuple[int, int]) -> None:
         ensure_room(self.partial["features"], 4 * (keypoints.size + scores.size + descriptors.size),
-                    f"{self.paths['features']} as it was before this run is untouched")
+                    f"{self.paths['features']} as it was before this run is untouched", CONTIGUOUS_MARGIN_BYTES)
         with self._reporting_write_errors("features"):
             self._write_features(name, keypoints, scores, descriptors, image_size)
 
     def write_matches(self, q: str, r: str, matches0: np.ndarray, scores0: np.ndarray) -> None:
-        ensure_room(self.partial["matches"], 6 * len(matches0), f"{self.paths['matches']} as it was before this run is untouched")
+        ensure_room(self.partial["matches"], 6 * len(matches0), f"{self.paths['matches']} as it was before this run is untouched",
+                    CONTIGUOUS_MARGIN_BYTES)
         with self._reporting_write_errors("matches"):
             self._write_matches(q, r, matches0, scores0)
 

@@ -10,9 +10,11 @@ from pathlib import Path
 
 from ..errors import StoreWriteError
 
-# Beyond an item's own bytes: the partly filled chunks HDF5 rewrites elsewhere in the file (about
-# 0.5 MB over a maps store's datasets) and its metadata cache.
-HDF5_MARGIN_BYTES = 2 << 20
+# Beyond an item's own bytes: for a maps store, the partly filled chunks HDF5 rewrites elsewhere in the
+# file (about 0.5 MB over its datasets) and its metadata cache; for a features/matches store (small
+# contiguous datasets per image or pair), its metadata.
+CHUNKED_MARGIN_BYTES = 2 << 20
+CONTIGUOUS_MARGIN_BYTES = 128 << 10
 
 
 def free_bytes(path: Path) -> int:
@@ -21,10 +23,10 @@ def free_bytes(path: Path) -> int:
     return st.f_bavail * st.f_frsize
 
 
-def ensure_room(path: Path, item_bytes: int, safe: str) -> None:
-    """StoreWriteError unless ``item_bytes`` plus the HDF5 margin fit beside ``path``; ``safe`` says what
-    the user keeps (e.g. "the 12 pairs stored before are safe")."""
-    needed, free = item_bytes + HDF5_MARGIN_BYTES, free_bytes(Path(path))
+def ensure_room(path: Path, item_bytes: int, safe: str, margin: int = CHUNKED_MARGIN_BYTES) -> None:
+    """StoreWriteError unless ``item_bytes`` plus the HDF5 ``margin`` fit beside ``path``; ``safe`` says
+    what the user keeps (e.g. "the 12 pairs stored before are safe")."""
+    needed, free = item_bytes + margin, free_bytes(Path(path))
     if free < needed:
         raise StoreWriteError(path, f"needs about {needed / 1e6:.1f} MB for its next item and {free / 1e6:.1f} MB are free; "
                               f"{safe}: free space and rerun the same command to resume")

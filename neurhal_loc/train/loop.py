@@ -18,6 +18,7 @@ import torch
 from ..data import load_dataset
 from ..data.synthetic import SceneConfig, SyntheticScene
 from ..errors import DatasetError
+from ..stores.lock import OutputLock
 from ..model.loss import nre_loss
 from ..model.metrics import MapStatistics
 from ..model.neurhal import NeurHal
@@ -192,9 +193,18 @@ def _load_initial_weights(model: NeurHal, path: Path, device) -> None:
 
 
 def train(config: TrainConfig, output: Path, resume: bool = False, progress=None) -> Path:
-    """Train NeurHal; returns the path of the best checkpoint. ``progress(dict)`` is called each step."""
+    """Train NeurHal; returns the path of the best checkpoint. ``progress(dict)`` is called each step.
+    One run per output folder (a lock in it): two would overwrite each other's checkpoints and logs."""
     output = Path(output)
     output.mkdir(parents=True, exist_ok=True)
+    lock = OutputLock(output / "train")
+    try:
+        return _train(config, output, resume, progress)
+    finally:
+        lock.release()
+
+
+def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
     if (output / LAST).exists() and not resume:
         raise FileExistsError(f"{output} already holds a training run: pass --resume to continue it, or another --output")
     (output / "config.json").write_text(json.dumps(config.to_dict(), indent=1))
