@@ -18,8 +18,8 @@ import numpy as np
 
 from ..errors import DatasetError, StoreWriteError
 from .lock import OutputLock
-from .space import CONTIGUOUS_MARGIN_BYTES, ensure_room
 from .maps import names_to_pair
+from .space import CONTIGUOUS_MARGIN_BYTES, ensure_room
 
 
 def names_to_pair_old(a: str, b: str) -> str:

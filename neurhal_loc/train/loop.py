@@ -18,12 +18,12 @@ import torch
 from ..data import load_dataset
 from ..data.synthetic import SceneConfig, SyntheticScene
 from ..errors import DatasetError
-from ..stores.lock import OutputLock
 from ..model.loss import nre_loss
 from ..model.metrics import MapStatistics
 from ..model.neurhal import NeurHal
 from ..model.precision import autocast, resolve_precision
 from ..model.weights import load_model
+from ..stores.lock import OutputLock
 from .config import DatasetSpec, TrainConfig
 from .data import PairSampler, PairSource, collate
 
