@@ -26,7 +26,8 @@ from neurhal_loc.data.synthetic import SceneConfig, SyntheticScene  # noqa: E402
 from neurhal_loc.geometry import pose_errors  # noqa: E402
 from neurhal_loc.localize import LocalizeOptions, localize_queries  # noqa: E402
 from neurhal_loc.pairs import overlap_bin_pairs  # noqa: E402
-from neurhal_loc.stores.results import read_results, records_path  # noqa: E402
+from neurhal_loc.naming import records_path  # noqa: E402
+from neurhal_loc.stores.results import read_results  # noqa: E402
 from tests.test_fused import corrupted, true_matches, write_pair_matches  # noqa: E402
 from tests.test_pose import write_oracle_store  # noqa: E402
 

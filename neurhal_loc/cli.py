@@ -408,7 +408,8 @@ def pairs_overlap(output, total, bins, seed, exclude, max_frame_gap, **selection
     """An evaluation set sampled near-uniformly over ground-truth overlap bins; overlaps go to OUTPUT.overlap."""
     import numpy as np
 
-    from .pairs import overlap_bin_pairs, overlap_path, write_pairs
+    from .naming import overlap_path
+    from .pairs import overlap_bin_pairs, write_pairs
 
     edges = [float(b) for b in bins.split(",")]
     if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])):
@@ -550,7 +551,7 @@ def match_command(dataset_root, references_root, queries_root, query_intrinsics,
     for reason, n in summary.failure_reasons():
         console.print(f"  [yellow]failed[/] {n}x: {reason}", highlight=False)
     if summary.failed:
-        from .match import failures_path
+        from .naming import failures_path
 
         console.print(f"failed pairs and reasons: {failures_path(output)} (rerun the command to retry them)", highlight=False)
 
@@ -595,7 +596,7 @@ def _import_options(f):
 
 
 def _run_import(fn, source_args, dataset_root, references_root, queries_root, query_intrinsics, pairs_path, output, features, **kw):
-    from .match import features_path_for
+    from .naming import features_path_for
     from .pairs import read_pairs
 
     references, queries = _reference_and_query_sets(dataset_root, references_root, queries_root, query_intrinsics)

@@ -12,7 +12,8 @@ from .data import load_dataset
 from .data.synthetic import SceneConfig, SyntheticScene
 from .evaluation import run_evaluation
 from .localize import LocalizeOptions, localize_queries
-from .match import features_path_for, match_pairs, match_pairs_local
+from .match import match_pairs, match_pairs_local
+from .naming import features_path_for
 from .matchers import MatcherSpec
 from .pairs import overlap_bin_pairs, overlap_frame_step, read_pairs, write_pairs
 from .plots import pair_figure

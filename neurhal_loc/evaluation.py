@@ -17,9 +17,10 @@ from .data.dataset import Dataset
 from .errors import DatasetError
 from .geometry import pose_errors
 from .localize import group_by_query
-from .pairs import DEFAULT_BINS, frame_overlaps, overlap_path, read_overlaps
+from .naming import overlap_path, records_path
+from .pairs import DEFAULT_BINS, frame_overlaps, read_overlaps
 from .stores.atomic import write_text_atomic
-from .stores.results import read_results, records_path
+from .stores.results import read_results
 
 logger = logging.getLogger(__name__)
 

@@ -154,7 +154,7 @@ def localize_queries(
     if options.estimator == "auto" and options.matches is None:
         raise DatasetError(maps, "estimator auto needs --matches (with --maps, or alone)")
     if options.matches is not None:
-        from .match import features_path_for
+        from .naming import features_path_for
         from .stores.matches import check_match_store
 
         options = replace(options, features=Path(options.features or features_path_for(options.matches)))

@@ -24,14 +24,14 @@ import torch
 
 from .covisibility import grid_keypoints
 from .data.dataset import Dataset
+from .naming import failures_path, features_path_for, names_to_pair, shard_files, shards_dir
 from .errors import DatasetError, StoreWriteError
 from .execution import ExecutorOptions, execute
 from .geometry import Size, scale_intrinsics
 from .matchers import MatcherSpec
 from .model.precision import autocast, resolve_precision
 from .model.weights import load_model
-from .stores.maps import (SETTINGS, EncodedPair, MapsReader, MapsWriter, encode_pair, names_to_pair, shard_files,
-                          shards_dir)
+from .stores.maps import SETTINGS, EncodedPair, MapsReader, MapsWriter, encode_pair
 
 logger = logging.getLogger(__name__)
 
@@ -50,11 +50,6 @@ class MatchSummary:
 
     def failure_reasons(self) -> list[tuple[str, int]]:
         return Counter(self.failed.values()).most_common()
-
-
-def failures_path(output: str | Path) -> Path:
-    """Where a match run lists the pairs it could not do and why (OUTPUT.failed.jsonl)."""
-    return Path(str(output) + ".failed.jsonl")
 
 
 def _write_failures(output: Path, summary: MatchSummary, attempts: dict[str, int]) -> None:
@@ -276,12 +271,6 @@ class NeurHalPairWorker:
         d = depth[points[:, 1].astype(int), points[:, 0].astype(int)]
         K_C = plane.K_C @ pixel_to_network(query.image_size, size)
         return encode_pair(keypoints, d, K_C, (-log_maps).cpu().numpy(), self.log_omega, self.max_cells)
-
-
-def features_path_for(matches_path: str | Path) -> Path:
-    """Default features.h5 beside a matches.h5: NAME-features.h5."""
-    p = Path(matches_path)
-    return p.with_name(p.stem + "-features.h5")
 
 
 def match_pairs_local(

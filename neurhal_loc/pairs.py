@@ -11,6 +11,7 @@ import numpy as np
 
 from .covisibility import covisibility_ratios, load_for_covisibility, overlap_cell, overlap_matrix
 from .data.frame import Frame
+from .naming import overlap_path
 from .errors import DatasetError
 from .geometry import camera_center
 from .stores.atomic import write_text_atomic
@@ -30,11 +31,6 @@ OVERLAP_DEPTH_SIZE_WIDTH = 160  # overlaps are scored at this depth width (same 
 def overlap_frame_step(frames: int) -> int:
     """The smallest step that keeps at most about OVERLAP_MAX_FRAMES of ``frames``."""
     return max(1, -(-frames // OVERLAP_MAX_FRAMES))
-
-
-def overlap_path(pairs_path: str | Path) -> Path:
-    """Where the overlaps of a pairs file are written: beside it, as PAIRS.overlap."""
-    return Path(str(pairs_path) + ".overlap")
 
 
 def write_pairs(path: str | Path, pairs: Sequence[Pair], overlaps: Sequence[float] | None = None) -> Path:

@@ -12,7 +12,8 @@ import numpy as np
 
 from neurhal_loc.data import load_dataset
 from neurhal_loc.geometry import pose_errors
-from neurhal_loc.stores.results import read_results, records_path
+from neurhal_loc.naming import records_path
+from neurhal_loc.stores.results import read_results
 
 parser = argparse.ArgumentParser()
 parser.add_argument("dataset", type=Path)

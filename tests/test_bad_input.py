@@ -149,7 +149,8 @@ def _identity_run(ds, out, n):
 
 
 def test_results_records_with_malformed_lines_are_redone_not_fatal(small_scene_dir, tmp_path, caplog):
-    from neurhal_loc.stores.results import read_results, records_path
+    from neurhal_loc.naming import records_path
+    from neurhal_loc.stores.results import read_results
 
     ds = load_dataset(small_scene_dir)
     out = tmp_path / "results.txt"

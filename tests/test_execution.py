@@ -16,10 +16,11 @@ from neurhal_loc.data import load_dataset
 from neurhal_loc.errors import DatasetError
 from neurhal_loc.execution import ExecutorOptions, execute
 from neurhal_loc.localize import LocalizeOptions, localize_queries
-from neurhal_loc.match import failures_path, match_pairs
+from neurhal_loc.match import match_pairs
+from neurhal_loc.naming import failures_path, records_path
 from neurhal_loc.pairs import exhaustive_pairs
 from neurhal_loc.stores.maps import MapsReader
-from neurhal_loc.stores.results import read_results, records_path
+from neurhal_loc.stores.results import read_results
 
 ray = pytest.importorskip("ray", reason="Ray is the distributed extra: pip install 'neurhal-loc[distributed]'")
 
@@ -167,7 +168,7 @@ def test_sharded_store_reads_as_one_and_merges_into_one_file(ray_runtime, scene_
     from click.testing import CliRunner
 
     from neurhal_loc.cli import main
-    from neurhal_loc.stores.maps import shard_files, shards_dir
+    from neurhal_loc.naming import shard_files, shards_dir
 
     ds, pairs = scene_pairs
     out = tmp_path / "maps.h5"

@@ -16,7 +16,8 @@ from neurhal_loc.geometry import pose_errors, relative_pose, warp
 from neurhal_loc.localize import LocalizeOptions, localize_queries
 from neurhal_loc.pose.match_terms import MatchTerms, match_nll, reward_moments, support_radius
 from neurhal_loc.stores.matches import FeatureMatchWriter
-from neurhal_loc.stores.results import read_results, records_path
+from neurhal_loc.naming import records_path
+from neurhal_loc.stores.results import read_results
 
 from .test_pose import write_oracle_store
 

@@ -15,7 +15,8 @@ from neurhal_loc.cli import main
 from neurhal_loc.data import load_dataset
 from neurhal_loc.errors import DatasetError
 from neurhal_loc.pairs import exhaustive_pairs, write_pairs
-from neurhal_loc.stores.maps import MapsReader, MapsWriter, names_to_pair, sparsify
+from neurhal_loc.naming import names_to_pair
+from neurhal_loc.stores.maps import MapsReader, MapsWriter, sparsify
 
 SETTINGS = {"weights_id": "abc", "model_config": {}, "gamma": 0.5, "network_size": [64, 48], "plane_size": [16, 12],
             "log_omega": float(np.log(16 * 12 + 1)), "max_cells": 40, "grid_cell": 8}

@@ -6,7 +6,8 @@ from click.testing import CliRunner
 
 from neurhal_loc.cli import main
 from neurhal_loc.stores.maps import MapsReader
-from neurhal_loc.stores.results import read_results, records_path
+from neurhal_loc.naming import records_path
+from neurhal_loc.stores.results import read_results
 
 
 def test_pairs_match_localize_chain(small_scene_dir, tiny_weights, tmp_path):

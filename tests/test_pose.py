@@ -16,7 +16,8 @@ from neurhal_loc.model.plane import MapPlane
 from neurhal_loc.pose.nre import NREEstimator, build_correspondences
 from neurhal_loc.pose.ransac import estimate_pose
 from neurhal_loc.stores.maps import MapsReader, MapsWriter
-from neurhal_loc.stores.results import read_results, records_path
+from neurhal_loc.naming import records_path
+from neurhal_loc.stores.results import read_results
 
 NETWORK = (320, 240)  # maps as if the network saw the 160x120 images at 320x240: 4 px per cell
 
@@ -184,7 +185,6 @@ def test_thresholds_calibrated_in_the_checkpoint_reach_localize(small_scene_dir,
     from neurhal_loc.match import match_pairs
     from neurhal_loc.pairs import exhaustive_pairs
     from neurhal_loc.stores.maps import MapsReader
-    from neurhal_loc.stores.results import records_path
 
     ckpt = torch.load(tiny_weights, weights_only=False)
     ckpt["localize_defaults"] = {"min_support_fraction": 1.01, "argmax_min_inlier_ratio": 1.01}  # nothing can pass

@@ -17,9 +17,9 @@ from click.testing import CliRunner
 from neurhal_loc.cli import main
 from neurhal_loc.errors import DatasetError
 from neurhal_loc.localize import LocalizeOptions, localize_queries
-from neurhal_loc.stores.lock import lock_path
 from neurhal_loc.stores.matches import read_keypoints
-from neurhal_loc.stores.results import read_results, records_path
+from neurhal_loc.naming import lock_path, records_path
+from neurhal_loc.stores.results import read_results
 
 from .test_pose import write_oracle_store
 

@@ -9,11 +9,8 @@ import fcntl
 import os
 from pathlib import Path
 
+from ..naming import lock_path
 from ..errors import DatasetError
-
-
-def lock_path(output: str | Path) -> Path:
-    return Path(str(output) + ".lock")
 
 
 class OutputLock:

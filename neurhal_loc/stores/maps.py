@@ -31,6 +31,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from ..naming import names_to_pair, shard_files, shards_dir
 from ..errors import DatasetError, StoreWriteError
 from .lock import OutputLock
 from .space import ensure_room
@@ -44,11 +45,6 @@ PAIR_DTYPE = np.dtype([("key", f"S{2 * NAME_BYTES + 1}"), ("query", f"S{NAME_BYT
 SETTINGS = ("weights_id", "gamma", "network_size", "plane_size", "max_cells", "grid_cell", "precision", "device_kind")
 # Settings recorded only since a later version: a store without them is resumed as it is.
 LATER_SETTINGS = ("precision", "device_kind")
-
-
-def names_to_pair(query: str, reference: str) -> str:
-    """hloc's pair key."""
-    return f"{query.replace('/', '-')}/{reference.replace('/', '-')}"
 
 
 @dataclass
@@ -271,16 +267,6 @@ class MapsWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def shards_dir(path: str | Path) -> Path:
-    """Where a sharded match run keeps its per-worker stores: MAPS.shards/ beside MAPS."""
-    return Path(str(path) + ".shards")
-
-
-def shard_files(path: str | Path) -> list[Path]:
-    folder = shards_dir(path)
-    return sorted(folder.glob("*.h5")) if folder.is_dir() else []
 
 
 class MapsReader:

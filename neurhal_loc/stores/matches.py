@@ -16,15 +16,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from ..naming import names_to_pair, names_to_pair_old
 from ..errors import DatasetError, StoreWriteError
 from .lock import OutputLock
-from .maps import names_to_pair
 from .space import CONTIGUOUS_MARGIN_BYTES, ensure_room
-
-
-def names_to_pair_old(a: str, b: str) -> str:
-    """hloc's former pair key, still found in older files."""
-    return f"{a.replace('/', '-')}_{b.replace('/', '-')}"
 
 
 def _group(f: h5py.File, name: str) -> h5py.Group:

@@ -11,16 +11,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ..naming import records_path, settings_path
 from ..errors import DatasetError, StoreWriteError
 from ..geometry import make_pose, qvec_to_rotmat, rotmat_to_qvec
 from .atomic import write_text_atomic
 from .lock import OutputLock
 
 logger = logging.getLogger(__name__)
-
-
-def records_path(results: str | Path) -> Path:
-    return Path(str(results) + ".jsonl")
 
 
 def pose_vector(cam_from_world: np.ndarray) -> list[float]:
@@ -75,10 +72,6 @@ def _read_records(path: Path) -> tuple[dict[str, dict], list[int]]:
         except (ValueError, KeyError, TypeError):
             bad.append(lineno)
     return done, bad
-
-
-def settings_path(results: str | Path) -> Path:
-    return Path(str(results) + ".settings.json")
 
 
 class ResultsWriter:
