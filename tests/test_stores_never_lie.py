@@ -350,3 +350,22 @@ def test_folder_outputs_that_are_files_and_a_second_training_run_are_refused(sma
         assert r.exit_code == 2 and "another process" in r.output, r.output
     finally:
         holder.release()
+
+
+def test_extending_a_finished_match_store_on_a_full_disk_is_one_line(small_disk, small_scene_dir, pairs_file, tmp_path):
+    from neurhal_loc.pairs import read_pairs
+
+    out = small_disk / "sift.h5"
+    first = tmp_path / "first.txt"
+    first.write_text("".join(f"{q} {r}\n" for q, r in read_pairs(pairs_file)[:2]))
+    base = ["match", "--dataset", str(small_scene_dir), "--output", str(out), "--method", "sift"]
+    assert CliRunner().invoke(main, [*base, "--pairs", str(first)]).exit_code == 0
+    published = out.read_bytes(), (small_disk / "sift-features.h5").read_bytes()
+    free = os.statvfs(small_disk).f_bavail * os.statvfs(small_disk).f_frsize
+    (small_disk / "filler").write_bytes(b"\0" * (free - 4096))
+    r = CliRunner().invoke(main, [*base, "--pairs", str(pairs_file)])
+    assert r.exit_code == 2 and "free space and rerun" in " ".join(r.output.split()), r.output
+    assert (out.read_bytes(), (small_disk / "sift-features.h5").read_bytes()) == published
+    (small_disk / "filler").unlink()
+    r = CliRunner().invoke(main, [*base, "--pairs", str(pairs_file)])
+    assert r.exit_code == 0 and "2 already" in r.output, r.output

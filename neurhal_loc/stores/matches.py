@@ -66,7 +66,7 @@ class FeatureMatchWriter:
             if fresh or restart:
                 part.unlink(missing_ok=True)
             if not fresh and not part.exists() and path.exists():
-                part.write_bytes(path.read_bytes())  # extend a finished store
+                self._copy_finished(path, part)  # extend a finished store
             try:
                 self.files[kind] = h5py.File(part, "a")
             except OSError:
@@ -74,6 +74,17 @@ class FeatureMatchWriter:
                     raise
                 return False
         return True
+
+    @staticmethod
+    def _copy_finished(path: Path, part: Path) -> None:
+        safe = f"{path} as it was before this run is untouched"
+        ensure_room(part, path.stat().st_size, safe, CONTIGUOUS_MARGIN_BYTES)
+        try:
+            part.write_bytes(path.read_bytes())
+        except OSError as exc:  # a full disk between the check and the copy
+            part.unlink(missing_ok=True)
+            raise StoreWriteError(part, f"cannot be written ({exc.strerror or exc}); {safe}: free space and rerun the "
+                                  "same command to resume") from None
 
     def _check_settings(self, settings: dict) -> None:
         attrs = self.files["features"].attrs
