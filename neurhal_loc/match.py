@@ -24,13 +24,13 @@ import torch
 
 from .covisibility import grid_keypoints
 from .data.dataset import Dataset
-from .naming import failures_path, features_path_for, names_to_pair, shard_files, shards_dir
 from .errors import DatasetError, StoreWriteError
 from .execution import ExecutorOptions, execute
 from .geometry import Size, scale_intrinsics
 from .matchers import MatcherSpec
 from .model.precision import autocast, resolve_precision
 from .model.weights import load_model
+from .naming import failures_path, features_path_for, names_to_pair, shard_files, shards_dir
 from .stores.maps import SETTINGS, EncodedPair, MapsReader, MapsWriter, encode_pair
 
 logger = logging.getLogger(__name__)

@@ -11,9 +11,9 @@ import numpy as np
 
 from .covisibility import covisibility_ratios, load_for_covisibility, overlap_cell, overlap_matrix
 from .data.frame import Frame
-from .naming import overlap_path
 from .errors import DatasetError
 from .geometry import camera_center
+from .naming import overlap_path
 from .stores.atomic import write_text_atomic
 
 logger = logging.getLogger(__name__)

@@ -9,8 +9,8 @@ import fcntl
 import os
 from pathlib import Path
 
-from ..naming import lock_path
 from ..errors import DatasetError
+from ..naming import lock_path
 
 
 class OutputLock:

@@ -31,8 +31,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from ..naming import names_to_pair, shard_files, shards_dir
 from ..errors import DatasetError, StoreWriteError
+from ..naming import names_to_pair, shard_files, shards_dir
 from .lock import OutputLock
 from .space import ensure_room
 

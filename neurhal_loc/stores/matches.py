@@ -16,8 +16,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from ..naming import names_to_pair, names_to_pair_old
 from ..errors import DatasetError, StoreWriteError
+from ..naming import names_to_pair, names_to_pair_old
 from .lock import OutputLock
 from .space import CONTIGUOUS_MARGIN_BYTES, ensure_room
 

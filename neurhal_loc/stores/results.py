@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..naming import records_path, settings_path
 from ..errors import DatasetError, StoreWriteError
 from ..geometry import make_pose, qvec_to_rotmat, rotmat_to_qvec
+from ..naming import records_path, settings_path
 from .atomic import write_text_atomic
 from .lock import OutputLock
 
