@@ -76,29 +76,28 @@ def _check_device(value: str) -> str:
     return value
 
 
-def _check_folder(path: Path) -> Path:
-    """An output folder that can be made and written: not a file, under a folder this process may write."""
-    if path.exists() and not path.is_dir():
-        raise click.BadParameter(f"{path} is a file; this option names a folder to write into")
-    existing = next((p for p in (path, *path.parents) if p.exists()), Path("."))
+def _writable_place(path: Path, inside: Path) -> None:
+    """A usage error unless the nearest existing folder at or above ``inside`` lets this process write ``path``."""
+    existing = next((p for p in (inside, *inside.parents) if p.exists()), Path("."))
     if not os.access(existing, os.W_OK | os.X_OK):
         raise click.BadParameter(f"{existing} is not writable, so {path} cannot be written there")
-    return path
 
 
-def _output_file(ctx, param, value):
-    return _check_output(value) if value is not None else value
-
-
-def _check_output(path: Path) -> Path:
+def _output_file(ctx, param, value: Path | None) -> Path | None:
     """An output file path that can be written: not a folder, in a folder this process may write."""
-    if path.is_dir():
-        raise click.BadParameter(f"{path} is a folder; --output names the file to write")
-    parent = path.parent if str(path.parent) else Path(".")
-    existing = next((p for p in (parent, *parent.parents) if p.exists()), Path("."))
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise click.BadParameter(f"{existing} is not writable, so {path} cannot be written there")
-    return path
+    if value is not None:
+        if value.is_dir():
+            raise click.BadParameter(f"{value} is a folder; --output names the file to write")
+        _writable_place(value, value.parent)
+    return value
+
+
+def _output_folder(ctx, param, value: Path) -> Path:
+    """An output folder that can be made and written: not a file, under a folder this process may write."""
+    if value.exists() and not value.is_dir():
+        raise click.BadParameter(f"{value} is a file; this option names a folder to write into")
+    _writable_place(value, value)
+    return value
 
 
 class NeurhalGroup(click.Group):
@@ -735,7 +734,7 @@ def localize_command(dataset_root, references_root, queries_root, query_intrinsi
 @click.option("--matches", "matches", multiple=True, metavar="NAME=matches.h5",
               help="A local matcher's matches (features in MATCHES-features.h5): also its per-task correspondence "
                    "metrics beside the maps' (repeatable).")
-@click.option("--output-dir", required=True, type=click.Path(path_type=Path), callback=lambda ctx, param, value: _check_folder(value),
+@click.option("--output-dir", required=True, type=click.Path(path_type=Path), callback=_output_folder,
               help="Report folder (created if missing).")
 def evaluate_command(dataset_root, pairs_path, results, maps_path, matches, output_dir) -> None:
     """Recall of correct poses by overlap, median errors and the worst-25% analysis, methods side by side."""
@@ -786,7 +785,7 @@ def _print_metrics(metrics: dict) -> None:
 @click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), default=None,
               help="Your RGB-D dataset (default: a synthetic scene rendered on the spot).")
 @click.option("--output", type=click.Path(path_type=Path), default=Path("neurhal-demo"), show_default=True,
-              callback=lambda ctx, param, value: _check_folder(value), help="Demo folder (created if missing).")
+              callback=_output_folder, help="Demo folder (created if missing).")
 @click.option("--weights", type=click.Path(path_type=Path), default=None, help="Checkpoint (default: the shipped weights).")
 @click.option("--pairs", "n_pairs", type=click.IntRange(min=1), default=30, show_default=True)
 @click.option("--frames", type=click.IntRange(min=2), default=40, show_default=True, help="Synthetic scene frames.")
@@ -847,7 +846,7 @@ def maps_merge(maps_path) -> None:
 
 @main.command("train")
 @click.option("--config", "config_path", required=True, type=click.Path(path_type=Path), help="Training config (.toml or .yaml).")
-@click.option("--output", required=True, type=click.Path(path_type=Path), callback=lambda ctx, param, value: _check_folder(value),
+@click.option("--output", required=True, type=click.Path(path_type=Path), callback=_output_folder,
               help="Run folder: checkpoints, logs, cache.")
 @click.option("--resume", is_flag=True, help="Continue the run in --output from its last checkpoint.")
 def train_command(config_path: Path, output: Path, resume: bool) -> None:

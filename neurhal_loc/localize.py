@@ -90,8 +90,9 @@ class LocalizeOptions:
     min_match_support: int = DEFAULT_MIN_MATCH_SUPPORT
     auto_min_inliers: int = DEFAULT_AUTO_MIN_INLIERS
     auto_min_inlier_ratio: float = DEFAULT_AUTO_MIN_INLIER_RATIO
-    # auto: refine a confident pose jointly with the maps. Off: the shipped weights' maps moved 4 of 141
-    # HoloLens poses and 1 of 137 TUM poses from right to wrong at (0.25 m, 5 deg), and 1 the other way.
+    # auto: refine a confident pose jointly with the maps. Off: with the shipped weights it made 4 of 141
+    # HoloLens poses worse (3 no longer right at (0.25 m, 5 deg), 1 no longer at (1.5 m, 20 deg)) and 1 of
+    # 137 TUM poses (no longer right at (0.25 m, 5 deg)), and 1 HoloLens pose better.
     auto_joint_refinement: bool = False
     fallback: str = "none"  # "reference-pose": a failed query gets its first reference's pose, marked prior
 
