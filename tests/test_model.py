@@ -173,3 +173,38 @@ def test_xfeat_trunk_is_frozen_real_image_features(small_scene_dir):
     for k, v in model.trunk.state_dict().items():
         torch.testing.assert_close(v, before[k])
     assert not torch.equal(model.compress.weight, head_before)
+
+
+def test_an_untrained_gated_head_maps_are_the_trunk_nearest_neighbour_search(small_scene_dir):
+    """gated_head + nn_features = "trunk": before training, each map is the softmax of s * cos over the
+    trunk's own descriptors (0 on the padding), so its peak is the raw nearest neighbour; one step of
+    training opens the gate, so the attention then adds to the maps."""
+    ds = load_dataset(small_scene_dir)
+    torch.manual_seed(0)
+    model = NeurHal(NeurHalConfig(dim=32, cross_layers=1, pe_widths=(16, 32), residual_nn=True,
+                                  nn_features="trunk", gated_head=True)).eval()
+    plane = model.plane((96, 72))
+    batch = collate([build_sample(ds.frames[0], ds.frames[2], (96, 72), plane, 40, np.random.default_rng(0), grid_cell=8)])
+    with torch.no_grad():
+        maps = model(batch["source"], batch["target"], batch["keypoints"])
+        nn_maps = model.nearest_neighbour_maps(batch["source"], batch["target"], batch["keypoints"])
+    cos = nn_maps.clamp(min=-1.0)  # the NN map's padding is -2; the maps' is a logit of 0
+    padding = nn_maps < -1.5
+    logits = torch.where(padding, torch.zeros_like(cos), model.nn_log_scale.exp() * cos)
+    torch.testing.assert_close(maps, torch.log_softmax(logits.flatten(2), -1).view_as(maps), atol=1e-5, rtol=0)
+    assert nn_maps.shape[1] == 40 and model.trunk.out_channels == 768  # the trunk's own width, not dim
+
+    model.train()
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2)
+    loss, _ = nre_loss(model(batch["source"], batch["target"], batch["keypoints"]), batch["cells"], batch["valid"])
+    loss.backward()
+    assert model.attention_gate.grad is not None and model.attention_gate.grad.abs() > 0
+    optimizer.step()
+    assert model.attention_gate.abs() > 0
+
+
+def test_gated_head_and_nn_features_need_the_residual_path():
+    with pytest.raises(ValueError, match="residual_nn"):
+        NeurHal(NeurHalConfig(dim=32, cross_layers=1, pe_widths=(16, 32), gated_head=True))
+    with pytest.raises(ValueError, match="nn_features"):
+        NeurHal(NeurHalConfig(dim=32, cross_layers=1, pe_widths=(16, 32), residual_nn=True, nn_features="raw"))

@@ -174,6 +174,9 @@ class _StopFlag:
 
 # Parameters a fine-tune may add to its starting checkpoint's architecture: they keep their initial values.
 ADDABLE_PARAMETERS = {"residual_nn": {"nn_log_scale"}}
+# Single scalars that set how much of each term the maps take; at the base rate Adam moves them about
+# lr per step, far too slowly (nn_scale_lr_factor).
+FAST_SCALARS = {"nn_log_scale", "attention_gate"}
 
 
 def _load_initial_weights(model: NeurHal, path: Path, device) -> None:
@@ -229,7 +232,7 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
 
     decay, no_decay, scale = [], [], []
     for name, p in model.named_parameters():
-        if name == "nn_log_scale":
+        if name in FAST_SCALARS:
             scale.append(p)
         else:
             (no_decay if p.ndim <= 1 else decay).append(p)  # no weight decay on norms, biases and lambda
