@@ -20,7 +20,7 @@ import numpy as np
 from neurhal_loc.data import load_dataset
 from neurhal_loc.data.synthetic import SceneConfig, SyntheticScene
 from neurhal_loc.execution import ExecutorOptions, start_ray
-from neurhal_loc.localize import LocalizeOptions, localize_queries
+from neurhal_loc.localize import LocalizeOptions, localize
 from neurhal_loc.match import match_pairs
 from neurhal_loc.pairs import overlap_bin_pairs
 from neurhal_loc.stores.maps import MapsReader, MapsWriter
@@ -65,8 +65,7 @@ def main() -> None:
                             sharded="sharded" in name)
             match_rate[name] = s.done / (time.perf_counter() - t0)
             t0 = time.perf_counter()
-            loc = localize_queries(ds, ds, pairs, tmp / f"results-{n}.txt", out,
-                                   LocalizeOptions("nre"), executor=executor)
+            loc = localize(ds, ds, pairs, tmp / f"results-{n}.txt", LocalizeOptions("nre", maps=out), executor=executor)
             localize_rate[name] = (loc.localized + len(loc.failed)) / (time.perf_counter() - t0)
         base_m, base_l = match_rate["local"], localize_rate["local"]
         print(f"{len(pairs)} pairs at {w}x{h}, NeurHal weights {args.weights or 'shipped'}")

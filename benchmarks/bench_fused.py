@@ -15,6 +15,7 @@ import json
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from neurhal_loc.data import load_dataset  # noqa: E402
 from neurhal_loc.data.synthetic import SceneConfig, SyntheticScene  # noqa: E402
 from neurhal_loc.geometry import pose_errors  # noqa: E402
-from neurhal_loc.localize import LocalizeOptions, localize_queries  # noqa: E402
+from neurhal_loc.localize import LocalizeOptions, localize  # noqa: E402
 from neurhal_loc.pairs import overlap_bin_pairs  # noqa: E402
 from neurhal_loc.naming import records_path  # noqa: E402
 from neurhal_loc.stores.results import read_results  # noqa: E402
@@ -67,7 +68,7 @@ def main() -> None:
                               ("auto", LocalizeOptions("auto", p3p_iterations=args.iterations, matches=matches))]:
             out = tmp / f"{name.replace(' ', '-')}.txt"
             t0 = time.perf_counter()
-            localize_queries(ds, ds, pairs, out, store, options)
+            localize(ds, ds, pairs, out, replace(options, maps=store))
             wall = (time.perf_counter() - t0) / len(pairs)
             recs = [json.loads(line) for line in records_path(out).read_text().splitlines()]
             poses = read_results(out)

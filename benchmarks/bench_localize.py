@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from neurhal_loc.data import load_dataset  # noqa: E402
 from neurhal_loc.data.synthetic import SceneConfig, SyntheticScene  # noqa: E402
 from neurhal_loc.geometry import pose_errors  # noqa: E402
-from neurhal_loc.localize import LocalizeOptions, localize_queries  # noqa: E402
+from neurhal_loc.localize import LocalizeOptions, localize  # noqa: E402
 from neurhal_loc.pairs import overlap_bin_pairs  # noqa: E402
 from neurhal_loc.naming import records_path  # noqa: E402
 from neurhal_loc.stores.results import read_results  # noqa: E402
@@ -46,7 +46,7 @@ def main() -> None:
         for est in ("nre", "lo-ransac"):
             out = tmp / f"{est}.txt"
             t0 = time.perf_counter()
-            localize_queries(ds, ds, pairs, out, store, LocalizeOptions(est, p3p_iterations=args.iterations))
+            localize(ds, ds, pairs, out, LocalizeOptions(est, p3p_iterations=args.iterations, maps=store))
             wall = (time.perf_counter() - t0) / len(pairs)
             recs = [json.loads(l) for l in records_path(out).read_text().splitlines()]
             poses = read_results(out)

@@ -17,9 +17,9 @@ import torch
 from neurhal_loc.covisibility import grid_keypoints
 from neurhal_loc.data import load_dataset
 from neurhal_loc.geometry import invert_pose, lift, pose_errors, transform_points
-from neurhal_loc.match import pixel_to_network
+from neurhal_loc.geometry import pixel_to_network
 from neurhal_loc.model.weights import load_model
-from neurhal_loc.pairs import read_pairs
+from neurhal_loc.stores.pairs import read_pairs
 from neurhal_loc.pose.nre import NREEstimator, build_correspondences, correspondences_from_dense
 from neurhal_loc.stores.maps import MapsReader
 

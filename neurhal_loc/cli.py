@@ -1,65 +1,86 @@
-"""The ``neurhal-loc`` command line: one thin click command per stage; the work lives in the modules."""
+"""The ``neurhal-loc`` command line. It only parses and prints: each command builds its stage's options
+dataclass from the options it was given (their defaults, help and choices come from the dataclass
+fields, options.py) and prints what the stage returns; the work lives in the stage modules."""
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import sys
 import time
-from dataclasses import asdict
+from collections import Counter
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import click
-import numpy as np
 from rich.console import Console
 from rich.logging import RichHandler
-from rich.table import Table
 
 from . import __version__
-from .errors import DatasetError
-from .localize import (DEFAULT_AUTO_MIN_INLIERS, DEFAULT_MAP_WEIGHT, DEFAULT_MIN_MATCH_SUPPORT, ESTIMATORS, FALLBACKS)
-from .matchers import LOCAL_MATCHERS
-from .pose.match_terms import DEFAULT_MATCH_SIGMA_PX
-from .model.precision import PRECISIONS, resolve_precision
+from .data.layouts import READERS
+from .data.synthetic import SynthOptions
+from .demo import DemoConfig
+from .errors import DatasetError, UsageError
+from .execution import ExecutorOptions
+from .importers import SUPERGLUE_RESIZE
+from .localize import LocalizeOptions
+from .match import MatchOptions
+from .model.validation import ValidateOptions
+from .options import CLI, cli_fields, default_of, flag_of
+from .pairs import OverlapPairsOptions, PosePairsOptions, Selection
 from .pose_check import PoseCheckOptions
+from .retrieval import RetrievalOptions
 
 console = Console()
-logger = logging.getLogger("neurhal_loc")
 
 
-def _setup_logging(verbose: int) -> None:
-    level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
-    logging.basicConfig(
-        level=level,
-        format="%(message)s",
-        handlers=[RichHandler(console=Console(stderr=True), show_path=verbose > 1, markup=False)],
-        force=True,
-    )
+# --- options from dataclass fields ---------------------------------------------------------------
 
 
-def _parse_intrinsics(value: str | None) -> tuple[float, ...] | None:
-    if value is None:
-        return None
-    try:
-        numbers = tuple(float(v) for v in value.replace(",", " ").split())
-    except ValueError:
-        raise click.BadParameter(f"expected fx,fy,cx,cy, got {value!r}") from None
-    if len(numbers) != 4:
-        raise click.BadParameter(f"expected 4 numbers fx,fy,cx,cy, got {len(numbers)}")
-    return numbers
+class SizeType(click.ParamType):
+    """WIDTHxHEIGHT -> (width, height); 'none' -> None."""
+
+    name = "WxH"
+
+    def convert(self, value, param, ctx):
+        if value is None or isinstance(value, tuple):
+            return value
+        if str(value).lower() == "none":
+            return None
+        try:
+            w, h = (int(v) for v in str(value).lower().split("x"))
+        except ValueError:
+            self.fail(f"expected WIDTHxHEIGHT, got {value!r}", param, ctx)
+        if w <= 0 or h <= 0:
+            self.fail(f"size must be positive, got {value!r}", param, ctx)
+        return w, h
 
 
-def _parse_size(value: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in value.lower().split("x"))
-    except ValueError:
-        raise click.BadParameter(f"expected WIDTHxHEIGHT, got {value!r}") from None
-    if w <= 0 or h <= 0:
-        raise click.BadParameter(f"size must be positive, got {value!r}")
-    return w, h
+class NumbersType(click.ParamType):
+    """Comma-separated numbers -> a tuple of floats; ``count`` of them when given."""
+
+    name = "A,B,..."
+
+    def __init__(self, count: int | None = None, example: str = "fx,fy,cx,cy"):
+        self.count, self.example = count, example
+
+    def convert(self, value, param, ctx):
+        if value is None or isinstance(value, tuple):
+            return value
+        try:
+            numbers = tuple(float(v) for v in str(value).replace(",", " ").split())
+        except ValueError:
+            self.fail(f"expected numbers {self.example}, got {value!r}", param, ctx)
+        if self.count is not None and len(numbers) != self.count:
+            self.fail(f"expected {self.count} numbers {self.example}, got {len(numbers)}", param, ctx)
+        return numbers
 
 
-def _check_device(value: str) -> str:
+SIZE, INTRINSICS = SizeType(), NumbersType(4)
+
+
+def _check_device(ctx, param, value: str) -> str:
     """A torch device this machine has, or a usage error naming the ones it has."""
     import torch
 
@@ -67,13 +88,79 @@ def _check_device(value: str) -> str:
         device = torch.device(value)
     except RuntimeError:
         raise click.BadParameter(f"{value!r} is not a device (cpu, cuda or cuda:N)") from None
+    if device.type not in ("cpu", "cuda"):
+        raise click.BadParameter(f"{value!r}: only cpu and cuda devices are supported")
     if device.type == "cuda" and not torch.cuda.is_available():
         raise click.BadParameter(f"{value!r}: this machine has no CUDA device; use cpu")
     if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
         raise click.BadParameter(f"{value!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
-    if device.type not in ("cpu", "cuda"):
-        raise click.BadParameter(f"{value!r}: only cpu and cuda devices are supported")
     return value
+
+
+class StageOption(click.Option):
+    """An option made from a field of a stage's options dataclass (``field_of`` names it), so a test can
+    check that its default is the dataclass's."""
+
+    def __init__(self, *args, field_of: tuple[type, str], **kwargs):
+        super().__init__(*args, **kwargs)
+        self.field_of = field_of
+
+
+def _click_option(cls: type, f) -> click.Option:
+    spec, default, flag = f.metadata[CLI], default_of(f), flag_of(f)
+    kwargs = {"default": default, "help": spec.help, "show_default": default not in (None, ()), "cls": StageOption,
+              "field_of": (cls, f.name)}
+    decls = [flag]
+    kind = spec.kind or str(f.type).split(" ")[0]
+    if kind == "bool":
+        if spec.negatable:
+            decls = [f"{flag}/--no-{flag[2:]}"]
+        else:
+            kwargs.update(is_flag=True, show_default=False)
+    elif spec.choices:
+        kwargs["type"] = click.Choice(spec.choices)
+    elif kind == "path":
+        kwargs["type"] = click.Path(path_type=Path)
+    elif kind == "size":
+        kwargs["type"] = SIZE
+    elif kind == "floats":
+        kwargs["type"] = NumbersType(example="A,B,...")
+    elif kind == "multiple":
+        kwargs["multiple"] = True
+    elif kind == "device":
+        kwargs["callback"] = _check_device
+    elif kind in ("int", "float"):
+        limits = {"min": spec.low, "max": spec.high, "min_open": spec.low_open}
+        ranged = spec.low is not None or spec.high is not None
+        number, ranged_type = {"int": (int, click.IntRange), "float": (float, click.FloatRange)}[kind]
+        kwargs["type"] = ranged_type(**limits) if ranged else number
+    return click.option(*decls, f.name, **kwargs)
+
+
+def stage_options(*classes: type, skip: tuple[str, ...] = ()):
+    """Decorator: a click option for every command-line field of ``classes`` (options.py), in order."""
+
+    def decorate(command):
+        for cls in reversed(classes):
+            for f in reversed(cli_fields(cls)):
+                if f.name not in skip:
+                    command = _click_option(cls, f)(command)
+        return command
+
+    return decorate
+
+
+def build(cls: type, params: dict, **given):
+    """An options object from the command's parameters (those of ``cls`` are taken out of ``params``)."""
+    names = {f.name for f in fields(cls)}
+    values = {k: params.pop(k) for k in list(params) if k in names}
+    try:
+        return cls(**values, **given)
+    except ValueError as err:
+        raise click.UsageError(str(err)) from None
+
+
+# --- common inputs and outputs -------------------------------------------------------------------
 
 
 def _writable_place(path: Path, inside: Path) -> None:
@@ -100,204 +187,179 @@ def _output_folder(ctx, param, value: Path) -> Path:
     return value
 
 
-class NeurhalGroup(click.Group):
-    """Turns a DatasetError into one clear line and exit code 2, never a traceback."""
-
-    def invoke(self, ctx: click.Context):
-        try:
-            return super().invoke(ctx)
-        except DatasetError as err:
-            console.print(f"[bold red]error:[/] {err}", highlight=False)
-            sys.exit(2)
+def output_file(help: str, **kwargs):
+    return click.option("--output", type=click.Path(path_type=Path), callback=_output_file, help=help, **kwargs)
 
 
-LAYOUT_CHOICE = click.Choice(["7scenes", "scannet", "tum", "dvmvs", "manifest"])
+def output_dir(help: str, flag: str = "--output-dir", **kwargs):
+    return click.option(flag, type=click.Path(path_type=Path), callback=_output_folder, help=help, **kwargs)
 
 
-@click.group(cls=NeurhalGroup, context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, prog_name="neurhal-loc")
-@click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
-@click.option("--layout", type=LAYOUT_CHOICE, default=None,
-              help="Layout of the RGB-D datasets the command reads (default: detected).")
-@click.option("--intrinsics", default=None, metavar="FX,FY,CX,CY",
-              help="Intrinsics overriding the RGB-D datasets' own (7-Scenes ships none: 585,585,320,240).")
-@click.pass_context
-def main(ctx: click.Context, verbose: int, layout: str | None, intrinsics: str | None) -> None:
-    """neurhal-loc: relocalize low-overlap queries against RGB-D references.
-
-    --layout and --intrinsics go before the command (neurhal-loc --intrinsics 585,585,320,240 match ...)
-    and apply to every RGB-D dataset it reads."""
-    _setup_logging(verbose)
-    ctx.obj = {"layout": layout, "intrinsics": _parse_intrinsics(intrinsics)}
+def input_sets(command):
+    """--dataset, or --references and --queries (+ --query-intrinsics), then --pairs."""
+    for option in reversed([
+        click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), help="RGB-D dataset holding references and queries."),
+        click.option("--references", "references_root", type=click.Path(path_type=Path), help="RGB-D reference dataset."),
+        click.option("--queries", "queries_root", type=click.Path(path_type=Path),
+                     help="Query images: a dataset, or a folder of images with --query-intrinsics."),
+        click.option("--query-intrinsics", type=click.Path(path_type=Path), help="hloc-style list 'name MODEL w h params...' for --queries."),
+        click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path), help="Pairs file ('query reference' per line)."),
+    ]):
+        command = option(command)
+    return command
 
 
-def _dataset_options() -> tuple[str | None, tuple[float, ...] | None]:
+def _given_dataset_options() -> tuple[str | None, tuple[float, ...] | None]:
     """(layout, intrinsics) given before the command."""
     given = click.get_current_context().find_root().obj or {}
     return given.get("layout"), given.get("intrinsics")
 
 
 def _load_dataset(root: Path):
-    """An RGB-D dataset, read with the --layout and --intrinsics given before the command."""
     from .data import load_dataset
 
-    return load_dataset(root, *_dataset_options())
+    return load_dataset(root, *_given_dataset_options())
 
 
-# ---------------------------------------------------------------------------------------------
-# dataset
+def _load_inputs(params: dict):
+    """(references, queries, pairs) from input_sets' options (taken out of ``params``)."""
+    from .data.queries import load_references_and_queries
+    from .stores.pairs import read_pairs
+
+    roots = [params.pop(k) for k in ("dataset_root", "references_root", "queries_root", "query_intrinsics")]
+    references, queries = load_references_and_queries(*roots, *_given_dataset_options())
+    return references, queries, read_pairs(params.pop("pairs_path"))
+
+
+def say(message: str) -> None:
+    console.print(message, highlight=False, soft_wrap=True)
+
+
+def _progress(label: str, total: int | None):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    bar = Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                   TimeElapsedColumn(), TimeRemainingColumn(), console=console)
+    task = bar.add_task(label, total=total, info="")
+    return bar, lambda done, total=total, info="": bar.update(task, completed=done, total=total, info=info)
+
+
+class NeurhalGroup(click.Group):
+    """Bad input and usage errors from the stages are one clear line and exit code 2, never a traceback."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except (DatasetError, UsageError) as err:
+            console.print(f"[bold red]error:[/] {err}", highlight=False)
+            sys.exit(2)
+
+
+@click.group(cls=NeurhalGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="neurhal-loc")
+@click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
+@click.option("--layout", type=click.Choice(list(READERS)), help="Layout of the RGB-D datasets the command reads (default: detected).")
+@click.option("--intrinsics", type=INTRINSICS, metavar="FX,FY,CX,CY",
+              help="Intrinsics overriding the RGB-D datasets' own (7-Scenes ships none: 585,585,320,240).")
+@click.pass_context
+def main(ctx: click.Context, verbose: int, layout: str | None, intrinsics: tuple[float, ...] | None) -> None:
+    """neurhal-loc: relocalize low-overlap queries against RGB-D references.
+
+    --layout and --intrinsics go before the command (neurhal-loc --intrinsics 585,585,320,240 match ...)
+    and apply to every RGB-D dataset it reads. Options name a file --output, a folder --output-dir (or
+    --output where the folder is the command's one product: demo, train), and a count --NOUN-count."""
+    level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
+    logging.basicConfig(level=level, format="%(message)s", force=True,
+                        handlers=[RichHandler(console=Console(stderr=True), show_path=verbose > 1, markup=False)])
+    ctx.obj = {"layout": layout, "intrinsics": intrinsics}
+
+
+# --- dataset -------------------------------------------------------------------------------------
 
 
 @main.group()
 def dataset() -> None:
-    """Inspect RGB-D datasets and make synthetic ones."""
+    """Inspect RGB-D datasets, check their ground truth, and make synthetic ones."""
 
 
 @dataset.command("info")
 @click.argument("root", type=click.Path(path_type=Path))
-@click.option("--layout", type=LAYOUT_CHOICE, default=None, help="Layout to read (default: detected).")
-@click.option("--intrinsics", default=None, help="fx,fy,cx,cy overriding the layout's intrinsics.")
-@click.option("--max-frames", type=int, default=None, help="Decode only this many frames, evenly spread.")
-@click.option("--overlap", "overlap_size", default=None, metavar="WxH",
-              help="Also histogram the visual overlap of all pairs, computed at this depth resolution (e.g. 160x120).")
+@click.option("--layout", type=click.Choice(list(READERS)), help="Layout to read (default: detected).")
+@click.option("--intrinsics", type=INTRINSICS, help="fx,fy,cx,cy overriding the layout's intrinsics.")
+@click.option("--max-frames", type=click.IntRange(min=1), help="Decode only this many frames, evenly spread.")
+@click.option("--overlap", "overlap_size", type=SIZE, help="Also histogram the visual overlap of all pairs, at this depth resolution (e.g. 160x120).")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 def dataset_info(root: Path, layout, intrinsics, max_frames, overlap_size, as_json) -> None:
     """Print what the dataset in ROOT holds and warn about its problems."""
-    import json
-
     from .data import load_dataset
-    from .data.inspect import inspect_dataset
+    from .data.inspect import HISTOGRAM_EDGES, inspect_dataset, overlap_histogram
+    from .tables import dataset_table, overlap_table
 
-    given_layout, given_intrinsics = _dataset_options()  # as before the command, unless given here
-    ds = load_dataset(root, layout or given_layout, _parse_intrinsics(intrinsics) or given_intrinsics)
+    given_layout, given_intrinsics = _given_dataset_options()  # as before the command, unless given here
+    ds = load_dataset(root, layout or given_layout, intrinsics or given_intrinsics)
     report = inspect_dataset(ds, max_frames)
-    histogram = _overlap_histogram(ds, _parse_size(overlap_size)) if overlap_size else None
+    histogram = overlap_histogram(ds, overlap_size) if overlap_size else None
     if as_json:
-        doc = asdict(report)
-        if histogram is not None:
-            doc["overlap_histogram"] = histogram
-        click.echo(json.dumps(doc, indent=1))
+        click.echo(json.dumps({**asdict(report), **({"overlap_histogram": histogram} if histogram is not None else {})}, indent=1))
         return
-    _print_report(report, histogram)
-
-
-def _overlap_histogram(ds, size: tuple[int, int]) -> list[dict]:
-    from .covisibility import covisibility_ratios, load_for_covisibility, overlap_cell, overlap_matrix
-
-    frames = [f for f in ds if f.has_depth and f.has_pose]
-    if len(frames) < 2:
-        return []
-    overlap = overlap_matrix(covisibility_ratios(*load_for_covisibility(frames, size), cell=overlap_cell(size[0])))
-    values = overlap[np.triu_indices(len(frames), 1)]
-    edges = [0.0, 0.02, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 1.0001]
-    counts, _ = np.histogram(values, edges)
-    return [{"from": lo, "to": min(hi, 1.0), "pairs": int(n)} for lo, hi, n in zip(edges[:-1], edges[1:], counts)]
-
-
-def _print_report(report, histogram) -> None:
-    table = Table(title=f"{report.root}", show_header=False, title_justify="left")
-    table.add_column(style="bold")
-    table.add_column()
-    fmt = lambda v, unit="": "-" if v is None else f"{v:.3g}{unit}"  # noqa: E731
-    table.add_row("layout", report.layout)
-    table.add_row("frames", f"{report.frames} ({report.with_depth} with depth, {report.with_pose} with pose)")
-    table.add_row("image size", ", ".join(f"{s} ({n})" for s, n in report.image_sizes.items()))
-    table.add_row("depth size", ", ".join(f"{s} ({n})" for s, n in report.depth_sizes.items()) or "-")
-    if report.focal_px:
-        table.add_row("focal (px)", f"fx {report.focal_px[0]:.1f}, fy {report.focal_px[1]:.1f}")
-    table.add_row("depth range", f"{fmt(report.depth_min_m, ' m')} .. {fmt(report.depth_max_m, ' m')} "
-                                 f"(median {fmt(report.depth_median_m, ' m')})")
-    table.add_row("invalid depth", "-" if report.invalid_depth_share is None else f"{report.invalid_depth_share:.1%}")
-    if report.pose_span_m:
-        span = " x ".join(f"{v:.2f}" for v in report.pose_span_m)
-        table.add_row("pose span", f"{span} m (camera centres), path {report.path_length_m:.2f} m")
-    table.add_row("decoded", f"{report.frames_checked} of {report.frames} frames")
-    console.print(table)
+    console.print(dataset_table(report))
     if histogram:
-        h = Table(title="visual overlap of all pairs", title_justify="left")
-        h.add_column("overlap")
-        h.add_column("pairs", justify="right")
-        for row in histogram:
-            h.add_row(f"{row['from']:.2f}-{row['to']:.2f}", str(row["pairs"]))
-        console.print(h)
+        console.print(overlap_table(HISTOGRAM_EDGES, [b["pairs"] for b in histogram], "visual overlap of all pairs"))
     for w in report.warnings:
-        console.print(f"[yellow]warning:[/] {w}", highlight=False)
+        say(f"[yellow]warning:[/] {w}")
     if report.problems:
-        console.print("[bold]problems[/] (count, problem, example files):")
+        say("[bold]problems[/] (count, problem, example files):")
         for problem, n, examples in report.problems:
-            console.print(f"  {n:>5}  {problem}", highlight=False, soft_wrap=True)
-            for example in examples:
-                console.print(f"         {example}", highlight=False, soft_wrap=True)
+            say(f"  {n:>5}  {problem}" + "".join(f"\n         {example}" for example in examples))
 
 
 @dataset.command("synth")
 @click.argument("out_dir", type=click.Path(path_type=Path))
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--frames", type=int, default=50, show_default=True)
-@click.option("--size", "size", default="320x240", show_default=True, metavar="WxH")
-def dataset_synth(out_dir: Path, seed: int, frames: int, size: str) -> None:
+@stage_options(SynthOptions)
+def dataset_synth(out_dir: Path, **params) -> None:
     """Render a synthetic RGB-D room (7-Scenes layout) into OUT_DIR."""
-    import time
+    from .data.synthetic import SyntheticScene
 
-    from .data.synthetic import SceneConfig, SyntheticScene
-
-    width, height = _parse_size(size)
-    if frames < 2:
-        raise click.BadParameter("a scene needs at least 2 frames", param_hint="--frames")
-    start = time.perf_counter()
-    scene = SyntheticScene.generate(seed, SceneConfig(frames=frames, width=width, height=height))
-    with console.status(f"rendering {frames} frames at {width}x{height}"):
+    options, start = build(SynthOptions, params), time.perf_counter()
+    scene = SyntheticScene.generate(options.seed, options.scene_config())
+    with console.status(f"rendering {options.frames} frames at {options.size[0]}x{options.size[1]}"):
         scene.write(out_dir)
-    console.print(
-        f"wrote {frames} frames ({len(scene.boxes)} occluders, room "
-        f"{' x '.join(f'{v:.1f}' for v in scene.room)} m) to {out_dir} in {time.perf_counter() - start:.1f} s"
-    )
+    say(f"wrote {options.frames} frames ({len(scene.boxes)} occluders, room {' x '.join(f'{v:.1f}' for v in scene.room)} m) "
+        f"to {out_dir} in {time.perf_counter() - start:.1f} s")
 
 
 @dataset.command("check-poses")
 @click.argument("root", type=click.Path(path_type=Path))
 @click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path), help="Pairs to check (\"query reference\" per line).")
-@click.option("--queries", "queries_root", type=click.Path(path_type=Path), default=None, help="A separate query dataset (with poses).")
-@click.option("--output", required=True, type=click.Path(path_type=Path), callback=_output_file,
-              help="Report: one line per pair (query reference matches agreeing share verdict); pairs overlap --exclude reads it.")
-@click.option("--matcher", type=click.Choice(LOCAL_MATCHERS), default=PoseCheckOptions.matcher, show_default=True)
-@click.option("--max-keypoints", type=int, default=PoseCheckOptions.max_keypoints, show_default=True)
-@click.option("--tolerance", type=click.FloatRange(min=0, min_open=True), default=PoseCheckOptions.tolerance_px, show_default=True,
-              help="Pixels (at the images' resolution) within which a match agrees with the depth+pose warp.")
-@click.option("--min-matches", type=click.IntRange(min=1), default=PoseCheckOptions.min_matches, show_default=True,
-              help="Fewer matches with depth: the pair is untestable.")
-@click.option("--min-share", type=click.FloatRange(0, 1), default=PoseCheckOptions.min_agreeing_share, show_default=True,
-              help="Below this share of agreeing matches the pair is inconsistent.")
-def dataset_check_poses(root, pairs_path, queries_root, output, matcher, max_keypoints, tolerance, min_matches, min_share) -> None:
+@click.option("--queries", "queries_root", type=click.Path(path_type=Path), help="A separate query dataset (with poses).")
+@output_file("Report: one line per pair (query reference matches agreeing share verdict); pairs overlap --exclude reads it.",
+             required=True)
+@stage_options(PoseCheckOptions)
+def dataset_check_poses(root, pairs_path, queries_root, output, **params) -> None:
     """Check ROOT's ground truth: for each pair, the share of a local matcher's matches that agree with the
     depth+pose warp; pairs where too few agree are flagged inconsistent (drifting tracking, wrong depth)."""
-    from collections import Counter
-
-    from .pairs import read_pairs
     from .pose_check import INCONSISTENT, PoseChecker, write_checks
+    from .stores.pairs import read_pairs
 
     references = _load_dataset(root)
     queries = _load_dataset(queries_root) if queries_root else references
-    pair_list = read_pairs(pairs_path)
-    options = PoseCheckOptions(matcher, max_keypoints, tolerance, min_matches, min_share)
+    pair_list, options = read_pairs(pairs_path), build(PoseCheckOptions, params)
     checker = PoseChecker(queries, references, options)
 
     def report(result, pair, error):
         if error:
-            console.print(f"[yellow]skipped[/] {pair[0]} {pair[1]}: {error}", highlight=False)
+            say(f"[yellow]skipped[/] {pair[0]} {pair[1]}: {error}")
 
-    with console.status(f"checking {len(pair_list)} pairs with {matcher}"):
+    with console.status(f"checking {len(pair_list)} pairs with {options.matcher}"):
         checks = checker.check_all(pair_list, report)
     write_checks(output, checks)
     counts = Counter(c.verdict for c in checks)
-    console.print(f"{len(checks)} pairs checked ({', '.join(f'{n} {v}' for v, n in sorted(counts.items()))}); "
-                  f"report in {output}", highlight=False)
+    say(f"{len(checks)} pairs checked ({', '.join(f'{n} {v}' for v, n in sorted(counts.items()))}); report in {output}")
     if counts[INCONSISTENT]:
-        console.print(f"exclude the inconsistent ones with: pairs overlap ... --exclude {output}", highlight=False)
+        say(f"exclude the inconsistent ones with: pairs overlap ... --exclude {output}")
 
 
-# ---------------------------------------------------------------------------------------------
-# pairs
+# --- pairs ---------------------------------------------------------------------------------------
 
 
 @main.group()
@@ -305,273 +367,141 @@ def pairs() -> None:
     """Write a pairs file ("query reference" per line) for match and localize."""
 
 
-def _selection_options(f):
-    options = [
-        click.option("--dataset", "dataset_root", required=True, type=click.Path(path_type=Path),
-                     help="RGB-D dataset holding the references (and the queries unless --queries is given)."),
-        click.option("--queries", "queries_root", type=click.Path(path_type=Path), default=None,
-                     help="A separate query dataset (any layout)."),
-        click.option("--query-prefix", multiple=True, help="Keep queries whose name starts with this (repeatable)."),
-        click.option("--reference-prefix", multiple=True, help="Keep references whose name starts with this (repeatable)."),
-        click.option("--query-list", type=click.Path(path_type=Path), default=None, help="File of query names, one per line."),
-        click.option("--reference-list", type=click.Path(path_type=Path), default=None, help="File of reference names."),
-        click.option("--frame-step", type=click.IntRange(min=1), default=1, show_default=True,
-                     help="Keep every n-th selected query and reference (video frames next to each other overlap almost fully)."),
-        click.option("--output", required=True, type=click.Path(path_type=Path), callback=_output_file, help="Pairs file to write."),
-    ]
-    for option in reversed(options):
-        f = option(f)
-    return f
+def pair_command(name: str, *classes: type):
+    """A pairs command: --dataset (and --queries), the frame selection, ``classes``' options, --output."""
+
+    def decorate(function):
+        for option in reversed([
+            click.option("--dataset", "dataset_root", required=True, type=click.Path(path_type=Path),
+                         help="RGB-D dataset holding the references (and the queries unless --queries is given)."),
+            click.option("--queries", "queries_root", type=click.Path(path_type=Path), help="A separate query dataset (any layout)."),
+            stage_options(Selection, *classes),
+            output_file("Pairs file to write.", required=True),
+        ]):
+            function = option(function)
+        return pairs.command(name)(function)
+
+    return decorate
 
 
-def _read_name_list(path: Path | None) -> list[str] | None:
-    if path is None:
-        return None
-    if not path.is_file():
-        raise DatasetError(path, "missing name list")
-    return [line.split()[0] for line in path.read_text().splitlines() if line.strip() and not line.startswith("#")]
+def _selected_frames(params: dict):
+    """(query frames, reference frames, references) of a pairs command's --dataset, --queries and selection."""
+    from .pairs import select_frames
+
+    references = _load_dataset(params.pop("dataset_root"))
+    queries_root = params.pop("queries_root")
+    queries = _load_dataset(queries_root) if queries_root else references
+    return (*select_frames(references, queries, build(Selection, params)), queries_root is None and references)
 
 
-def _select_frames(dataset_root, queries_root, query_prefix, reference_prefix, query_list, reference_list, frame_step):
-    from .pairs import select_names
-
-    refs = _load_dataset(dataset_root)
-    qds = _load_dataset(queries_root) if queries_root else refs
-    qnames = select_names(qds.names, query_prefix, _read_name_list(query_list))
-    rnames = select_names(refs.names, reference_prefix, _read_name_list(reference_list))
-    if not qnames:
-        raise DatasetError(queries_root or dataset_root, "no query left after the prefix/list selection")
-    if not rnames:
-        raise DatasetError(dataset_root, "no reference left after the prefix/list selection")
-    return [qds[n] for n in qnames[::frame_step]], [refs[n] for n in rnames[::frame_step]]
-
-
-@pairs.command("exhaustive")
-@_selection_options
-def pairs_exhaustive(output, **selection) -> None:
+@pair_command("exhaustive")
+def pairs_exhaustive(output, **params) -> None:
     """Every selected query with every selected reference (no self-pairs)."""
-    from .pairs import exhaustive_pairs, write_pairs
+    from .pairs import exhaustive_pairs
+    from .stores.pairs import write_pairs
 
-    queries, refs = _select_frames(**selection)
-    result = exhaustive_pairs([q.name for q in queries], [r.name for r in refs])
-    write_pairs(output, result)
-    console.print(f"wrote {len(result)} pairs ({len(queries)} queries x {len(refs)} references) to {output}")
+    queries, refs, _ = _selected_frames(params)
+    write_pairs(output, result := exhaustive_pairs([q.name for q in queries], [r.name for r in refs]))
+    say(f"wrote {len(result)} pairs ({len(queries)} queries x {len(refs)} references) to {output}")
 
 
-@pairs.command("poses")
-@_selection_options
-@click.option("--top-k", type=click.IntRange(min=1), default=10, show_default=True)
-@click.option("--max-angle", type=float, default=60.0, show_default=True, help="Optical-axis angle limit (degrees).")
-def pairs_poses(output, top_k, max_angle, **selection) -> None:
+@pair_command("poses", PosePairsOptions)
+def pairs_poses(output, **params) -> None:
     """For queries with a pose prior: the nearest references by camera centre within an axis-angle limit."""
-    from .pairs import pose_pairs, write_pairs
+    from .pairs import pose_pairs
+    from .stores.pairs import write_pairs
 
-    queries, refs = _select_frames(**selection)
-    result = pose_pairs(queries, refs, top_k, max_angle)
-    write_pairs(output, result)
-    console.print(f"wrote {len(result)} pairs for {len(queries)} queries to {output}")
+    queries, refs, _ = _selected_frames(params)
+    options = build(PosePairsOptions, params)
+    write_pairs(output, result := pose_pairs(queries, refs, options.top_k, options.max_angle))
+    say(f"wrote {len(result)} pairs for {len(queries)} queries to {output}")
 
 
-@pairs.command("retrieval")
-@_selection_options
-@click.option("--top-k", type=click.IntRange(min=1), default=5, show_default=True)
-@click.option("--clusters", type=click.IntRange(min=1), default=64, show_default=True, help="VLAD codebook size (fitted on the references).")
-@click.option("--cache", type=click.Path(path_type=Path), default=None, help="HDF5 cache of codebook and global descriptors.")
-@click.option("--seed", type=int, default=0, show_default=True)
-def pairs_retrieval(output, top_k, clusters, cache, seed, **selection) -> None:
+@pair_command("retrieval", RetrievalOptions)
+def pairs_retrieval(output, **params) -> None:
     """Top-k references per query by VLAD over RootSIFT (no downloaded weights)."""
-    from .pairs import write_pairs
     from .retrieval import retrieval_pairs
+    from .stores.pairs import write_pairs
 
-    queries, refs = _select_frames(**selection)
+    queries, refs, _ = _selected_frames(params)
+    o = build(RetrievalOptions, params)
     with console.status(f"describing {len(refs)} references and {len(queries)} queries"):
-        result = retrieval_pairs(queries, refs, top_k, clusters, cache, seed)
-    write_pairs(output, result)
-    console.print(f"wrote {len(result)} pairs ({top_k} per query) to {output}")
+        write_pairs(output, result := retrieval_pairs(queries, refs, o.top_k, o.clusters, o.cache, o.seed))
+    say(f"wrote {len(result)} pairs ({o.top_k} per query) to {output}")
 
 
 OVERLAP_WARN_PAIRS = 1_000_000
 
 
-@pairs.command("overlap")
-@_selection_options
-@click.option("--total", type=click.IntRange(min=1), default=2500, show_default=True, help="Pairs to sample (each query used once).")
-@click.option("--bins", default=",".join(str(b) for b in (0.02, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)), show_default=True,
-              help="Overlap bin edges.")
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--exclude", type=click.Path(path_type=Path), default=None,
-              help="Pairs never to sample: a dataset check-poses report (its inconsistent pairs) or a pairs file.")
-@click.option("--max-frame-gap", type=click.IntRange(min=1), default=None,
-              help="Only pairs at most this many frames apart in the dataset's order (a sequence whose tracking drifts on revisits).")
-def pairs_overlap(output, total, bins, seed, exclude, max_frame_gap, **selection) -> None:
+@pair_command("overlap", OverlapPairsOptions)
+def pairs_overlap(output, **params) -> None:
     """An evaluation set sampled near-uniformly over ground-truth overlap bins; overlaps go to OUTPUT.overlap."""
     import numpy as np
 
     from .naming import overlap_path
-    from .pairs import overlap_bin_pairs, write_pairs
+    from .pairs import overlap_bin_pairs, overlap_frame_step, pairs_beyond_frame_gap
+    from .pose_check import read_flagged
+    from .stores.pairs import write_pairs
+    from .tables import overlap_table
 
-    edges = [float(b) for b in bins.split(",")]
-    if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])):
-        raise click.BadParameter("bin edges must be increasing, at least two", param_hint="--bins")
-    queries, refs = _select_frames(**selection)
-    excluded = set()
-    if exclude is not None:
-        from .pose_check import read_flagged
-
-        excluded = read_flagged(exclude)
-        console.print(f"excluding the {len(excluded)} pairs flagged in {exclude}", highlight=False)
-    if max_frame_gap is not None:
-        if selection["queries_root"] is not None:
+    frame_step = params["frame_step"]
+    queries, refs, sequence = _selected_frames(params)
+    o = build(OverlapPairsOptions, params)
+    excluded = read_flagged(o.exclude) if o.exclude else set()
+    if o.exclude:
+        say(f"excluding the {len(excluded)} pairs flagged in {o.exclude}")
+    if o.max_frame_gap is not None:
+        if not sequence:
             raise click.UsageError("--max-frame-gap needs queries and references from one sequence (no --queries)")
-        position = {n: i for i, n in enumerate(_load_dataset(selection["dataset_root"]).names)}
-        excluded |= {(q.name, r.name) for q in queries for r in refs if abs(position[q.name] - position[r.name]) > max_frame_gap}
+        excluded |= pairs_beyond_frame_gap(sequence, queries, refs, o.max_frame_gap)
     if len(queries) * len(refs) > OVERLAP_WARN_PAIRS:
-        from .pairs import overlap_frame_step
-
         extra = overlap_frame_step(max(len(queries), len(refs)))
-        fewer = -(-len(queries) // extra) * -(-len(refs) // extra)
-        console.print(f"[yellow]warning:[/] scoring {len(queries)} x {len(refs)} pairs takes a while (about 2,000 pairs/s "
-                      f"on 2 cores); --frame-step {extra * selection['frame_step']} would score {fewer}", highlight=False)
+        say(f"[yellow]warning:[/] scoring {len(queries)} x {len(refs)} pairs takes a while (about 2,000 pairs/s on 2 cores); "
+            f"--frame-step {extra * frame_step} would score {-(-len(queries) // extra) * -(-len(refs) // extra)}")
     with console.status(f"scoring the overlap of {len(queries)} x {len(refs)} pairs"):
-        result, overlaps = overlap_bin_pairs(queries, refs, total, edges, seed, exclude=excluded)
+        result, overlaps = overlap_bin_pairs(queries, refs, o.total, o.bins, o.seed, exclude=excluded)
     write_pairs(output, result, overlaps)
-    counts, _ = np.histogram(overlaps, edges)
-    console.print(f"wrote {len(result)} pairs to {output} (their overlaps to {overlap_path(output)})", highlight=False)
-    table = Table()
-    table.add_column("overlap")
-    table.add_column("pairs", justify="right")
-    for lo, hi, n in zip(edges[:-1], edges[1:], counts):
-        table.add_row(f"{lo:.2f}-{hi:.2f}", str(int(n)))
-    console.print(table)
-    if len(result) < total:
-        console.print(f"[yellow]warning:[/] only {len(result)} of {total} pairs: the dataset has too few queries "
-                      "with pairs in these bins (each query is used once)", highlight=False)
+    say(f"wrote {len(result)} pairs to {output} (their overlaps to {overlap_path(output)})")
+    console.print(overlap_table(o.bins, np.histogram(overlaps, o.bins)[0]))
+    if len(result) < o.total:
+        say(f"[yellow]warning:[/] only {len(result)} of {o.total} pairs: the dataset has too few queries with pairs in "
+            "these bins (each query is used once)")
 
 
-# ---------------------------------------------------------------------------------------------
-# match
+# --- match, import, localize, evaluate -----------------------------------------------------------
 
 
-def _executor_options(f):
-    """--executor/--workers/--address/--max-attempts, shared by match and localize."""
-    options = [
-        click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
-                     help="local: this process; ray: Ray workers (pip install 'neurhal-loc[distributed]')."),
-        click.option("--workers", type=int, default=2, show_default=True,
-                     help="Ray workers (each loads the model once); a local Ray runtime gets this many CPUs."),
-        click.option("--address", default=None, help="Ray: an existing cluster ('auto' or HOST:PORT) instead of a local one."),
-        click.option("--max-attempts", type=int, default=3, show_default=True,
-                     help="Attempts per item when a worker dies or errors unexpectedly (bad input is not retried)."),
-    ]
-    for option in reversed(options):
-        f = option(f)
-    return f
-
-
-def _executor(executor: str, workers: int, address: str | None, max_attempts: int):
-    from .execution import ExecutorOptions
-
-    if address and executor != "ray":
-        raise click.UsageError("--address needs --executor ray")
-    try:
-        return ExecutorOptions(executor, workers, address, max_attempts)
-    except ValueError as err:
-        raise click.UsageError(str(err)) from None
-
-
-@main.command("match")
-@click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), default=None,
-              help="RGB-D dataset holding references and queries.")
-@click.option("--references", "references_root", type=click.Path(path_type=Path), default=None, help="RGB-D reference dataset.")
-@click.option("--queries", "queries_root", type=click.Path(path_type=Path), default=None,
-              help="Query images: a dataset, or a folder of images with --query-intrinsics.")
-@click.option("--query-intrinsics", type=click.Path(path_type=Path), default=None,
-              help="hloc-style list 'name MODEL w h params...' for --queries.")
-@click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path))
-@click.option("--output", required=True, type=click.Path(path_type=Path), callback=_output_file, help="maps.h5 store (resumed if it exists).")
-@click.option("--weights", type=click.Path(path_type=Path), default=None, help="Checkpoint (default: the shipped weights).")
-@click.option("--resize", default=None, metavar="WxH", help="Network input size (default: training height at the images' aspect).")
-@click.option("--grid-cell", type=click.IntRange(min=1), default=8, show_default=True,
-              help="Keypoint grid cell at the network size (pixels).")
-@click.option("--max-cells", type=click.IntRange(min=1), default=256, show_default=True, help="Map cells kept per keypoint.")
-@click.option("--device", default="cpu", show_default=True, callback=lambda ctx, param, value: _check_device(value),
-              help="cpu, cuda or cuda:N.")
-@click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True,
-              help="NeurHal: auto is bfloat16 autocast where the device runs it natively (CPUs with AMX or AVX512-BF16, "
-                   "recent GPUs; 1.4x faster on an AMX CPU), else float32.")
-@click.option("--method", type=click.Choice(["neurhal", *LOCAL_MATCHERS]), default="neurhal", show_default=True,
-              help="neurhal: maps.h5; a local matcher: hloc-layout matches.h5 (+ features.h5).")
-@click.option("--features", type=click.Path(path_type=Path), default=None,
-              help="Local matchers: features.h5 (default: OUTPUT-features.h5 beside it).")
-@click.option("--max-keypoints", type=click.IntRange(min=1), default=2048, show_default=True,
-              help="Local matchers: keypoint budget.")
-@_executor_options
-@click.option("--sharded", is_flag=True,
-              help="NeurHal with --executor ray: each worker writes its own shard (OUTPUT.shards/), read with OUTPUT "
-                   "as one store; 'maps merge OUTPUT' makes one file.")
-def match_command(dataset_root, references_root, queries_root, query_intrinsics, pairs_path, output, weights, resize,
-                  grid_cell, max_cells, device, precision, method, features, max_keypoints, executor, workers, address,
-                  max_attempts, sharded) -> None:
-    """NeurHal correspondence maps (maps.h5), or local-feature matches (matches.h5), for every pair."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    from .match import match_pairs
-    from .pairs import read_pairs
-
-    run_on = _executor(executor, workers, address, max_attempts)
-    references, queries = _reference_and_query_sets(dataset_root, references_root, queries_root, query_intrinsics)
-    pairs = read_pairs(pairs_path)
-    columns = [TextColumn("[bold]match"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
-               TimeElapsedColumn(), TimeRemainingColumn()]
-    with Progress(*columns, console=console) as bar:
-        task = bar.add_task("match", total=len(pairs), rate="")
-        started = time.perf_counter()
-
-        def progress(done: int, total: int) -> None:
-            bar.update(task, completed=done, rate=f"{done / max(time.perf_counter() - started, 1e-9):.2f} pairs/s")
-
-        size = _parse_size(resize) if resize else None
-        if method == "neurhal":
-            console.print(f"NeurHal on {device} in {resolve_precision(precision, device)} (--precision {precision})",
-                          highlight=False)
-            summary = match_pairs(references, queries, pairs, output, weights, size, grid_cell, max_cells, device, progress,
-                                  run_on, sharded, precision)
-        else:
-            if sharded:
-                raise click.UsageError("--sharded is for --method neurhal")
-            from .match import match_pairs_local
-            from .matchers import MatcherSpec
-
-            summary = match_pairs_local(references, queries, pairs, output, MatcherSpec(method, max_keypoints), features,
-                                        size, progress, run_on)
-    retried = f", {summary.retried} retried" if summary.retried else ""
-    console.print(f"{summary.done} pairs matched, {summary.skipped} already in {output}, {len(summary.failed)} failed"
-                  f"{retried} ({summary.seconds:.1f} s)", highlight=False)
+def _print_failures(summary, output: Path, noun: str) -> None:
     for reason, n in summary.failure_reasons():
-        console.print(f"  [yellow]failed[/] {n}x: {reason}", highlight=False)
+        say(f"  [yellow]failed[/] {n}x: {reason}")
     if summary.failed:
         from .naming import failures_path
 
-        console.print(f"failed pairs and reasons: {failures_path(output)} (rerun the command to retry them)", highlight=False)
+        say(f"failed {noun} and reasons: {failures_path(output)} (rerun the command to retry them)")
 
 
-def _reference_and_query_sets(dataset_root, references_root, queries_root, query_intrinsics):
-    from .data import load_queries
+@main.command("match")
+@input_sets
+@output_file("maps.h5 (NeurHal) or matches.h5 (a local matcher); resumed if it exists.", required=True)
+@stage_options(MatchOptions, ExecutorOptions)
+def match_command(output, **params) -> None:
+    """NeurHal correspondence maps (maps.h5), or local-feature matches (matches.h5), for every pair."""
+    from .match import match
+    from .model.precision import resolve_precision
 
-    if dataset_root is not None:
-        if references_root or queries_root:
-            raise click.UsageError("use either --dataset or --references/--queries")
-        ds = _load_dataset(dataset_root)
-        return ds, ds
-    if references_root is None or queries_root is None:
-        raise click.UsageError("give --dataset, or both --references and --queries")
-    references = _load_dataset(references_root)
-    queries = load_queries(queries_root, query_intrinsics) if query_intrinsics else _load_dataset(queries_root)
-    return references, queries
-
-
-# ---------------------------------------------------------------------------------------------
-# import
+    references, queries, pair_list = _load_inputs(params)
+    options, executor = build(MatchOptions, params), build(ExecutorOptions, params)
+    if options.method == "neurhal":
+        say(f"NeurHal on {options.device} in {resolve_precision(options.precision, options.device)} (--precision {options.precision})")
+    bar, update = _progress("match", len(pair_list))
+    started = time.perf_counter()
+    with bar:
+        summary = match(references, queries, pair_list, output, options, executor, lambda done, total: update(
+            done, total, f"{done / max(time.perf_counter() - started, 1e-9):.2f} pairs/s"))
+    retried = f", {summary.retried} retried" if summary.retried else ""
+    say(f"{summary.done} pairs matched, {summary.skipped} already in {output}, {len(summary.failed)} failed{retried} "
+        f"({summary.seconds:.1f} s)")
+    _print_failures(summary, output, "pairs")
 
 
 @main.group("import")
@@ -579,229 +509,121 @@ def import_group() -> None:
     """Turn other tools' matches into matches.h5 (hloc layout) for our pairs."""
 
 
-def _import_options(f):
-    options = [
-        click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), default=None),
-        click.option("--references", "references_root", type=click.Path(path_type=Path), default=None),
-        click.option("--queries", "queries_root", type=click.Path(path_type=Path), default=None),
-        click.option("--query-intrinsics", type=click.Path(path_type=Path), default=None),
-        click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path)),
-        click.option("--output", required=True, type=click.Path(path_type=Path), callback=_output_file, help="matches.h5 to write."),
-        click.option("--features", type=click.Path(path_type=Path), default=None, help="features.h5 (default: OUTPUT-features.h5)."),
-    ]
-    for option in reversed(options):
-        f = option(f)
-    return f
+def import_command(name: str, *extra):
+    def decorate(function):
+        for option in reversed([*extra, input_sets, output_file("matches.h5 to write.", required=True),
+                                click.option("--features", type=click.Path(path_type=Path), help="features.h5 (default: OUTPUT-features.h5).")]):
+            function = option(function)
+        return import_group.command(name)(function)
+
+    return decorate
 
 
-def _run_import(fn, source_args, dataset_root, references_root, queries_root, query_intrinsics, pairs_path, output, features, **kw):
+def _run_import(fn, source_args, output, features, params, **kw):
     from .naming import features_path_for
-    from .pairs import read_pairs
 
-    references, queries = _reference_and_query_sets(dataset_root, references_root, queries_root, query_intrinsics)
-    report = fn(*source_args, read_pairs(pairs_path), references, queries, output, features or features_path_for(output), **kw)
+    references, queries, pair_list = _load_inputs(params)
+    report = fn(*source_args, pair_list, references, queries, output, features or features_path_for(output), **kw)
     for i, line in enumerate(report.lines()):
-        console.print(("" if i == 0 else "[yellow]warning:[/] ") + line, highlight=False, soft_wrap=True)
+        say(("" if i == 0 else "[yellow]warning:[/] ") + line)
 
 
-@import_group.command("superglue")
-@click.argument("npz_dir", type=click.Path(path_type=Path))
-@_import_options
-@click.option("--resize", default="640x480", show_default=True, metavar="WxH",
-              help="The size match_pairs.py resized images to ('none' if it did not).")
-def import_superglue_cmd(npz_dir, resize, **kw) -> None:
+@import_command("superglue", click.argument("npz_dir", type=click.Path(path_type=Path)),
+                click.option("--resize", type=SIZE, default=SUPERGLUE_RESIZE, show_default=True,
+                             help="The size match_pairs.py resized images to ('none' if it did not)."))
+def import_superglue_cmd(npz_dir, resize, output, features, **params) -> None:
     """SuperPoint+SuperGlue match_pairs.py outputs (<stem0>_<stem1>_matches.npz) in NPZ_DIR."""
     from .importers import import_superglue
 
-    size = None if resize.lower() == "none" else _parse_size(resize)
-    _run_import(import_superglue, (npz_dir,), resize=size, **kw)
+    _run_import(import_superglue, (npz_dir,), output, features, params, resize=resize)
 
 
-@import_group.command("loftr")
-@click.argument("npy_path", type=click.Path(path_type=Path))
-@_import_options
-@click.option("--resize", default=None, metavar="WxH", help="The size LoFTR saw the images at (default: their own).")
-def import_loftr_cmd(npy_path, resize, **kw) -> None:
+@import_command("loftr", click.argument("npy_path", type=click.Path(path_type=Path)),
+                click.option("--resize", type=SIZE, help="The size LoFTR saw the images at (default: their own)."))
+def import_loftr_cmd(npy_path, resize, output, features, **params) -> None:
     """A LoFTR dump (LoFTR_pred_eval.npy from test.py --dump_dir)."""
     from .importers import import_loftr
 
-    _run_import(import_loftr, (npy_path,), resize=_parse_size(resize) if resize else None, **kw)
+    _run_import(import_loftr, (npy_path,), output, features, params, resize=resize)
 
 
-@import_group.command("hloc")
-@click.option("--hloc-features", required=True, type=click.Path(path_type=Path))
-@click.option("--hloc-matches", required=True, type=click.Path(path_type=Path))
-@_import_options
-def import_hloc_cmd(hloc_features, hloc_matches, **kw) -> None:
+@import_command("hloc", click.option("--hloc-features", required=True, type=click.Path(path_type=Path)),
+                click.option("--hloc-matches", required=True, type=click.Path(path_type=Path)))
+def import_hloc_cmd(hloc_features, hloc_matches, output, features, **params) -> None:
     """hloc's own features.h5 + matches.h5."""
     from .importers import import_hloc
 
-    _run_import(import_hloc, (hloc_features, hloc_matches), **kw)
-
-
-# ---------------------------------------------------------------------------------------------
-# localize
+    _run_import(import_hloc, (hloc_features, hloc_matches), output, features, params)
 
 
 @main.command("localize")
-@click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), default=None)
-@click.option("--references", "references_root", type=click.Path(path_type=Path), default=None)
-@click.option("--queries", "queries_root", type=click.Path(path_type=Path), default=None)
-@click.option("--query-intrinsics", type=click.Path(path_type=Path), default=None)
-@click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path))
-@click.option("--maps", "maps_path", type=click.Path(path_type=Path), default=None, help="maps.h5 from match.")
-@click.option("--matches", "matches_path", type=click.Path(path_type=Path), default=None,
-              help="Local-feature matches.h5 (hloc layout): alone for lo-ransac; with or without --maps for nre and auto.")
-@click.option("--features", "features_path", type=click.Path(path_type=Path), default=None,
-              help="features.h5 of --matches (default: MATCHES-features.h5).")
-@click.option("--estimator", type=click.Choice(list(ESTIMATORS)), default="nre", show_default=True,
-              help="nre: NRE over --maps and/or --matches; auto: LO-RANSAC on --matches when confident, else NRE over "
-                   "both; lo-ransac: on --matches, or on the maps' argmax; identity: the first reference's pose.")
-@click.option("--fallback", type=click.Choice(list(FALLBACKS)), default="none", show_default=True,
-              help="reference-pose: a query that fails gets its first reference's pose, marked prior in its record "
-                   "(evaluate scores it apart).")
-@click.option("--output", required=True, type=click.Path(path_type=Path), callback=_output_file, help="results.txt (records in results.txt.jsonl).")
-@click.option("--iterations", type=click.IntRange(min=1), default=5000, show_default=True, help="NRE: P3P-MSAC iterations.")
-@click.option("--min-support", type=click.IntRange(min=0), default=12, show_default=True, help="NRE: fewer supporting keypoints is a failure.")
-@click.option("--min-support-fraction", type=click.FloatRange(0.0, 1.0), default=None,
-              help="NRE: a smaller share of supporting keypoints is a failure (0 keeps every pose; default: the value "
-                   "calibrated on the weights, else 0.3).")
-@click.option("--ransac-start/--no-ransac-start", default=False, show_default=True,
-              help="NRE: also refine from the LO-RANSAC pose on the maps' argmax; the lower NRE wins.")
-@click.option("--ransac-threshold", type=click.FloatRange(min=0.0, min_open=True), default=None,
-              help="LO-RANSAC max error (px); default 12 px on --matches, 1.5 map cells on NeurHal's argmax.")
-@click.option("--min-inliers", type=click.IntRange(min=3), default=12, show_default=True, help="LO-RANSAC: fewer inliers is a failure.")
-@click.option("--min-inlier-ratio", type=click.FloatRange(0.0, 1.0), default=None,
-              help="LO-RANSAC: a smaller share of inliers is a failure (default on NeurHal's argmax: the value calibrated "
-                   "on the weights, else 0.2; none on --matches).")
-@click.option("--match-sigma-px", type=click.FloatRange(min=0.0, min_open=True), default=DEFAULT_MATCH_SIGMA_PX, show_default=True,
-              help="NRE with --matches: a match's noise, the sigma of its Gaussian map (measured on XFeat).")
-@click.option("--map-weight", type=click.FloatRange(min=0.0), default=DEFAULT_MAP_WEIGHT, show_default=True,
-              help="NRE with --matches: the maps' NLL is scaled by this beside the matches'.")
-@click.option("--min-match-support", type=click.IntRange(min=1), default=DEFAULT_MIN_MATCH_SUPPORT, show_default=True,
-              help="NRE with --matches: this many supporting matches pass the support test alone (with fewer, "
-                   "supporting keypoints make up the rest).")
-@click.option("--auto-min-inliers", type=click.IntRange(min=3), default=DEFAULT_AUTO_MIN_INLIERS, show_default=True,
-              help="auto: the matches' LO-RANSAC pose is confident with this many inliers.")
-@click.option("--auto-joint-refinement/--no-auto-joint-refinement", default=False, show_default=True,
-              help="auto: refine a confident pose jointly with the maps (kept only where the matches fit it no worse).")
-@click.option("--seed", type=int, default=0, show_default=True)
-@_executor_options
-def localize_command(dataset_root, references_root, queries_root, query_intrinsics, pairs_path, maps_path, matches_path,
-                     features_path, estimator, output, iterations, min_support, min_support_fraction, ransac_start,
-                     ransac_threshold, min_inliers, min_inlier_ratio, fallback, match_sigma_px, map_weight,
-                     min_match_support, auto_min_inliers, auto_joint_refinement, seed, executor, workers, address, max_attempts) -> None:
+@input_sets
+@output_file("results.txt (records in results.txt.jsonl).", required=True)
+@stage_options(LocalizeOptions, ExecutorOptions)
+def localize_command(output, **params) -> None:
     """Estimate each query's pose; resumes an interrupted run."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from .localize import localize
 
-    from .localize import LocalizeOptions, localize_queries
-    from .pairs import read_pairs
-
-    run_on = _executor(executor, workers, address, max_attempts)
-    references, queries = _reference_and_query_sets(dataset_root, references_root, queries_root, query_intrinsics)
-    pairs = read_pairs(pairs_path)
-    options = LocalizeOptions(estimator, iterations, min_support=min_support, min_support_fraction=min_support_fraction,
-                              ransac_max_error_px=ransac_threshold, ransac_min_inliers=min_inliers,
-                              ransac_min_inlier_ratio=min_inlier_ratio, seed=seed, ransac_start=ransac_start,
-                              matches=matches_path, features=features_path, fallback=fallback,
-                              match_sigma_px=match_sigma_px, map_weight=map_weight, min_match_support=min_match_support,
-                              auto_min_inliers=auto_min_inliers, auto_joint_refinement=auto_joint_refinement)
-    with Progress(TextColumn(f"[bold]localize ({estimator})"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=console) as bar:
-        task = bar.add_task("localize", total=None)
-        summary = localize_queries(references, queries, pairs, output, maps_path, options,
-                                   lambda done, total: bar.update(task, completed=done, total=total), run_on)
+    references, queries, pair_list = _load_inputs(params)
+    options, executor = build(LocalizeOptions, params), build(ExecutorOptions, params)
+    bar, update = _progress(f"localize ({options.estimator})", None)
+    with bar:
+        summary = localize(references, queries, pair_list, output, options, executor, update)
     priors = f" ({summary.priors} given their reference's pose)" if summary.priors else ""
-    console.print(f"{summary.localized} queries localized, {len(summary.failed)} failed{priors}, {summary.skipped} already "
-                  f"in {output} ({summary.seconds:.1f} s)", highlight=False)
-    from collections import Counter
-
+    say(f"{summary.localized} queries localized, {len(summary.failed)} failed{priors}, {summary.skipped} already in {output} "
+        f"({summary.seconds:.1f} s)")
     for reason, n in Counter(summary.failed.values()).most_common(5):
-        console.print(f"  [yellow]failed[/] {n}x: {reason}", highlight=False)
+        say(f"  [yellow]failed[/] {n}x: {reason}")
 
 
-# ---------------------------------------------------------------------------------------------
-# evaluate
-
-
-@main.command("evaluate")
-@click.option("--dataset", "dataset_root", required=True, type=click.Path(path_type=Path), help="Dataset with ground-truth poses.")
-@click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path))
-@click.option("--results", "results", multiple=True, required=True, metavar="NAME=results.txt",
-              help="A method's results (repeatable).")
-@click.option("--maps", "maps_path", type=click.Path(path_type=Path), default=None,
-              help="maps.h5: also the per-task correspondence-map metrics (the paper's Fig. 3).")
-@click.option("--matches", "matches", multiple=True, metavar="NAME=matches.h5",
-              help="A local matcher's matches (features in MATCHES-features.h5): also its per-task correspondence "
-                   "metrics beside the maps' (repeatable).")
-@click.option("--output-dir", required=True, type=click.Path(path_type=Path), callback=_output_folder,
-              help="Report folder (created if missing).")
-def evaluate_command(dataset_root, pairs_path, results, maps_path, matches, output_dir) -> None:
-    """Recall of correct poses by overlap, median errors and the worst-25% analysis, methods side by side."""
-    from .evaluation import run_evaluation
-    from .match import features_path_for
-    from .pairs import read_pairs
-
-    named = _named_paths(results, "--results", "results.txt")
-    matchers = {name: (path, features_path_for(path)) for name, path in _named_paths(matches, "--matches", "matches.h5").items()}
-    for path, features in matchers.values():
-        for needed in (path, features):
-            if not needed.is_file():
-                raise DatasetError(needed, "missing (given by --matches)")
-    metrics = run_evaluation(_load_dataset(dataset_root), read_pairs(pairs_path), pairs_path, named, output_dir, maps_path,
-                             matchers)
-    _print_metrics(metrics)
-    console.print(f"report: {Path(output_dir) / 'report.md'}", highlight=False)
-
-
-def _named_paths(items: tuple[str, ...], option: str, example: str) -> dict[str, Path]:
+def _named_paths(ctx, param, items: tuple[str, ...]) -> dict[str, Path]:
     named = {}
     for item in items:
         if "=" not in item:
-            raise click.BadParameter(f"expected NAME={example}, got {item!r}", param_hint=option)
+            raise click.BadParameter(f"expected NAME={param.metavar.split('=')[1]}, got {item!r}")
         name, path = item.split("=", 1)
         named[name] = Path(path)
     return named
 
 
-def _print_metrics(metrics: dict) -> None:
-    from .evaluation import THRESHOLDS, threshold_name
+@main.command("evaluate")
+@click.option("--dataset", "dataset_root", required=True, type=click.Path(path_type=Path), help="Dataset with ground-truth poses.")
+@click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path))
+@click.option("--results", multiple=True, required=True, metavar="NAME=results.txt", callback=_named_paths,
+              help="A method's results (repeatable).")
+@click.option("--maps", type=click.Path(path_type=Path), help="maps.h5: also the per-task correspondence-map metrics (the paper's Fig. 3).")
+@click.option("--matches", multiple=True, metavar="NAME=matches.h5", callback=_named_paths,
+              help="A local matcher's matches (features in MATCHES-features.h5): also its per-task correspondence "
+                   "metrics beside the maps' (repeatable).")
+@output_dir("Report folder (created if missing).", required=True)
+def evaluate_command(dataset_root, pairs_path, results, maps, matches, output_dir) -> None:
+    """Recall of correct poses by overlap, median errors and the worst-25% analysis, methods side by side."""
+    from .evaluation import EvaluateOptions, evaluate
+    from .tables import metrics_table
 
-    table = Table(title="correct poses (all pairs)", title_justify="left")
-    table.add_column("method", no_wrap=True)
-    table.add_column("posed", justify="right", no_wrap=True)
-    for t in THRESHOLDS:
-        table.add_column(f"{t[0]:g}m {t[1]:g}°", justify="right", no_wrap=True)
-    for m, e in metrics["methods"].items():
-        table.add_row(m, f"{e['localized']}/{e['queries']}", *(f"{e[threshold_name(t)]['recall_all']:.1f}%" for t in THRESHOLDS))
-    console.print(table)
+    metrics = evaluate(_load_dataset(dataset_root), pairs_path, results, output_dir, EvaluateOptions(maps, matches))
+    console.print(metrics_table(metrics))
+    say(f"report: {Path(output_dir) / 'report.md'}")
 
 
-# ---------------------------------------------------------------------------------------------
-# demo and maps show
+# --- demo, maps, train, model --------------------------------------------------------------------
 
 
 @main.command("demo")
-@click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), default=None,
-              help="Your RGB-D dataset (default: a synthetic scene rendered on the spot).")
-@click.option("--output", type=click.Path(path_type=Path), default=Path("neurhal-demo"), show_default=True,
-              callback=_output_folder, help="Demo folder (created if missing).")
-@click.option("--weights", type=click.Path(path_type=Path), default=None, help="Checkpoint (default: the shipped weights).")
-@click.option("--pairs", "n_pairs", type=click.IntRange(min=1), default=30, show_default=True)
-@click.option("--frames", type=click.IntRange(min=2), default=40, show_default=True, help="Synthetic scene frames.")
-@click.option("--size", default="320x240", show_default=True, metavar="WxH", help="Synthetic scene resolution.")
-def demo_command(dataset_root, output, weights, n_pairs, frames, size) -> None:
+@click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), help="Your RGB-D dataset (default: a synthetic scene rendered on the spot).")
+@output_dir("Demo folder (created if missing).", flag="--output", default=Path("neurhal-demo"), show_default=True)
+@click.option("--weights", type=click.Path(path_type=Path), help="Checkpoint (default: the shipped weights).")
+@stage_options(DemoConfig)
+def demo_command(dataset_root, output, weights, **params) -> None:
     """Every stage on a synthetic scene: NeurHal (NRE, LO-RANSAC) against SIFT and the identity pose."""
-    from .demo import DemoConfig, run_demo
+    from .demo import run_demo
+    from .tables import metrics_table
 
-    config = DemoConfig(frames=frames, size=_parse_size(size), pairs=n_pairs)
-    started = time.perf_counter()
-    layout, intrinsics = _dataset_options()
-    result = run_demo(output, dataset_root, weights, config, say=lambda m: console.print(f"[bold cyan]>[/] {m}", highlight=False),
+    started, layout, intrinsics = time.perf_counter(), *_given_dataset_options()
+    result = run_demo(output, dataset_root, weights, build(DemoConfig, params), say=lambda m: say(f"[bold cyan]>[/] {m}"),
                       layout=layout, intrinsics=intrinsics)
-    _print_metrics(result["metrics"])
-    console.print(f"report: {result['report']}\nqualitative figure: {result['figure']}\n"
-                  f"({time.perf_counter() - started:.0f} s)", highlight=False)
+    console.print(metrics_table(result["metrics"]))
+    say(f"report: {result['report']}\nqualitative figure: {result['figure']}\n({time.perf_counter() - started:.0f} s)")
 
 
 @main.group("maps")
@@ -814,9 +636,9 @@ def maps_group() -> None:
 @click.argument("query")
 @click.argument("reference")
 @click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), required=True)
-@click.option("--queries", "queries_root", type=click.Path(path_type=Path), default=None)
-@click.option("--keypoints", default=None, help="Comma-separated keypoint indices (default: three peaked ones).")
-@click.option("--output", type=click.Path(path_type=Path), callback=_output_file, default=Path("pair.png"), show_default=True)
+@click.option("--queries", "queries_root", type=click.Path(path_type=Path))
+@click.option("--keypoints", help="Comma-separated keypoint indices (default: three peaked ones).")
+@output_file("PNG to write.", default=Path("pair.png"), show_default=True)
 def maps_show(maps_path, query, reference, dataset_root, queries_root, keypoints, output) -> None:
     """Render the qualitative figure of pair QUERY REFERENCE (PNG)."""
     from .plots import pair_figure
@@ -826,8 +648,7 @@ def maps_show(maps_path, query, reference, dataset_root, queries_root, keypoints
     qds = _load_dataset(queries_root) if queries_root else refs
     with MapsReader(maps_path) as reader:
         pm = reader.read(query, reference)
-    picks = [int(k) for k in keypoints.split(",")] if keypoints else None
-    console.print(f"wrote {pair_figure(pm, refs[reference], qds[query], output, picks)}")
+    say(f"wrote {pair_figure(pm, refs[reference], qds[query], output, [int(k) for k in keypoints.split(',')] if keypoints else None)}")
 
 
 @maps_group.command("merge")
@@ -837,40 +658,27 @@ def maps_merge(maps_path) -> None:
     from .stores.maps import merge_shards
 
     copied, removed = merge_shards(maps_path)
-    console.print(f"{copied} pairs copied from {removed} shard files into {maps_path}", highlight=False)
-
-
-# ---------------------------------------------------------------------------------------------
-# train and model
+    say(f"{copied} pairs copied from {removed} shard files into {maps_path}")
 
 
 @main.command("train")
 @click.option("--config", "config_path", required=True, type=click.Path(path_type=Path), help="Training config (.toml or .yaml).")
-@click.option("--output", required=True, type=click.Path(path_type=Path), callback=_output_folder,
-              help="Run folder: checkpoints, logs, cache.")
+@output_dir("Run folder: checkpoints, logs, cache.", flag="--output", required=True)
 @click.option("--resume", is_flag=True, help="Continue the run in --output from its last checkpoint.")
 def train_command(config_path: Path, output: Path, resume: bool) -> None:
-    """Train NeurHal from random initialisation with the NRE loss."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
+    """Train NeurHal with the NRE loss (from random initialisation, or the config's init_from)."""
+    from .model.precision import resolve_precision
     from .train.config import load_config
     from .train.loop import resolve_device, train
 
     config = load_config(config_path)
     device = resolve_device(config.device)
-    console.print(f"training on {device} in {resolve_precision(config.precision, device)} (precision {config.precision!r})",
-                  highlight=False)
-    columns = [TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-               TimeRemainingColumn()]
-    with Progress(*columns, console=console, transient=False) as bar:
-        task = bar.add_task("train", total=config.optim.epochs * config.optim.steps_per_epoch, info="preparing data")
-
-        def progress(row: dict) -> None:
-            info = f"epoch {row['epoch']:.2f}  loss {row['loss']:.3f}  lr {row['lr']:.2e}  {1 / max(row['seconds'], 1e-9):.2f} steps/s"
-            bar.update(task, completed=row["step"] + 1, info=info)
-
-        best = train(config, output, resume=resume, progress=progress)
-    console.print(f"best checkpoint: {best}")
+    say(f"training on {device} in {resolve_precision(config.precision, device)} (precision {config.precision!r})")
+    bar, update = _progress("train", config.optim.epochs * config.optim.steps_per_epoch)
+    with bar:
+        best = train(config, output, resume=resume, progress=lambda row: update(row["step"] + 1, info=(
+            f"epoch {row['epoch']:.2f}  loss {row['loss']:.3f}  lr {row['lr']:.2e}  {1 / max(row['seconds'], 1e-9):.2f} steps/s")))
+    say(f"best checkpoint: {best}")
 
 
 @main.group()
@@ -879,84 +687,47 @@ def model() -> None:
 
 
 @model.command("params")
-@click.option("--dim", type=int, default=384, show_default=True)
-@click.option("--cross-layers", type=int, default=4, show_default=True)
-def model_params(dim: int, cross_layers: int) -> None:
+@click.option("--dim", type=click.IntRange(min=1), help="Attention width (default: the paper's configuration).")
+@click.option("--cross-layers", type=click.IntRange(min=1), help="k, cross-attention layers to the target (default: the paper's).")
+def model_params(dim: int | None, cross_layers: int | None) -> None:
     """Print the parameter count per block (the paper's configuration by default: 11.7 M)."""
     from .model.neurhal import NeurHal, NeurHalConfig, parameter_counts
+    from .tables import parameter_table
 
-    table = Table(title=f"NeurHal parameters (dim {dim}, k = {cross_layers})", title_justify="left")
-    table.add_column("block")
-    table.add_column("parameters", justify="right")
-    for block, n in parameter_counts(NeurHal(NeurHalConfig(dim=dim, cross_layers=cross_layers))).items():
-        table.add_row(block, f"{n / 1e6:.2f} M" if n >= 1e6 else f"{n / 1e3:.0f} K")
-    console.print(table)
+    given = {k: v for k, v in (("dim", dim), ("cross_layers", cross_layers)) if v is not None}
+    config = NeurHalConfig(**given)
+    console.print(parameter_table(parameter_counts(NeurHal(config)), f"NeurHal parameters (dim {config.dim}, k = {config.cross_layers})"))
 
 
 @model.command("validate")
 @click.argument("datasets", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option("--weights", type=click.Path(path_type=Path), default=None, help="Checkpoint (default: the shipped weights).")
-@click.option("--size", "size", default=None, metavar="WxH", help="Network input size (default: the training size, keeping each dataset's aspect).")
-@click.option("--pairs", type=click.IntRange(min=1), default=50, show_default=True)
-@click.option("--overlap", default="0.02,0.5", show_default=True, help="Overlap range of the pairs drawn.")
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--output", type=click.Path(path_type=Path), default=None, help="Write the figures as JSON here.")
-@click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True,
-              help="auto: bfloat16 autocast where the CPU runs it natively, else float32.")
-@click.option("--time-range", default="0,1", show_default=True, metavar="START,END",
-              help="Share of each sequence, in capture order, to draw frames from (e.g. 0.5,1 for its second half).")
-@click.option("--max-frame-gap", type=click.IntRange(min=1), default=None,
-              help="Only pairs at most this many frames apart (tracking that drifts on revisits).")
-def model_validate(datasets, weights, size, pairs, overlap, seed, output, precision, time_range, max_frame_gap) -> None:
+@click.option("--weights", type=click.Path(path_type=Path), help="Checkpoint (default: the shipped weights).")
+@output_file("Write the figures as JSON here.")
+@stage_options(ValidateOptions)
+def model_validate(datasets, weights, output, **params) -> None:
     """Per-task NRE and argmax error of a checkpoint on DATASETS (the paper's Fig. 3 figures)."""
-    import json
-
+    from .match import default_network_size
+    from .model.precision import resolve_precision
     from .model.validation import validate_on_dataset
     from .model.weights import load_model
+    from .stores.atomic import write_text_atomic
+    from .tables import validation_table
 
+    o = build(ValidateOptions, params)
     net, meta = load_model(weights)
-    lo, hi = (float(v) for v in overlap.split(","))
-    try:
-        t0, t1 = (float(v) for v in time_range.split(","))
-    except ValueError:
-        raise click.BadParameter(f"expected START,END shares of the sequence, got {time_range!r}", param_hint="--time-range") from None
-    if not 0.0 <= t0 < t1 <= 1.0:
-        raise click.BadParameter(f"need 0 <= START < END <= 1, got {time_range!r}", param_hint="--time-range")
-    precision = resolve_precision(precision, "cpu")
+    precision = resolve_precision(o.precision, "cpu")
     results = {"weights": meta, "precision": precision, "datasets": {}}
     for root in datasets:
         ds = _load_dataset(root)
-        image_size = _parse_size(size) if size else _network_size(ds.frames[0].image_size, meta)
-        with console.status(f"validating on {root} at {image_size[0]}x{image_size[1]} ({precision})"):
-            res = validate_on_dataset(net, ds, image_size, pairs, (lo, hi), seed, precision=precision,
-                                      time_range=(t0, t1), max_frame_gap=max_frame_gap)
+        size = o.size or default_network_size(ds.frames[0].image_size, meta["image_size"], meta["model_config"]["stride"])
+        with console.status(f"validating on {root} at {size[0]}x{size[1]} ({precision})"):
+            res = validate_on_dataset(net, ds, size, o.pair_count, o.overlap, o.seed, precision=precision,
+                                      time_range=o.time_range, max_frame_gap=o.max_frame_gap)
         results["datasets"][str(root)] = res
-        table = Table(title=f"{root}: {res['pairs']} pairs, overlap {lo:.2f}-{hi:.2f}, at {image_size[0]}x{image_size[1]}",
-                      title_justify="left")
-        for col in ("task", "keypoints", "NRE mean", "NRE median", "uniform ln|Omega|", "argmax err mean / median (px)",
-                    "random err (px)", "argmax within 1 cell", "trunk NN within 1 cell"):
-            table.add_column(col, justify="right")
-        for task in ("identified", "inpainted", "outpainted"):
-            t, nn = res["tasks"].get(task), res["nearest_neighbour"].get(task)
-            if t:
-                table.add_row(task, str(t["keypoints"]), f"{t['nre_mean']:.2f}", f"{t['nre_median']:.2f}", f"{t['uniform_nre']:.2f}",
-                              f"{t['argmax_px_mean']:.1f} / {t['argmax_px_median']:.1f}", f"{t['random_px_mean']:.1f}",
-                              f"{t['within_cell_share']:.3f}", f"{nn['within_cell_share']:.3f}")
-        console.print(table)
+        console.print(validation_table(res, f"{root}: {res['pairs']} pairs, overlap {o.overlap[0]:.2f}-{o.overlap[1]:.2f}, "
+                                            f"at {size[0]}x{size[1]}"))
     if output:
-        from .stores.atomic import write_text_atomic
-
         write_text_atomic(output, json.dumps(results, indent=1))
-
-
-def _network_size(image_size: tuple[int, int], meta: dict) -> tuple[int, int]:
-    """The training height (from the checkpoint's train config if known, else 192) at the image's aspect,
-    both sides multiples of the stride."""
-    stride = meta["model_config"]["stride"]
-    height = (meta.get("image_size") or (256, 192))[1]
-    w, h = image_size
-    width = int(round(w * height / h / stride)) * stride
-    return width, height
 
 
 if __name__ == "__main__":

@@ -11,12 +11,15 @@ keypoints). Everything works at the depth maps' resolution: pass K for that reso
 from __future__ import annotations
 
 from enum import IntEnum
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import cv2
 import numpy as np
 
 from .geometry import Size, invert_pose, lift
+
+if TYPE_CHECKING:
+    from .data.frame import Frame
 
 
 class Label(IntEnum):
@@ -204,3 +207,20 @@ def load_for_covisibility(frames: Sequence, size: Size) -> tuple[list[np.ndarray
     Ks = [f.intrinsics(size) for f in frames]
     poses = [f.cam_from_world for f in frames]
     return depths, Ks, poses
+
+
+# Overlap bins of the evaluation sets: 2%-80% as the paper's 2,500-pair test sets.
+DEFAULT_BINS = (0.02, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
+OVERLAP_DEPTH_SIZE_WIDTH = 160  # overlaps are scored at this depth width (same result as full size within 0.01)
+
+
+def frame_overlaps(queries: Sequence[Frame], references: Sequence[Frame]) -> np.ndarray:
+    """(Q, R) visual overlap (min of both covisibility ratios) of every query-reference pair."""
+    frames = list({f.name: f for f in [*queries, *references]}.values())
+    index = {f.name: i for i, f in enumerate(frames)}
+    w, h = frames[0].image_size
+    size = (OVERLAP_DEPTH_SIZE_WIDTH, max(1, round(h * OVERLAP_DEPTH_SIZE_WIDTH / w)))
+    overlap = overlap_matrix(covisibility_ratios(*load_for_covisibility(frames, size), cell=overlap_cell(size[0])))
+    qi = [index[q.name] for q in queries]
+    ri = [index[r.name] for r in references]
+    return overlap[np.ix_(qi, ri)]

@@ -10,24 +10,23 @@ from typing import Callable
 
 from .data import load_dataset
 from .data.synthetic import SceneConfig, SyntheticScene
-from .evaluation import run_evaluation
-from .localize import LocalizeOptions, localize_queries
+from .localize import LocalizeOptions, localize
 from .match import match_pairs, match_pairs_local
 from .naming import features_path_for
 from .matchers import MatcherSpec
-from .pairs import overlap_bin_pairs, overlap_frame_step, read_pairs, write_pairs
-from .plots import pair_figure
-from .stores.maps import MapsReader
+from .pairs import overlap_bin_pairs, overlap_frame_step
+from .stores.pairs import read_pairs, write_pairs
+from .options import setting
 
 DEMO_BINS = (0.02, 0.1, 0.2, 0.3, 0.4, 0.5)  # the low-overlap range where hallucination matters
 MATCHER_NAMES = {"sift": "SIFT", "xfeat": "XFeat", "disk-lightglue": "DISK+LightGlue"}
 
 
-@dataclass
+@dataclass(frozen=True)
 class DemoConfig:
-    frames: int = 40
-    size: tuple[int, int] = (320, 240)
-    pairs: int = 30
+    frames: int = setting(40, "Synthetic scene frames.", low=2)
+    size: tuple[int, int] = setting((320, 240), "Synthetic scene resolution.", kind="size")
+    pair_count: int = setting(30, "Query/reference pairs to sample.", low=1)
     seed: int = 0
     p3p_iterations: int = 2000
 
@@ -48,9 +47,9 @@ def run_demo(out: Path, dataset: Path | None = None, weights: Path | None = None
     ds = load_dataset(dataset, layout, intrinsics)
     pairs_path = out / "pairs.txt"
     if not pairs_path.exists():
-        say(f"sampling {config.pairs} pairs with overlap {DEMO_BINS[0]:.0%}-{DEMO_BINS[-1]:.0%}")
+        say(f"sampling {config.pair_count} pairs with overlap {DEMO_BINS[0]:.0%}-{DEMO_BINS[-1]:.0%}")
         frames = ds.frames[::overlap_frame_step(len(ds.frames))]  # a user's long sequence: a manageable share
-        pairs, overlaps = overlap_bin_pairs(frames, frames, config.pairs, DEMO_BINS, config.seed)
+        pairs, overlaps = overlap_bin_pairs(frames, frames, config.pair_count, DEMO_BINS, config.seed)
         write_pairs(pairs_path, pairs, overlaps)
     return compare_methods(ds, out, pairs_path, weights, ("sift",), config.p3p_iterations, say)
 
@@ -60,34 +59,39 @@ def compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None = None
     """NeurHal (NRE and LO-RANSAC on its argmax), the local ``matchers`` (LO-RANSAC), NRE over NeurHal's
     maps and one matcher's matches (XFeat if given, else the last) and ``auto`` on both, and the identity
     pose on one pairs file, then the evaluation; every stage resumes."""
+    from .evaluation import run_evaluation  # plotting libraries: only when the demo runs
+    from .plots import pair_figure
+    from .stores.maps import MapsReader
+
     out = Path(out)
     pairs = read_pairs(pairs_path)
     say(f"match: NeurHal maps for {len(pairs)} pairs")
-    match_pairs(ds, ds, pairs, out / "maps.h5", weights)
-    runs = [("NeurHal+NRE", LocalizeOptions("nre", p3p_iterations), out / "maps.h5"),
-            ("NeurHal+LO-RANSAC", LocalizeOptions("lo-ransac"), out / "maps.h5")]
+    maps = out / "maps.h5"
+    match_pairs(ds, ds, pairs, maps, weights)
+    runs = [("NeurHal+NRE", LocalizeOptions("nre", p3p_iterations, maps=maps)),
+            ("NeurHal+LO-RANSAC", LocalizeOptions("lo-ransac", maps=maps))]
     matcher_files = {}
     for name in matchers:
         say(f"match: {name}")
         matches = out / f"matches-{name}.h5"
         match_pairs_local(ds, ds, pairs, matches, _local_matcher(name))
-        runs.append((f"{MATCHER_NAMES[name]}+LO-RANSAC", LocalizeOptions("lo-ransac", matches=matches), None))
+        runs.append((f"{MATCHER_NAMES[name]}+LO-RANSAC", LocalizeOptions("lo-ransac", matches=matches)))
         matcher_files[MATCHER_NAMES[name]] = (matches, features_path_for(matches))
     if matchers:  # the fused estimators beside their parts, on XFeat (whose noise the match maps use) if given
         name = "xfeat" if "xfeat" in matchers else matchers[-1]
         matches = out / f"matches-{name}.h5"
-        runs += [(f"NeurHal+{MATCHER_NAMES[name]} NRE", LocalizeOptions("nre", p3p_iterations, matches=matches), out / "maps.h5"),
-                 (f"auto NeurHal+{MATCHER_NAMES[name]}", LocalizeOptions("auto", p3p_iterations, matches=matches), out / "maps.h5")]
-    runs.append(("identity", LocalizeOptions("identity"), None))
+        runs += [(f"NeurHal+{MATCHER_NAMES[name]} NRE", LocalizeOptions("nre", p3p_iterations, matches=matches, maps=maps)),
+                 (f"auto NeurHal+{MATCHER_NAMES[name]}", LocalizeOptions("auto", p3p_iterations, matches=matches, maps=maps))]
+    runs.append(("identity", LocalizeOptions("identity")))
     results = {}
-    for name, options, maps in runs:
+    for name, options in runs:
         say(f"localize: {name}")
         path = out / f"results-{name.lower().replace('+', '-').replace(' ', '-')}.txt"
-        localize_queries(ds, ds, pairs, path, maps, options)
+        localize(ds, ds, pairs, path, options)
         results[name] = path
     say("evaluate")
-    metrics = run_evaluation(ds, pairs, pairs_path, results, out / "report", maps=out / "maps.h5", matches=matcher_files)
-    with MapsReader(out / "maps.h5") as reader:
+    metrics = run_evaluation(ds, pairs, pairs_path, results, out / "report", maps=maps, matches=matcher_files)
+    with MapsReader(maps) as reader:
         q, r = reader.pairs[0]
         figure = pair_figure(reader.read(q, r), ds[r], ds[q], out / "report" / "qualitative.png")
     return {"metrics": metrics, "report": out / "report" / "report.md", "figure": figure, "results": results}

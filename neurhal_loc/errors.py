@@ -1,4 +1,5 @@
-"""The one error type for bad input: it always names the file and what is wrong with it."""
+"""The project's errors: bad input (``DatasetError``: it always names the file and what is wrong with it),
+stores that cannot be written, and usage or setup errors that stop a command before any work."""
 
 from __future__ import annotations
 
@@ -26,3 +27,8 @@ class StoreWriteError(DatasetError):
 class MissingInputError(DatasetError):
     """An input a stage needs is not there yet (maps or matches another stage still writes): the item
     is recorded as failed for now and a later run tries it again; only bad input is final."""
+
+
+class UsageError(Exception):
+    """The command cannot run as asked (options that do not go together, a missing extra, no worker left):
+    nothing is done or retried, the command stops with one line and exit code 2."""

@@ -8,7 +8,7 @@ import csv
 import io
 import json
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -16,9 +16,10 @@ import numpy as np
 from .data.dataset import Dataset
 from .errors import DatasetError
 from .geometry import pose_errors
-from .localize import group_by_query
+from .stores.pairs import group_by_query
 from .naming import overlap_path, records_path
-from .pairs import DEFAULT_BINS, frame_overlaps, read_overlaps
+from .covisibility import DEFAULT_BINS, frame_overlaps
+from .stores.pairs import read_overlaps
 from .stores.atomic import write_text_atomic
 from .stores.results import read_results
 
@@ -357,6 +358,27 @@ def matcher_correspondence_metrics(dataset: Dataset, pairs: list[tuple[str, str]
             "right_share": float((err <= MATCH_RIGHT_PX).mean()) if err.size else None,
         }
     return {"pairs": used, "right_px": MATCH_RIGHT_PX, "tasks": tasks}
+
+
+@dataclass(frozen=True)
+class EvaluateOptions:
+    maps: Path | None = None  # maps.h5: also the per-task correspondence-map metrics (the paper's Fig. 3)
+    matches: dict[str, Path] = field(default_factory=dict)  # name -> a local matcher's matches.h5 (features beside)
+
+
+def evaluate(dataset: Dataset, pairs_path: str | Path, results: dict[str, Path], output_dir: str | Path,
+             options: EvaluateOptions = EvaluateOptions()) -> dict:
+    """The evaluate stage: every method's ``results`` on the pairs of ``pairs_path``, side by side, into
+    the report folder ``output_dir`` (report.md, metrics.json, plots); returns the metrics."""
+    from .naming import features_path_for
+    from .stores.pairs import read_pairs
+
+    matchers = {name: (Path(path), features_path_for(path)) for name, path in options.matches.items()}
+    for name, files in matchers.items():
+        for needed in files:
+            if not needed.is_file():
+                raise DatasetError(needed, f"missing (the matches of {name})")
+    return run_evaluation(dataset, read_pairs(pairs_path), Path(pairs_path), results, Path(output_dir), options.maps, matchers)
 
 
 def run_evaluation(dataset: Dataset, pairs: list[tuple[str, str]], pairs_path: Path, results: dict[str, Path], out_dir: Path,

@@ -23,7 +23,8 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable, Hashable, Iterable, Iterator
 
-from .errors import DatasetError, StoreWriteError
+from .errors import DatasetError, StoreWriteError, UsageError
+from .options import setting
 
 logger = logging.getLogger(__name__)
 
@@ -53,18 +54,22 @@ def _unexpected(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
-@dataclass
+@dataclass(frozen=True)
 class ExecutorOptions:
-    kind: str = "local"
-    workers: int = 2  # ray: actors to start
-    address: str | None = None  # ray: an existing cluster ("auto" or host:port); None starts a local one
-    max_attempts: int = DEFAULT_MAX_ATTEMPTS
+    kind: str = setting("local", "local: this process; ray: Ray workers (pip install 'neurhal-loc[distributed]').",
+                        flag="--executor", choices=EXECUTORS)
+    workers: int = setting(2, "Ray workers (each loads the model once); a local Ray runtime gets this many CPUs.", low=1)
+    address: str | None = setting(None, "Ray: an existing cluster ('auto' or HOST:PORT) instead of a local one.")
+    max_attempts: int = setting(DEFAULT_MAX_ATTEMPTS, "Attempts per item when a worker dies or errors unexpectedly "
+                                "(bad input is not retried).", low=1)
 
     def __post_init__(self) -> None:
         if self.kind not in EXECUTORS:
             raise ValueError(f"unknown executor {self.kind!r}; known: {', '.join(EXECUTORS)}")
         if self.workers < 1 or self.max_attempts < 1:
             raise ValueError("workers and max_attempts must be at least 1")
+        if self.address and self.kind != "ray":
+            raise ValueError("--address needs --executor ray")
 
 
 def execute(factory: Callable[[], Callable[[Any], Any]], items: Iterable[Hashable],
@@ -84,6 +89,8 @@ def _call(worker: Callable[[Any], Any], item: Hashable) -> tuple[str, Any]:
     cannot be written | ('error', reason) for anything else."""
     try:
         return "ok", worker(item)
+    except UsageError:  # the command cannot run as asked: no item would succeed, stop the batch
+        raise
     except StoreWriteError as err:
         return "store", str(err)
     except DatasetError as err:
@@ -138,7 +145,7 @@ def start_ray(options: ExecutorOptions) -> bool:
     try:
         import ray
     except ImportError:
-        raise DatasetError(None, "--executor ray needs Ray: pip install 'neurhal-loc[distributed]'") from None
+        raise UsageError("--executor ray needs Ray: pip install 'neurhal-loc[distributed]'") from None
     if ray.is_initialized():
         return False
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no network calls from a localization batch
@@ -241,7 +248,7 @@ def _schedule(actors, items, max_attempts, ray, RayActorError, RayError) -> Iter
                 del next_ping[idx]
                 pings[actors[idx].pid.remote()] = idx
         if (queue or retries) and not running and all(not h and now - t > WORKER_GONE_AFTER_S for h, t in zip(healthy, unhealthy_since)):
-            raise DatasetError(None, f"every Ray worker failed for {WORKER_GONE_AFTER_S:.0f} s; last error: {last_error}")
+            raise UsageError(f"every Ray worker failed for {WORKER_GONE_AFTER_S:.0f} s; last error: {last_error}")
         ready, _ = ray.wait(list(running) + list(pings), num_returns=1, timeout=0.25)
         if not ready:
             continue

@@ -255,3 +255,8 @@ def viewpoint_summary(stats: list[dict[str, float]]) -> dict[str, float]:
     if not stats:
         return {}
     return {key: float(np.median([s[key] for s in stats])) for key in stats[0]}
+
+
+def pixel_to_network(image_size: Size, network_size: Size) -> np.ndarray:
+    """3x3 affine from image pixels to network-input pixels (pixel-centre convention)."""
+    return scale_intrinsics(np.eye(3), image_size, network_size)

@@ -138,8 +138,11 @@ def _check_pair(references, queries, q, r):
         raise DatasetError(references.root, f"pair {q} {r} names an image that is not in the dataset")
 
 
+SUPERGLUE_RESIZE = (640, 480)  # match_pairs.py's default --resize
+
+
 def import_superglue(npz_dir: Path, pairs: list[tuple[str, str]], references: Dataset, queries: Dataset, output: Path,
-                     features: Path, resize: Size | None = (640, 480), merge_px: float = 0.5) -> ImportReport:
+                     features: Path, resize: Size | None = SUPERGLUE_RESIZE, merge_px: float = 0.5) -> ImportReport:
     """``<stem0>_<stem1>_matches.npz`` (keypoints0, keypoints1, matches, match_confidence) as
     match_pairs.py writes them, coordinates in the image resized to ``resize`` (None: not resized)."""
     npz_dir = Path(npz_dir)

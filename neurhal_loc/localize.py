@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 import time
-from collections import OrderedDict
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
@@ -22,10 +21,12 @@ from .errors import DatasetError, MissingInputError
 from .execution import ExecutorOptions, execute
 from .geometry import invert_pose, lift, transform_points
 from .model.plane import MapPlane
+from .options import setting
 from .pose.match_terms import DEFAULT_MATCH_OUTLIER_SHARE, DEFAULT_MATCH_SIGMA_PX, MatchTerms
 from .pose.nre import NREEstimator, build_correspondences, matches_only_correspondences
 from .pose.ransac import DEFAULT_MAX_ERROR_PX, DEFAULT_MIN_INLIERS, estimate_pose
 from .stores.maps import MapsReader, PairMaps
+from .stores.pairs import group_by_query
 from .stores.results import ResultsWriter, pose_vector
 
 logger = logging.getLogger(__name__)
@@ -67,34 +68,52 @@ DEFAULT_MAP_WEIGHT = 0.03
 MATCHES_ONLY_STRIDE, MATCHES_ONLY_GAMMA = 8, 0.5
 
 
-@dataclass
+@dataclass(frozen=True)
 class LocalizeOptions:
-    estimator: str = "nre"
-    p3p_iterations: int = 5000
+    """Every setting of the localize stage, each default written once (the CLI builds its options from these)."""
+
+    estimator: str = setting("nre", "nre: NRE over --maps and/or --matches; auto: LO-RANSAC on --matches when confident, "
+                             "else NRE over both; lo-ransac: on --matches, or on the maps' argmax; identity: the first "
+                             "reference's pose.", choices=ESTIMATORS)
+    p3p_iterations: int = setting(5000, "NRE: P3P-MSAC iterations.", flag="--iterations", low=1)
     top_fraction: float = 0.2
-    min_support: int = DEFAULT_MIN_SUPPORT
-    min_support_fraction: float | None = None  # default: the weights' calibrated value, else DEFAULT_MIN_SUPPORT_FRACTION
-    ransac_max_error_px: float | None = None  # default: 12 px on local features, 1.5 map cells on NeurHal argmax
-    ransac_min_inliers: int = DEFAULT_MIN_INLIERS
-    ransac_min_inlier_ratio: float | None = None  # default: 0.2 on NeurHal argmax, none on local-feature matches
-    seed: int = 0
+    min_support: int = setting(DEFAULT_MIN_SUPPORT, "NRE: fewer supporting keypoints is a failure.", low=0)
+    min_support_fraction: float | None = setting(
+        None, "NRE: a smaller share of supporting keypoints is a failure (0 keeps every pose; default: the value "
+        f"calibrated on the weights, else {DEFAULT_MIN_SUPPORT_FRACTION}).", low=0.0, high=1.0)
+    ransac_max_error_px: float | None = setting(
+        None, f"LO-RANSAC max error (px); default {DEFAULT_MAX_ERROR_PX:g} px on --matches, {ARGMAX_THRESHOLD_CELLS} map "
+        "cells on NeurHal's argmax.", flag="--ransac-threshold", low=0.0, low_open=True)
+    ransac_min_inliers: int = setting(DEFAULT_MIN_INLIERS, "LO-RANSAC: fewer inliers is a failure.", flag="--min-inliers", low=3)
+    ransac_min_inlier_ratio: float | None = setting(
+        None, "LO-RANSAC: a smaller share of inliers is a failure (default on NeurHal's argmax: the value calibrated "
+        f"on the weights, else {DEFAULT_ARGMAX_MIN_INLIER_RATIO}; none on --matches).", flag="--min-inlier-ratio", low=0.0, high=1.0)
+    seed: int = setting(0, "Random seed of the sampling.")
     # NRE: also refine from the LO-RANSAC pose on the maps' argmax and keep the lower NRE. Off by
     # default: with the shipped weights it changed recall by +1 query of 150 (HoloLens) and -1 of 30
     # (demo scene), and took 1.9x the time on the demo scene.
-    ransac_start: bool = False
-    matches: Path | None = None  # local-feature matches.h5: alone for lo-ransac, with or without maps for nre and auto
-    features: Path | None = None
-    match_sigma_px: float = DEFAULT_MATCH_SIGMA_PX  # a match as a map (pose/match_terms.py): its noise
+    ransac_start: bool = setting(False, "NRE: also refine from the LO-RANSAC pose on the maps' argmax; the lower NRE wins.")
+    maps: Path | None = setting(None, "maps.h5 from match.", kind="path")
+    matches: Path | None = setting(None, "Local-feature matches.h5 (hloc layout): alone for lo-ransac; with or without "
+                                   "--maps for nre and auto.", kind="path")
+    features: Path | None = setting(None, "features.h5 of --matches (default: MATCHES-features.h5).", kind="path")
+    match_sigma_px: float = setting(DEFAULT_MATCH_SIGMA_PX, "NRE with --matches: a match's noise, the sigma of its "
+                                    "Gaussian map (measured on XFeat).", low=0.0, low_open=True)
     match_outlier_share: float = DEFAULT_MATCH_OUTLIER_SHARE  # and its uniform floor
-    map_weight: float = DEFAULT_MAP_WEIGHT  # NRE over maps and matches: the maps' NLL is scaled by this
-    min_match_support: int = DEFAULT_MIN_MATCH_SUPPORT
-    auto_min_inliers: int = DEFAULT_AUTO_MIN_INLIERS
+    map_weight: float = setting(DEFAULT_MAP_WEIGHT, "NRE with --matches: the maps' NLL is scaled by this beside the "
+                                "matches'.", low=0.0)
+    min_match_support: int = setting(DEFAULT_MIN_MATCH_SUPPORT, "NRE with --matches: this many supporting matches pass "
+                                     "the support test alone (with fewer, supporting keypoints make up the rest).", low=1)
+    auto_min_inliers: int = setting(DEFAULT_AUTO_MIN_INLIERS, "auto: the matches' LO-RANSAC pose is confident with this "
+                                    "many inliers.", low=3)
     auto_min_inlier_ratio: float = DEFAULT_AUTO_MIN_INLIER_RATIO
     # auto: refine a confident pose jointly with the maps. Off: with the shipped weights it made 4 of 141
     # HoloLens poses worse (3 no longer right at (0.25 m, 5 deg), 1 no longer at (1.5 m, 20 deg)) and 1 of
     # 137 TUM poses (no longer right at (0.25 m, 5 deg)), and 1 HoloLens pose better.
-    auto_joint_refinement: bool = False
-    fallback: str = "none"  # "reference-pose": a failed query gets its first reference's pose, marked prior
+    auto_joint_refinement: bool = setting(False, "auto: refine a confident pose jointly with the maps (kept only where "
+                                          "the matches fit it no worse).")
+    fallback: str = setting("none", "reference-pose: a query that fails gets its first reference's pose, marked prior "
+                            "in its record (evaluate scores it apart).", choices=FALLBACKS)
 
 
 @dataclass
@@ -104,15 +123,6 @@ class LocalizeSummary:
     priors: int = 0  # failed queries given their reference's pose (fallback), also counted in failed
     skipped: int = 0
     seconds: float = 0.0
-
-
-def group_by_query(pairs: list[tuple[str, str]]) -> "OrderedDict[str, list[str]]":
-    groups: OrderedDict[str, list[str]] = OrderedDict()
-    for q, r in pairs:
-        groups.setdefault(q, [])
-        if r not in groups[q]:
-            groups[q].append(r)
-    return groups
 
 
 def argmax_correspondences(pair_maps: list[PairMaps], references: list) -> tuple[np.ndarray, np.ndarray]:
@@ -131,17 +141,18 @@ def argmax_correspondences(pair_maps: list[PairMaps], references: list) -> tuple
     return np.concatenate(pts2d), np.concatenate(pts3d)
 
 
-def localize_queries(
+def localize(
     references: Dataset,
     queries: Dataset,
     pairs: list[tuple[str, str]],
     output: str | Path,
-    maps: str | Path | None,
-    options: LocalizeOptions | None = None,
-    progress: Callable[[int, int], None] | None = None,
+    options: LocalizeOptions = LocalizeOptions(),
     executor: ExecutorOptions | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> LocalizeSummary:
-    options = options or LocalizeOptions()
+    """The localize stage: a pose per query of ``pairs`` from ``options.maps`` and/or ``options.matches``
+    into the results file ``output`` (+ one JSON record per query); resumable, one writer."""
+    maps = options.maps
     if options.estimator not in ESTIMATORS:
         raise ValueError(f"unknown estimator {options.estimator!r}; known: {', '.join(ESTIMATORS)}")
     if options.fallback not in FALLBACKS:
@@ -167,14 +178,18 @@ def localize_queries(
             maps_weights = reader.attrs.get("weights_id")
     options = with_calibrated_thresholds(options, calibrated)
     groups = group_by_query(pairs)
-    with ResultsWriter(output, results_settings(options, maps, maps_weights)) as writer:
+    with ResultsWriter(output, results_settings(options, maps_weights)) as writer:
         return _localize_all(references, queries, groups, writer, maps, options, progress, executor)
 
 
-def results_settings(options: LocalizeOptions, maps: str | Path | None, maps_weights: str | None) -> dict:
+PATH_SETTINGS = ("maps", "matches", "features")
+
+
+def results_settings(options: LocalizeOptions, maps_weights: str | None) -> dict:
     """Everything that changes a pose, as the results' settings file records it (paths made absolute)."""
-    settings = {k: (str(Path(v).resolve()) if isinstance(v, Path) else v) for k, v in asdict(options).items()}
-    settings.update(maps=str(Path(maps).resolve()) if maps is not None else None, maps_weights_id=maps_weights)
+    settings = {k: (str(Path(v).resolve()) if isinstance(v, (Path, str)) and k in PATH_SETTINGS and v else v)
+                for k, v in asdict(options).items()}
+    settings.update(maps_weights_id=maps_weights)
     return settings
 
 
@@ -310,7 +325,7 @@ class MatchedPoints:
 def _matched_points(q, refs, ref_frames, options) -> MatchedPoints:
     from .stores.matches import read_matches
 
-    features = options.features  # resolved by localize_queries
+    features = options.features  # resolved by localize
     pts2d, pts3d, used, without_depth = [np.zeros((0, 2))], [np.zeros((0, 3))], [], 0
     for r, ref in zip(refs, ref_frames):
         try:

@@ -14,30 +14,50 @@ import os
 import socket
 import time
 import uuid
-from collections import Counter, OrderedDict
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
-import torch
 
 from .covisibility import grid_keypoints
-from .data.dataset import Dataset
-from .errors import DatasetError, StoreWriteError
+from .data.dataset import Dataset, check_pair_names
+from .errors import DatasetError, StoreWriteError, UsageError
 from .execution import ExecutorOptions, execute
-from .geometry import Size, scale_intrinsics
-from .matchers import MatcherSpec
-from .model.precision import autocast, resolve_precision
-from .model.weights import load_model
+from .geometry import Size, pixel_to_network
+from .matchers import LOCAL_MATCHERS, MatcherSpec
+from .matchers.worker import LocalMatchWorker, PairMatches
+from .model.precision import PRECISIONS, resolve_precision
 from .naming import failures_path, features_path_for, names_to_pair, shard_files, shards_dir
+from .options import setting
 from .stores.maps import SETTINGS, EncodedPair, MapsReader, MapsWriter, encode_pair
 
 logger = logging.getLogger(__name__)
 
-# Local matchers: features of this many images stay in a worker's memory (2,048 keypoints with
-# 128-d descriptors are about 1 MB an image), so that pairs sharing an image describe it once.
-FEATURE_CACHE_IMAGES = 512
+
+
+METHODS = ("neurhal", *LOCAL_MATCHERS)
+
+
+@dataclass(frozen=True)
+class MatchOptions:
+    """Every setting of the match stage, each default written once (the CLI builds its options from these)."""
+
+    method: str = setting("neurhal", "neurhal: maps.h5; a local matcher: hloc-layout matches.h5 (+ features.h5).",
+                          choices=METHODS)
+    weights: Path | None = setting(None, "NeurHal checkpoint (default: the shipped weights).", kind="path")
+    network_size: Size | None = setting(None, "Network input size (default: NeurHal's training height at the images' "
+                                        "aspect; local matchers: the images' own).", flag="--resize", kind="size")
+    grid_cell: int = setting(8, "NeurHal: keypoint grid cell at the network size (pixels).", low=1)
+    max_cells: int = setting(256, "NeurHal: map cells kept per keypoint.", low=1)
+    device: str = setting("cpu", "cpu, cuda or cuda:N.", kind="device")
+    precision: str = setting("auto", "NeurHal: auto is bfloat16 autocast where the device runs it natively (CPUs with "
+                             "AMX or AVX512-BF16, recent GPUs; 1.4x faster on an AMX CPU), else float32.", choices=PRECISIONS)
+    features: Path | None = setting(None, "Local matchers: features.h5 (default: OUTPUT-features.h5 beside it).", kind="path")
+    max_keypoints: int = setting(2048, "Local matchers: keypoint budget.", low=1)
+    sharded: bool = setting(False, "NeurHal with --executor ray: each worker writes its own shard (OUTPUT.shards/), "
+                            "read with OUTPUT as one store; 'maps merge OUTPUT' makes one file.", negatable=False)
 
 
 @dataclass
@@ -111,13 +131,6 @@ def run_pairs(pairs: list[tuple[str, str]], done: Callable[[str, str], bool], fa
     return summary
 
 
-def _check_names(references: Dataset, queries: Dataset, q: str, r: str) -> None:
-    if r not in references:
-        raise DatasetError(references.root, f"reference {r} is not in the dataset")
-    if q not in queries:
-        raise DatasetError(queries.root, f"query {q} is not in the dataset")
-
-
 def default_network_size(image_size: Size, trained_size: Size | None, stride: int) -> Size:
     """The training height at the image's aspect ratio, both sides multiples of the stride."""
     height = (trained_size or (256, 192))[1]
@@ -125,9 +138,25 @@ def default_network_size(image_size: Size, trained_size: Size | None, stride: in
     return int(round(w * height / h / stride)) * stride, height
 
 
-def pixel_to_network(image_size: Size, network_size: Size) -> np.ndarray:
-    """3x3 affine from image pixels to network-input pixels (pixel-centre convention)."""
-    return scale_intrinsics(np.eye(3), image_size, network_size)
+def match(
+    references: Dataset,
+    queries: Dataset,
+    pairs: list[tuple[str, str]],
+    output: str | Path,
+    options: MatchOptions = MatchOptions(),
+    executor: ExecutorOptions | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> MatchSummary:
+    """The match stage: NeurHal maps (``options.method`` "neurhal") into the maps.h5 ``output``, or a local
+    matcher's matches into the matches.h5 ``output`` (+ its features.h5); resumable, one writer."""
+    o = options
+    if o.method == "neurhal":
+        return match_pairs(references, queries, pairs, output, o.weights, o.network_size, o.grid_cell, o.max_cells,
+                           o.device, progress, executor, o.sharded, o.precision)
+    if o.sharded:
+        raise UsageError("--sharded is for --method neurhal")
+    return match_pairs_local(references, queries, pairs, output, MatcherSpec(o.method, o.max_keypoints), o.features,
+                             o.network_size, progress, executor)
 
 
 def match_pairs(
@@ -135,15 +164,15 @@ def match_pairs(
     queries: Dataset,
     pairs: list[tuple[str, str]],
     output: str | Path,
-    weights: str | Path | None = None,
-    network_size: Size | None = None,
-    grid_cell: int = 8,
-    max_cells: int = 256,
-    device: str = "cpu",
+    weights: str | Path | None = MatchOptions.weights,
+    network_size: Size | None = MatchOptions.network_size,
+    grid_cell: int = MatchOptions.grid_cell,
+    max_cells: int = MatchOptions.max_cells,
+    device: str = MatchOptions.device,
     progress: Callable[[int, int], None] | None = None,
     executor: ExecutorOptions | None = None,
-    sharded: bool = False,
-    precision: str = "auto",
+    sharded: bool = MatchOptions.sharded,
+    precision: str = MatchOptions.precision,
 ) -> MatchSummary:
     """Write the maps of every (query, reference) pair into ``output``; returns what was done.
 
@@ -151,6 +180,10 @@ def match_pairs(
     sending its maps to this process, for when one writer would hold many workers back; readers
     see the store and its shards as one, and ``merge_shards`` makes them one file. ``precision``: fp32, bf16
     (autocast) or auto (bf16 where the device runs it natively; each worker asks its own hardware)."""
+    import torch  # here, not at the top: the CLI imports this module for its options
+
+    from .model.weights import load_model
+
     model, meta = load_model(weights, device)
     stride = model.config.stride
     first_ref = references[pairs[0][1]] if pairs and pairs[0][1] in references else references.frames[0]
@@ -246,12 +279,16 @@ class NeurHalPairWorker:
     def __getstate__(self) -> dict:
         return {**self.__dict__, "model": None}  # workers load their own copy
 
-    @torch.no_grad()
     def __call__(self, pair: tuple[str, str]) -> EncodedPair:
+        import torch
+
+        from .model.precision import autocast
+        from .model.weights import load_model
+
         if self.model is None:
             self.model, _ = load_model(self.weights, self.device)
         q, r = pair
-        _check_names(self.references, self.queries, q, r)
+        check_pair_names(self.references, self.queries, q, r)
         ref, query, size = self.references[r], self.queries[q], self.size
         if not ref.has_depth or not ref.has_pose:
             raise DatasetError(ref.color_path, "reference has no depth or no pose")
@@ -263,7 +300,7 @@ class NeurHalPairWorker:
         src = torch.from_numpy(ref.load_color(size)).permute(2, 0, 1)[None].float().div(255).to(self.device)
         tgt = torch.from_numpy(query.load_color(size)).permute(2, 0, 1)[None].float().div(255).to(self.device)
         kps = torch.from_numpy(points.astype(np.float32))[None].to(self.device)
-        with autocast(resolve_precision(self.precision, self.device), self.device):
+        with torch.no_grad(), autocast(resolve_precision(self.precision, self.device), self.device):
             log_maps = self.model(src, tgt, kps, keypoint_chunk=512)[0]
         # keypoints back to reference pixels; K_C from query pixels through the network resize
         to_ref = np.linalg.inv(pixel_to_network(ref.image_size, size))
@@ -287,6 +324,8 @@ def match_pairs_local(
     """Local-feature matches of every pair into hloc-layout matches.h5 (+ features.h5); resumable."""
     from .stores.matches import FeatureMatchWriter
 
+    if isinstance(matcher, MatcherSpec):
+        matcher.check_installed()  # once, before the batch, not inside every pair
     features = Path(features) if features else features_path_for(output)
     settings = {"resize": "x".join(map(str, resize)) if resize else "native"}
     if isinstance(matcher, MatcherSpec):
@@ -307,59 +346,3 @@ def match_pairs_local(
     finally:
         writer.close(complete=complete)
     return summary
-
-
-@dataclass
-class PairMatches:
-    matches0: np.ndarray
-    scores0: np.ndarray
-    # (keypoints in the frame's own pixels, scores, descriptors, image size) the first time this
-    # worker describes the image, else None (the writer has it already)
-    query: tuple | None
-    reference: tuple | None
-
-
-class LocalMatchWorker:
-    """Describes and matches one pair with a local-feature matcher; caches each image's features."""
-
-    def __init__(self, references: Dataset, queries: Dataset, matcher, resize: Size | None):
-        self.references, self.queries, self.resize = references, queries, resize
-        self.spec = matcher if isinstance(matcher, MatcherSpec) else None
-        self.matcher = None if self.spec else matcher
-        self.cache: OrderedDict = OrderedDict()  # the most recently used images' features
-        self.sent: set[str] = set()  # images whose features this worker has returned to the writer
-
-    def factory(self) -> "LocalMatchWorker":
-        return self
-
-    def __getstate__(self) -> dict:
-        if self.spec is None:
-            raise TypeError("a ready matcher cannot be sent to other processes: give a MatcherSpec")
-        return {**self.__dict__, "matcher": None}
-
-    def describe(self, name: str, frame):
-        """The features the matcher saw (cached) and what features.h5 stores of them (frame pixels)."""
-        if self.matcher is None:
-            self.matcher = self.spec.build()
-        if name in self.cache:
-            self.cache.move_to_end(name)
-        else:
-            self.cache[name] = self.matcher.extract(frame.load_color(self.resize))
-            if len(self.cache) > FEATURE_CACHE_IMAGES:
-                self.cache.popitem(last=False)  # extraction is deterministic: recomputed if needed again
-        feats = self.cache[name]
-        kps = feats.keypoints
-        if self.resize:
-            back = np.linalg.inv(pixel_to_network(frame.image_size, self.resize))
-            kps = kps @ back[:2, :2].T + back[:2, 2]
-        return feats, (kps, feats.scores, feats.descriptors, frame.image_size)
-
-    def __call__(self, pair: tuple[str, str]) -> PairMatches:
-        q, r = pair
-        _check_names(self.references, self.queries, q, r)
-        fq, stored_q = self.describe(q, self.queries[q])
-        fr, stored_r = self.describe(r, self.references[r])
-        matches0, scores0 = self.matcher.match(fq, fr)  # built by describe
-        result = PairMatches(matches0, scores0, None if q in self.sent else stored_q, None if r in self.sent else stored_r)
-        self.sent.update((q, r))  # only once returned: a pair that failed half-way sent nothing
-        return result

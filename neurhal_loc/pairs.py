@@ -1,96 +1,91 @@
-"""Pairs files ("query reference" per line, hloc's convention) and the ways to make them:
-exhaustive, by pose prior, and by ground-truth visual overlap bins (evaluation sets)."""
+"""The pairs stage: which references each query is matched with, written as a pairs file
+(stores/pairs.py): exhaustive, by pose prior, and by ground-truth visual overlap bins (evaluation sets)."""
 
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from .covisibility import covisibility_ratios, load_for_covisibility, overlap_cell, overlap_matrix
+from .covisibility import DEFAULT_BINS, frame_overlaps
+from .data.dataset import Dataset
 from .data.frame import Frame
-from .errors import DatasetError
+from .errors import DatasetError, UsageError
 from .geometry import camera_center
-from .naming import overlap_path
-from .stores.atomic import write_text_atomic
+from .options import setting
+from .stores.pairs import Pair
 
 logger = logging.getLogger(__name__)
 
-Pair = tuple[str, str]
-
-# Overlap bins of the evaluation sets: 2%-80% as the paper's 2,500-pair test sets.
-DEFAULT_BINS = (0.02, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 # Overlap sampling scores every query against every reference; of a longer sequence, keep every
 # n-th frame so that about this many remain (consecutive video frames overlap almost fully anyway).
 OVERLAP_MAX_FRAMES = 800
-OVERLAP_DEPTH_SIZE_WIDTH = 160  # overlaps are scored at this depth width (same result as full size within 0.01)
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Which frames of the datasets become queries and references, for every pairs command."""
+
+    query_prefix: tuple[str, ...] = setting((), "Keep queries whose name starts with this (repeatable).", kind="multiple")
+    reference_prefix: tuple[str, ...] = setting((), "Keep references whose name starts with this (repeatable).", kind="multiple")
+    query_list: Path | None = setting(None, "File of query names, one per line.", kind="path")
+    reference_list: Path | None = setting(None, "File of reference names, one per line.", kind="path")
+    frame_step: int = setting(1, "Keep every n-th selected query and reference (video frames next to each other "
+                              "overlap almost fully).", low=1)
+
+
+@dataclass(frozen=True)
+class PosePairsOptions:
+    top_k: int = setting(10, "References per query.", low=1)
+    max_angle: float = setting(60.0, "Optical-axis angle limit (degrees).", low=0.0)
+
+
+@dataclass(frozen=True)
+class OverlapPairsOptions:
+    total: int = setting(2500, "Pairs to sample (each query used once).", low=1)
+    bins: tuple[float, ...] = setting(DEFAULT_BINS, "Overlap bin edges.", kind="floats")
+    seed: int = setting(0, "Random seed of the sampling.")
+    exclude: Path | None = setting(None, "Pairs never to sample: a dataset check-poses report (its inconsistent pairs) "
+                                   "or a pairs file.", kind="path")
+    max_frame_gap: int | None = setting(None, "Only pairs at most this many frames apart in the dataset's order (a "
+                                        "sequence whose tracking drifts on revisits).", low=1)
+
+    def __post_init__(self) -> None:
+        if len(self.bins) < 2 or any(b <= a for a, b in zip(self.bins, self.bins[1:])):
+            raise UsageError(f"overlap bin edges must be increasing, at least two; got {','.join(map(str, self.bins))}")
+
+
+def read_name_list(path: Path) -> list[str]:
+    """The first word of each line of a name list (blank lines and # comments skipped)."""
+    if not Path(path).is_file():
+        raise DatasetError(path, "missing name list")
+    return [line.split()[0] for line in Path(path).read_text().splitlines() if line.strip() and not line.startswith("#")]
+
+
+def select_frames(references: Dataset, queries: Dataset, selection: Selection = Selection()) -> tuple[list[Frame], list[Frame]]:
+    """(query frames, reference frames) that ``selection`` keeps; an empty side is a DatasetError."""
+    s = selection
+    qnames = select_names(queries.names, s.query_prefix, read_name_list(s.query_list) if s.query_list else None)
+    rnames = select_names(references.names, s.reference_prefix, read_name_list(s.reference_list) if s.reference_list else None)
+    if not qnames:
+        raise DatasetError(queries.root, "no query left after the prefix/list selection")
+    if not rnames:
+        raise DatasetError(references.root, "no reference left after the prefix/list selection")
+    return [queries[n] for n in qnames[:: s.frame_step]], [references[n] for n in rnames[:: s.frame_step]]
+
+
+def pairs_beyond_frame_gap(sequence: Dataset, queries: Sequence[Frame], references: Sequence[Frame], gap: int) -> set[Pair]:
+    """The (query, reference) pairs more than ``gap`` frames apart in ``sequence``'s order."""
+    position = {n: i for i, n in enumerate(sequence.names)}
+    return {(q.name, r.name) for q in queries for r in references if abs(position[q.name] - position[r.name]) > gap}
 
 
 def overlap_frame_step(frames: int) -> int:
     """The smallest step that keeps at most about OVERLAP_MAX_FRAMES of ``frames``."""
     return max(1, -(-frames // OVERLAP_MAX_FRAMES))
-
-
-def write_pairs(path: str | Path, pairs: Sequence[Pair], overlaps: Sequence[float] | None = None) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    for q, r in pairs:
-        if " " in q or " " in r:
-            raise DatasetError(path, f"image names with spaces cannot go in a pairs file: {q!r} {r!r}")
-    # The overlaps of an earlier file go first: a failure between the two writes leaves pairs without
-    # overlaps (evaluate then computes them), never beside another file's.
-    overlap_path(path).unlink(missing_ok=True)
-    write_text_atomic(path, "".join(f"{q} {r}\n" for q, r in pairs))
-    if overlaps is not None:
-        write_text_atomic(overlap_path(path), "".join(f"{q} {r} {o:.4f}\n" for (q, r), o in zip(pairs, overlaps)))
-    return path
-
-
-def read_pairs(path: str | Path) -> list[Pair]:
-    """Pairs from a pairs file; '#' comments and blank lines are skipped, anything else malformed is an error."""
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(path, "missing pairs file")
-    pairs, same = [], []
-    try:
-        text = path.read_text(encoding="utf-8-sig")  # an editor's byte-order mark is not part of the first name
-    except UnicodeDecodeError as exc:
-        raise DatasetError(path, f"is not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    for lineno, line in enumerate(text.splitlines(), 1):
-        parts = line.split()
-        if not parts or parts[0].startswith("#"):
-            continue
-        if len(parts) != 2:
-            raise DatasetError(path, f"line {lineno} is not 'query reference': {line!r}")
-        if parts[0] == parts[1]:  # its ground truth would be its own pose: a 100% score that means nothing
-            same.append(lineno)
-            continue
-        pairs.append((parts[0], parts[1]))
-    if same:
-        logger.warning("%s: skipped %d pair(s) whose reference is the query itself (line %s)", path, len(same),
-                       ", ".join(map(str, same[:10])) + (" ..." if len(same) > 10 else ""))
-    if not pairs:
-        raise DatasetError(path, "pairs file is empty" + (" once pairs of a frame with itself are skipped" if same else ""))
-    return pairs
-
-
-def read_overlaps(path: str | Path) -> dict[Pair, float]:
-    """(query, reference) -> overlap from a PAIRS.overlap file."""
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(path, "missing overlap file (written by 'pairs overlap' beside the pairs file)")
-    out = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
-        parts = line.split()
-        if not parts:
-            continue
-        try:
-            out[(parts[0], parts[1])] = float(parts[2])
-        except (IndexError, ValueError):
-            raise DatasetError(path, f"line {lineno} is not 'query reference overlap': {line!r}") from None
-    return out
 
 
 def select_names(names: Sequence[str], prefixes: Sequence[str] = (), listed: Sequence[str] | None = None) -> list[str]:
@@ -125,18 +120,6 @@ def pose_pairs(queries: Sequence[Frame], references: Sequence[Frame], top_k: int
         order = [i for i in np.argsort(dist, kind="stable") if ok[i]][:top_k]
         pairs += [(q.name, refs[i].name) for i in order]
     return pairs
-
-
-def frame_overlaps(queries: Sequence[Frame], references: Sequence[Frame]) -> np.ndarray:
-    """(Q, R) visual overlap (min of both covisibility ratios) of every query-reference pair."""
-    frames = list({f.name: f for f in [*queries, *references]}.values())
-    index = {f.name: i for i, f in enumerate(frames)}
-    w, h = frames[0].image_size
-    size = (OVERLAP_DEPTH_SIZE_WIDTH, max(1, round(h * OVERLAP_DEPTH_SIZE_WIDTH / w)))
-    overlap = overlap_matrix(covisibility_ratios(*load_for_covisibility(frames, size), cell=overlap_cell(size[0])))
-    qi = [index[q.name] for q in queries]
-    ri = [index[r.name] for r in references]
-    return overlap[np.ix_(qi, ri)]
 
 
 def overlap_bin_pairs(

@@ -21,7 +21,9 @@ from .data.dataset import Dataset
 from .data.frame import Frame
 from .errors import DatasetError
 from .geometry import relative_pose, warp
-from .pairs import Pair
+from .matchers import LOCAL_MATCHERS
+from .options import setting
+from .stores.pairs import Pair
 from .stores.atomic import write_text_atomic
 
 logger = logging.getLogger(__name__)
@@ -31,11 +33,13 @@ CONSISTENT, INCONSISTENT, UNTESTABLE = "consistent", "inconsistent", "untestable
 
 @dataclass(frozen=True)
 class PoseCheckOptions:
-    matcher: str = "xfeat"
-    max_keypoints: int = 2048
-    tolerance_px: float = 8.0  # at the images' own resolution
-    min_matches: int = 20  # fewer matches with depth: the pair cannot be judged
-    min_agreeing_share: float = 0.2  # below this share of agreeing matches: inconsistent
+    matcher: str = setting("xfeat", "Local matcher whose matches are checked.", choices=LOCAL_MATCHERS)
+    max_keypoints: int = setting(2048, "Keypoint budget of the matcher.", low=1)
+    tolerance_px: float = setting(8.0, "Pixels (at the images' resolution) within which a match agrees with the "
+                                  "depth+pose warp.", flag="--tolerance", low=0.0, low_open=True)
+    min_matches: int = setting(20, "Fewer matches with depth: the pair is untestable.", low=1)
+    min_agreeing_share: float = setting(0.2, "Below this share of agreeing matches the pair is inconsistent.",
+                                        flag="--min-share", low=0.0, high=1.0)
 
 
 @dataclass(frozen=True)
@@ -85,7 +89,7 @@ class PoseChecker:
 
     def __init__(self, queries: Dataset, references: Dataset, options: PoseCheckOptions = PoseCheckOptions()):
         from .matchers import MatcherSpec
-        from .match import LocalMatchWorker
+        from .matchers.worker import LocalMatchWorker
 
         for ds in {id(queries): queries, id(references): references}.values():
             if any(not f.has_pose for f in ds.frames):

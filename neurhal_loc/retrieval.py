@@ -5,6 +5,7 @@ in chunks of references so that large maps do not exhaust memory."""
 from __future__ import annotations
 
 import hashlib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -13,6 +14,7 @@ import h5py
 import numpy as np
 
 from .data.frame import Frame
+from .options import setting
 
 DEFAULT_CLUSTERS = 64
 MAX_SIDE = 640  # images are described at most this large
@@ -122,6 +124,14 @@ def top_k(query_desc: np.ndarray, ref_desc_fn, n_refs: int, k: int, exclude: lis
         best_idx = np.take_along_axis(idx, keep, 1)
         best_sim = np.take_along_axis(allsim, keep, 1)
     return best_idx
+
+
+@dataclass(frozen=True)
+class RetrievalOptions:
+    top_k: int = setting(5, "References per query.", low=1)
+    clusters: int = setting(DEFAULT_CLUSTERS, "VLAD codebook size (fitted on the references).", low=1)
+    cache: Path | None = setting(None, "HDF5 cache of codebook and global descriptors.", kind="path")
+    seed: int = setting(0, "Random seed of the codebook.")
 
 
 def retrieval_pairs(queries: Sequence[Frame], references: Sequence[Frame], k: int = 5, clusters: int = DEFAULT_CLUSTERS,

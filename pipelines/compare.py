@@ -14,7 +14,8 @@ from pathlib import Path
 from neurhal_loc.data import load_dataset
 from neurhal_loc.demo import compare_methods
 from neurhal_loc.errors import DatasetError
-from neurhal_loc.pairs import overlap_bin_pairs, overlap_frame_step, write_pairs
+from neurhal_loc.pairs import overlap_bin_pairs, overlap_frame_step
+from neurhal_loc.stores.pairs import write_pairs
 
 from scenes import add_common_arguments, every_nth, installed_matchers
 

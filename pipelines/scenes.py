@@ -13,7 +13,9 @@ from pathlib import Path
 from neurhal_loc.data import Dataset, Frame
 from neurhal_loc.demo import compare_methods
 from neurhal_loc.evaluation import compute_metrics, evaluate_methods, plot_curves, write_per_query, write_report
-from neurhal_loc.pairs import DEFAULT_BINS, OVERLAP_MAX_FRAMES, overlap_bin_pairs, read_pairs, write_pairs
+from neurhal_loc.pairs import OVERLAP_MAX_FRAMES, overlap_bin_pairs
+from neurhal_loc.covisibility import DEFAULT_BINS
+from neurhal_loc.stores.pairs import read_pairs, write_pairs
 
 
 @dataclass

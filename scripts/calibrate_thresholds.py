@@ -21,7 +21,7 @@ import torch
 
 from neurhal_loc.data import load_dataset
 from neurhal_loc.geometry import make_pose, pose_errors, qvec_to_rotmat
-from neurhal_loc.pairs import read_pairs
+from neurhal_loc.stores.pairs import read_pairs
 from neurhal_loc.naming import records_path
 from neurhal_loc.stores.results import read_results
 

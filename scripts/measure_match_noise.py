@@ -21,7 +21,7 @@ from neurhal_loc.data import load_dataset
 from neurhal_loc.errors import DatasetError
 from neurhal_loc.geometry import relative_pose, warp
 from neurhal_loc.naming import features_path_for
-from neurhal_loc.pairs import read_pairs
+from neurhal_loc.stores.pairs import read_pairs
 from neurhal_loc.stores.matches import read_matches
 
 

@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from neurhal_loc.data import load_dataset
-from neurhal_loc.pairs import frame_overlaps, read_pairs, write_pairs
+from neurhal_loc.covisibility import frame_overlaps
+from neurhal_loc.stores.pairs import read_pairs, write_pairs
 
 parser = argparse.ArgumentParser()
 parser.add_argument("dataset", type=Path)

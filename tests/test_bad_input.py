@@ -142,10 +142,10 @@ def test_cli_error_is_one_clear_line(tmp_path):
 
 
 def _identity_run(ds, out, n):
-    from neurhal_loc.localize import LocalizeOptions, localize_queries
+    from neurhal_loc.localize import LocalizeOptions, localize
 
     pairs = [(ds.names[i], ds.names[i + 1]) for i in range(n)]
-    return pairs, localize_queries(ds, ds, pairs, out, None, LocalizeOptions("identity"))
+    return pairs, localize(ds, ds, pairs, out, LocalizeOptions("identity"))
 
 
 def test_results_records_with_malformed_lines_are_redone_not_fatal(small_scene_dir, tmp_path, caplog):

@@ -10,7 +10,7 @@ from neurhal_loc.cli import main
 def test_demo_small(tmp_path, tiny_weights):
     out = tmp_path / "demo"
     result = CliRunner().invoke(main, ["demo", "--output", str(out), "--weights", str(tiny_weights), "--frames", "12",
-                                       "--size", "160x120", "--pairs", "5"])
+                                       "--size", "160x120", "--pair-count", "5"])
     assert result.exit_code == 0, result.output
     metrics = json.loads((out / "report" / "metrics.json").read_text())
     assert set(metrics["methods"]) == {"NeurHal+NRE", "NeurHal+LO-RANSAC", "SIFT+LO-RANSAC", "NeurHal+SIFT NRE",
@@ -27,6 +27,6 @@ def test_demo_small(tmp_path, tiny_weights):
     assert "Local matchers on the same pairs" in report
     # a second run resumes: nothing is redone, the same report comes back
     again = CliRunner().invoke(main, ["demo", "--output", str(out), "--weights", str(tiny_weights), "--frames", "12",
-                                      "--size", "160x120", "--pairs", "5"])
+                                      "--size", "160x120", "--pair-count", "5"])
     assert again.exit_code == 0, again.output
     assert json.loads((out / "report" / "metrics.json").read_text()) == metrics

@@ -10,7 +10,7 @@ from neurhal_loc.cli import main
 from neurhal_loc.data import load_dataset
 from neurhal_loc.errors import DatasetError
 from neurhal_loc.geometry import make_pose
-from neurhal_loc.pairs import write_pairs
+from neurhal_loc.stores.pairs import write_pairs
 from neurhal_loc.stores.results import format_pose_line, read_results
 
 

@@ -15,7 +15,7 @@ import pytest
 from neurhal_loc.data import load_dataset
 from neurhal_loc.errors import DatasetError
 from neurhal_loc.execution import ExecutorOptions, execute
-from neurhal_loc.localize import LocalizeOptions, localize_queries
+from neurhal_loc.localize import LocalizeOptions, localize
 from neurhal_loc.match import match_pairs
 from neurhal_loc.naming import failures_path, records_path
 from neurhal_loc.pairs import exhaustive_pairs
@@ -109,8 +109,7 @@ def test_ray_and_local_give_the_same_maps_and_poses(ray_runtime, scene_pairs, ti
     results = {}
     for kind in ("local", "ray"):
         out = tmp_path / f"{kind}-results.txt"
-        localize_queries(ds, ds, pairs, out, stores["local"], LocalizeOptions("lo-ransac"),
-                         executor=ExecutorOptions(kind, 2))
+        localize(ds, ds, pairs, out, LocalizeOptions("lo-ransac", maps=stores["local"]), executor=ExecutorOptions(kind, 2))
         results[kind] = read_results(out)
         assert len(records_path(out).read_text().splitlines()) == len({q for q, _ in pairs})
     assert results["local"].keys() == results["ray"].keys()

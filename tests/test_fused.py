@@ -4,6 +4,7 @@ either source alone fails, matches without reference depth are handled, and a ma
 closed form it claims to be."""
 
 import json
+from dataclasses import replace
 import shutil
 
 import cv2
@@ -13,7 +14,7 @@ import pytest
 from neurhal_loc.data import load_dataset
 from neurhal_loc.evaluation import run_evaluation
 from neurhal_loc.geometry import pose_errors, relative_pose, warp
-from neurhal_loc.localize import LocalizeOptions, localize_queries
+from neurhal_loc.localize import LocalizeOptions, localize
 from neurhal_loc.pose.match_terms import MatchTerms, match_nll, reward_moments, support_radius
 from neurhal_loc.stores.matches import FeatureMatchWriter
 from neurhal_loc.naming import records_path
@@ -76,8 +77,8 @@ def corrupted(kq, ds, q, share, rng):
     return out
 
 
-def localize(ds, pairs, out, maps, options):
-    localize_queries(ds, ds, pairs, out, maps, options)
+def localize_one_scene(ds, pairs, out, maps, options):
+    localize(ds, ds, pairs, out, replace(options, maps=maps))
     records = {json.loads(line)["query"]: json.loads(line) for line in records_path(out).read_text().splitlines()}
     return read_results(out), records
 
@@ -95,8 +96,8 @@ def test_oracle_maps_rescue_corrupted_matches(scene, pair, tmp_path):
     kq, kr = true_matches(scene, q, r, 60, rng)
     matches = write_matches(tmp_path / "m.h5", scene, q, r, corrupted(kq + rng.normal(0, 0.5, kq.shape), scene, q, 0.9, rng), kr)
     maps = write_oracle_store(scene, [pair], tmp_path / "maps.h5")
-    alone, _ = localize(scene, [pair], tmp_path / "matches.txt", None, LocalizeOptions("lo-ransac", matches=matches))
-    fused, records = localize(scene, [pair], tmp_path / "fused.txt", maps,
+    alone, _ = localize_one_scene(scene, [pair], tmp_path / "matches.txt", None, LocalizeOptions("lo-ransac", matches=matches))
+    fused, records = localize_one_scene(scene, [pair], tmp_path / "fused.txt", maps,
                               LocalizeOptions("nre", p3p_iterations=1500, matches=matches))
     truth = scene[q].cam_from_world
     assert not right(alone.get(q), truth), "90% outliers should defeat LO-RANSAC on 60 matches"
@@ -110,18 +111,18 @@ def test_matches_rescue_wrong_maps(scene, pair, tmp_path):
     kq, kr = true_matches(scene, q, r, 60, rng)
     matches = write_matches(tmp_path / "m.h5", scene, q, r, corrupted(kq + rng.normal(0, 0.5, kq.shape), scene, q, 0.3, rng), kr)
     maps = write_oracle_store(scene, [pair], tmp_path / "maps.h5", wrong=True)
-    alone, alone_records = localize(scene, [pair], tmp_path / "maps.txt", maps, LocalizeOptions("nre", p3p_iterations=1500))
+    alone, alone_records = localize_one_scene(scene, [pair], tmp_path / "maps.txt", maps, LocalizeOptions("nre", p3p_iterations=1500))
     truth = scene[q].cam_from_world
     assert not right(alone.get(q), truth), alone_records[q]
     for estimator, joint in (("nre", False), ("auto", False), ("auto", True)):
-        fused, records = localize(scene, [pair], tmp_path / f"{estimator}-{joint}.txt", maps,
+        fused, records = localize_one_scene(scene, [pair], tmp_path / f"{estimator}-{joint}.txt", maps,
                                   LocalizeOptions(estimator, p3p_iterations=1500, matches=matches, auto_joint_refinement=joint))
         assert right(fused.get(q), truth), records[q]
         assert records[q]["match_support"] >= 20
     assert records[q]["path"] == "matches" and "match inliers" in records[q]["path_reason"]
     assert records[q]["joint_refinement"] in ("kept", "dropped")
     keep_all = LocalizeOptions("nre", p3p_iterations=300, matches=matches, min_support=0, min_support_fraction=0.0)
-    fused, records = localize(scene, [pair], tmp_path / "keep-all.txt", maps, keep_all)  # no keypoint requirement
+    fused, records = localize_one_scene(scene, [pair], tmp_path / "keep-all.txt", maps, keep_all)  # no keypoint requirement
     assert records[q]["status"] == "ok" and q in fused
 
 
@@ -131,7 +132,7 @@ def test_auto_falls_back_to_fused_nre_when_matches_are_few(scene, pair, tmp_path
     kq, kr = true_matches(scene, q, r, 8, rng)  # too few for LO-RANSAC's 12 inliers
     matches = write_matches(tmp_path / "m.h5", scene, q, r, kq, kr)
     maps = write_oracle_store(scene, [pair], tmp_path / "maps.h5")
-    poses, records = localize(scene, [pair], tmp_path / "auto.txt", maps,
+    poses, records = localize_one_scene(scene, [pair], tmp_path / "auto.txt", maps,
                               LocalizeOptions("auto", p3p_iterations=1500, matches=matches))
     assert records[q]["path"] == "nre" and "below" in records[q]["path_reason"]
     assert right(poses.get(q), scene[q].cam_from_world), records[q]
@@ -155,11 +156,11 @@ def test_matches_without_reference_depth(scene, pair, tmp_path, small_scene_dir)
     kr_left = kr.copy()
     kr_left[:, 0] = rng.uniform(0, depth.shape[1] // 2 - 3, len(kr))
     both = write_matches(tmp_path / "both.h5", ds, q, r, np.r_[kq, kq], np.r_[kr, kr_left])
-    poses, records = localize(ds, [pair], tmp_path / "nre.txt", None, LocalizeOptions("nre", p3p_iterations=1500, matches=both))
+    poses, records = localize_one_scene(ds, [pair], tmp_path / "nre.txt", None, LocalizeOptions("nre", p3p_iterations=1500, matches=both))
     assert records[q]["matches_without_depth"] == 30 and records[q]["matches"] == 30
     assert right(poses.get(q), ds[q].cam_from_world), records[q]
     none = write_matches(tmp_path / "none.h5", ds, q, r, kq, kr_left)
-    poses, records = localize(ds, [pair], tmp_path / "none.txt", None, LocalizeOptions("nre", matches=none))
+    poses, records = localize_one_scene(ds, [pair], tmp_path / "none.txt", None, LocalizeOptions("nre", matches=none))
     assert q not in poses and records[q]["status"] == "failed"
     assert "no matches with reference depth" in records[q]["reason"]
 
@@ -168,7 +169,7 @@ def test_fallback_gives_the_reference_pose_marked_prior(scene, pair, tmp_path):
     q, r = pair
     maps = write_oracle_store(scene, [pair], tmp_path / "maps.h5", wrong=True)
     options = LocalizeOptions("nre", p3p_iterations=300, min_support_fraction=0.99, fallback="reference-pose")
-    poses, records = localize(scene, [pair], tmp_path / "results.txt", maps, options)
+    poses, records = localize_one_scene(scene, [pair], tmp_path / "results.txt", maps, options)
     np.testing.assert_allclose(poses[q], scene[r].cam_from_world, atol=1e-8)
     assert records[q]["status"] == "prior" and records[q]["prior_reference"] == r and "low support" in records[q]["reason"]
     metrics = run_evaluation(scene, [pair], tmp_path / "pairs.txt", {"NeurHal": tmp_path / "results.txt"}, tmp_path / "report")

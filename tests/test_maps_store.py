@@ -14,7 +14,8 @@ from click.testing import CliRunner
 from neurhal_loc.cli import main
 from neurhal_loc.data import load_dataset
 from neurhal_loc.errors import DatasetError
-from neurhal_loc.pairs import exhaustive_pairs, write_pairs
+from neurhal_loc.pairs import exhaustive_pairs
+from neurhal_loc.stores.pairs import write_pairs
 from neurhal_loc.naming import names_to_pair
 from neurhal_loc.stores.maps import MapsReader, MapsWriter, sparsify
 

@@ -104,13 +104,13 @@ def test_disk_lightglue_matches_on_a_real_pair_agree_with_the_geometry(sun3d_dir
 def test_a_small_feature_cache_gives_the_same_matches(small_scene_dir, tmp_path, monkeypatch):
     """Workers keep a bounded number of images' features; an image evicted and needed again is
     described again, identically, and stored once."""
-    import neurhal_loc.match as match_module
+    import neurhal_loc.matchers.worker as worker_module
 
     ds = load_dataset(small_scene_dir)
     names = ds.names[:3]
     pairs = [(a, b) for a in names for b in names if a != b]
     match_pairs_local(ds, ds, pairs, tmp_path / "a.h5", SiftMatcher(500))
-    monkeypatch.setattr(match_module, "FEATURE_CACHE_IMAGES", 1)
+    monkeypatch.setattr(worker_module, "FEATURE_CACHE_IMAGES", 1)
     match_pairs_local(ds, ds, pairs, tmp_path / "b.h5", SiftMatcher(500))
     for q, r in pairs:
         a = read_matches(tmp_path / "a.h5", tmp_path / "a-features.h5", q, r)

@@ -9,15 +9,9 @@ from neurhal_loc.covisibility import grid_keypoints, label_keypoints, Label
 from neurhal_loc.data import load_dataset
 from neurhal_loc.errors import DatasetError
 from neurhal_loc.geometry import camera_center, relative_pose
-from neurhal_loc.pairs import (
-    exhaustive_pairs,
-    frame_overlaps,
-    overlap_bin_pairs,
-    pose_pairs,
-    read_overlaps,
-    read_pairs,
-    write_pairs,
-)
+from neurhal_loc.covisibility import frame_overlaps
+from neurhal_loc.pairs import exhaustive_pairs, overlap_bin_pairs, pose_pairs
+from neurhal_loc.stores.pairs import read_overlaps, read_pairs, write_pairs
 
 
 def test_pairs_file_round_trip_and_errors(tmp_path):

@@ -2,6 +2,7 @@
 
 import json
 
+import click
 from click.testing import CliRunner
 
 from neurhal_loc.cli import main
@@ -39,23 +40,48 @@ def test_pairs_match_localize_chain(small_scene_dir, tiny_weights, tmp_path):
     assert r.exit_code == 2 and "needs --maps" in r.output
 
 
-def test_localize_command_defaults_are_the_library_defaults():
-    """The CLI spells its defaults out (for --help); they must not drift from LocalizeOptions'."""
-    from neurhal_loc.localize import LocalizeOptions
+def _commands(group, path=()):
+    for name, command in group.commands.items():
+        if isinstance(command, click.Group):
+            yield from _commands(command, (*path, name))
+        else:
+            yield " ".join((*path, name)), command
 
-    params = {p.name: p.default for p in main.commands["localize"].params}
-    library = LocalizeOptions()
-    assert params["iterations"] == library.p3p_iterations
-    assert params["min_support"] == library.min_support
-    assert params["min_support_fraction"] == library.min_support_fraction
-    assert params["ransac_start"] == library.ransac_start
-    assert params["min_inliers"] == library.ransac_min_inliers
-    assert params["min_inlier_ratio"] == library.ransac_min_inlier_ratio
-    assert params["seed"] == library.seed
-    assert params["fallback"] == library.fallback and params["match_sigma_px"] == library.match_sigma_px
-    assert params["map_weight"] == library.map_weight and params["min_match_support"] == library.min_match_support
-    assert params["auto_min_inliers"] == library.auto_min_inliers
-    assert params["auto_joint_refinement"] == library.auto_joint_refinement
+
+# Options with a default that no stage dataclass holds: where the command writes by default.
+OUTPUT_DEFAULTS = {("demo", "output"), ("maps show", "output"), ("import superglue", "resize")}
+
+
+def test_every_command_takes_its_defaults_from_the_stage_dataclasses():
+    """One source for every default: each option made from an options dataclass field has that field's
+    default (and every command-line field of the dataclass is an option); no other option carries a
+    default of its own but where the command writes by default (and SuperGlue's documented resize)."""
+    from dataclasses import fields
+
+    from neurhal_loc.cli import StageOption
+    from neurhal_loc.localize import LocalizeOptions
+    from neurhal_loc.options import cli_fields
+
+    checked = set()
+    for path, command in _commands(main):
+        for param in command.params:
+            if isinstance(param, StageOption):
+                cls, name = param.field_of
+                default = next(f.default for f in fields(cls) if f.name == name)
+                assert param.default == default, (path, name)
+                checked.add((cls, name))
+            elif isinstance(param, click.Option) and not param.is_flag and not param.count and not param.multiple:
+                no_default = param.default is None or param.default is getattr(click.core, "UNSET", None)
+                assert no_default or (path, param.name) in OUTPUT_DEFAULTS, (path, param.name, param.default)
+    assert {(LocalizeOptions, f.name) for f in cli_fields(LocalizeOptions)} <= checked
+    localize = {p.name: p for p in main.commands["localize"].params}
+    assert localize["p3p_iterations"].opts == ["--iterations"] and localize["p3p_iterations"].default == LocalizeOptions.p3p_iterations
+
+
+def test_help_of_every_command():
+    for path, command in _commands(main):
+        result = CliRunner().invoke(main, [*path.split(), "--help"])
+        assert result.exit_code == 0 and "Usage:" in result.output, (path, result.output)
 
 
 def test_fused_estimators_and_fallback_from_the_command_line(small_scene_dir, tiny_weights, tmp_path):
@@ -119,7 +145,7 @@ def test_match_precision_bf16_stores_the_fp32_maps_within_rounding(small_scene_d
     import numpy as np
 
     from neurhal_loc.data import load_dataset
-    from neurhal_loc.pairs import write_pairs
+    from neurhal_loc.stores.pairs import write_pairs
 
     run = CliRunner().invoke
     pairs = tmp_path / "pairs.txt"

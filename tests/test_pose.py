@@ -3,6 +3,7 @@ LO-RANSAC recover the pose, GNC converges from a perturbed start, and wrong maps
 confident wrong pose."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -10,8 +11,8 @@ import pytest
 from neurhal_loc.covisibility import grid_keypoints
 from neurhal_loc.data import load_dataset
 from neurhal_loc.geometry import make_pose, pose_errors, qvec_to_rotmat, relative_pose, warp
-from neurhal_loc.localize import LocalizeOptions, localize_queries
-from neurhal_loc.match import pixel_to_network
+from neurhal_loc.localize import LocalizeOptions, localize
+from neurhal_loc.geometry import pixel_to_network
 from neurhal_loc.model.plane import MapPlane
 from neurhal_loc.pose.nre import NREEstimator, build_correspondences
 from neurhal_loc.pose.ransac import estimate_pose
@@ -76,7 +77,7 @@ def PAIRS(scene):
 def test_oracle_maps_give_the_pose_back(scene, PAIRS, tmp_path, estimator, max_deg, max_m):
     store = write_oracle_store(scene, PAIRS, tmp_path / "maps.h5")
     out = tmp_path / "results.txt"
-    summary = localize_queries(scene, scene, PAIRS, out, store, LocalizeOptions(estimator, p3p_iterations=1500))
+    summary = localize(scene, scene, PAIRS, out, LocalizeOptions(estimator, p3p_iterations=1500, maps=store))
     assert summary.localized == len(PAIRS), summary.failed
     poses = read_results(out)
     for q, _ in PAIRS:
@@ -88,8 +89,8 @@ def test_oracle_maps_give_the_pose_back(scene, PAIRS, tmp_path, estimator, max_d
 
 def test_identity_baseline_and_resume(scene, PAIRS, tmp_path):
     out = tmp_path / "results.txt"
-    localize_queries(scene, scene, PAIRS[:2], out, None, LocalizeOptions("identity"))
-    summary = localize_queries(scene, scene, PAIRS, out, None, LocalizeOptions("identity"))
+    localize(scene, scene, PAIRS[:2], out, LocalizeOptions("identity"))
+    summary = localize(scene, scene, PAIRS, out, LocalizeOptions("identity"))
     assert summary.skipped == 2 and summary.localized == 1
     poses = read_results(out)
     np.testing.assert_allclose(poses[PAIRS[2][0]], scene[PAIRS[2][1]].cam_from_world, atol=1e-8)
@@ -129,7 +130,7 @@ def test_an_extra_start_is_refined_and_wins_when_p3p_has_nothing(scene, PAIRS, t
 def test_wrong_maps_do_not_give_a_confident_wrong_pose(scene, PAIRS, tmp_path, estimator):
     store = write_oracle_store(scene, PAIRS, tmp_path / "maps.h5", wrong=True, seed=2)
     out = tmp_path / "results.txt"
-    localize_queries(scene, scene, PAIRS, out, store, LocalizeOptions(estimator, p3p_iterations=1000))
+    localize(scene, scene, PAIRS, out, LocalizeOptions(estimator, p3p_iterations=1000, maps=store))
     records = {json.loads(l)["query"]: json.loads(l) for l in records_path(out).read_text().splitlines()}
     poses = read_results(out)
     for q, _ in PAIRS:
@@ -167,10 +168,10 @@ def test_resuming_with_another_estimator_is_refused(scene, PAIRS, tmp_path):
     from neurhal_loc.errors import DatasetError
 
     out = tmp_path / "results.txt"
-    localize_queries(scene, scene, PAIRS[:1], out, None, LocalizeOptions("identity"))
+    localize(scene, scene, PAIRS[:1], out, LocalizeOptions("identity"))
     store = write_oracle_store(scene, PAIRS[:1], tmp_path / "maps.h5")
     with pytest.raises(DatasetError, match="made with estimator = .identity., this run has .nre."):
-        localize_queries(scene, scene, PAIRS, out, store, LocalizeOptions("nre"))
+        localize(scene, scene, PAIRS, out, LocalizeOptions("nre", maps=store))
 
 
 def test_thresholds_calibrated_in_the_checkpoint_reach_localize(small_scene_dir, tiny_weights, tmp_path):
@@ -181,7 +182,7 @@ def test_thresholds_calibrated_in_the_checkpoint_reach_localize(small_scene_dir,
     import torch
 
     from neurhal_loc.data import load_dataset
-    from neurhal_loc.localize import LocalizeOptions, localize_queries
+    from neurhal_loc.localize import LocalizeOptions, localize
     from neurhal_loc.match import match_pairs
     from neurhal_loc.pairs import exhaustive_pairs
     from neurhal_loc.stores.maps import MapsReader
@@ -199,7 +200,7 @@ def test_thresholds_calibrated_in_the_checkpoint_reach_localize(small_scene_dir,
 
     def reasons(name, options):
         out = tmp_path / f"{name}.txt"
-        localize_queries(ds, ds, pairs, out, maps, options)
+        localize(ds, ds, pairs, out, replace(options, maps=maps))
         return [json.loads(line).get("reason", "") for line in records_path(out).read_text().splitlines()]
 
     calibrated = reasons("nre", LocalizeOptions("nre", 200, min_support=0))

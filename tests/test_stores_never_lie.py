@@ -16,7 +16,7 @@ from click.testing import CliRunner
 
 from neurhal_loc.cli import main
 from neurhal_loc.errors import DatasetError
-from neurhal_loc.localize import LocalizeOptions, localize_queries
+from neurhal_loc.localize import LocalizeOptions, localize
 from neurhal_loc.stores.matches import read_keypoints
 from neurhal_loc.naming import lock_path, records_path
 from neurhal_loc.stores.results import read_results
@@ -120,17 +120,17 @@ def test_resuming_localize_with_other_settings_or_references_is_refused(small_sc
     pairs, _ = overlap_bin_pairs(ds.frames, ds.frames, total=3, bins=(0.15, 0.3, 0.45, 0.6), seed=0)
     maps = write_oracle_store(ds, pairs, tmp_path / "maps.h5")
     out = tmp_path / "results.txt"
-    localize_queries(ds, ds, pairs[:2], out, maps, LocalizeOptions("nre", p3p_iterations=300))
+    localize(ds, ds, pairs[:2], out, LocalizeOptions("nre", p3p_iterations=300, maps=maps))
     with pytest.raises(DatasetError, match="made with min_support = 12, this run has 20"):
-        localize_queries(ds, ds, pairs, out, maps, LocalizeOptions("nre", p3p_iterations=300, min_support=20))
+        localize(ds, ds, pairs, out, LocalizeOptions("nre", p3p_iterations=300, min_support=20, maps=maps))
     other_ref = next(f.name for f in ds.frames if f.name not in (pairs[0][0], pairs[0][1]))
     with pytest.raises(DatasetError, match=f"localized query {pairs[0][0]} against"):
-        localize_queries(ds, ds, [(pairs[0][0], other_ref), *pairs[1:]], out, maps, LocalizeOptions("nre", p3p_iterations=300))
-    summary = localize_queries(ds, ds, pairs, out, maps, LocalizeOptions("nre", p3p_iterations=300))  # same settings
+        localize(ds, ds, [(pairs[0][0], other_ref), *pairs[1:]], out, LocalizeOptions("nre", p3p_iterations=300, maps=maps))
+    summary = localize(ds, ds, pairs, out, LocalizeOptions("nre", p3p_iterations=300, maps=maps))  # same settings
     assert summary.skipped == 2 and summary.localized + len(summary.failed) == 1
     out.unlink()
     records_path(out).unlink()  # results deleted by hand: their settings file binds nothing any more
-    summary = localize_queries(ds, ds, pairs, out, maps, LocalizeOptions("nre", p3p_iterations=300, min_support=20))
+    summary = localize(ds, ds, pairs, out, LocalizeOptions("nre", p3p_iterations=300, min_support=20, maps=maps))
     assert summary.skipped == 0 and summary.localized + len(summary.failed) == 3
 
 
@@ -143,19 +143,19 @@ def test_a_query_without_maps_yet_is_tried_again(small_scene_dir, tmp_path):
     pairs, _ = overlap_bin_pairs(ds.frames, ds.frames, total=3, bins=(0.15, 0.3, 0.45, 0.6), seed=0)
     out = tmp_path / "results.txt"
     early = write_oracle_store(ds, pairs[:1], tmp_path / "maps.h5")
-    first = localize_queries(ds, ds, pairs, out, early, LocalizeOptions("nre", p3p_iterations=300))
+    first = localize(ds, ds, pairs, out, LocalizeOptions("nre", p3p_iterations=300, maps=early))
     assert len(first.failed) == 2 and all("yet" in why for why in first.failed.values())
     records = [json.loads(line) for line in records_path(out).read_text().splitlines()]
     assert sum(bool(r.get("retry")) for r in records) == 2
     (tmp_path / "maps.h5").unlink()
     write_oracle_store(ds, pairs, tmp_path / "maps.h5")  # match has finished
-    second = localize_queries(ds, ds, pairs, out, tmp_path / "maps.h5", LocalizeOptions("nre", p3p_iterations=300))
+    second = localize(ds, ds, pairs, out, LocalizeOptions("nre", p3p_iterations=300, maps=tmp_path / "maps.h5"))
     assert second.skipped == 1 and second.localized == 2, second.failed
     assert len(read_results(out)) == 3
 
 
 def test_an_unreadable_partial_never_costs_the_finished_features(small_scene_dir, pairs_file, tmp_path):
-    from neurhal_loc.pairs import read_pairs
+    from neurhal_loc.stores.pairs import read_pairs
 
     out = tmp_path / "sift.h5"
     features = tmp_path / "sift-features.h5"
@@ -190,7 +190,7 @@ def test_a_truncated_jpeg_is_refused_not_decoded_grey(tmp_path):
 
 
 def test_pairs_file_with_a_byte_order_mark_and_self_pairs(small_scene_dir, tmp_path, caplog):
-    from neurhal_loc.pairs import read_pairs
+    from neurhal_loc.stores.pairs import read_pairs
 
     names = [f.name for f in __import__("neurhal_loc.data", fromlist=["load_dataset"]).load_dataset(small_scene_dir).frames]
     path = tmp_path / "pairs.txt"
@@ -246,7 +246,7 @@ def test_a_damaged_maps_store_is_one_line_per_pair(small_scene_dir, tmp_path):
     data = store.read_bytes()
     store.write_bytes(data[: len(data) * 2 // 3])  # the last pairs' cells are gone
     with pytest.raises(DatasetError, match="maps.h5: is damaged and cannot be read"):
-        localize_queries(ds, ds, pairs, tmp_path / "r.txt", store, LocalizeOptions("nre", p3p_iterations=300))
+        localize(ds, ds, pairs, tmp_path / "r.txt", LocalizeOptions("nre", p3p_iterations=300, maps=store))
 
 
 @pytest.fixture
@@ -290,7 +290,7 @@ def test_disk_full_during_match_stops_cleanly_and_resumes(small_disk, small_scen
 
 def test_a_pairs_file_is_written_whole_or_not_at_all(small_disk):
     from neurhal_loc.errors import StoreWriteError
-    from neurhal_loc.pairs import read_pairs, write_pairs
+    from neurhal_loc.stores.pairs import read_pairs, write_pairs
 
     path = small_disk / "pairs.txt"
     write_pairs(path, [("q0.png", "r0.png")])
@@ -353,7 +353,7 @@ def test_folder_outputs_that_are_files_and_a_second_training_run_are_refused(sma
 
 
 def test_extending_a_finished_match_store_on_a_full_disk_is_one_line(small_disk, small_scene_dir, pairs_file, tmp_path):
-    from neurhal_loc.pairs import read_pairs
+    from neurhal_loc.stores.pairs import read_pairs
 
     out = small_disk / "sift.h5"
     first = tmp_path / "first.txt"

@@ -156,7 +156,7 @@ def test_validate_command_on_a_trained_checkpoint(small_scene_dir, tmp_path):
     assert meta["step"] in (2, 4) and tuple(meta["image_size"]) == (96, 72) and len(meta["weights_id"]) == 16
     out = tmp_path / "figures.json"
     result = CliRunner().invoke(main, ["model", "validate", str(small_scene_dir), "--weights", str(best),
-                                       "--pairs", "3", "--overlap", "0.05,0.9", "--output", str(out)])
+                                       "--pair-count", "3", "--overlap", "0.05,0.9", "--output", str(out)])
     assert result.exit_code == 0, result.output
     figures = json.loads(out.read_text())["datasets"][str(small_scene_dir)]
     assert figures["pairs"] == 3 and figures["image_size"] == [96, 72]

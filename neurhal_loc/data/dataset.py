@@ -83,3 +83,11 @@ def collect_frames(items: list, build: Callable[[object], Frame]) -> tuple[list[
             problems.append(err)
             logger.debug("skipping frame: %s", err)
     return frames, problems
+
+
+def check_pair_names(references: Dataset, queries: Dataset, query: str, reference: str) -> None:
+    """A DatasetError naming the dataset unless both images of the pair are in theirs."""
+    if reference not in references:
+        raise DatasetError(references.root, f"reference {reference} is not in the dataset")
+    if query not in queries:
+        raise DatasetError(queries.root, f"query {query} is not in the dataset")

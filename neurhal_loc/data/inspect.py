@@ -123,3 +123,19 @@ def _warnings(report: DatasetReport, all_invalid: list[str]) -> list[str]:
     elif report.pose_span_m is not None and max(report.pose_span_m) < 1e-6 and report.with_pose > 1:
         out.append("all cameras sit at the same place: are the poses real?")
     return out
+
+
+HISTOGRAM_EDGES = (0.0, 0.02, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 1.0001)
+
+
+def overlap_histogram(dataset: Dataset, size: tuple[int, int]) -> list[dict]:
+    """Pairs of frames (with depth and pose) per visual-overlap bin, the overlap scored at depth ``size``."""
+    from ..covisibility import covisibility_ratios, load_for_covisibility, overlap_cell, overlap_matrix
+
+    frames = [f for f in dataset if f.has_depth and f.has_pose]
+    if len(frames) < 2:
+        return []
+    overlap = overlap_matrix(covisibility_ratios(*load_for_covisibility(frames, size), cell=overlap_cell(size[0])))
+    counts, _ = np.histogram(overlap[np.triu_indices(len(frames), 1)], HISTOGRAM_EDGES)
+    edges = HISTOGRAM_EDGES
+    return [{"from": lo, "to": min(hi, 1.0), "pairs": int(n)} for lo, hi, n in zip(edges[:-1], edges[1:], counts)]

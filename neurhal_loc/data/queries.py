@@ -91,3 +91,23 @@ def load_queries(images_root: str | Path, intrinsics_list: str | Path) -> Datase
     dataset.raise_if_empty()
     dataset.log_problems()
     return dataset
+
+
+def load_references_and_queries(dataset: Path | None, references: Path | None, queries: Path | None,
+                                query_intrinsics: Path | None = None, layout: str | None = None,
+                                intrinsics=None) -> tuple[Dataset, Dataset]:
+    """(references, queries): one RGB-D ``dataset`` holding both, or a reference dataset and queries (a
+    dataset, or a folder of images with an hloc-style ``query_intrinsics`` list)."""
+    from ..errors import UsageError
+    from .layouts import load_dataset
+
+    if dataset is not None:
+        if references or queries:
+            raise UsageError("use either --dataset or --references/--queries")
+        both = load_dataset(dataset, layout, intrinsics)
+        return both, both
+    if references is None or queries is None:
+        raise UsageError("give --dataset, or both --references and --queries")
+    reference_set = load_dataset(references, layout, intrinsics)
+    query_set = load_queries(queries, query_intrinsics) if query_intrinsics else load_dataset(queries, layout, intrinsics)
+    return reference_set, query_set

@@ -22,6 +22,7 @@ import numpy as np
 
 from ..covisibility import Label
 from ..geometry import Size, in_image, intrinsics_matrix, invert_pose, make_pose, project, transform_points
+from ..options import setting
 
 TEXELS_PER_M = 110  # texture resolution: about one texel per pixel at 3 m for a 320-px, 60-degree camera
 SCENE_FILE = "scene.json"
@@ -42,6 +43,18 @@ class SceneConfig:
     loops: float = 1.0  # how many times the camera goes around the room
     heading_swing_deg: float = 70.0  # amplitude of the heading's swing away from the path tangent
     supersample: int = 2  # colour rays per pixel side (anti-aliasing)
+
+
+@dataclass(frozen=True)
+class SynthOptions:
+    """What ``dataset synth`` asks for; the rest of the scene comes from SceneConfig and the seed."""
+
+    seed: int = setting(0, "Scene seed: room, occluders, textures and camera path.")
+    frames: int = setting(SceneConfig.frames, "Frames along the camera path.", low=2)
+    size: Size = setting((SceneConfig.width, SceneConfig.height), "Image resolution.", kind="size")
+
+    def scene_config(self) -> SceneConfig:
+        return SceneConfig(frames=self.frames, width=self.size[0], height=self.size[1])
 
 
 @dataclass

@@ -3,22 +3,44 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from ..data.dataset import Dataset
 from ..geometry import Size
-from ..train.data import PairSource, build_sample, collate
-from .metrics import MapStatistics
-from .neurhal import NeurHal
-from .precision import autocast
+from .precision import PRECISIONS
+from ..options import setting
 
 
-@torch.no_grad()
+@dataclass(frozen=True)
+class ValidateOptions:
+    """What ``model validate`` draws and how it runs the network (torch is imported only when it does)."""
+
+    size: Size | None = setting(None, "Network input size (default: the training size, keeping each dataset's aspect).",
+                                kind="size")
+    pair_count: int = setting(50, "Pairs drawn per dataset.", low=1)
+    overlap: tuple[float, ...] = setting((0.02, 0.5), "Overlap range of the pairs drawn (LOW,HIGH).", kind="floats")
+    seed: int = setting(0, "Random seed of the draw.")
+    precision: str = setting("auto", "auto: bfloat16 autocast where the CPU runs it natively, else float32.",
+                             choices=PRECISIONS)
+    time_range: tuple[float, ...] = setting((0.0, 1.0), "Share of each sequence, in capture order, to draw frames from "
+                                            "(e.g. 0.5,1 for its second half).", kind="floats")
+    max_frame_gap: int | None = setting(None, "Only pairs at most this many frames apart (tracking that drifts on "
+                                        "revisits).", low=1)
+
+    def __post_init__(self) -> None:
+        from ..errors import UsageError
+
+        if len(self.overlap) != 2 or not self.overlap[0] < self.overlap[1]:
+            raise UsageError(f"the overlap range is LOW,HIGH with LOW < HIGH; got {self.overlap}")
+        if len(self.time_range) != 2 or not 0.0 <= self.time_range[0] < self.time_range[1] <= 1.0:
+            raise UsageError(f"the time range is START,END shares of the sequence, 0 <= START < END <= 1; got {self.time_range}")
+
+
 def validate_on_dataset(
-    model: NeurHal,
+    model,
     dataset: Dataset,
     image_size: Size,
     pairs: int = 50,
@@ -37,6 +59,12 @@ def validate_on_dataset(
 
     Errors are in pixels of the dataset's own resolution; ``precision`` is a resolved one (fp32 or bf16).
     """
+    import torch
+
+    from ..train.data import PairSource, build_sample, collate
+    from .metrics import MapStatistics
+    from .precision import autocast
+
     source = PairSource(dataset, overlap, cache_dir, time_range=time_range, max_frame_gap=max_frame_gap)
     rng = np.random.default_rng(seed)
     picks = rng.choice(len(source), size=min(pairs, len(source)), replace=False)
@@ -49,10 +77,10 @@ def validate_on_dataset(
         sample = build_sample(source.frames[i], source.frames[j], image_size, plane, max_keypoints, rng,
                               overlap=source.overlaps[p])
         batch = {k: v.to(device) for k, v in collate([sample]).items()}
-        with autocast(precision, device):
+        with torch.no_grad(), autocast(precision, device):
             log_maps = model(batch["source"], batch["target"], batch["keypoints"])
         stats.add(log_maps, batch["cells"], batch["labels"], batch["valid"])
-        with autocast(precision, device):
+        with torch.no_grad(), autocast(precision, device):
             similarity = model.nearest_neighbour_maps(batch["source"], batch["target"], batch["keypoints"])
         nn_stats.add(similarity, batch["cells"], batch["labels"], batch["valid"])
     nearest = {task: {k: v for k, v in s.items() if not k.startswith("nre")} for task, s in nn_stats.summary().items()}

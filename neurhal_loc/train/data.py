@@ -20,7 +20,7 @@ from ..data.frame import Frame
 from ..errors import DatasetError
 from ..geometry import Size, in_image, relative_pose, warp
 from ..model.plane import MapPlane
-from ..pairs import frame_overlaps
+from ..covisibility import frame_overlaps
 
 logger = logging.getLogger(__name__)
 

@@ -1,0 +1,87 @@
+"""The pairs file ("query reference" per line) and its overlaps beside it (PAIRS.overlap): what the
+pairs commands write and every later stage reads."""
+
+from __future__ import annotations
+
+import logging
+from collections import OrderedDict
+from pathlib import Path
+from typing import Sequence
+
+from ..errors import DatasetError
+from ..naming import overlap_path
+from .atomic import write_text_atomic
+
+logger = logging.getLogger(__name__)
+
+Pair = tuple[str, str]
+
+
+def write_pairs(path: str | Path, pairs: Sequence[Pair], overlaps: Sequence[float] | None = None) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for q, r in pairs:
+        if " " in q or " " in r:
+            raise DatasetError(path, f"image names with spaces cannot go in a pairs file: {q!r} {r!r}")
+    # The overlaps of an earlier file go first: a failure between the two writes leaves pairs without
+    # overlaps (evaluate then computes them), never beside another file's.
+    overlap_path(path).unlink(missing_ok=True)
+    write_text_atomic(path, "".join(f"{q} {r}\n" for q, r in pairs))
+    if overlaps is not None:
+        write_text_atomic(overlap_path(path), "".join(f"{q} {r} {o:.4f}\n" for (q, r), o in zip(pairs, overlaps)))
+    return path
+
+
+def read_pairs(path: str | Path) -> list[Pair]:
+    """Pairs from a pairs file; '#' comments and blank lines are skipped, anything else malformed is an error."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "missing pairs file")
+    pairs, same = [], []
+    try:
+        text = path.read_text(encoding="utf-8-sig")  # an editor's byte-order mark is not part of the first name
+    except UnicodeDecodeError as exc:
+        raise DatasetError(path, f"is not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    for lineno, line in enumerate(text.splitlines(), 1):
+        parts = line.split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        if len(parts) != 2:
+            raise DatasetError(path, f"line {lineno} is not 'query reference': {line!r}")
+        if parts[0] == parts[1]:  # its ground truth would be its own pose: a 100% score that means nothing
+            same.append(lineno)
+            continue
+        pairs.append((parts[0], parts[1]))
+    if same:
+        logger.warning("%s: skipped %d pair(s) whose reference is the query itself (line %s)", path, len(same),
+                       ", ".join(map(str, same[:10])) + (" ..." if len(same) > 10 else ""))
+    if not pairs:
+        raise DatasetError(path, "pairs file is empty" + (" once pairs of a frame with itself are skipped" if same else ""))
+    return pairs
+
+
+def read_overlaps(path: str | Path) -> dict[Pair, float]:
+    """(query, reference) -> overlap from a PAIRS.overlap file."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "missing overlap file (written by 'pairs overlap' beside the pairs file)")
+    out = {}
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        parts = line.split()
+        if not parts:
+            continue
+        try:
+            out[(parts[0], parts[1])] = float(parts[2])
+        except (IndexError, ValueError):
+            raise DatasetError(path, f"line {lineno} is not 'query reference overlap': {line!r}") from None
+    return out
+
+
+def group_by_query(pairs: Sequence[Pair]) -> "OrderedDict[str, list[str]]":
+    """Each query's references, in the order of the pairs (a reference listed twice counts once)."""
+    groups: OrderedDict[str, list[str]] = OrderedDict()
+    for q, r in pairs:
+        groups.setdefault(q, [])
+        if r not in groups[q]:
+            groups[q].append(r)
+    return groups
