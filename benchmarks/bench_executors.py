@@ -20,8 +20,8 @@ import numpy as np
 from neurhal_loc.data import load_dataset
 from neurhal_loc.data.synthetic import SceneConfig, SyntheticScene
 from neurhal_loc.execution import ExecutorOptions, start_ray
-from neurhal_loc.localize import LocalizeOptions, localize
-from neurhal_loc.match import match_pairs
+from neurhal_loc.localization import LocalizeOptions, localize
+from neurhal_loc.matching import match_pairs
 from neurhal_loc.pairs import overlap_bin_pairs
 from neurhal_loc.stores.maps import MapsReader, MapsWriter
 

@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from neurhal_loc.data import load_dataset  # noqa: E402
 from neurhal_loc.data.synthetic import SceneConfig, SyntheticScene  # noqa: E402
 from neurhal_loc.geometry import pose_errors  # noqa: E402
-from neurhal_loc.localize import LocalizeOptions, localize  # noqa: E402
+from neurhal_loc.localization import LocalizeOptions, localize  # noqa: E402
 from neurhal_loc.pairs import overlap_bin_pairs  # noqa: E402
 from neurhal_loc.naming import records_path  # noqa: E402
 from neurhal_loc.stores.results import read_results  # noqa: E402

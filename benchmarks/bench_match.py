@@ -17,7 +17,7 @@ from pathlib import Path
 
 from neurhal_loc.data import load_dataset
 from neurhal_loc.data.synthetic import SceneConfig, SyntheticScene
-from neurhal_loc.match import match_pairs, match_pairs_local
+from neurhal_loc.matching import match_pairs, match_pairs_local
 from neurhal_loc.matchers import MatcherSpec
 from neurhal_loc.matchers.sift import SiftMatcher
 from neurhal_loc.model.precision import cpu_has_native_bf16

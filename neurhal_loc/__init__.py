@@ -1,8 +1,47 @@
-"""neurhal-loc: visual localization of low-overlap queries with NeurHal and the NRE estimator."""
+"""neurhal-loc: visual localization of low-overlap queries with NeurHal and the NRE estimator.
 
+The stages as functions, each ``stage(inputs..., output, options, executor=None, progress=None)``
+with a frozen options dataclass that holds every default (the command line is built from the same
+dataclasses)::
+
+    from neurhal_loc import LocalizeOptions, MatchOptions, evaluate, load_dataset, localize, match
+
+Names are imported on first use, so ``import neurhal_loc`` stays cheap (no torch until a stage needs it).
+"""
+
+from importlib import import_module
 from importlib.metadata import PackageNotFoundError, version
 
 try:
     __version__ = version("neurhal-loc")
 except PackageNotFoundError:  # running from a source tree that was never installed
     __version__ = "0.0.0+unknown"
+
+# public name -> the module that defines it
+_EXPORTS = {
+    # data: RGB-D datasets, query sets, synthetic scenes
+    "Dataset": "data.dataset", "Frame": "data.frame", "load_dataset": "data.layouts", "load_queries": "data.queries",
+    "load_references_and_queries": "data.queries", "render_scene": "data.synthetic", "SceneConfig": "data.synthetic",
+    # pairs
+    "Selection": "pairs", "select_frames": "pairs", "exhaustive_pairs": "pairs", "pose_pairs": "pairs",
+    "overlap_bin_pairs": "pairs", "retrieval_pairs": "retrieval", "read_pairs": "stores.pairs", "write_pairs": "stores.pairs",
+    # stages
+    "match": "matching", "MatchOptions": "matching", "MatchSummary": "matching",
+    "localize": "localization", "LocalizeOptions": "localization", "LocalizeSummary": "localization",
+    "evaluate": "evaluation", "EvaluateOptions": "evaluation",
+    "train": "train.loop", "load_config": "train.config",
+    "ExecutorOptions": "execution",
+    # stores and weights
+    "MapsReader": "stores.maps", "read_matches": "stores.matches", "read_results": "stores.results", "load_model": "model.weights",
+    # errors
+    "DatasetError": "errors", "UsageError": "errors",
+}
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'neurhal_loc' has no attribute {name!r}")
+    value = getattr(import_module(f".{_EXPORTS[name]}", __name__), name)
+    globals()[name] = value  # once imported, a plain attribute
+    return value

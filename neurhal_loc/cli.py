@@ -6,11 +6,10 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import sys
 import time
 from collections import Counter
-from dataclasses import asdict, fields
+from dataclasses import asdict
 from pathlib import Path
 
 import click
@@ -18,181 +17,21 @@ from rich.console import Console
 from rich.logging import RichHandler
 
 from . import __version__
+from .click_options import INTRINSICS, SIZE, build, output_dir, output_file, stage_options
 from .data.layouts import READERS
 from .data.synthetic import SynthOptions
 from .demo import DemoConfig
 from .errors import DatasetError, UsageError
 from .execution import ExecutorOptions
 from .importers import SUPERGLUE_RESIZE
-from .localize import LocalizeOptions
-from .match import MatchOptions
+from .localization import LocalizeOptions
+from .matching import MatchOptions
 from .model.validation import ValidateOptions
-from .options import CLI, cli_fields, default_of, flag_of
 from .pairs import OverlapPairsOptions, PosePairsOptions, Selection
 from .pose_check import PoseCheckOptions
 from .retrieval import RetrievalOptions
 
 console = Console()
-
-
-# --- options from dataclass fields ---------------------------------------------------------------
-
-
-class SizeType(click.ParamType):
-    """WIDTHxHEIGHT -> (width, height); 'none' -> None."""
-
-    name = "WxH"
-
-    def convert(self, value, param, ctx):
-        if value is None or isinstance(value, tuple):
-            return value
-        if str(value).lower() == "none":
-            return None
-        try:
-            w, h = (int(v) for v in str(value).lower().split("x"))
-        except ValueError:
-            self.fail(f"expected WIDTHxHEIGHT, got {value!r}", param, ctx)
-        if w <= 0 or h <= 0:
-            self.fail(f"size must be positive, got {value!r}", param, ctx)
-        return w, h
-
-
-class NumbersType(click.ParamType):
-    """Comma-separated numbers -> a tuple of floats; ``count`` of them when given."""
-
-    name = "A,B,..."
-
-    def __init__(self, count: int | None = None, example: str = "fx,fy,cx,cy"):
-        self.count, self.example = count, example
-
-    def convert(self, value, param, ctx):
-        if value is None or isinstance(value, tuple):
-            return value
-        try:
-            numbers = tuple(float(v) for v in str(value).replace(",", " ").split())
-        except ValueError:
-            self.fail(f"expected numbers {self.example}, got {value!r}", param, ctx)
-        if self.count is not None and len(numbers) != self.count:
-            self.fail(f"expected {self.count} numbers {self.example}, got {len(numbers)}", param, ctx)
-        return numbers
-
-
-SIZE, INTRINSICS = SizeType(), NumbersType(4)
-
-
-def _check_device(ctx, param, value: str) -> str:
-    """A torch device this machine has, or a usage error naming the ones it has."""
-    import torch
-
-    try:
-        device = torch.device(value)
-    except RuntimeError:
-        raise click.BadParameter(f"{value!r} is not a device (cpu, cuda or cuda:N)") from None
-    if device.type not in ("cpu", "cuda"):
-        raise click.BadParameter(f"{value!r}: only cpu and cuda devices are supported")
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise click.BadParameter(f"{value!r}: this machine has no CUDA device; use cpu")
-    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
-        raise click.BadParameter(f"{value!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
-    return value
-
-
-class StageOption(click.Option):
-    """An option made from a field of a stage's options dataclass (``field_of`` names it), so a test can
-    check that its default is the dataclass's."""
-
-    def __init__(self, *args, field_of: tuple[type, str], **kwargs):
-        super().__init__(*args, **kwargs)
-        self.field_of = field_of
-
-
-def _click_option(cls: type, f) -> click.Option:
-    spec, default, flag = f.metadata[CLI], default_of(f), flag_of(f)
-    kwargs = {"default": default, "help": spec.help, "show_default": default not in (None, ()), "cls": StageOption,
-              "field_of": (cls, f.name)}
-    decls = [flag]
-    kind = spec.kind or str(f.type).split(" ")[0]
-    if kind == "bool":
-        if spec.negatable:
-            decls = [f"{flag}/--no-{flag[2:]}"]
-        else:
-            kwargs.update(is_flag=True, show_default=False)
-    elif spec.choices:
-        kwargs["type"] = click.Choice(spec.choices)
-    elif kind == "path":
-        kwargs["type"] = click.Path(path_type=Path)
-    elif kind == "size":
-        kwargs["type"] = SIZE
-    elif kind == "floats":
-        kwargs["type"] = NumbersType(example="A,B,...")
-    elif kind == "multiple":
-        kwargs["multiple"] = True
-    elif kind == "device":
-        kwargs["callback"] = _check_device
-    elif kind in ("int", "float"):
-        limits = {"min": spec.low, "max": spec.high, "min_open": spec.low_open}
-        ranged = spec.low is not None or spec.high is not None
-        number, ranged_type = {"int": (int, click.IntRange), "float": (float, click.FloatRange)}[kind]
-        kwargs["type"] = ranged_type(**limits) if ranged else number
-    return click.option(*decls, f.name, **kwargs)
-
-
-def stage_options(*classes: type, skip: tuple[str, ...] = ()):
-    """Decorator: a click option for every command-line field of ``classes`` (options.py), in order."""
-
-    def decorate(command):
-        for cls in reversed(classes):
-            for f in reversed(cli_fields(cls)):
-                if f.name not in skip:
-                    command = _click_option(cls, f)(command)
-        return command
-
-    return decorate
-
-
-def build(cls: type, params: dict, **given):
-    """An options object from the command's parameters (those of ``cls`` are taken out of ``params``)."""
-    names = {f.name for f in fields(cls)}
-    values = {k: params.pop(k) for k in list(params) if k in names}
-    try:
-        return cls(**values, **given)
-    except ValueError as err:
-        raise click.UsageError(str(err)) from None
-
-
-# --- common inputs and outputs -------------------------------------------------------------------
-
-
-def _writable_place(path: Path, inside: Path) -> None:
-    """A usage error unless the nearest existing folder at or above ``inside`` lets this process write ``path``."""
-    existing = next((p for p in (inside, *inside.parents) if p.exists()), Path("."))
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise click.BadParameter(f"{existing} is not writable, so {path} cannot be written there")
-
-
-def _output_file(ctx, param, value: Path | None) -> Path | None:
-    """An output file path that can be written: not a folder, in a folder this process may write."""
-    if value is not None:
-        if value.is_dir():
-            raise click.BadParameter(f"{value} is a folder; --output names the file to write")
-        _writable_place(value, value.parent)
-    return value
-
-
-def _output_folder(ctx, param, value: Path) -> Path:
-    """An output folder that can be made and written: not a file, under a folder this process may write."""
-    if value.exists() and not value.is_dir():
-        raise click.BadParameter(f"{value} is a file; this option names a folder to write into")
-    _writable_place(value, value)
-    return value
-
-
-def output_file(help: str, **kwargs):
-    return click.option("--output", type=click.Path(path_type=Path), callback=_output_file, help=help, **kwargs)
-
-
-def output_dir(help: str, flag: str = "--output-dir", **kwargs):
-    return click.option(flag, type=click.Path(path_type=Path), callback=_output_folder, help=help, **kwargs)
 
 
 def input_sets(command):
@@ -385,13 +224,13 @@ def pair_command(name: str, *classes: type):
 
 
 def _selected_frames(params: dict):
-    """(query frames, reference frames, references) of a pairs command's --dataset, --queries and selection."""
+    """(query frames, reference frames, the sequence: references when queries come from them too, else None)."""
     from .pairs import select_frames
 
     references = _load_dataset(params.pop("dataset_root"))
     queries_root = params.pop("queries_root")
     queries = _load_dataset(queries_root) if queries_root else references
-    return (*select_frames(references, queries, build(Selection, params)), queries_root is None and references)
+    return (*select_frames(references, queries, build(Selection, params)), None if queries_root else references)
 
 
 @pair_command("exhaustive")
@@ -439,21 +278,16 @@ def pairs_overlap(output, **params) -> None:
     import numpy as np
 
     from .naming import overlap_path
-    from .pairs import overlap_bin_pairs, overlap_frame_step, pairs_beyond_frame_gap
-    from .pose_check import read_flagged
+    from .pairs import overlap_bin_pairs, overlap_exclusions, overlap_frame_step
     from .stores.pairs import write_pairs
     from .tables import overlap_table
 
     frame_step = params["frame_step"]
     queries, refs, sequence = _selected_frames(params)
     o = build(OverlapPairsOptions, params)
-    excluded = read_flagged(o.exclude) if o.exclude else set()
+    excluded = overlap_exclusions(o, sequence, queries, refs)
     if o.exclude:
-        say(f"excluding the {len(excluded)} pairs flagged in {o.exclude}")
-    if o.max_frame_gap is not None:
-        if not sequence:
-            raise click.UsageError("--max-frame-gap needs queries and references from one sequence (no --queries)")
-        excluded |= pairs_beyond_frame_gap(sequence, queries, refs, o.max_frame_gap)
+        say(f"excluding the pairs flagged in {o.exclude}")
     if len(queries) * len(refs) > OVERLAP_WARN_PAIRS:
         extra = overlap_frame_step(max(len(queries), len(refs)))
         say(f"[yellow]warning:[/] scoring {len(queries)} x {len(refs)} pairs takes a while (about 2,000 pairs/s on 2 cores); "
@@ -486,7 +320,7 @@ def _print_failures(summary, output: Path, noun: str) -> None:
 @stage_options(MatchOptions, ExecutorOptions)
 def match_command(output, **params) -> None:
     """NeurHal correspondence maps (maps.h5), or local-feature matches (matches.h5), for every pair."""
-    from .match import match
+    from .matching import match
     from .model.precision import resolve_precision
 
     references, queries, pair_list = _load_inputs(params)
@@ -562,7 +396,7 @@ def import_hloc_cmd(hloc_features, hloc_matches, output, features, **params) -> 
 @stage_options(LocalizeOptions, ExecutorOptions)
 def localize_command(output, **params) -> None:
     """Estimate each query's pose; resumes an interrupted run."""
-    from .localize import localize
+    from .localization import localize
 
     references, queries, pair_list = _load_inputs(params)
     options, executor = build(LocalizeOptions, params), build(ExecutorOptions, params)
@@ -706,26 +540,17 @@ def model_params(dim: int | None, cross_layers: int | None) -> None:
 @stage_options(ValidateOptions)
 def model_validate(datasets, weights, output, **params) -> None:
     """Per-task NRE and argmax error of a checkpoint on DATASETS (the paper's Fig. 3 figures)."""
-    from .match import default_network_size
-    from .model.precision import resolve_precision
-    from .model.validation import validate_on_dataset
-    from .model.weights import load_model
+    from .model.validation import validate_checkpoint
     from .stores.atomic import write_text_atomic
     from .tables import validation_table
 
     o = build(ValidateOptions, params)
-    net, meta = load_model(weights)
-    precision = resolve_precision(o.precision, "cpu")
-    results = {"weights": meta, "precision": precision, "datasets": {}}
-    for root in datasets:
-        ds = _load_dataset(root)
-        size = o.size or default_network_size(ds.frames[0].image_size, meta["image_size"], meta["model_config"]["stride"])
-        with console.status(f"validating on {root} at {size[0]}x{size[1]} ({precision})"):
-            res = validate_on_dataset(net, ds, size, o.pair_count, o.overlap, o.seed, precision=precision,
-                                      time_range=o.time_range, max_frame_gap=o.max_frame_gap)
-        results["datasets"][str(root)] = res
+    with console.status(f"validating on {len(datasets)} dataset(s)"):
+        results = validate_checkpoint(weights, {str(root): _load_dataset(root) for root in datasets}, o)
+    for root, res in results["datasets"].items():
+        size = res["image_size"]
         console.print(validation_table(res, f"{root}: {res['pairs']} pairs, overlap {o.overlap[0]:.2f}-{o.overlap[1]:.2f}, "
-                                            f"at {size[0]}x{size[1]}"))
+                                            f"at {size[0]}x{size[1]} ({results['precision']})"))
     if output:
         write_text_atomic(output, json.dumps(results, indent=1))
 

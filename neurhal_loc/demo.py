@@ -9,9 +9,9 @@ from pathlib import Path
 from typing import Callable
 
 from .data import load_dataset
-from .data.synthetic import SceneConfig, SyntheticScene
-from .localize import LocalizeOptions, localize
-from .match import match_pairs, match_pairs_local
+from .data.synthetic import SceneConfig, render_scene
+from .localization import LocalizeOptions, localize
+from .matching import match_pairs, match_pairs_local
 from .naming import features_path_for
 from .matchers import MatcherSpec
 from .pairs import overlap_bin_pairs, overlap_frame_step
@@ -42,8 +42,7 @@ def run_demo(out: Path, dataset: Path | None = None, weights: Path | None = None
         dataset = out / "scene"
         if not (dataset / "scene.json").is_file():
             say(f"rendering a synthetic scene ({config.frames} frames, {config.size[0]}x{config.size[1]}) into {dataset}")
-            SyntheticScene.generate(config.seed, SceneConfig(frames=config.frames, width=config.size[0],
-                                                             height=config.size[1])).write(dataset)
+            render_scene(dataset, config.seed, SceneConfig(frames=config.frames, width=config.size[0], height=config.size[1]))
     ds = load_dataset(dataset, layout, intrinsics)
     pairs_path = out / "pairs.txt"
     if not pairs_path.exists():

@@ -260,3 +260,10 @@ def viewpoint_summary(stats: list[dict[str, float]]) -> dict[str, float]:
 def pixel_to_network(image_size: Size, network_size: Size) -> np.ndarray:
     """3x3 affine from image pixels to network-input pixels (pixel-centre convention)."""
     return scale_intrinsics(np.eye(3), image_size, network_size)
+
+
+def default_network_size(image_size: Size, trained_size: Size | None, stride: int) -> Size:
+    """The training height at the image's aspect ratio, both sides multiples of the stride."""
+    height = (trained_size or (256, 192))[1]
+    w, h = image_size
+    return int(round(w * height / h / stride)) * stride, height

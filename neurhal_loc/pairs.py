@@ -83,6 +83,22 @@ def pairs_beyond_frame_gap(sequence: Dataset, queries: Sequence[Frame], referenc
     return {(q.name, r.name) for q in queries for r in references if abs(position[q.name] - position[r.name]) > gap}
 
 
+def overlap_exclusions(options: OverlapPairsOptions, sequence: Dataset | None, queries: Sequence[Frame],
+                       references: Sequence[Frame]) -> set[Pair]:
+    """The pairs ``pairs overlap`` must not sample: those flagged in ``options.exclude``, and those more than
+    ``options.max_frame_gap`` frames apart in ``sequence`` (None: queries and references from two datasets)."""
+    excluded: set[Pair] = set()
+    if options.exclude is not None:
+        from .pose_check import read_flagged
+
+        excluded = read_flagged(options.exclude)
+    if options.max_frame_gap is not None:
+        if sequence is None:
+            raise UsageError("--max-frame-gap needs queries and references from one sequence (no --queries)")
+        excluded |= pairs_beyond_frame_gap(sequence, queries, references, options.max_frame_gap)
+    return excluded
+
+
 def overlap_frame_step(frames: int) -> int:
     """The smallest step that keeps at most about OVERLAP_MAX_FRAMES of ``frames``."""
     return max(1, -(-frames // OVERLAP_MAX_FRAMES))

@@ -60,7 +60,7 @@ def agreeing_matches(query: Frame, reference: Frame, ref_points: np.ndarray, que
     """(matches with valid reference depth, of them those whose warp lands within tolerance of their match).
 
     Points are in pixels of each frame's own resolution."""
-    # The depth measured at the nearest pixel, not localize.sample_depth: that one fills a hole from a
+    # The depth measured at the nearest pixel, not pose.correspondences.sample_depth: that one fills a hole from a
     # valid neighbour, and on the HoloLens grid of holes it judges 5 more of the 150 README pairs
     # (113 consistent / 12 inconsistent / 25 untestable against 111 / 9 / 30) on borrowed depth.
     depth = reference.load_depth()

@@ -142,7 +142,7 @@ def test_cli_error_is_one_clear_line(tmp_path):
 
 
 def _identity_run(ds, out, n):
-    from neurhal_loc.localize import LocalizeOptions, localize
+    from neurhal_loc.localization import LocalizeOptions, localize
 
     pairs = [(ds.names[i], ds.names[i + 1]) for i in range(n)]
     return pairs, localize(ds, ds, pairs, out, LocalizeOptions("identity"))
@@ -200,7 +200,7 @@ def test_disk_full_while_writing_results_keeps_what_was_recorded(small_scene_dir
 
 def test_disk_full_while_writing_matches_leaves_the_finished_store_alone(small_scene_dir, tmp_path, monkeypatch):
     from neurhal_loc.errors import StoreWriteError
-    from neurhal_loc.match import match_pairs_local
+    from neurhal_loc.matching import match_pairs_local
     from neurhal_loc.matchers import MatcherSpec
     from neurhal_loc.stores.matches import FeatureMatchWriter, read_matches
 

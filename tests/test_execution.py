@@ -15,8 +15,8 @@ import pytest
 from neurhal_loc.data import load_dataset
 from neurhal_loc.errors import DatasetError
 from neurhal_loc.execution import ExecutorOptions, execute
-from neurhal_loc.localize import LocalizeOptions, localize
-from neurhal_loc.match import match_pairs
+from neurhal_loc.localization import LocalizeOptions, localize
+from neurhal_loc.matching import match_pairs
 from neurhal_loc.naming import failures_path, records_path
 from neurhal_loc.pairs import exhaustive_pairs
 from neurhal_loc.stores.maps import MapsReader
@@ -199,7 +199,7 @@ def test_sharded_store_reads_as_one_and_merges_into_one_file(ray_runtime, scene_
 
 
 def test_local_feature_matches_on_ray_equal_local(ray_runtime, scene_pairs, tmp_path):
-    from neurhal_loc.match import match_pairs_local
+    from neurhal_loc.matching import match_pairs_local
     from neurhal_loc.matchers import MatcherSpec
     from neurhal_loc.stores.matches import read_matches
 

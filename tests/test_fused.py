@@ -14,7 +14,7 @@ import pytest
 from neurhal_loc.data import load_dataset
 from neurhal_loc.evaluation import run_evaluation
 from neurhal_loc.geometry import pose_errors, relative_pose, warp
-from neurhal_loc.localize import LocalizeOptions, localize
+from neurhal_loc.localization import LocalizeOptions, localize
 from neurhal_loc.pose.match_terms import MatchTerms, match_nll, reward_moments, support_radius
 from neurhal_loc.stores.matches import FeatureMatchWriter
 from neurhal_loc.naming import records_path

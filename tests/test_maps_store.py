@@ -147,7 +147,7 @@ def test_bad_pairs_are_reported_and_skipped(small_scene_dir, tiny_weights, tmp_p
 
 def test_disk_full_stops_the_batch_and_keeps_what_was_stored(small_scene_dir, tiny_weights, tmp_path, monkeypatch):
     from neurhal_loc.errors import StoreWriteError
-    from neurhal_loc.match import match_pairs
+    from neurhal_loc.matching import match_pairs
 
     ds = load_dataset(small_scene_dir)
     pairs = exhaustive_pairs(ds.names[:3], ds.names[:3])  # 6 pairs

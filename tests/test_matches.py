@@ -9,8 +9,8 @@ import pytest
 from neurhal_loc.data import load_dataset
 from neurhal_loc.errors import DatasetError
 from neurhal_loc.geometry import relative_pose, warp
-from neurhal_loc.localize import sample_depth
-from neurhal_loc.match import match_pairs_local
+from neurhal_loc.pose.correspondences import sample_depth
+from neurhal_loc.matching import match_pairs_local
 from neurhal_loc.matchers.sift import SiftMatcher
 from neurhal_loc.stores.matches import FeatureMatchWriter, read_matches
 

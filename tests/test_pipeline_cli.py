@@ -58,8 +58,8 @@ def test_every_command_takes_its_defaults_from_the_stage_dataclasses():
     default of its own but where the command writes by default (and SuperGlue's documented resize)."""
     from dataclasses import fields
 
-    from neurhal_loc.cli import StageOption
-    from neurhal_loc.localize import LocalizeOptions
+    from neurhal_loc.click_options import StageOption
+    from neurhal_loc.localization import LocalizeOptions
     from neurhal_loc.options import cli_fields
 
     checked = set()

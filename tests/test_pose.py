@@ -11,7 +11,7 @@ import pytest
 from neurhal_loc.covisibility import grid_keypoints
 from neurhal_loc.data import load_dataset
 from neurhal_loc.geometry import make_pose, pose_errors, qvec_to_rotmat, relative_pose, warp
-from neurhal_loc.localize import LocalizeOptions, localize
+from neurhal_loc.localization import LocalizeOptions, localize
 from neurhal_loc.geometry import pixel_to_network
 from neurhal_loc.model.plane import MapPlane
 from neurhal_loc.pose.nre import NREEstimator, build_correspondences
@@ -182,8 +182,8 @@ def test_thresholds_calibrated_in_the_checkpoint_reach_localize(small_scene_dir,
     import torch
 
     from neurhal_loc.data import load_dataset
-    from neurhal_loc.localize import LocalizeOptions, localize
-    from neurhal_loc.match import match_pairs
+    from neurhal_loc.localization import LocalizeOptions, localize
+    from neurhal_loc.matching import match_pairs
     from neurhal_loc.pairs import exhaustive_pairs
     from neurhal_loc.stores.maps import MapsReader
 

@@ -16,7 +16,7 @@ from click.testing import CliRunner
 
 from neurhal_loc.cli import main
 from neurhal_loc.errors import DatasetError
-from neurhal_loc.localize import LocalizeOptions, localize
+from neurhal_loc.localization import LocalizeOptions, localize
 from neurhal_loc.stores.matches import read_keypoints
 from neurhal_loc.naming import lock_path, records_path
 from neurhal_loc.stores.results import read_results

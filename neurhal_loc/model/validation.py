@@ -39,6 +39,24 @@ class ValidateOptions:
             raise UsageError(f"the time range is START,END shares of the sequence, 0 <= START < END <= 1; got {self.time_range}")
 
 
+def validate_checkpoint(weights: Path | None, datasets: dict[str, Dataset], options: ValidateOptions = ValidateOptions()) -> dict:
+    """``model validate``: the figures of checkpoint ``weights`` (default: the shipped ones) on each dataset,
+    at ``options.size`` or the training height at the dataset's aspect."""
+    from ..geometry import default_network_size
+    from .precision import resolve_precision
+    from .weights import load_model
+
+    net, meta = load_model(weights)
+    precision = resolve_precision(options.precision, "cpu")
+    results = {"weights": meta, "precision": precision, "datasets": {}}
+    for name, dataset in datasets.items():
+        size = options.size or default_network_size(dataset.frames[0].image_size, meta["image_size"], meta["model_config"]["stride"])
+        results["datasets"][name] = validate_on_dataset(net, dataset, size, options.pair_count, tuple(options.overlap), options.seed,
+                                                        precision=precision, time_range=tuple(options.time_range),
+                                                        max_frame_gap=options.max_frame_gap)
+    return results
+
+
 def validate_on_dataset(
     model,
     dataset: Dataset,

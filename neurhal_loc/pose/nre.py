@@ -32,7 +32,8 @@ from typing import NamedTuple, Sequence
 import cv2
 import numpy as np
 
-from ..geometry import invert_pose, lift, make_pose, transform_points
+from ..geometry import make_pose
+from .correspondences import world_points
 from .match_terms import MatchTerms, match_nll, reward_moments
 
 SIGMAS = (2.0, 1.0, 0.9, 0.8, 0.7, 0.6)  # the public estimator's schedule from 2.0 to 0.6
@@ -85,8 +86,7 @@ def build_correspondences(pair_maps: Sequence, references: Sequence, K_query: np
     offset = 0
     log_omega = float(pair_maps[0].log_omega)
     for pm, ref in zip(pair_maps, references):
-        X_cam = lift(pm.keypoints.astype(np.float64), pm.depth.astype(np.float64), ref.K)
-        pts.append(transform_points(invert_pose(ref.cam_from_world), X_cam))
+        pts.append(world_points(pm.keypoints, pm.depth, ref))
         Kp = pm.K_C @ K_query
         Kps.append(np.tile([Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2]], (len(pm.keypoints), 1)))
         maps.append(pm.dense_nll())

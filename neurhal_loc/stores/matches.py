@@ -144,9 +144,6 @@ class FeatureMatchWriter:
         g.create_dataset("matches0", data=matches0.astype(np.int32))  # last: its presence marks the pair done
         self.files["matches"].flush()
 
-    def read_features(self, name: str) -> np.ndarray:
-        return self.files["features"][name]["keypoints"][()]
-
     def close(self, complete: bool = True) -> None:
         try:
             for kind, f in self.files.items():

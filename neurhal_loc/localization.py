@@ -17,11 +17,11 @@ from typing import Callable
 import numpy as np
 
 from .data.dataset import Dataset
-from .errors import DatasetError, MissingInputError
+from .errors import DatasetError, MissingInputError, UsageError
 from .execution import ExecutorOptions, execute
-from .geometry import invert_pose, lift, transform_points
 from .model.plane import MapPlane
 from .options import setting
+from .pose.correspondences import MatchedPoints, argmax_correspondences, matched_points
 from .pose.match_terms import DEFAULT_MATCH_OUTLIER_SHARE, DEFAULT_MATCH_SIGMA_PX, MatchTerms
 from .pose.nre import NREEstimator, build_correspondences, matches_only_correspondences
 from .pose.ransac import DEFAULT_MAX_ERROR_PX, DEFAULT_MIN_INLIERS, estimate_pose
@@ -66,6 +66,9 @@ DEFAULT_MAP_WEIGHT = 0.03
 # A query without maps (matches alone under NRE) gets the plane NeurHal would give it: cells of
 # 8 query pixels, padded by half the image on each side.
 MATCHES_ONLY_STRIDE, MATCHES_ONLY_GAMMA = 8, 0.5
+
+
+PATH_SETTINGS = ("maps", "matches", "features")  # LocalizeOptions' stores, recorded as absolute paths
 
 
 @dataclass(frozen=True)
@@ -115,6 +118,11 @@ class LocalizeOptions:
     fallback: str = setting("none", "reference-pose: a query that fails gets its first reference's pose, marked prior "
                             "in its record (evaluate scores it apart).", choices=FALLBACKS)
 
+    def __post_init__(self) -> None:
+        for name in PATH_SETTINGS:  # a str from a notebook is the same store as a Path
+            if isinstance(getattr(self, name), str):
+                object.__setattr__(self, name, Path(getattr(self, name)))
+
 
 @dataclass
 class LocalizeSummary:
@@ -123,22 +131,6 @@ class LocalizeSummary:
     priors: int = 0  # failed queries given their reference's pose (fallback), also counted in failed
     skipped: int = 0
     seconds: float = 0.0
-
-
-def argmax_correspondences(pair_maps: list[PairMaps], references: list) -> tuple[np.ndarray, np.ndarray]:
-    """NeurHal + LO-RANSAC: each keypoint's map argmax, back in query pixels, with its 3D point."""
-    pts2d, pts3d = [], []
-    for pm, ref in zip(pair_maps, references):
-        W = pm.plane_size[0]
-        best = np.array([idx[0] if len(idx) else -1 for idx in pm.cells_index])
-        has = best >= 0
-        cells = np.stack([best % W, best // W], 1).astype(np.float64)
-        K_C_inv = np.linalg.inv(pm.K_C)
-        pix = cells @ K_C_inv[:2, :2].T + K_C_inv[:2, 2]
-        X = transform_points(invert_pose(ref.cam_from_world), lift(pm.keypoints.astype(np.float64), pm.depth, ref.K))
-        pts2d.append(pix[has])
-        pts3d.append(X[has])
-    return np.concatenate(pts2d), np.concatenate(pts3d)
 
 
 def localize(
@@ -154,17 +146,17 @@ def localize(
     into the results file ``output`` (+ one JSON record per query); resumable, one writer."""
     maps = options.maps
     if options.estimator not in ESTIMATORS:
-        raise ValueError(f"unknown estimator {options.estimator!r}; known: {', '.join(ESTIMATORS)}")
+        raise UsageError(f"unknown estimator {options.estimator!r}; known: {', '.join(ESTIMATORS)}")
     if options.fallback not in FALLBACKS:
-        raise ValueError(f"unknown fallback {options.fallback!r}; known: {', '.join(FALLBACKS)}")
+        raise UsageError(f"unknown fallback {options.fallback!r}; known: {', '.join(FALLBACKS)}")
     if options.matches is not None and options.estimator == "identity":
-        raise DatasetError(options.matches, "the identity estimator uses no matches")
+        raise UsageError("the identity estimator uses no matches (--matches)")
     if options.matches is not None and maps is not None and options.estimator == "lo-ransac":
-        raise DatasetError(options.matches, "lo-ransac takes --maps or --matches, not both: NRE and auto use both")
+        raise UsageError("lo-ransac takes --maps or --matches, not both: NRE and auto use both")
     if options.estimator != "identity" and maps is None and options.matches is None:
-        raise DatasetError(None, f"estimator {options.estimator} needs --maps or --matches (or both)")
+        raise UsageError(f"estimator {options.estimator} needs --maps or --matches (or both)")
     if options.estimator == "auto" and options.matches is None:
-        raise DatasetError(maps, "estimator auto needs --matches (with --maps, or alone)")
+        raise UsageError("estimator auto needs --matches (with --maps, or alone)")
     if options.matches is not None:
         from .naming import features_path_for
         from .stores.matches import check_match_store
@@ -180,9 +172,6 @@ def localize(
     groups = group_by_query(pairs)
     with ResultsWriter(output, results_settings(options, maps_weights)) as writer:
         return _localize_all(references, queries, groups, writer, maps, options, progress, executor)
-
-
-PATH_SETTINGS = ("maps", "matches", "features")
 
 
 def results_settings(options: LocalizeOptions, maps_weights: str | None) -> dict:
@@ -306,47 +295,14 @@ def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estima
         result, threshold = _argmax_ransac(pair_maps, frames, query, options)
         details.update(threshold_px=round(threshold, 3), timings={"total_s": round(result.seconds, 4)})
         return _ransac_outcome(result, details, options.ransac_min_inlier_ratio)  # resolved by with_calibrated_thresholds
-    matched = _matched_points(q, refs, ref_frames, options) if options.matches is not None else None
+    matched = matched_points(options.matches, options.features, q, refs, ref_frames) if options.matches is not None else None
     if matched is not None and not matched.references:  # given matches, none for this query yet: wait for them
         raise MissingInputError(options.matches, f"has no matches for query {q} yet (a rerun tries it again)")
     return _localize_nre(query, pair_maps, frames, matched, estimator, options, details)
 
 
-@dataclass
-class MatchedPoints:
-    """A query's local-feature matches over its references, lifted with the references' depth."""
-
-    pixels: np.ndarray  # (K, 2) query pixels of the matches whose reference keypoint has depth
-    points3d: np.ndarray  # (K, 3) world
-    references: list[str]  # references with a stored match list
-    without_depth: int  # matches dropped: no depth at the reference keypoint
-
-
-def _matched_points(q, refs, ref_frames, options) -> MatchedPoints:
-    from .stores.matches import read_matches
-
-    features = options.features  # resolved by localize
-    pts2d, pts3d, used, without_depth = [np.zeros((0, 2))], [np.zeros((0, 3))], [], 0
-    for r, ref in zip(refs, ref_frames):
-        try:
-            kq, kr, _ = read_matches(options.matches, features, q, r)
-        except DatasetError as err:
-            logger.debug("%s", err)
-            continue
-        used.append(r)
-        if not len(kr):
-            continue
-        d = sample_depth(ref.load_depth(), kr)
-        has_depth = np.isfinite(d) & (d > 0)
-        without_depth += int((~has_depth).sum())
-        X = transform_points(invert_pose(ref.cam_from_world), lift(kr[has_depth].astype(np.float64), d[has_depth], ref.K))
-        pts2d.append(kq[has_depth].astype(np.float64))
-        pts3d.append(X)
-    return MatchedPoints(np.concatenate(pts2d), np.concatenate(pts3d), used, without_depth)
-
-
 def _localize_from_matches(q, query, refs, ref_frames, options):
-    matched = _matched_points(q, refs, ref_frames, options)
+    matched = matched_points(options.matches, options.features, q, refs, ref_frames)
     if not matched.references:
         raise MissingInputError(options.matches, f"has no matches for query {q} yet (a rerun tries it again)")
     result = _matches_ransac(matched, query, options)
@@ -467,26 +423,6 @@ def _argmax_ransac(pair_maps: list[PairMaps], frames: list, query, options: Loca
     cell_px = 1.0 / pair_maps[0].K_C[0, 0]
     threshold = options.ransac_max_error_px or ARGMAX_THRESHOLD_CELLS * cell_px
     return estimate_pose(pts2d, pts3d, query.K, query.image_size, threshold, options.ransac_min_inliers, options.seed), threshold
-
-
-def sample_depth(depth: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Depth at sub-pixel points: bilinear where the four neighbours are valid, else the nearest valid
-    of them, else NaN."""
-    h, w = depth.shape
-    x = np.clip(points[:, 0], 0, w - 1)
-    y = np.clip(points[:, 1], 0, h - 1)
-    x0 = np.minimum(np.floor(x).astype(np.intp), w - 2)
-    y0 = np.minimum(np.floor(y).astype(np.intp), h - 2)
-    fx, fy = x - x0, y - y0
-    corners = [(y0, x0, (1 - fx) * (1 - fy)), (y0, x0 + 1, fx * (1 - fy)), (y0 + 1, x0, (1 - fx) * fy), (y0 + 1, x0 + 1, fx * fy)]
-    vals = np.stack([depth[yy, xx] for yy, xx, _ in corners], 1)
-    weights = np.stack([wt for _, _, wt in corners], 1)
-    out = (vals * weights).sum(1)
-    partial = ~np.all(np.isfinite(vals), 1)
-    masked = np.where(np.isfinite(vals), weights, -1.0)
-    nearest = vals[np.arange(len(vals)), masked.argmax(1)]
-    out[partial] = np.where(np.isfinite(vals[partial]).any(1), nearest[partial], np.nan)
-    return out
 
 
 def _ransac_outcome(result, details: dict, min_inlier_ratio: float) -> tuple[np.ndarray | None, dict]:

@@ -25,7 +25,7 @@ from .covisibility import grid_keypoints
 from .data.dataset import Dataset, check_pair_names
 from .errors import DatasetError, StoreWriteError, UsageError
 from .execution import ExecutorOptions, execute
-from .geometry import Size, pixel_to_network
+from .geometry import Size, default_network_size, pixel_to_network
 from .matchers import LOCAL_MATCHERS, MatcherSpec
 from .matchers.worker import LocalMatchWorker, PairMatches
 from .model.precision import PRECISIONS, resolve_precision
@@ -131,13 +131,6 @@ def run_pairs(pairs: list[tuple[str, str]], done: Callable[[str, str], bool], fa
     return summary
 
 
-def default_network_size(image_size: Size, trained_size: Size | None, stride: int) -> Size:
-    """The training height at the image's aspect ratio, both sides multiples of the stride."""
-    height = (trained_size or (256, 192))[1]
-    w, h = image_size
-    return int(round(w * height / h / stride)) * stride, height
-
-
 def match(
     references: Dataset,
     queries: Dataset,
@@ -191,7 +184,7 @@ def match_pairs(
     if size[0] % stride or size[1] % stride:
         down = f"{size[0] // stride * stride}x{size[1] // stride * stride}"
         up = f"{-(-size[0] // stride) * stride}x{-(-size[1] // stride) * stride}"
-        raise DatasetError(None, f"network size {size[0]}x{size[1]} (--resize) is not a multiple of the network stride "
+        raise UsageError(f"network size {size[0]}x{size[1]} (--resize) is not a multiple of the network stride "
                            f"{stride}: use {down} or {up}")
     plane = model.plane(size)
     settings = {

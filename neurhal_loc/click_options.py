@@ -1,0 +1,170 @@
+"""Click options built from the stages' options dataclasses (options.py), the parameter types they
+need (WxH sizes, comma-separated numbers, devices) and the checks on output paths. Generic: it knows
+no command; cli.py declares the commands with it."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import fields
+from pathlib import Path
+
+import click
+
+from .options import CLI, cli_fields, default_of, flag_of
+
+
+class SizeType(click.ParamType):
+    """WIDTHxHEIGHT -> (width, height); 'none' -> None."""
+
+    name = "WxH"
+
+    def convert(self, value, param, ctx):
+        if value is None or isinstance(value, tuple):
+            return value
+        if str(value).lower() == "none":
+            return None
+        try:
+            w, h = (int(v) for v in str(value).lower().split("x"))
+        except ValueError:
+            self.fail(f"expected WIDTHxHEIGHT, got {value!r}", param, ctx)
+        if w <= 0 or h <= 0:
+            self.fail(f"size must be positive, got {value!r}", param, ctx)
+        return w, h
+
+
+class NumbersType(click.ParamType):
+    """Comma-separated numbers -> a tuple of floats; ``count`` of them when given."""
+
+    name = "A,B,..."
+
+    def __init__(self, count: int | None = None, example: str = "fx,fy,cx,cy"):
+        self.count, self.example = count, example
+
+    def convert(self, value, param, ctx):
+        if value is None or isinstance(value, tuple):
+            return value
+        try:
+            numbers = tuple(float(v) for v in str(value).replace(",", " ").split())
+        except ValueError:
+            self.fail(f"expected numbers {self.example}, got {value!r}", param, ctx)
+        if self.count is not None and len(numbers) != self.count:
+            self.fail(f"expected {self.count} numbers {self.example}, got {len(numbers)}", param, ctx)
+        return numbers
+
+
+SIZE, INTRINSICS = SizeType(), NumbersType(4)
+
+
+def _check_device(ctx, param, value: str) -> str:
+    """A torch device this machine has, or a usage error naming the ones it has."""
+    import torch
+
+    try:
+        device = torch.device(value)
+    except RuntimeError:
+        raise click.BadParameter(f"{value!r} is not a device (cpu, cuda or cuda:N)") from None
+    if device.type not in ("cpu", "cuda"):
+        raise click.BadParameter(f"{value!r}: only cpu and cuda devices are supported")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise click.BadParameter(f"{value!r}: this machine has no CUDA device; use cpu")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise click.BadParameter(f"{value!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    return value
+
+
+class StageOption(click.Option):
+    """An option made from a field of a stage's options dataclass (``field_of`` names it), so a test can
+    check that its default is the dataclass's."""
+
+    def __init__(self, *args, field_of: tuple[type, str], **kwargs):
+        super().__init__(*args, **kwargs)
+        self.field_of = field_of
+
+
+def _click_option(cls: type, f) -> click.Option:
+    spec, default, flag = f.metadata[CLI], default_of(f), flag_of(f)
+    kwargs = {"default": default, "help": spec.help, "show_default": default not in (None, ()), "cls": StageOption,
+              "field_of": (cls, f.name)}
+    decls = [flag]
+    kind = spec.kind or str(f.type).split(" ")[0]
+    if kind == "bool":
+        if spec.negatable:
+            decls = [f"{flag}/--no-{flag[2:]}"]
+        else:
+            kwargs.update(is_flag=True, show_default=False)
+    elif spec.choices:
+        kwargs["type"] = click.Choice(spec.choices)
+    elif kind == "path":
+        kwargs["type"] = click.Path(path_type=Path)
+    elif kind == "size":
+        kwargs["type"] = SIZE
+    elif kind == "floats":
+        kwargs["type"] = NumbersType(example="A,B,...")
+    elif kind == "multiple":
+        kwargs["multiple"] = True
+    elif kind == "device":
+        kwargs["callback"] = _check_device
+    elif kind in ("int", "float"):
+        limits = {"min": spec.low, "max": spec.high, "min_open": spec.low_open}
+        ranged = spec.low is not None or spec.high is not None
+        number, ranged_type = {"int": (int, click.IntRange), "float": (float, click.FloatRange)}[kind]
+        kwargs["type"] = ranged_type(**limits) if ranged else number
+    return click.option(*decls, f.name, **kwargs)
+
+
+def stage_options(*classes: type, skip: tuple[str, ...] = ()):
+    """Decorator: a click option for every command-line field of ``classes`` (options.py), in order."""
+
+    def decorate(command):
+        for cls in reversed(classes):
+            for f in reversed(cli_fields(cls)):
+                if f.name not in skip:
+                    command = _click_option(cls, f)(command)
+        return command
+
+    return decorate
+
+
+def build(cls: type, params: dict, **given):
+    """An options object from the command's parameters (those of ``cls`` are taken out of ``params``)."""
+    names = {f.name for f in fields(cls)}
+    values = {k: params.pop(k) for k in list(params) if k in names}
+    try:
+        return cls(**values, **given)
+    except ValueError as err:
+        raise click.UsageError(str(err)) from None
+
+
+# --- common inputs and outputs -------------------------------------------------------------------
+
+
+def _writable_place(path: Path, inside: Path) -> None:
+    """A usage error unless the nearest existing folder at or above ``inside`` lets this process write ``path``."""
+    existing = next((p for p in (inside, *inside.parents) if p.exists()), Path("."))
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise click.BadParameter(f"{existing} is not writable, so {path} cannot be written there")
+
+
+def _output_file(ctx, param, value: Path | None) -> Path | None:
+    """An output file path that can be written: not a folder, in a folder this process may write."""
+    if value is not None:
+        if value.is_dir():
+            raise click.BadParameter(f"{value} is a folder; --output names the file to write")
+        _writable_place(value, value.parent)
+    return value
+
+
+def _output_folder(ctx, param, value: Path) -> Path:
+    """An output folder that can be made and written: not a file, under a folder this process may write."""
+    if value.exists() and not value.is_dir():
+        raise click.BadParameter(f"{value} is a file; this option names a folder to write into")
+    _writable_place(value, value)
+    return value
+
+
+def output_file(help: str, **kwargs):
+    return click.option("--output", type=click.Path(path_type=Path), callback=_output_file, help=help, **kwargs)
+
+
+def output_dir(help: str, flag: str = "--output-dir", **kwargs):
+    return click.option(flag, type=click.Path(path_type=Path), callback=_output_folder, help=help, **kwargs)
