@@ -297,7 +297,8 @@ def test_fine_tuning_may_add_the_residual_nearest_neighbour_path(small_scene_dir
 
 
 def test_an_unknown_trunk_or_model_key_is_a_config_error(tmp_path):
-    for model, word in (({"trunk": "resnet"}, "trunk"), ({"dims": 64}, "dims")):
+    for model, word in (({"trunk": "resnet"}, "trunk"), ({"dims": 64}, "dims"),
+                        ({"residual_nn": True, "nn_features": "raw"}, "nn_features"), ({"gated_head": True}, "residual_nn")):
         with pytest.raises(DatasetError, match=word) as err:
             config_from_dict({"model": model, "data": {"train": [{"path": str(tmp_path)}]}}, tmp_path / "bad.toml")
         assert "bad.toml" in str(err.value)
@@ -317,11 +318,11 @@ def test_the_residual_scale_learns_at_its_own_rate(small_scene_dir, tmp_path):
     assert moved[1.0] < 0.005 < 0.1 < moved[100.0], moved
 
 
-def test_fifth_stage_configs_keep_validation_and_the_unseen_scene_out_of_training():
+def test_real_frame_configs_keep_validation_and_the_unseen_scene_out_of_training():
     root = Path(__file__).resolve().parents[1] / "configs"
-    for name in ("neurhal-real.toml", "neurhal-real-b.toml"):
+    for name in ("neurhal-real.toml", "neurhal-real-b.toml", "neurhal-xfeat.toml"):
         cfg = load_config(root / name)
-        assert cfg.model.residual_nn and cfg.init_from
+        assert cfg.model.residual_nn and (cfg.init_from or cfg.model.gated_head)
         holo_train = [s for s in cfg.data.train if "hololens" in s.path]
         holo_val = [s for s in cfg.data.validation if "hololens" in s.path]
         assert [s.time_range for s in holo_train] == [(0.0, 0.5)] and [s.time_range for s in holo_val] == [(0.5, 1.0)]
