@@ -1,5 +1,6 @@
 """NeurHal network: shapes, the K_C mapping, gated attention and pooling, and a real overfitting run."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -208,3 +209,26 @@ def test_gated_head_and_nn_features_need_the_residual_path():
         NeurHal(NeurHalConfig(dim=32, cross_layers=1, pe_widths=(16, 32), gated_head=True))
     with pytest.raises(ValueError, match="nn_features"):
         NeurHal(NeurHalConfig(dim=32, cross_layers=1, pe_widths=(16, 32), residual_nn=True, nn_features="raw"))
+
+
+def test_the_visibility_gate_lets_a_keypoint_drop_the_nearest_neighbour(small_scene_dir):
+    """visibility_gate: v = 1 gives the maps without the gate, v = 0 the attention's maps alone (no cosine)."""
+    ds = load_dataset(small_scene_dir)
+    torch.manual_seed(0)
+    config = NeurHalConfig(dim=32, cross_layers=1, pe_widths=(16, 32), residual_nn=True, nn_features="trunk", gated_head=True)
+    plain = NeurHal(config).eval()
+    gated = NeurHal(dataclasses.replace(config, visibility_gate=True)).eval()
+    missing, unexpected = gated.load_state_dict(plain.state_dict(), strict=False)
+    assert set(missing) == {"visibility.weight", "visibility.bias"} and not unexpected
+    plane = plain.plane((96, 72))
+    batch = collate([build_sample(ds.frames[0], ds.frames[2], (96, 72), plane, 20, np.random.default_rng(0), grid_cell=8)])
+    args = (batch["source"], batch["target"], batch["keypoints"])
+    with torch.no_grad():
+        plain.attention_gate.fill_(0.7)
+        gated.attention_gate.fill_(0.7)
+        assert torch.sigmoid(gated.visibility.bias).item() == pytest.approx(0.95)
+        gated.visibility.bias.fill_(30.0)
+        torch.testing.assert_close(gated(*args), plain(*args))
+        gated.visibility.bias.fill_(-30.0)
+        plain.nn_log_scale.fill_(-60.0)  # s = e^-60: no cosine term
+        torch.testing.assert_close(gated(*args), plain(*args))

@@ -15,7 +15,8 @@ the trunk instead of replacing it, so identified keypoints keep what the trunk m
 synthetic rooms only, the head without it lost 15-18 points of within-one-cell share on real pairs).
 ``nn_features = "trunk"`` takes that cosine over the trunk's own features instead (XFeat's are
 descriptors trained for matching); ``gated_head`` multiplies the attention's logits by a learned gate
-that starts at 0, so an untrained head's maps are exactly that nearest-neighbour search.
+that starts at 0, so an untrained head's maps are exactly that nearest-neighbour search;
+``visibility_gate`` lets each keypoint scale its cosine term down (out of view: outpainted).
 
 Only the keypoints attend in the cross-attention layers; the target map is updated by its
 self-attention. Map logits are divided by sqrt(dim) (a fixed temperature) for stable training.
@@ -53,6 +54,10 @@ class NeurHalConfig:
     # residual_nn only: the attention's map logits enter times a learned gate that starts at 0, so an
     # untrained head's maps are the trunk's nearest-neighbour search and training starts from it
     gated_head: bool = False
+    # residual_nn only: each keypoint's cosine term is scaled by v = sigmoid(w . d + b) of its attended
+    # descriptor d (v starts at 0.95): a keypoint the head finds out of view can drop the trunk's
+    # nearest neighbour, whose in-image peak otherwise outweighs any mass on the padding (outpainting)
+    visibility_gate: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -92,6 +97,7 @@ class PositionalEncoding(nn.Module):
 
 
 NN_FEATURES = ("compressed", "trunk")
+VISIBILITY_INITIAL_LOGIT = math.log(19.0)  # sigmoid = 0.95: a fine-tune starts where its checkpoint was
 
 # Initial scale s of the residual cosine, measured with the stage-3 weights on 20 real HoloLens pairs:
 # identified keypoints' mean NRE 4.77 / 4.50 / 4.46 / 4.54 at s = 1 / 5 / 10 / 20 (4.39 without the path).
@@ -113,12 +119,16 @@ class NeurHal(nn.Module):
         )
         if config.nn_features not in NN_FEATURES:
             raise ValueError(f"nn_features must be one of {', '.join(NN_FEATURES)}, got {config.nn_features!r}")
-        if (config.gated_head or config.nn_features != "compressed") and not config.residual_nn:
-            raise ValueError("gated_head and nn_features need residual_nn = true")
+        if (config.gated_head or config.visibility_gate or config.nn_features != "compressed") and not config.residual_nn:
+            raise ValueError("gated_head, visibility_gate and nn_features need residual_nn = true")
         if config.residual_nn:
             self.nn_log_scale = nn.Parameter(torch.tensor(math.log(NN_INITIAL_SCALE)))
         if config.gated_head:
             self.attention_gate = nn.Parameter(torch.zeros(()))
+        if config.visibility_gate:
+            self.visibility = nn.Linear(config.dim, 1)
+            nn.init.zeros_(self.visibility.weight)
+            nn.init.constant_(self.visibility.bias, VISIBILITY_INITIAL_LOGIT)
 
     def plane(self, target_size: tuple[int, int]) -> MapPlane:
         return MapPlane.for_image(target_size, self.config.stride, self.config.gamma)
@@ -183,11 +193,14 @@ class NeurHal(nn.Module):
             desc, tokens_T = desc.float(), tokens_T.float().transpose(1, 2)
             if self.config.gated_head:
                 scale = scale * self.attention_gate.float()
+            if self.config.visibility_gate:
+                visible = torch.sigmoid(F.linear(desc, self.visibility.weight.float(), self.visibility.bias.float()))  # (B, N, 1)
             maps = []
             for i in range(0, desc.shape[1], chunk):
                 logits = (desc[:, i : i + chunk] @ tokens_T) * scale
                 if self.config.residual_nn:  # per chunk, as the maps: (B, N, cells) floats add up at 640x480
-                    logits = logits + self.nn_logits(desc0[:, i : i + chunk], target_unit, H_T.shape[-2:], plane)
+                    nn_term = self.nn_logits(desc0[:, i : i + chunk], target_unit, H_T.shape[-2:], plane)
+                    logits = logits + (nn_term * visible[:, i : i + chunk] if self.config.visibility_gate else nn_term)
                 maps.append(torch.log_softmax(logits, dim=-1))
         return torch.cat(maps, 1).view(B, -1, hp, wp)
 
@@ -238,6 +251,8 @@ def parameter_counts(model: NeurHal) -> dict[str, int]:
         "Cross-Attention": count(model.source_attention) + count(model.target_attention),
     }
     if model.config.residual_nn:
-        counts["Residual NN scale"] = model.nn_log_scale.numel() + (model.attention_gate.numel() if model.config.gated_head else 0)
+        extra = [model.attention_gate] if model.config.gated_head else []
+        extra += list(model.visibility.parameters()) if model.config.visibility_gate else []
+        counts["Residual NN scale"] = model.nn_log_scale.numel() + sum(p.numel() for p in extra)
     counts["Total"] = sum(counts.values())
     return counts

@@ -122,8 +122,8 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
         raise DatasetError(where, f"model trunk must be one of {', '.join(TRUNKS)}, got {model.trunk!r}")
     if model.nn_features not in NN_FEATURES:
         raise DatasetError(where, f"model nn_features must be one of {', '.join(NN_FEATURES)}, got {model.nn_features!r}")
-    if (model.gated_head or model.nn_features != "compressed") and not model.residual_nn:
-        raise DatasetError(where, "model gated_head and nn_features need residual_nn = true")
+    if (model.gated_head or model.visibility_gate or model.nn_features != "compressed") and not model.residual_nn:
+        raise DatasetError(where, "model gated_head, visibility_gate and nn_features need residual_nn = true")
     optim = _build(OptimConfig, doc.pop("optim", {}), where)
     cfg = _build(TrainConfig, doc, where)
     if cfg.precision not in PRECISIONS:

@@ -173,7 +173,7 @@ class _StopFlag:
 
 
 # Parameters a fine-tune may add to its starting checkpoint's architecture: they keep their initial values.
-ADDABLE_PARAMETERS = {"residual_nn": {"nn_log_scale"}}
+ADDABLE_PARAMETERS = {"residual_nn": {"nn_log_scale"}, "visibility_gate": {"visibility.weight", "visibility.bias"}}
 # Single scalars that set how much of each term the maps take; at the base rate Adam moves them about
 # lr per step, far too slowly (nn_scale_lr_factor).
 FAST_SCALARS = {"nn_log_scale", "attention_gate"}
