@@ -18,8 +18,8 @@ from ..options import setting
 class ValidateOptions:
     """What ``model validate`` draws and how it runs the network (torch is imported only when it does)."""
 
-    size: Size | None = setting(None, "Network input size (default: the training size, keeping each dataset's aspect).",
-                                kind="size")
+    network_size: Size | None = setting(None, "Network input size (default: the training height at each dataset's "
+                                        "aspect).", flag="--resize", kind="size")
     pair_count: int = setting(50, "Pairs drawn per dataset.", low=1)
     overlap: tuple[float, ...] = setting((0.02, 0.5), "Overlap range of the pairs drawn (LOW,HIGH).", kind="floats")
     seed: int = setting(0, "Random seed of the draw.")
@@ -50,7 +50,7 @@ def validate_checkpoint(weights: Path | None, datasets: dict[str, Dataset], opti
     precision = resolve_precision(options.precision, "cpu")
     results = {"weights": meta, "precision": precision, "datasets": {}}
     for name, dataset in datasets.items():
-        size = options.size or default_network_size(dataset.frames[0].image_size, meta["image_size"], meta["model_config"]["stride"])
+        size = options.network_size or default_network_size(dataset.frames[0].image_size, meta["image_size"], meta["model_config"]["stride"])
         results["datasets"][name] = validate_on_dataset(net, dataset, size, options.pair_count, tuple(options.overlap), options.seed,
                                                         precision=precision, time_range=tuple(options.time_range),
                                                         max_frame_gap=options.max_frame_gap)
