@@ -8,7 +8,7 @@ from pathlib import Path
 
 import torch
 
-from ..errors import DatasetError
+from ..errors import DatasetError, UsageError
 from .neurhal import NeurHal, NeurHalConfig
 
 SHIPPED = Path(__file__).resolve().parents[1] / "weights" / "neurhal-cpu.pt"
@@ -34,6 +34,8 @@ def load_model(path: str | Path | None = None, device: str | torch.device = "cpu
         config = NeurHalConfig.from_dict(ckpt["model_config"])
         model = NeurHal(config)
         model.load_state_dict(ckpt["model"])
+    except ImportError as exc:  # weights on a trunk from a wheel that is not installed (trunk = "xfeat")
+        raise UsageError(f"{path}: {exc}") from None
     except pickle.UnpicklingError:  # it holds Python objects: refused before any of them is built
         raise DatasetError(path, "not a NeurHal checkpoint: it holds Python objects besides tensors and plain data, "
                            "which are never loaded (they could run code)") from None
