@@ -6,16 +6,16 @@
 #    the local matchers' stores and poses copied from the shipped weights' runs (they do not depend on
 #    NeurHal's weights), so only NeurHal runs;
 # 3. evaluate on the check-poses-consistent pairs (91 and 137), the shipped weights' NeurHal rows beside.
-# Reads and writes outputs/eval/ (the shipped weights' runs are outputs/eval/{holo,tum}-ship).
+# Figures already in outputs/eval/validate-*-TAG.json are kept. Reads and writes outputs/eval/ (the shipped weights' runs are outputs/eval/{holo,tum}-ship).
 set -euo pipefail
 W=$1
 TAG=$2
 H=../shared/data/hololens_dvmvs
 T=../shared/data/tum_fr1_rpy
 mkdir -p outputs/eval
-neurhal-loc model validate $H --weights $W --pair-count 40 --time-range 0.5,1 --max-frame-gap 15 --overlap 0.02,0.7 \
+[ -e outputs/eval/validate-holo-$TAG.json ] || neurhal-loc model validate $H --weights $W --pair-count 40 --time-range 0.5,1 --max-frame-gap 15 --overlap 0.02,0.7 \
     --output outputs/eval/validate-holo-$TAG.json
-neurhal-loc model validate $T --weights $W --pair-count 40 --overlap 0.02,0.7 --output outputs/eval/validate-tum-$TAG.json
+[ -e outputs/eval/validate-tum-$TAG.json ] || neurhal-loc model validate $T --weights $W --pair-count 40 --overlap 0.02,0.7 --output outputs/eval/validate-tum-$TAG.json
 for set in holo tum; do
   dst=outputs/eval/$set-$TAG
   mkdir -p $dst
