@@ -17,7 +17,7 @@ try:
 except PackageNotFoundError:  # running from a source tree that was never installed
     __version__ = "0.0.0+unknown"
 
-# public name -> the module that defines it
+# public name -> the module that defines it ("module:name" where the module calls it otherwise)
 _EXPORTS = {
     # data: RGB-D datasets, query sets, synthetic scenes
     "Dataset": "data.dataset", "Frame": "data.frame", "load_dataset": "data.layouts", "load_queries": "data.queries",
@@ -29,7 +29,7 @@ _EXPORTS = {
     "match": "matching", "MatchOptions": "matching", "MatchSummary": "matching",
     "localize": "localization", "LocalizeOptions": "localization", "LocalizeSummary": "localization",
     "evaluate": "evaluation", "EvaluateOptions": "evaluation",
-    "train": "train.loop", "load_config": "train.config",
+    "train_model": "train.loop:train", "load_config": "train.config",  # neurhal_loc.train is the subpackage
     "ExecutorOptions": "execution",
     # stores and weights
     "MapsReader": "stores.maps", "read_matches": "stores.matches", "read_results": "stores.results", "load_model": "model.weights",
@@ -42,6 +42,7 @@ __all__ = ["__version__", *_EXPORTS]
 def __getattr__(name: str):
     if name not in _EXPORTS:
         raise AttributeError(f"module 'neurhal_loc' has no attribute {name!r}")
-    value = getattr(import_module(f".{_EXPORTS[name]}", __name__), name)
+    module, _, attribute = _EXPORTS[name].partition(":")
+    value = getattr(import_module(f".{module}", __name__), attribute or name)
     globals()[name] = value  # once imported, a plain attribute
     return value

@@ -17,7 +17,7 @@ from rich.console import Console
 from rich.logging import RichHandler
 
 from . import __version__
-from .click_options import INTRINSICS, SIZE, build, output_dir, output_file, stage_options
+from .click_options import INTRINSICS, SIZE, SIZE_OR_NONE, build, output_dir, output_file, stage_options
 from .data.layouts import READERS
 from .data.synthetic import SynthOptions
 from .demo import DemoConfig
@@ -283,11 +283,11 @@ def pairs_overlap(output, **params) -> None:
     from .tables import overlap_table
 
     frame_step = params["frame_step"]
+    o = build(OverlapPairsOptions, params)  # bad bins before any data is read
     queries, refs, sequence = _selected_frames(params)
-    o = build(OverlapPairsOptions, params)
     excluded = overlap_exclusions(o, sequence, queries, refs)
     if o.exclude:
-        say(f"excluding the pairs flagged in {o.exclude}")
+        say(f"excluding {len(excluded)} pairs (flagged in {o.exclude}, or beyond --max-frame-gap)")
     if len(queries) * len(refs) > OVERLAP_WARN_PAIRS:
         extra = overlap_frame_step(max(len(queries), len(refs)))
         say(f"[yellow]warning:[/] scoring {len(queries)} x {len(refs)} pairs takes a while (about 2,000 pairs/s on 2 cores); "
@@ -323,8 +323,8 @@ def match_command(output, **params) -> None:
     from .matching import match
     from .model.precision import resolve_precision
 
+    options, executor = build(MatchOptions, params), build(ExecutorOptions, params)  # usage errors before any data is read
     references, queries, pair_list = _load_inputs(params)
-    options, executor = build(MatchOptions, params), build(ExecutorOptions, params)
     if options.method == "neurhal":
         say(f"NeurHal on {options.device} in {resolve_precision(options.precision, options.device)} (--precision {options.precision})")
     bar, update = _progress("match", len(pair_list))
@@ -363,7 +363,7 @@ def _run_import(fn, source_args, output, features, params, **kw):
 
 
 @import_command("superglue", click.argument("npz_dir", type=click.Path(path_type=Path)),
-                click.option("--resize", type=SIZE, default=SUPERGLUE_RESIZE, show_default=True,
+                click.option("--resize", type=SIZE_OR_NONE, default=SUPERGLUE_RESIZE, show_default="x".join(map(str, SUPERGLUE_RESIZE)),
                              help="The size match_pairs.py resized images to ('none' if it did not)."))
 def import_superglue_cmd(npz_dir, resize, output, features, **params) -> None:
     """SuperPoint+SuperGlue match_pairs.py outputs (<stem0>_<stem1>_matches.npz) in NPZ_DIR."""
@@ -398,8 +398,8 @@ def localize_command(output, **params) -> None:
     """Estimate each query's pose; resumes an interrupted run."""
     from .localization import localize
 
+    options, executor = build(LocalizeOptions, params), build(ExecutorOptions, params)  # usage errors before any data is read
     references, queries, pair_list = _load_inputs(params)
-    options, executor = build(LocalizeOptions, params), build(ExecutorOptions, params)
     bar, update = _progress(f"localize ({options.estimator})", None)
     with bar:
         summary = localize(references, queries, pair_list, output, options, executor, update)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 from dataclasses import fields
 from pathlib import Path
+from typing import get_args, get_type_hints
 
 import click
 
@@ -14,14 +15,20 @@ from .options import CLI, cli_fields, default_of, flag_of
 
 
 class SizeType(click.ParamType):
-    """WIDTHxHEIGHT -> (width, height); 'none' -> None."""
+    """WIDTHxHEIGHT -> (width, height); with ``allow_none``, 'none' -> None."""
 
     name = "WxH"
+
+    def __init__(self, allow_none: bool = False):
+        self.allow_none = allow_none
+
+    def get_metavar(self, param, ctx=None) -> str:
+        return "WxH" + ("|none" if self.allow_none else "")
 
     def convert(self, value, param, ctx):
         if value is None or isinstance(value, tuple):
             return value
-        if str(value).lower() == "none":
+        if self.allow_none and str(value).lower() == "none":
             return None
         try:
             w, h = (int(v) for v in str(value).lower().split("x"))
@@ -52,7 +59,7 @@ class NumbersType(click.ParamType):
         return numbers
 
 
-SIZE, INTRINSICS = SizeType(), NumbersType(4)
+SIZE, SIZE_OR_NONE, INTRINSICS = SizeType(), SizeType(allow_none=True), NumbersType(4)
 
 
 def _check_device(ctx, param, value: str) -> str:
@@ -81,12 +88,32 @@ class StageOption(click.Option):
         self.field_of = field_of
 
 
+def _shown(default) -> str | bool:
+    """A default as it is typed on the command line (320x240, 0.02,0.5), or whether to show it."""
+    if isinstance(default, tuple) and default and all(isinstance(v, int) for v in default):
+        return "x".join(map(str, default))
+    if isinstance(default, tuple) and default:
+        return ",".join(f"{v:g}" for v in default)
+    return default not in (None, ())
+
+
+def _kind(cls: type, f) -> str:
+    """"bool", "int", "float" or "str" from the field's type (None allowed), unless the field names its kind."""
+    if f.metadata[CLI].kind:
+        return f.metadata[CLI].kind
+    hint = get_type_hints(cls)[f.name]
+    types = [t for t in get_args(hint) if t is not type(None)] or [hint]
+    return {bool: "bool", int: "int", float: "float", str: "str"}[types[0]]
+
+
 def _click_option(cls: type, f) -> click.Option:
     spec, default, flag = f.metadata[CLI], default_of(f), flag_of(f)
-    kwargs = {"default": default, "help": spec.help, "show_default": default not in (None, ()), "cls": StageOption,
+    kwargs = {"default": default, "help": spec.help, "show_default": _shown(default), "cls": StageOption,
               "field_of": (cls, f.name)}
+    if spec.metavar:
+        kwargs["metavar"] = spec.metavar
     decls = [flag]
-    kind = spec.kind or str(f.type).split(" ")[0]
+    kind = _kind(cls, f)
     if kind == "bool":
         if spec.negatable:
             decls = [f"{flag}/--no-{flag[2:]}"]
@@ -112,14 +139,13 @@ def _click_option(cls: type, f) -> click.Option:
     return click.option(*decls, f.name, **kwargs)
 
 
-def stage_options(*classes: type, skip: tuple[str, ...] = ()):
+def stage_options(*classes: type):
     """Decorator: a click option for every command-line field of ``classes`` (options.py), in order."""
 
     def decorate(command):
         for cls in reversed(classes):
             for f in reversed(cli_fields(cls)):
-                if f.name not in skip:
-                    command = _click_option(cls, f)(command)
+                command = _click_option(cls, f)(command)
         return command
 
     return decorate

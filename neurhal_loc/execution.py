@@ -86,11 +86,12 @@ def execute(factory: Callable[[], Callable[[Any], Any]], items: Iterable[Hashabl
 
 def _call(worker: Callable[[Any], Any], item: Hashable) -> tuple[str, Any]:
     """('ok', value) | ('bad', reason) for bad input | ('store', reason) when the worker's own store
-    cannot be written | ('error', reason) for anything else."""
+    cannot be written | ('usage', reason) when the command cannot run as asked (the batch stops, in this
+    process and on Ray alike) | ('error', reason) for anything else."""
     try:
         return "ok", worker(item)
-    except UsageError:  # the command cannot run as asked: no item would succeed, stop the batch
-        raise
+    except UsageError as err:  # the command cannot run as asked: no item would succeed, stop the batch
+        return "usage", str(err)
     except StoreWriteError as err:
         return "store", str(err)
     except DatasetError as err:
@@ -105,6 +106,8 @@ def _run_local(factory, items: list, max_attempts: int) -> Iterator[Outcome]:
     for item in items:
         for attempt in range(1, max_attempts + 1):
             status, value = _call(worker, item)
+            if status == "usage":
+                raise UsageError(value)
             if status != "error":
                 break
             logger.warning("item %s failed (attempt %d of %d): %s", item, attempt, max_attempts, value)
@@ -275,6 +278,8 @@ def _schedule(actors, items, max_attempts, ray, RayActorError, RayError) -> Iter
             suspect(idx)
         except RayError as exc:
             status, value = "error", _unexpected(exc)
+        if status == "usage":
+            raise UsageError(value)
         if status == "error" and attempt < max_attempts:
             logger.warning("item %s: %s; retrying (attempt %d of %d)", item, value, attempt + 1, max_attempts)
             retries.append((item, attempt + 1))

@@ -2,7 +2,7 @@
 
 Each stage's options dataclass holds every default once. A field made with ``setting`` also says how
 the command line shows it (help, flag, range, choices taken from a registry), and the CLI builds its
-click options from those fields (cli.py ``stage_options``), so no default is written twice. This
+click options from those fields (click_options.py ``stage_options``), so no default is written twice. This
 module knows nothing of click: the description is plain data.
 """
 
@@ -23,7 +23,9 @@ class CliSpec:
     high: float | None = None
     low_open: bool = False
     metavar: str | None = None
-    kind: str | None = None  # "size" (WxH -> (w, h)), "path"; else the field's type
+    # "size" (WxH -> (w, h)), "floats" (A,B,... -> tuple), "multiple" (a repeatable option), "path",
+    # "device" (checked against this machine); else the field's type (bool, int, float, str)
+    kind: str | None = None
     negatable: bool = True  # a bool field: --x/--no-x (else a plain --x flag)
 
 

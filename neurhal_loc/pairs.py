@@ -46,7 +46,7 @@ class PosePairsOptions:
 @dataclass(frozen=True)
 class OverlapPairsOptions:
     total: int = setting(2500, "Pairs to sample (each query used once).", low=1)
-    bins: tuple[float, ...] = setting(DEFAULT_BINS, "Overlap bin edges.", kind="floats")
+    bins: tuple[float, ...] = setting(DEFAULT_BINS, "Overlap bin edges.", kind="floats", metavar="EDGES")
     seed: int = setting(0, "Random seed of the sampling.")
     exclude: Path | None = setting(None, "Pairs never to sample: a dataset check-poses report (its inconsistent pairs) "
                                    "or a pairs file.", kind="path")

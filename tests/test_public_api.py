@@ -1,6 +1,7 @@
 """The public API as a notebook user meets it: the README's example runs as written, and every name
 ``neurhal_loc`` exports is importable."""
 
+import importlib
 import re
 from pathlib import Path
 
@@ -25,8 +26,11 @@ def test_the_readme_example_runs_as_written(tmp_path, monkeypatch, capsys):
 
 
 def test_every_exported_name_imports():
+    importlib.import_module("neurhal_loc.train.config")  # a subpackage imported first must not shadow an export
+
     for name in neurhal_loc.__all__:
-        assert getattr(neurhal_loc, name) is not None, name
+        value = getattr(neurhal_loc, name)
+        assert callable(value) or name == "__version__", name
     from neurhal_loc import Dataset, evaluate, localize, match  # the issue's own example
 
     assert callable(match) and callable(localize) and callable(evaluate) and isinstance(Dataset, type)

@@ -43,6 +43,20 @@ def test_a_usage_error_in_a_worker_stops_the_batch_and_is_not_retried():
     assert calls == [0, 1]
 
 
+def test_a_usage_error_on_a_ray_worker_stops_the_batch_too():
+    pytest.importorskip("ray", reason="Ray is the distributed extra: pip install 'neurhal-loc[distributed]'")
+    from neurhal_loc.execution import ExecutorOptions
+
+    with pytest.raises(UsageError, match="no worker can do this"):
+        list(execute(lambda: _usage_error_on_one, [0, 1, 2], ExecutorOptions("ray", 1, max_attempts=3)))
+
+
+def _usage_error_on_one(item):
+    if item == 1:
+        raise UsageError("no worker can do this")
+    return item
+
+
 def test_options_that_do_not_go_together_are_usage_errors(small_scene_dir, tmp_path):
     ds = load_dataset(small_scene_dir)
     pairs = [(ds.names[0], ds.names[1])]

@@ -97,7 +97,7 @@ class PositionalEncoding(nn.Module):
 
 
 NN_FEATURES = ("compressed", "trunk")
-VISIBILITY_INITIAL_LOGIT = math.log(19.0)  # sigmoid = 0.95: a fine-tune starts where its checkpoint was
+VISIBILITY_INITIAL_LOGIT = math.log(19.0)  # sigmoid = 0.95: a fine-tune starts close to its checkpoint
 
 # Initial scale s of the residual cosine, measured with the stage-3 weights on 20 real HoloLens pairs:
 # identified keypoints' mean NRE 4.77 / 4.50 / 4.46 / 4.54 at s = 1 / 5 / 10 / 20 (4.39 without the path).
@@ -133,12 +133,9 @@ class NeurHal(nn.Module):
     def plane(self, target_size: tuple[int, int]) -> MapPlane:
         return MapPlane.for_image(target_size, self.config.stride, self.config.gamma)
 
-    def features(self, images: torch.Tensor) -> torch.Tensor:
-        return self.compress(self.trunk_features(images)).contiguous()
-
     def trunk_features(self, images: torch.Tensor) -> torch.Tensor:
         # A channels-last input makes oneDNN run the whole trunk channels-last, 2x (float32) to 4x
-        # (bfloat16) faster on CPU; the attention layers want the default layout back (features()).
+        # (bfloat16) faster on CPU; the attention layers want the default layout back (forward()).
         return self.trunk(images.contiguous(memory_format=torch.channels_last))
 
     def nn_descriptors(self, trunk_S: torch.Tensor, H_S: torch.Tensor, trunk_T: torch.Tensor, H_T: torch.Tensor,
@@ -215,10 +212,9 @@ class NeurHal(nn.Module):
         """Cosine similarity (B, N, Hp, Wp) of each keypoint's trunk descriptor (compressed, or the trunk's
         own with ``nn_features = "trunk"``) to every target cell (-2 on the padding): the raw
         nearest-neighbour search the maps are measured against."""
-        trunk_S, trunk_T = self.trunk_features(source), self.trunk_features(target)
-        H_S, H_T = self.compress(trunk_S), self.compress(trunk_T)
-        if self.config.nn_features == "trunk":
-            H_S, H_T = trunk_S, trunk_T
+        H_S, H_T = self.trunk_features(source), self.trunk_features(target)
+        if self.config.nn_features != "trunk":
+            H_S, H_T = self.compress(H_S), self.compress(H_T)
         desc = sample_descriptors(H_S.contiguous(), keypoints, source.shape[-2:])
         pad = self.plane(target.shape[-1:-3:-1]).pad
         return cosine_plane(desc, F.normalize(H_T.float().flatten(2), dim=1), H_T.shape[-2:], pad, outside=-2.0)
@@ -253,6 +249,6 @@ def parameter_counts(model: NeurHal) -> dict[str, int]:
     if model.config.residual_nn:
         extra = [model.attention_gate] if model.config.gated_head else []
         extra += list(model.visibility.parameters()) if model.config.visibility_gate else []
-        counts["Residual NN scale"] = model.nn_log_scale.numel() + sum(p.numel() for p in extra)
+        counts["Residual NN scale and gates"] = model.nn_log_scale.numel() + sum(p.numel() for p in extra)
     counts["Total"] = sum(counts.values())
     return counts

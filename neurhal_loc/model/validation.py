@@ -21,12 +21,12 @@ class ValidateOptions:
     network_size: Size | None = setting(None, "Network input size (default: the training height at each dataset's "
                                         "aspect).", flag="--resize", kind="size")
     pair_count: int = setting(50, "Pairs drawn per dataset.", low=1)
-    overlap: tuple[float, ...] = setting((0.02, 0.5), "Overlap range of the pairs drawn (LOW,HIGH).", kind="floats")
+    overlap: tuple[float, ...] = setting((0.02, 0.5), "Overlap range of the pairs drawn.", kind="floats", metavar="LOW,HIGH")
     seed: int = setting(0, "Random seed of the draw.")
     precision: str = setting("auto", "auto: bfloat16 autocast where the CPU runs it natively, else float32.",
                              choices=PRECISIONS)
     time_range: tuple[float, ...] = setting((0.0, 1.0), "Share of each sequence, in capture order, to draw frames from "
-                                            "(e.g. 0.5,1 for its second half).", kind="floats")
+                                            "(e.g. 0.5,1 for its second half).", kind="floats", metavar="START,END")
     max_frame_gap: int | None = setting(None, "Only pairs at most this many frames apart (tracking that drifts on "
                                         "revisits).", low=1)
 
@@ -41,7 +41,7 @@ class ValidateOptions:
 
 def validate_checkpoint(weights: Path | None, datasets: dict[str, Dataset], options: ValidateOptions = ValidateOptions()) -> dict:
     """``model validate``: the figures of checkpoint ``weights`` (default: the shipped ones) on each dataset,
-    at ``options.size`` or the training height at the dataset's aspect."""
+    at ``options.network_size`` or the training height at the dataset's aspect."""
     from ..geometry import default_network_size
     from .precision import resolve_precision
     from .weights import load_model
