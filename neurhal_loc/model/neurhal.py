@@ -36,6 +36,9 @@ from .backbone import build_trunk
 from .plane import MapPlane
 
 
+NN_FEATURES = ("compressed", "trunk")  # what the residual cosine compares (NeurHalConfig.nn_features)
+
+
 @dataclass(frozen=True)
 class NeurHalConfig:
     dim: int = 384
@@ -61,6 +64,14 @@ class NeurHalConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def problem(self) -> str | None:
+        """What is wrong with this combination of options, or None (the trunk is checked by build_trunk)."""
+        if self.nn_features not in NN_FEATURES:
+            return f"nn_features must be one of {', '.join(NN_FEATURES)}, got {self.nn_features!r}"
+        if (self.gated_head or self.visibility_gate or self.nn_features != "compressed") and not self.residual_nn:
+            return "gated_head, visibility_gate and nn_features need residual_nn = true"
+        return None
 
     @classmethod
     def from_dict(cls, d: dict) -> "NeurHalConfig":
@@ -96,7 +107,6 @@ class PositionalEncoding(nn.Module):
         return self.mlp(self.grid(feature_size, pad, device))
 
 
-NN_FEATURES = ("compressed", "trunk")
 VISIBILITY_INITIAL_LOGIT = math.log(19.0)  # sigmoid = 0.95: a fine-tune starts close to its checkpoint
 
 # Initial scale s of the residual cosine, measured with the stage-3 weights on 20 real HoloLens pairs:
@@ -117,10 +127,8 @@ class NeurHal(nn.Module):
         self.target_attention = nn.ModuleList(
             GatedAttentionLayer(config.dim, config.heads, config.pool) for _ in range(config.cross_layers)
         )
-        if config.nn_features not in NN_FEATURES:
-            raise ValueError(f"nn_features must be one of {', '.join(NN_FEATURES)}, got {config.nn_features!r}")
-        if (config.gated_head or config.visibility_gate or config.nn_features != "compressed") and not config.residual_nn:
-            raise ValueError("gated_head, visibility_gate and nn_features need residual_nn = true")
+        if config.problem():
+            raise ValueError(config.problem())
         if config.residual_nn:
             self.nn_log_scale = nn.Parameter(torch.tensor(math.log(NN_INITIAL_SCALE)))
         if config.gated_head:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from ..errors import DatasetError
 from ..model.backbone import TRUNKS
-from ..model.neurhal import NN_FEATURES, NeurHalConfig
+from ..model.neurhal import NeurHalConfig
 from ..model.precision import PRECISIONS
 
 
@@ -120,10 +120,8 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
     model = NeurHalConfig.from_dict(model.to_dict())
     if model.trunk not in TRUNKS:
         raise DatasetError(where, f"model trunk must be one of {', '.join(TRUNKS)}, got {model.trunk!r}")
-    if model.nn_features not in NN_FEATURES:
-        raise DatasetError(where, f"model nn_features must be one of {', '.join(NN_FEATURES)}, got {model.nn_features!r}")
-    if (model.gated_head or model.visibility_gate or model.nn_features != "compressed") and not model.residual_nn:
-        raise DatasetError(where, "model gated_head, visibility_gate and nn_features need residual_nn = true")
+    if model.problem():
+        raise DatasetError(where, f"model: {model.problem()}")
     optim = _build(OptimConfig, doc.pop("optim", {}), where)
     cfg = _build(TrainConfig, doc, where)
     if cfg.precision not in PRECISIONS:
