@@ -25,6 +25,8 @@ _EXPORTS = {
     # pairs
     "Selection": "pairs", "select_frames": "pairs", "exhaustive_pairs": "pairs", "pose_pairs": "pairs",
     "overlap_bin_pairs": "pairs", "retrieval_pairs": "retrieval", "read_pairs": "stores.pairs", "write_pairs": "stores.pairs",
+    "make_pairs": "pairs", "PairsSummary": "pairs", "PosePairsOptions": "pairs", "OverlapPairsOptions": "pairs",
+    "RetrievalOptions": "retrieval", "check_poses": "pose_check", "PoseCheckOptions": "pose_check",
     # stages
     "match": "matching", "MatchOptions": "matching", "MatchSummary": "matching",
     "localize": "localization", "LocalizeOptions": "localization", "LocalizeSummary": "localization",

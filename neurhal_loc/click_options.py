@@ -194,3 +194,29 @@ def output_file(help: str, **kwargs):
 
 def output_dir(help: str, flag: str = "--output-dir", **kwargs):
     return click.option(flag, type=click.Path(path_type=Path), callback=_output_folder, help=help, **kwargs)
+
+
+def input_options(command):
+    """A stage's inputs: --dataset, or --references and --queries (+ --query-intrinsics), then --pairs
+    (data.queries.load_references_and_queries reads them)."""
+    for option in reversed([
+        click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), help="RGB-D dataset holding references and queries."),
+        click.option("--references", "references_root", type=click.Path(path_type=Path), help="RGB-D reference dataset."),
+        click.option("--queries", "queries_root", type=click.Path(path_type=Path),
+                     help="Query images: a dataset, or a folder of images with --query-intrinsics."),
+        click.option("--query-intrinsics", type=click.Path(path_type=Path), help="hloc-style list 'name MODEL w h params...' for --queries."),
+        click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path), help="Pairs file ('query reference' per line)."),
+    ]):
+        command = option(command)
+    return command
+
+
+def named_paths(ctx, param, items: tuple[str, ...]) -> dict[str, Path]:
+    """A repeatable NAME=PATH option's values as {name: path}."""
+    named = {}
+    for item in items:
+        if "=" not in item:
+            raise click.BadParameter(f"expected NAME={param.metavar.split('=')[1]}, got {item!r}")
+        name, path = item.split("=", 1)
+        named[name] = Path(path)
+    return named

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
@@ -131,6 +132,13 @@ class LocalizeSummary:
     priors: int = 0  # failed queries given their reference's pose (fallback), also counted in failed
     skipped: int = 0
     seconds: float = 0.0
+
+    def lines(self, output: Path) -> list[str]:
+        """The run in a few lines: counts and the five commonest failure reasons."""
+        priors = f" ({self.priors} given their reference's pose)" if self.priors else ""
+        out = [f"{self.localized} queries localized, {len(self.failed)} failed{priors}, {self.skipped} already in {output} "
+               f"({self.seconds:.1f} s)"]
+        return out + [f"  failed {n}x: {reason}" for reason, n in Counter(self.failed.values()).most_common(5)]
 
 
 def localize(

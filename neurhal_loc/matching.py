@@ -71,6 +71,16 @@ class MatchSummary:
     def failure_reasons(self) -> list[tuple[str, int]]:
         return Counter(self.failed.values()).most_common()
 
+    def lines(self, output: Path) -> list[str]:
+        """The run in a few lines: counts, each failure reason, where the failed pairs are listed."""
+        retried = f", {self.retried} retried" if self.retried else ""
+        out = [f"{self.done} pairs matched, {self.skipped} already in {output}, {len(self.failed)} failed{retried} "
+               f"({self.seconds:.1f} s)"]
+        out += [f"  failed {n}x: {reason}" for reason, n in self.failure_reasons()]
+        if self.failed:
+            out.append(f"failed pairs and reasons: {failures_path(output)} (rerun the command to retry them)")
+        return out
+
 
 def _write_failures(output: Path, summary: MatchSummary, attempts: dict[str, int]) -> None:
     """This run's failures, replacing the previous run's (its failed pairs were retried)."""

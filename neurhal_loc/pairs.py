@@ -177,3 +177,72 @@ def overlap_bin_pairs(
             break
     pairs = [(qn[a], rn[r]) for a, r in chosen]
     return pairs, [float(overlaps[a, r]) for a, r in chosen]
+
+
+PAIR_KINDS = ("exhaustive", "poses", "retrieval", "overlap")
+OVERLAP_WARN_PAIRS = 1_000_000  # scoring more than this many takes minutes: say how to thin them
+
+
+@dataclass
+class PairsSummary:
+    """What ``make_pairs`` wrote, for the command line to print."""
+
+    kind: str
+    pairs: int
+    queries: int
+    references: int
+    excluded: int = 0  # overlap: pairs never sampled (--exclude, --max-frame-gap)
+    wanted: int | None = None  # overlap: the total asked for
+    bin_counts: list[int] | None = None  # overlap: pairs written per bin
+
+    def lines(self, output: Path) -> list[str]:
+        from .naming import overlap_path
+
+        if self.kind != "overlap":
+            per = f" ({self.queries} queries x {self.references} references)" if self.kind == "exhaustive" else f" for {self.queries} queries"
+            return [f"wrote {self.pairs} pairs{per} to {output}"]
+        out = [f"wrote {self.pairs} pairs to {output} (their overlaps to {overlap_path(output)})"]
+        if self.excluded:
+            out.insert(0, f"excluded {self.excluded} pairs (flagged by --exclude, or beyond --max-frame-gap)")
+        if self.pairs < self.wanted:
+            out.append(f"warning: only {self.pairs} of {self.wanted} pairs: the dataset has too few queries with pairs in "
+                       "these bins (each query is used once)")
+        return out
+
+
+def make_pairs(kind: str, references: Dataset, queries: Dataset | None, output: str | Path,
+               selection: Selection = Selection(), options=None) -> PairsSummary:
+    """The pairs stage: write the pairs file ``output`` of ``kind`` (PAIR_KINDS) between the selected frames
+    of ``queries`` (None: the references' own frames) and ``references``; ``options`` is the kind's options
+    (PosePairsOptions, RetrievalOptions, OverlapPairsOptions; default values when None)."""
+    from .stores.pairs import write_pairs
+
+    if kind not in PAIR_KINDS:
+        raise UsageError(f"pairs kind must be one of {', '.join(PAIR_KINDS)}, got {kind!r}")
+    query_frames, reference_frames = select_frames(references, queries or references, selection)
+    summary = PairsSummary(kind, 0, len(query_frames), len(reference_frames))
+    overlaps = None
+    if kind == "exhaustive":
+        result = exhaustive_pairs([q.name for q in query_frames], [r.name for r in reference_frames])
+    elif kind == "poses":
+        options = options or PosePairsOptions()
+        result = pose_pairs(query_frames, reference_frames, options.top_k, options.max_angle)
+    elif kind == "retrieval":
+        from .retrieval import RetrievalOptions, retrieval_pairs
+
+        o = options or RetrievalOptions()
+        result = retrieval_pairs(query_frames, reference_frames, o.top_k, o.clusters, o.cache, o.seed)
+    else:
+        o = options or OverlapPairsOptions()
+        excluded = overlap_exclusions(o, None if queries is not None else references, query_frames, reference_frames)
+        if len(query_frames) * len(reference_frames) > OVERLAP_WARN_PAIRS:
+            extra = overlap_frame_step(max(len(query_frames), len(reference_frames)))
+            logger.warning("scoring %d x %d pairs takes a while (about 2,000 pairs/s on 2 cores); --frame-step %d would score %d",
+                           len(query_frames), len(reference_frames), extra * selection.frame_step,
+                           -(-len(query_frames) // extra) * -(-len(reference_frames) // extra))
+        result, overlaps = overlap_bin_pairs(query_frames, reference_frames, o.total, o.bins, o.seed, exclude=excluded)
+        summary.excluded, summary.wanted = len(excluded), o.total
+        summary.bin_counts = np.histogram(overlaps, o.bins)[0].tolist()
+    write_pairs(output, result, overlaps)
+    summary.pairs = len(result)
+    return summary

@@ -11,9 +11,10 @@ pixels of the warp. A pair is *inconsistent* when enough matches exist and too f
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
+from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -109,19 +110,36 @@ class PoseChecker:
                                     fq.keypoints[matches0[m]].astype(np.float64), self.options.tolerance_px)
         return PairCheck(query_name, reference_name, n, agree, verdict(n, agree, self.options))
 
-    def check_all(self, pairs: Iterable[Pair], on_done: Callable[[PairCheck | None, Pair, str | None], None] = lambda *a: None
-                  ) -> list[PairCheck]:
-        """Every pair checked; a pair whose frames cannot be read is reported through ``on_done`` and skipped."""
-        results = []
-        for pair in pairs:
-            try:
-                result = self.check(*pair)
-            except DatasetError as err:
-                on_done(None, pair, str(err))
-                continue
-            results.append(result)
-            on_done(result, pair, None)
-        return results
+
+@dataclass
+class PoseCheckSummary:
+    checks: list[PairCheck]
+    skipped: int = 0  # pairs whose frames could not be read
+
+    def lines(self, output: Path) -> list[str]:
+        counts = Counter(c.verdict for c in self.checks)
+        skipped = f", {self.skipped} skipped" if self.skipped else ""
+        out = [f"{len(self.checks)} pairs checked ({', '.join(f'{n} {v}' for v, n in sorted(counts.items()))}){skipped}; "
+               f"report in {output}"]
+        if counts[INCONSISTENT]:
+            out.append(f"exclude the inconsistent ones with: pairs overlap ... --exclude {output}")
+        return out
+
+
+def check_poses(references: Dataset, queries: Dataset, pairs: Iterable[Pair], output: str | Path,
+                options: PoseCheckOptions = PoseCheckOptions()) -> PoseCheckSummary:
+    """The check-poses stage: every pair checked and the report written to ``output`` (write_checks); a
+    pair whose frames cannot be read is logged and skipped."""
+    checker = PoseChecker(queries, references, options)
+    summary = PoseCheckSummary([])
+    for pair in pairs:
+        try:
+            summary.checks.append(checker.check(*pair))
+        except DatasetError as err:
+            logger.warning("skipped %s %s: %s", *pair, err)
+            summary.skipped += 1
+    write_checks(Path(output), summary.checks)
+    return summary
 
 
 HEADER = "# query reference matches agreeing share verdict\n"

@@ -1,5 +1,6 @@
 """What the commands print, as rich tables: a dataset report, overlap counts, evaluation metrics and
-validation figures. Built from the stages' plain results, so a notebook can show the same tables."""
+validation figures, and the progress bar. Built from the stages' plain results, so a notebook can show
+the same tables."""
 
 from __future__ import annotations
 
@@ -31,6 +32,20 @@ def dataset_table(report) -> Table:
         table.add_row("pose span", f"{span} m (camera centres), path {report.path_length_m:.2f} m")
     table.add_row("decoded", f"{report.frames_checked} of {report.frames} frames")
     return table
+
+
+def dataset_report(report, histogram: list[dict] | None = None) -> list:
+    """What ``dataset info`` prints: the report's table, the overlap histogram, warnings, problems."""
+    from .data.inspect import HISTOGRAM_EDGES
+
+    out: list = [dataset_table(report)]
+    if histogram:
+        out.append(overlap_table(HISTOGRAM_EDGES, [b["pairs"] for b in histogram], "visual overlap of all pairs"))
+    out += [f"[yellow]warning:[/] {w}" for w in report.warnings]
+    if report.problems:
+        out.append("[bold]problems[/] (count, problem, example files):")
+        out += [f"  {n:>5}  {problem}" + "".join(f"\n         {example}" for example in examples) for problem, n, examples in report.problems]
+    return out
 
 
 def overlap_table(edges: Sequence[float], counts: Sequence[int], title: str | None = None) -> Table:
@@ -79,3 +94,13 @@ def parameter_table(counts: dict[str, int], title: str) -> Table:
     for block, n in counts.items():
         table.add_row(block, f"{n / 1e6:.2f} M" if n >= 1e6 else f"{n / 1e3:.0f} K")
     return table
+
+
+def progress_bar(console, label: str, total: int | None):
+    """(a rich progress bar, update(done, total=, info=)) for a stage's progress callback."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    bar = Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                   TimeElapsedColumn(), TimeRemainingColumn(), console=console)
+    task = bar.add_task(label, total=total, info="")
+    return bar, lambda done, total=total, info="": bar.update(task, completed=done, total=total, info=info)

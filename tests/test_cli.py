@@ -52,5 +52,5 @@ def test_bad_options_are_reported():
     runner = CliRunner()
     result = runner.invoke(main, ["dataset", "synth", "/tmp/x", "--size", "big"])
     assert result.exit_code == 2 and "WIDTHxHEIGHT" in result.output
-    result = runner.invoke(main, ["dataset", "info", "/tmp", "--intrinsics", "1,2"])
+    result = runner.invoke(main, ["--intrinsics", "1,2", "dataset", "info", "/tmp"])
     assert result.exit_code == 2 and "fx,fy,cx,cy" in result.output

@@ -130,10 +130,9 @@ def write_names(tmp_path, frames):
 
 
 def test_cli_overlap_warns_before_a_long_scoring_and_suggests_a_frame_step(small_scene_dir, tmp_path, monkeypatch):
-    import neurhal_loc.cli as cli
     import neurhal_loc.pairs as pairs_module
 
-    monkeypatch.setattr(cli, "OVERLAP_WARN_PAIRS", 100)  # the scene's 24 x 24 stands for millions
+    monkeypatch.setattr(pairs_module, "OVERLAP_WARN_PAIRS", 100)  # the scene's 24 x 24 stands for millions
     monkeypatch.setattr(pairs_module, "OVERLAP_MAX_FRAMES", 5)
     result = CliRunner().invoke(main, ["pairs", "overlap", "--dataset", str(small_scene_dir), "--total", "3",
                                        "--output", str(tmp_path / "p.txt")])

@@ -233,6 +233,9 @@ class SyntheticScene:
 
     # ---------------------------------------------------------------- files
 
+    def describe(self) -> str:
+        return f"{len(self.poses)} frames ({len(self.boxes)} occluders, room {' x '.join(f'{v:.1f}' for v in self.room)} m)"
+
     def write(self, out_dir: str | Path) -> Path:
         """Render every frame into ``out_dir`` in the 7-Scenes layout, plus scene.json (geometry)."""
         out_dir = Path(out_dir)
@@ -437,3 +440,4 @@ def _texture(
             cv2.fillPoly(tex, [pts], color)
     grain = rng.normal(0, 5, tex.shape)
     return np.clip(tex + grain, 0, 255).astype(np.uint8)
+

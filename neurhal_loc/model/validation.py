@@ -39,9 +39,11 @@ class ValidateOptions:
             raise UsageError(f"the time range is START,END shares of the sequence, 0 <= START < END <= 1; got {self.time_range}")
 
 
-def validate_checkpoint(weights: Path | None, datasets: dict[str, Dataset], options: ValidateOptions = ValidateOptions()) -> dict:
+def validate_checkpoint(weights: Path | None, datasets: dict[str, Dataset], options: ValidateOptions = ValidateOptions(),
+                        output: Path | None = None) -> dict:
     """``model validate``: the figures of checkpoint ``weights`` (default: the shipped ones) on each dataset,
-    at ``options.network_size`` or the training height at the dataset's aspect."""
+    at ``options.network_size`` or the training height at the dataset's aspect; also written to ``output``
+    as JSON when given."""
     from ..geometry import default_network_size
     from .precision import resolve_precision
     from .weights import load_model
@@ -54,6 +56,12 @@ def validate_checkpoint(weights: Path | None, datasets: dict[str, Dataset], opti
         results["datasets"][name] = validate_on_dataset(net, dataset, size, options.pair_count, tuple(options.overlap), options.seed,
                                                         precision=precision, time_range=tuple(options.time_range),
                                                         max_frame_gap=options.max_frame_gap)
+    if output is not None:
+        import json
+
+        from ..stores.atomic import write_text_atomic
+
+        write_text_atomic(output, json.dumps(results, indent=1))
     return results
 
 
