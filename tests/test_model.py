@@ -211,18 +211,23 @@ def test_gated_head_and_nn_features_need_the_residual_path():
         NeurHal(NeurHalConfig(dim=32, cross_layers=1, pe_widths=(16, 32), residual_nn=True, nn_features="raw"))
 
 
-def test_the_visibility_gate_lets_a_keypoint_drop_the_nearest_neighbour(small_scene_dir):
-    """visibility_gate: v = 1 gives the maps without the gate, v = 0 the attention's maps alone (no cosine)."""
-    ds = load_dataset(small_scene_dir)
+def _with_and_without(scene_dir, option: str, added: set[str]):
+    """A small gated head on the XFeat trunk without and with ``option`` (same weights, the option's
+    parameters ``added`` at their start), and the arguments of one synthetic pair at 96x72."""
+    ds = load_dataset(scene_dir)
     torch.manual_seed(0)
     config = NeurHalConfig(dim=32, cross_layers=1, pe_widths=(16, 32), residual_nn=True, nn_features="trunk", gated_head=True)
     plain = NeurHal(config).eval()
-    gated = NeurHal(dataclasses.replace(config, visibility_gate=True)).eval()
-    missing, unexpected = gated.load_state_dict(plain.state_dict(), strict=False)
-    assert set(missing) == {"visibility.weight", "visibility.bias"} and not unexpected
-    plane = plain.plane((96, 72))
-    batch = collate([build_sample(ds.frames[0], ds.frames[2], (96, 72), plane, 20, np.random.default_rng(0), grid_cell=8)])
-    args = (batch["source"], batch["target"], batch["keypoints"])
+    extended = NeurHal(dataclasses.replace(config, **{option: True})).eval()
+    missing, unexpected = extended.load_state_dict(plain.state_dict(), strict=False)
+    assert set(missing) == added and not unexpected
+    batch = collate([build_sample(ds.frames[0], ds.frames[2], (96, 72), plain.plane((96, 72)), 20, np.random.default_rng(0), grid_cell=8)])
+    return plain, extended, (batch["source"], batch["target"], batch["keypoints"])
+
+
+def test_the_visibility_gate_lets_a_keypoint_drop_the_nearest_neighbour(small_scene_dir):
+    """visibility_gate: v = 1 gives the maps without the gate, v = 0 the attention's maps alone (no cosine)."""
+    plain, gated, args = _with_and_without(small_scene_dir, "visibility_gate", {"visibility.weight", "visibility.bias"})
     with torch.no_grad():
         plain.attention_gate.fill_(0.7)
         gated.attention_gate.fill_(0.7)
@@ -232,3 +237,22 @@ def test_the_visibility_gate_lets_a_keypoint_drop_the_nearest_neighbour(small_sc
         gated.visibility.bias.fill_(-30.0)
         plain.nn_log_scale.fill_(-60.0)  # s = e^-60: no cosine term
         torch.testing.assert_close(gated(*args), plain(*args))
+
+
+def test_the_padding_cosine_moves_mass_off_the_image_for_keypoints_without_a_good_match(small_scene_dir):
+    """padding_cosine: t = 0 gives the maps without it; a larger t gives the padding more mass, most of
+    all to keypoints whose best in-image cosine is low."""
+    plain, padded, args = _with_and_without(small_scene_dir, "padding_cosine", {"nn_padding_cosine"})
+    plane = plain.plane((96, 72))
+    with torch.no_grad():
+        torch.testing.assert_close(padded(*args), plain(*args))
+        padded.nn_padding_cosine.fill_(0.5)
+        px, py = plane.pad
+        inside = torch.zeros(plane.size[1], plane.size[0], dtype=torch.bool)
+        inside[py : plane.size[1] - py, px : plane.size[0] - px] = True
+        off_image = lambda maps: maps.exp()[..., ~inside].sum(-1)[0]  # noqa: E731
+        before, after = off_image(plain(*args)), off_image(padded(*args))
+        assert bool((after > before).all())
+        best_cos = plain.nearest_neighbour_maps(*args).flatten(2).max(-1).values[0]
+        low, high = best_cos < best_cos.median(), best_cos >= best_cos.median()
+        assert float(after[low].mean()) > float(after[high].mean())

@@ -328,3 +328,19 @@ def test_real_frame_configs_keep_validation_and_the_unseen_scene_out_of_training
         assert [s.time_range for s in holo_train] == [(0.0, 0.5)] and [s.time_range for s in holo_val] == [(0.5, 1.0)]
         assert all(s.max_frame_gap == 15 for s in holo_train + holo_val)
         assert not any("tum" in s.path for s in cfg.data.train + cfg.data.validation)
+
+
+def test_the_visibility_loss_teaches_the_gate_the_covisibility_labels(small_scene_dir, tmp_path):
+    """With optim.visibility_loss the gate's cross-entropy against the labels falls, and it is logged."""
+    config = tiny_config(small_scene_dir)
+    config.model = dataclasses.replace(config.model, residual_nn=True, visibility_gate=True)
+    config.optim.lr, config.optim.warmup_epochs, config.optim.visibility_loss = 3e-3, 0, 1.0
+    config.optim.epochs, config.optim.steps_per_epoch = 1, 30
+    config.data.validation = []
+    train(config, tmp_path / "run")
+    rows = list(csv.DictReader(open(tmp_path / "run" / "train_log.csv")))
+    losses = [float(r["visibility_loss"]) for r in rows]
+    assert np.mean(losses[-8:]) < 0.8 * np.mean(losses[:8]), losses
+    with pytest.raises(DatasetError, match="visibility_gate") as err:
+        config_from_dict({"optim": {"visibility_loss": 1.0}, "data": {"train": [{"path": str(tmp_path)}]}}, tmp_path / "bad.toml")
+    assert "bad.toml" in str(err.value)

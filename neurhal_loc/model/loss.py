@@ -49,3 +49,15 @@ def nre_loss(log_maps: torch.Tensor, cells: torch.Tensor, valid: torch.Tensor) -
         return log_maps.sum() * 0.0, stats
     nre = -read_log_maps(log_maps, torch.where(ok[..., None], cells, torch.zeros_like(cells)))
     return nre[ok].mean(), stats
+
+
+def visibility_loss(visibility_logits: torch.Tensor, labels: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Binary cross-entropy of each keypoint's visibility logit (B, N) against its covisibility label
+    (B, N): 1 for identified (seen in the target), 0 for inpainted and outpainted, over valid keypoints.
+    It teaches the visibility gate to switch the nearest-neighbour term off where no appearance match exists."""
+    from ..covisibility import Label  # the labels' one definition; numpy-only, cheap
+
+    if not bool(valid.any()):
+        return visibility_logits.sum() * 0.0
+    target = (labels == Label.IDENTIFIED).float()
+    return torch.nn.functional.binary_cross_entropy_with_logits(visibility_logits[valid], target[valid])

@@ -16,7 +16,9 @@ synthetic rooms only, the head without it lost 15-18 points of within-one-cell s
 ``nn_features = "trunk"`` takes that cosine over the trunk's own features instead (XFeat's are
 descriptors trained for matching); ``gated_head`` multiplies the attention's logits by a learned gate
 that starts at 0, so an untrained head's maps are exactly that nearest-neighbour search;
-``visibility_gate`` lets each keypoint scale its cosine term down (out of view: outpainted).
+``visibility_gate`` lets each keypoint scale its cosine term down (out of view: outpainted);
+``padding_cosine`` gives the padding a learned cosine instead of 0, so a keypoint with no good match
+in the image can put its mass off it.
 
 Only the keypoints attend in the cross-attention layers; the target map is updated by its
 self-attention. Map logits are divided by sqrt(dim) (a fixed temperature) for stable training.
@@ -61,6 +63,10 @@ class NeurHalConfig:
     # descriptor d (v starts at 0.95): a keypoint the head finds out of view can drop the trunk's
     # nearest neighbour, whose in-image peak otherwise outweighs any mass on the padding (outpainting)
     visibility_gate: bool = False
+    # residual_nn only: the cosine term gives the padding a learned cosine t (0 at the start, as without
+    # it) instead of 0, a "no match in the image" score spread over the plane's padding: a keypoint whose
+    # best in-image cosine is below t puts its mass off the image, where the head's logits place it
+    padding_cosine: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -69,8 +75,9 @@ class NeurHalConfig:
         """What is wrong with this combination of options, or None (the trunk is checked by build_trunk)."""
         if self.nn_features not in NN_FEATURES:
             return f"nn_features must be one of {', '.join(NN_FEATURES)}, got {self.nn_features!r}"
-        if (self.gated_head or self.visibility_gate or self.nn_features != "compressed") and not self.residual_nn:
-            return "gated_head, visibility_gate and nn_features need residual_nn = true"
+        if (self.gated_head or self.visibility_gate or self.padding_cosine or self.nn_features != "compressed") \
+                and not self.residual_nn:
+            return "gated_head, visibility_gate, padding_cosine and nn_features need residual_nn = true"
         return None
 
     @classmethod
@@ -137,6 +144,8 @@ class NeurHal(nn.Module):
             self.visibility = nn.Linear(config.dim, 1)
             nn.init.zeros_(self.visibility.weight)
             nn.init.constant_(self.visibility.bias, VISIBILITY_INITIAL_LOGIT)
+        if config.padding_cosine:
+            self.nn_padding_cosine = nn.Parameter(torch.zeros(()))
 
     def plane(self, target_size: tuple[int, int]) -> MapPlane:
         return MapPlane.for_image(target_size, self.config.stride, self.config.gamma)
@@ -159,6 +168,13 @@ class NeurHal(nn.Module):
     ) -> torch.Tensor:
         """source (B, 3, Hs, Ws), target (B, 3, Ht, Wt) RGB in [0, 1], keypoints (B, N, 2) source pixels
         -> log correspondence maps (B, N, Hp, Wp) over the padded plane of ``self.plane((Wt, Ht))``."""
+        return self.maps_and_visibility(source, target, keypoints, keypoint_chunk)[0]
+
+    def maps_and_visibility(
+        self, source: torch.Tensor, target: torch.Tensor, keypoints: torch.Tensor, keypoint_chunk: int | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The log maps of ``forward`` and, with ``visibility_gate``, each keypoint's visibility logit (B, N),
+        float32 (the gate is its sigmoid; training may supervise it with the covisibility labels), else None."""
         B, _, Ht, Wt = target.shape
         plane = self.plane((Wt, Ht))
         if source.shape[-2:] == target.shape[-2:]:
@@ -198,8 +214,10 @@ class NeurHal(nn.Module):
             desc, tokens_T = desc.float(), tokens_T.float().transpose(1, 2)
             if self.config.gated_head:
                 scale = scale * self.attention_gate.float()
+            visibility = None
             if self.config.visibility_gate:
-                visible = torch.sigmoid(F.linear(desc, self.visibility.weight.float(), self.visibility.bias.float()))  # (B, N, 1)
+                visibility = F.linear(desc, self.visibility.weight.float(), self.visibility.bias.float())  # (B, N, 1)
+                visible = torch.sigmoid(visibility)
             maps = []
             for i in range(0, desc.shape[1], chunk):
                 logits = (desc[:, i : i + chunk] @ tokens_T) * scale
@@ -207,13 +225,17 @@ class NeurHal(nn.Module):
                     nn_term = self.nn_logits(desc0[:, i : i + chunk], target_unit, H_T.shape[-2:], plane)
                     logits = logits + (nn_term * visible[:, i : i + chunk] if self.config.visibility_gate else nn_term)
                 maps.append(torch.log_softmax(logits, dim=-1))
-        return torch.cat(maps, 1).view(B, -1, hp, wp)
+        return torch.cat(maps, 1).view(B, -1, hp, wp), None if visibility is None else visibility[..., 0]
 
     def nn_logits(self, desc: torch.Tensor, target_unit: torch.Tensor, feature_hw: tuple[int, int], plane: MapPlane) -> torch.Tensor:
         """s * cos(keypoint descriptor (B, N, C), unit target features (B, C, h*w)) over the padded plane,
-        flattened (B, N, Hp * Wp), float32; 0 on the padding, where the trunk sees nothing."""
+        flattened (B, N, Hp * Wp), float32; on the padding, where the trunk sees nothing, s * t with
+        ``padding_cosine`` (t learned), else 0."""
         with torch.autocast(desc.device.type, enabled=False):
-            return self.nn_log_scale.float().exp() * cosine_plane(desc, target_unit, feature_hw, plane.pad).flatten(2)
+            cos = cosine_plane(desc, target_unit, feature_hw, plane.pad)
+            if self.config.padding_cosine:
+                cos = cos + self.nn_padding_cosine.float() * padding_mask(cos.shape[-2:], plane.pad, cos.device)
+            return self.nn_log_scale.float().exp() * cos.flatten(2)
 
     @torch.no_grad()
     def nearest_neighbour_maps(self, source: torch.Tensor, target: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
@@ -237,6 +259,14 @@ def cosine_plane(desc: torch.Tensor, target_unit: torch.Tensor, feature_hw: tupl
     return F.pad(cos.view(*cos.shape[:2], *feature_hw), (px, px, py, py), value=outside)
 
 
+def padding_mask(plane_hw: tuple[int, int], pad: tuple[int, int], device) -> torch.Tensor:
+    """(Hp, Wp) float32: 1 on the padding cells of the plane, 0 on the image's."""
+    mask = torch.ones(plane_hw, device=device)
+    px, py = pad
+    mask[py : plane_hw[0] - py, px : plane_hw[1] - px] = 0.0
+    return mask
+
+
 def sample_descriptors(features: torch.Tensor, keypoints: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
     """Bilinear samples (B, N, C) of a feature map (B, C, h, w) at source pixels (B, N, 2), pixel centres."""
     Hs, Ws = image_hw
@@ -257,6 +287,7 @@ def parameter_counts(model: NeurHal) -> dict[str, int]:
     if model.config.residual_nn:
         extra = [model.attention_gate] if model.config.gated_head else []
         extra += list(model.visibility.parameters()) if model.config.visibility_gate else []
+        extra += [model.nn_padding_cosine] if model.config.padding_cosine else []
         counts["Residual NN scale and gates"] = model.nn_log_scale.numel() + sum(p.numel() for p in extra)
     counts["Total"] = sum(counts.values())
     return counts

@@ -61,6 +61,9 @@ class OptimConfig:
     # The residual cosine's scale (one scalar, in log space) learns this many times faster: at the base
     # rate Adam moves it about lr per step, 0.08 in 750 steps of lr 1e-4 (measured: 10.0 -> 9.95).
     nn_scale_lr_factor: float = 100.0
+    # Weight of the visibility gate's cross-entropy against the covisibility labels (model.visibility_gate);
+    # 0 leaves the gate to learn from the NRE loss alone, which barely moved it (issue 14, run B).
+    visibility_loss: float = 0.0
 
 
 @dataclass
@@ -124,6 +127,8 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
         raise DatasetError(where, f"model: {model.problem()}")
     optim = _build(OptimConfig, doc.pop("optim", {}), where)
     cfg = _build(TrainConfig, doc, where)
+    if optim.visibility_loss and not model.visibility_gate:
+        raise DatasetError(where, "optim.visibility_loss needs model.visibility_gate = true (it trains that gate)")
     if cfg.precision not in PRECISIONS:
         raise DatasetError(where, f"precision must be one of {', '.join(PRECISIONS)}, got {cfg.precision!r}")
     if cfg.init_from and not Path(cfg.init_from).is_absolute():

@@ -18,7 +18,7 @@ import torch
 from ..data import load_dataset
 from ..data.synthetic import SceneConfig, SyntheticScene
 from ..errors import DatasetError
-from ..model.loss import nre_loss
+from ..model.loss import nre_loss, visibility_loss
 from ..model.metrics import MapStatistics
 from ..model.neurhal import NeurHal
 from ..model.precision import autocast, resolve_precision
@@ -173,10 +173,11 @@ class _StopFlag:
 
 
 # Parameters a fine-tune may add to its starting checkpoint's architecture: they keep their initial values.
-ADDABLE_PARAMETERS = {"residual_nn": {"nn_log_scale"}, "visibility_gate": {"visibility.weight", "visibility.bias"}}
+ADDABLE_PARAMETERS = {"residual_nn": {"nn_log_scale"}, "visibility_gate": {"visibility.weight", "visibility.bias"},
+                      "padding_cosine": {"nn_padding_cosine"}}
 # Single scalars that set how much of each term the maps take; at the base rate Adam moves them about
 # lr per step, far too slowly (nn_scale_lr_factor).
-FAST_SCALARS = {"nn_log_scale", "attention_gate"}
+FAST_SCALARS = {"nn_log_scale", "attention_gate", "nn_padding_cosine"}
 
 
 def _load_initial_weights(model: NeurHal, path: Path, device) -> None:
@@ -289,16 +290,22 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
             t0 = time.perf_counter()
             batch = {k: v.to(device) for k, v in collate([sampler.sample(step, k) for k in range(opt.batch_size)]).items()}
             with autocast(precision, device):  # the maps come out float32, so the loss is float32
-                log_maps = model(batch["source"], batch["target"], batch["keypoints"])
+                log_maps, visibility = model.maps_and_visibility(batch["source"], batch["target"], batch["keypoints"])
             loss, n = nre_loss(log_maps, batch["cells"], batch["valid"])
+            total = loss
+            if opt.visibility_loss and visibility is not None:
+                vis_loss = visibility_loss(visibility, batch["labels"], batch["valid"])
+                total = loss + opt.visibility_loss * vis_loss
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            total.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), opt.grad_clip)
             optimizer.step()
             state["step"] = step + 1
             state["wall_s"] = wall_at_start + time.perf_counter() - started
             row = {"step": step, "epoch": round(epoch, 4), "lr": lr, "loss": loss.item(), "used": n["used"],
                    "outside": n["outside"], "seconds": round(time.perf_counter() - t0, 3)}
+            if total is not loss:
+                row["visibility_loss"] = round(vis_loss.item(), 4)
             _append_csv(output / "train_log.csv", row)
             if progress:
                 progress({**row, "total_steps": total_steps})
