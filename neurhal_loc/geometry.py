@@ -262,8 +262,10 @@ def pixel_to_network(image_size: Size, network_size: Size) -> np.ndarray:
     return scale_intrinsics(np.eye(3), image_size, network_size)
 
 
-def default_network_size(image_size: Size, trained_size: Size | None, stride: int) -> Size:
-    """The training height at the image's aspect ratio, both sides multiples of the stride."""
-    height = (trained_size or (256, 192))[1]
+def default_network_size(image_size: Size, trained_size: Size | None, stride: int, height: int | None = None) -> Size:
+    """``height`` (the weights' own network height, when their checkpoint names one), else the training
+    height, at the image's aspect ratio, both sides multiples of the stride; never above the image's own
+    height (upsampling adds cost, not detail)."""
     w, h = image_size
+    height = min(height or (trained_size or (256, 192))[1], max(stride, h // stride * stride))
     return int(round(w * height / h / stride)) * stride, height

@@ -47,8 +47,9 @@ class MatchOptions:
     method: str = setting("neurhal", "neurhal: maps.h5; a local matcher: hloc-layout matches.h5 (+ features.h5).",
                           choices=METHODS)
     weights: Path | None = setting(None, "NeurHal checkpoint (default: the shipped weights).", kind="path")
-    network_size: Size | None = setting(None, "Network input size (default: NeurHal's training height at the images' "
-                                        "aspect; local matchers: the images' own).", flag="--resize", kind="size")
+    network_size: Size | None = setting(None, "Network input size (default: the weights' network height, else their "
+                                        "training height, at the images' aspect; local matchers: the images' own).",
+                                        flag="--resize", kind="size")
     grid_cell: int = setting(8, "NeurHal: keypoint grid cell at the network size (pixels).", low=1)
     max_cells: int = setting(256, "NeurHal: map cells kept per keypoint.", low=1)
     device: str = setting("cpu", "cpu, cuda or cuda:N.", kind="device")
@@ -190,7 +191,7 @@ def match_pairs(
     model, meta = load_model(weights, device)
     stride = model.config.stride
     first_ref = references[pairs[0][1]] if pairs and pairs[0][1] in references else references.frames[0]
-    size = tuple(network_size) if network_size else default_network_size(first_ref.image_size, meta["image_size"], stride)
+    size = tuple(network_size) if network_size else default_network_size(first_ref.image_size, meta["image_size"], stride, meta["network_height"])
     if size[0] % stride or size[1] % stride:
         down = f"{size[0] // stride * stride}x{size[1] // stride * stride}"
         up = f"{-(-size[0] // stride) * stride}x{-(-size[1] // stride) * stride}"

@@ -7,7 +7,10 @@ threshold chosen is the highest that still keeps ``--keep`` of the right poses (
 match copies into maps.h5 and localize uses unless the user gives a value.
 
     python scripts/calibrate_thresholds.py DATASET --nre RESULTS.txt --argmax RESULTS.txt \
-        --weights IN.pt --output OUT.pt [--keep 0.95] [--right 0.25,5] [--pairs CHECKED_PAIRS]
+        --weights IN.pt --output OUT.pt [--keep 0.95] [--right 0.25,5] [--pairs CHECKED_PAIRS] [--network-height H]
+
+With ``--network-height`` (the height the results were matched at), that height becomes the weights'
+default network height: match and model validate run them at it unless given --resize.
 """
 
 from __future__ import annotations
@@ -66,6 +69,9 @@ def main() -> None:
     parser.add_argument("--keep", type=float, default=0.95)
     parser.add_argument("--right", default="0.25,5", help="metres,degrees of a right pose")
     parser.add_argument("--pairs", type=Path, default=None, help="only the queries of these pairs (e.g. those check-poses passed)")
+    parser.add_argument("--network-height", type=int, default=None,
+                        help="the network height the results were matched at (match --resize): stored as the weights' "
+                             "default, since the thresholds hold at that size")
     args = parser.parse_args()
     queries = {q for q, _ in read_pairs(args.pairs)} if args.pairs else None
     right = tuple(float(v) for v in args.right.split(","))
@@ -75,7 +81,10 @@ def main() -> None:
     ckpt = torch.load(args.weights, map_location="cpu", weights_only=True)
     ckpt["localize_defaults"] = {"min_support_fraction": round(support, 3), "argmax_min_inlier_ratio": round(ratio, 3),
                                  "calibration": {"dataset": str(args.dataset), "pairs": str(args.pairs), "keep": args.keep, "right": list(right),
-                                                 "nre": support_counts, "argmax": ratio_counts}}
+                                                 "nre": support_counts, "argmax": ratio_counts,
+                                                 "network_height": args.network_height}}
+    if args.network_height:
+        ckpt["network_height"] = args.network_height
     tmp = args.output.with_name(args.output.name + ".partial")
     torch.save(ckpt, tmp)
     tmp.replace(args.output)

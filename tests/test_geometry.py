@@ -106,3 +106,12 @@ def test_rigidity_problems_are_named(matrix, fragment):
 
 def test_rigid_pose_passes():
     assert g.rigidity_problem(g.make_pose(g.qvec_to_rotmat([0.3, 0.1, 0.2, 0.9]), [1, 2, 3])) is None
+
+
+def test_the_default_network_size_is_the_weights_height_at_the_images_aspect():
+    from neurhal_loc.geometry import default_network_size
+
+    assert default_network_size((640, 480), (256, 192), 8) == (256, 192)  # the training height
+    assert default_network_size((640, 480), (256, 192), 8, 288) == (384, 288)  # the checkpoint's own height
+    assert default_network_size((1920, 1080), None, 8, 288) == (512, 288)  # widths rounded to the stride
+    assert default_network_size((320, 240), (256, 192), 8, 288) == (320, 240)  # never above the image's own height

@@ -18,8 +18,8 @@ from ..options import setting
 class ValidateOptions:
     """What ``model validate`` draws and how it runs the network (torch is imported only when it does)."""
 
-    network_size: Size | None = setting(None, "Network input size (default: the training height at each dataset's "
-                                        "aspect).", flag="--resize", kind="size")
+    network_size: Size | None = setting(None, "Network input size (default: the weights' network height, else their "
+                                        "training height, at each dataset's aspect).", flag="--resize", kind="size")
     pair_count: int = setting(50, "Pairs drawn per dataset.", low=1)
     overlap: tuple[float, ...] = setting((0.02, 0.5), "Overlap range of the pairs drawn.", kind="floats", metavar="LOW,HIGH")
     seed: int = setting(0, "Random seed of the draw.")
@@ -42,7 +42,7 @@ class ValidateOptions:
 def validate_checkpoint(weights: Path | None, datasets: dict[str, Dataset], options: ValidateOptions = ValidateOptions(),
                         output: Path | None = None) -> dict:
     """``model validate``: the figures of checkpoint ``weights`` (default: the shipped ones) on each dataset,
-    at ``options.network_size`` or the training height at the dataset's aspect; also written to ``output``
+    at ``options.network_size`` or the weights' default height at the dataset's aspect; also written to ``output``
     as JSON when given."""
     from ..geometry import default_network_size
     from .precision import resolve_precision
@@ -52,7 +52,8 @@ def validate_checkpoint(weights: Path | None, datasets: dict[str, Dataset], opti
     precision = resolve_precision(options.precision, "cpu")
     results = {"weights": meta, "precision": precision, "datasets": {}}
     for name, dataset in datasets.items():
-        size = options.network_size or default_network_size(dataset.frames[0].image_size, meta["image_size"], meta["model_config"]["stride"])
+        size = options.network_size or default_network_size(dataset.frames[0].image_size, meta["image_size"], meta["model_config"]["stride"],
+                                                            meta["network_height"])
         results["datasets"][name] = validate_on_dataset(net, dataset, size, options.pair_count, tuple(options.overlap), options.seed,
                                                         precision=precision, time_range=tuple(options.time_range),
                                                         max_frame_gap=options.max_frame_gap)

@@ -47,6 +47,9 @@ def load_model(path: str | Path | None = None, device: str | torch.device = "cpu
         "model_config": config.to_dict(),  # with every field, defaults for those added since it was saved
         "step": (ckpt.get("state") or {}).get("step"),
         "image_size": ((ckpt.get("train_config") or {}).get("data") or {}).get("image_size"),
+        # the network input height match and model validate use by default, measured on real pairs
+        # (scripts/calibrate_thresholds.py --network-height); None: the training height
+        "network_height": ckpt.get("network_height"),
         # localize thresholds calibrated on these weights (scripts/calibrate_thresholds.py); {} if never
         "localize_defaults": dict(ckpt.get("localize_defaults") or {}),
     }
