@@ -1,5 +1,6 @@
-"""match throughput and store size: NeurHal pairs/s and MB per pair in maps.h5, at 640x480 and
-320x240 network input (float32, and bfloat16 where the CPU runs it natively), and the installed
+"""match throughput and store size: NeurHal pairs/s and MB per pair in maps.h5, at 640x480, at the
+weights' default size for 640x480 frames (384x288 for the shipped ones) and at 320x240 network input
+(float32, and bfloat16 where the CPU runs it natively), and the installed
 local matchers (XFeat, DISK+LightGlue) at 640x480, against SIFT matching (the baseline) on the
 same pairs in the same run.
 
@@ -17,10 +18,12 @@ from pathlib import Path
 
 from neurhal_loc.data import load_dataset
 from neurhal_loc.data.synthetic import SceneConfig, SyntheticScene
+from neurhal_loc.geometry import default_network_size
 from neurhal_loc.matching import match_pairs, match_pairs_local
 from neurhal_loc.matchers import MatcherSpec
 from neurhal_loc.matchers.sift import SiftMatcher
 from neurhal_loc.model.precision import cpu_has_native_bf16
+from neurhal_loc.model.weights import load_model
 from neurhal_loc.pairs import overlap_bin_pairs
 from neurhal_loc.stores.maps import MapsReader
 
@@ -49,7 +52,9 @@ def main() -> None:
             rate = len(pairs) / (time.perf_counter() - t0)
             print(f"{name}: {rate:.2f} pairs/s; ratio to SIFT: {rate / sift_rate:.3f}x")
         precisions = ["fp32", "bf16"] if cpu_has_native_bf16() else ["fp32"]  # emulated bf16 is not worth timing
-        for (size, cell), precision in itertools.product([((640, 480), 16), ((320, 240), 8)], precisions):
+        _, meta = load_model(args.weights)
+        default = default_network_size((640, 480), meta["image_size"], meta["model_config"]["stride"], meta["network_height"])
+        for (size, cell), precision in itertools.product([((640, 480), 16), (default, 8), ((320, 240), 8)], precisions):
             out = tmp / f"maps-{size[0]}-{precision}.h5"
             t0 = time.perf_counter()
             s = match_pairs(ds, ds, pairs, out, args.weights, network_size=size, grid_cell=cell, precision=precision)
