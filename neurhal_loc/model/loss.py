@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import torch
 
+from ..covisibility import Label
+
 
 def read_log_maps(log_maps: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
     """Bilinear interpolation of log maps (B, N, H, W) at continuous cells (B, N, 2) = (x, y).
@@ -55,8 +57,6 @@ def visibility_loss(visibility_logits: torch.Tensor, labels: torch.Tensor, valid
     """Binary cross-entropy of each keypoint's visibility logit (B, N) against its covisibility label
     (B, N): 1 for identified (seen in the target), 0 for inpainted and outpainted, over valid keypoints.
     It teaches the visibility gate to switch the nearest-neighbour term off where no appearance match exists."""
-    from ..covisibility import Label  # the labels' one definition; numpy-only, cheap
-
     if not bool(valid.any()):
         return visibility_logits.sum() * 0.0
     target = (labels == Label.IDENTIFIED).float()
