@@ -10,8 +10,8 @@ import torch.nn.functional as F
 
 from neurhal_loc.data import load_dataset
 from neurhal_loc.model.attention import GatedAttentionLayer, gated_attention
-from neurhal_loc.model.loss import nre_loss, read_log_maps
-from neurhal_loc.model.neurhal import NeurHal, NeurHalConfig, parameter_counts
+from neurhal_loc.model.loss import nre_loss, read_log_maps, visibility_targets
+from neurhal_loc.model.neurhal import NeurHal, NeurHalConfig, match_evidence, parameter_counts
 from neurhal_loc.model.plane import MapPlane
 from neurhal_loc.train.data import build_sample, collate
 
@@ -211,14 +211,14 @@ def test_gated_head_and_nn_features_need_the_residual_path():
         NeurHal(NeurHalConfig(dim=32, cross_layers=1, pe_widths=(16, 32), residual_nn=True, nn_features="raw"))
 
 
-def _with_and_without(scene_dir, option: str, added: set[str]):
+def _with_and_without(scene_dir, option: str, added: set[str], value=True):
     """A small gated head on the XFeat trunk without and with ``option`` (same weights, the option's
     parameters ``added`` at their start), and the arguments of one synthetic pair at 96x72."""
     ds = load_dataset(scene_dir)
     torch.manual_seed(0)
     config = NeurHalConfig(dim=32, cross_layers=1, pe_widths=(16, 32), residual_nn=True, nn_features="trunk", gated_head=True)
     plain = NeurHal(config).eval()
-    extended = NeurHal(dataclasses.replace(config, **{option: True})).eval()
+    extended = NeurHal(dataclasses.replace(config, **{option: value})).eval()
     missing, unexpected = extended.load_state_dict(plain.state_dict(), strict=False)
     assert set(missing) == added and not unexpected
     batch = collate([build_sample(ds.frames[0], ds.frames[2], (96, 72), plain.plane((96, 72)), 20, np.random.default_rng(0), grid_cell=8)])
@@ -256,3 +256,78 @@ def test_the_padding_cosine_moves_mass_off_the_image_for_keypoints_without_a_goo
         best_cos = plain.nearest_neighbour_maps(*args).flatten(2).max(-1).values[0]
         low, high = best_cos < best_cos.median(), best_cos >= best_cos.median()
         assert float(after[low].mean()) > float(after[high].mean())
+
+
+EVIDENCE_GATE = {f"evidence_gate.{i}.{k}" for i in (0, 2) for k in ("weight", "bias")}
+
+
+def test_the_evidence_mixture_mixes_each_map_with_the_uniform_map(small_scene_dir):
+    """evidence_calibration = "mixture": at the start every map is 0.95 * the map without it + 0.05 *
+    uniform (same argmax, still a distribution); a closed gate gives the uniform map; the gate's logits
+    come back as the visibility logits."""
+    plain, gated, args = _with_and_without(small_scene_dir, "evidence_calibration", EVIDENCE_GATE, "mixture")
+    with torch.no_grad():
+        maps, logits = gated.maps_and_visibility(*args, keypoint_chunk=7)
+        expected = plain(*args)
+        cells = expected[0, 0].numel()
+        torch.testing.assert_close(maps, torch.log(0.95 * expected.exp() + 0.05 / cells), atol=1e-5, rtol=1e-4)
+        assert logits.shape == expected.shape[:2]
+        torch.testing.assert_close(maps.exp().flatten(2).sum(-1), torch.ones(expected.shape[:2]))
+        assert torch.equal(maps.flatten(2).argmax(-1), expected.flatten(2).argmax(-1))
+        gated.evidence_gate[2].bias.fill_(-40.0)
+        torch.testing.assert_close(gated(*args), torch.full_like(maps, -math.log(cells)))
+
+
+def test_the_evidence_temperature_flattens_or_sharpens_each_map(small_scene_dir):
+    """evidence_calibration = "temperature": the maps without it at the start; a lower factor flattens
+    every map (its peak falls), a higher one sharpens it, the argmax stays; the factor is bounded."""
+    plain, tempered, args = _with_and_without(small_scene_dir, "evidence_calibration", EVIDENCE_GATE, "temperature")
+    with torch.no_grad():
+        expected = plain(*args)
+        maps, visibility = tempered.maps_and_visibility(*args, keypoint_chunk=7)
+        torch.testing.assert_close(maps, expected)
+        assert visibility is None
+        peak = lambda m: m.flatten(2).max(-1).values  # noqa: E731
+        tempered.evidence_gate[2].bias.fill_(-1.0)
+        flat = tempered(*args)
+        assert bool((peak(flat) < peak(expected)).all())
+        assert torch.equal(flat.flatten(2).argmax(-1), expected.flatten(2).argmax(-1))
+        tempered.evidence_gate[2].bias.fill_(1.0)
+        assert bool((peak(tempered(*args)) > peak(expected)).all())
+        tempered.evidence_gate[2].bias.fill_(100.0)
+        very_sharp = tempered(*args)
+        tempered.evidence_gate[2].bias.fill_(4.0)
+        torch.testing.assert_close(very_sharp, tempered(*args))
+
+
+def test_match_evidence_tells_a_shown_keypoint_from_one_the_target_does_not_show():
+    """The same random features in source and target: every keypoint matches itself, mutually, with
+    cosine 1; a target of other random features gives lower peaks."""
+    torch.manual_seed(0)
+    C, h, w = 32, 6, 8
+    source = torch.nn.functional.normalize(torch.randn(1, C, h * w), dim=1)
+    other = torch.nn.functional.normalize(torch.randn(1, C, h * w), dim=1)
+    cells = torch.tensor([[[1.0, 1.0], [5.0, 3.0], [7.0, 0.0]]])
+    index = (cells[..., 1] * w + cells[..., 0]).long()
+    desc = source.transpose(1, 2)[0, index[0]][None]  # the keypoints' own source features
+    log_map = torch.log_softmax(torch.randn(1, 3, 50), -1)
+    same = match_evidence(desc, source, (h, w), source, (h, w), cells, log_map)
+    assert same.shape == (1, 3, 5)
+    torch.testing.assert_close(same[0, :, 0], torch.ones(3))
+    assert torch.equal(same[0, :, 2], torch.ones(3))  # mutual
+    assert bool((same[0, :, 1] > 0).all()) and bool((same[0, :, 3].abs() < 1e-5).all())
+    different = match_evidence(desc, other, (h, w), source, (h, w), cells, log_map)
+    assert bool((different[0, :, 0] < 0.9).all())
+
+
+def test_visibility_targets_are_the_labels_or_whether_each_maps_peak_is_right():
+    """"identified": 1 for identified keypoints only; "peak": 1 where the map's argmax is within 1.5 cells
+    of the truth, whatever the label, and 0 for a keypoint without a correspondent (NaN cells)."""
+    log_maps = torch.full((1, 4, 10, 12), -10.0)
+    peaks = [(2, 3), (5, 5), (9, 0), (1, 1)]  # (x, y) of each map's peak
+    for n, (x, y) in enumerate(peaks):
+        log_maps[0, n, y, x] = -0.1
+    cells = torch.tensor([[[2.4, 3.6], [8.0, 5.0], [9.0, 1.0], [float("nan"), float("nan")]]])
+    labels = torch.tensor([[0, 0, 2, 1]])
+    assert visibility_targets("identified", labels, log_maps, cells).tolist() == [[1.0, 1.0, 0.0, 0.0]]
+    assert visibility_targets("peak", labels, log_maps, cells).tolist() == [[1.0, 0.0, 1.0, 0.0]]

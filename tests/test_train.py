@@ -345,3 +345,26 @@ def test_the_visibility_loss_teaches_the_gate_the_covisibility_labels(small_scen
     with pytest.raises(DatasetError, match="visibility_gate") as err:
         config_from_dict({"optim": {"visibility_loss": 1.0}, "data": {"train": [{"path": str(tmp_path)}]}}, tmp_path / "bad.toml")
     assert "bad.toml" in str(err.value)
+
+
+def test_train_added_only_trains_the_evidence_gate_and_nothing_else(small_scene_dir, tmp_path):
+    """A fine-tune with optim.train_added_only: the gate the config adds moves, every weight of the
+    checkpoint it starts from (BatchNorm statistics included) stays as it was."""
+    config = tiny_config(small_scene_dir)
+    config.model = dataclasses.replace(config.model, residual_nn=True)
+    config.optim.epochs, config.optim.steps_per_epoch = 1, 2
+    config.data.validation = []
+    start = train(config, tmp_path / "start")
+    config.model = dataclasses.replace(config.model, evidence_calibration="temperature")
+    config.init_from, config.optim.train_added_only, config.optim.lr = str(start), True, 1e-2
+    config.optim.steps_per_epoch = 5
+    tuned = train(config, tmp_path / "tuned")
+    before = torch.load(start, weights_only=True)["model"]
+    after = torch.load(tuned, weights_only=True)["model"]
+    assert set(after) - set(before) == {f"evidence_gate.{i}.{k}" for i in (0, 2) for k in ("weight", "bias")}
+    for name, value in before.items():
+        assert torch.equal(after[name], value), name
+    assert float(after["evidence_gate.2.weight"].abs().sum()) > 0  # it started at 0
+    with pytest.raises(DatasetError, match="init_from") as err:
+        config_from_dict({"optim": {"train_added_only": True}, "data": {"train": [{"path": str(tmp_path)}]}}, tmp_path / "bad.toml")
+    assert "bad.toml" in str(err.value)

@@ -53,11 +53,27 @@ def nre_loss(log_maps: torch.Tensor, cells: torch.Tensor, valid: torch.Tensor) -
     return nre[ok].mean(), stats
 
 
-def visibility_loss(visibility_logits: torch.Tensor, labels: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Binary cross-entropy of each keypoint's visibility logit (B, N) against its covisibility label
-    (B, N): 1 for identified (seen in the target), 0 for inpainted and outpainted, over valid keypoints.
-    It teaches the visibility gate to switch the nearest-neighbour term off where no appearance match exists."""
+VISIBILITY_TARGETS = ("identified", "peak")  # what visibility_loss teaches (OptimConfig.visibility_target)
+PEAK_RADIUS_CELLS = 1.5  # visibility target "peak": the map's argmax within this many cells of the truth
+
+
+def visibility_targets(kind: str, labels: torch.Tensor, log_maps: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+    """(B, N) float 0/1 targets of the visibility gate: "identified" the covisibility label (1 for
+    identified, 0 for inpainted and outpainted); "peak" whether the map's argmax lies within
+    PEAK_RADIUS_CELLS of the ground-truth cell, whatever the label (a map whose peak is wrong offers
+    the pose estimator a false correspondence, a keypoint seen or not)."""
+    if kind == "identified":
+        return (labels == Label.IDENTIFIED).float()
+    W = log_maps.shape[-1]
+    arg = log_maps.detach().flatten(2).argmax(-1)
+    peak = torch.stack([arg % W, torch.div(arg, W, rounding_mode="floor")], -1).float()
+    distance = (peak - cells).norm(dim=-1)  # NaN cells (no correspondent) compare False
+    return (distance <= PEAK_RADIUS_CELLS).float()
+
+
+def visibility_loss(visibility_logits: torch.Tensor, targets: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Binary cross-entropy of each keypoint's visibility logit (B, N) against its target (B, N), 0 or 1
+    (visibility_targets), over valid keypoints. It teaches a visibility gate which keypoints' maps to trust."""
     if not bool(valid.any()):
         return visibility_logits.sum() * 0.0
-    target = (labels == Label.IDENTIFIED).float()
-    return torch.nn.functional.binary_cross_entropy_with_logits(visibility_logits[valid], target[valid])
+    return torch.nn.functional.binary_cross_entropy_with_logits(visibility_logits[valid], targets[valid])

@@ -18,7 +18,11 @@ descriptors trained for matching); ``gated_head`` multiplies the attention's log
 that starts at 0, so an untrained head's maps are exactly that nearest-neighbour search;
 ``visibility_gate`` lets each keypoint scale its cosine term down (out of view: outpainted);
 ``padding_cosine`` gives the padding a learned cosine instead of 0, so a keypoint with no good match
-in the image can put its mass off it.
+in the image can put its mass off it. ``evidence_calibration`` reshapes each keypoint's map by the
+trunk's own match evidence for that keypoint (its peak cosine, the peak's margin, whether the match is
+mutual, the map's peak), mixing it with the uniform map ("mixture") or flattening or sharpening it
+("temperature"): a keypoint the target does not show keeps no false in-image peak for the pose
+estimator to line up with.
 
 Only the keypoints attend in the cross-attention layers; the target map is updated by its
 self-attention. Map logits are divided by sqrt(dim) (a fixed temperature) for stable training.
@@ -39,6 +43,7 @@ from .plane import MapPlane
 
 
 NN_FEATURES = ("compressed", "trunk")  # what the residual cosine compares (NeurHalConfig.nn_features)
+EVIDENCE_CALIBRATIONS = ("none", "mixture", "temperature")  # NeurHalConfig.evidence_calibration
 
 
 @dataclass(frozen=True)
@@ -67,6 +72,12 @@ class NeurHalConfig:
     # it) instead of 0, a "no match in the image" score spread over the plane's padding: a keypoint whose
     # best in-image cosine is below t puts its mass off the image, where the head's logits place it
     padding_cosine: bool = False
+    # residual_nn only: each keypoint's map reshaped by a of its trunk's match evidence, a = MLP(match_evidence)
+    # (no gradient into the network through the evidence): "mixture" v * map + (1 - v) * uniform with
+    # v = sigmoid(a), 0.95 at the start; "temperature" log_softmax(exp(a) * logits), 1 at the start; both
+    # keep each map's argmax. With the ground truth's out-of-view keypoints flattened to uniform, NRE posed
+    # 15 of the 22 HoloLens validation-half pairs under 20% overlap against 7 with the maps as they were.
+    evidence_calibration: str = "none"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -75,9 +86,13 @@ class NeurHalConfig:
         """What is wrong with this combination of options, or None (the trunk is checked by build_trunk)."""
         if self.nn_features not in NN_FEATURES:
             return f"nn_features must be one of {', '.join(NN_FEATURES)}, got {self.nn_features!r}"
-        if (self.gated_head or self.visibility_gate or self.padding_cosine or self.nn_features != "compressed") \
-                and not self.residual_nn:
-            return "gated_head, visibility_gate, padding_cosine and nn_features need residual_nn = true"
+        if self.evidence_calibration not in EVIDENCE_CALIBRATIONS:
+            return f"evidence_calibration must be one of {', '.join(EVIDENCE_CALIBRATIONS)}, got {self.evidence_calibration!r}"
+        if (self.gated_head or self.visibility_gate or self.padding_cosine or self.evidence_calibration != "none"
+                or self.nn_features != "compressed") and not self.residual_nn:
+            return "gated_head, visibility_gate, padding_cosine, evidence_calibration and nn_features need residual_nn = true"
+        if self.visibility_gate and self.evidence_calibration == "mixture":
+            return "visibility_gate and evidence_calibration = \"mixture\" are two visibility estimates: choose one"
         return None
 
     @classmethod
@@ -115,6 +130,9 @@ class PositionalEncoding(nn.Module):
 
 
 VISIBILITY_INITIAL_LOGIT = math.log(19.0)  # sigmoid = 0.95: a fine-tune starts close to its checkpoint
+EVIDENCE_FEATURES = 5  # match_evidence's columns
+EVIDENCE_HIDDEN = 16
+TEMPERATURE_BOUND = 4.0  # evidence_calibration = "temperature": the logits' factor lies in [e^-4, e^4]
 
 # Initial scale s of the residual cosine, measured with the stage-3 weights on 20 real HoloLens pairs:
 # identified keypoints' mean NRE 4.77 / 4.50 / 4.46 / 4.54 at s = 1 / 5 / 10 / 20 (4.39 without the path).
@@ -146,6 +164,12 @@ class NeurHal(nn.Module):
             nn.init.constant_(self.visibility.bias, VISIBILITY_INITIAL_LOGIT)
         if config.padding_cosine:
             self.nn_padding_cosine = nn.Parameter(torch.zeros(()))
+        if config.evidence_calibration != "none":
+            self.evidence_gate = nn.Sequential(nn.Linear(EVIDENCE_FEATURES, EVIDENCE_HIDDEN), nn.ReLU(),
+                                               nn.Linear(EVIDENCE_HIDDEN, 1))
+            nn.init.zeros_(self.evidence_gate[2].weight)
+            start = VISIBILITY_INITIAL_LOGIT if config.evidence_calibration == "mixture" else 0.0
+            nn.init.constant_(self.evidence_gate[2].bias, start)
 
     def plane(self, target_size: tuple[int, int]) -> MapPlane:
         return MapPlane.for_image(target_size, self.config.stride, self.config.gamma)
@@ -156,12 +180,13 @@ class NeurHal(nn.Module):
         return self.trunk(images.contiguous(memory_format=torch.channels_last))
 
     def nn_descriptors(self, trunk_S: torch.Tensor, H_S: torch.Tensor, trunk_T: torch.Tensor, H_T: torch.Tensor,
-                       keypoints: torch.Tensor, image_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
-        """The residual path's keypoint descriptors (B, N, C) and unit target features (B, C, h*w), float32,
-        from the features ``nn_features`` names (before any positional encoding: appearance only)."""
+                       keypoints: torch.Tensor, image_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The residual path's keypoint descriptors (B, N, C), unit target features (B, C, h*w) and unit
+        source features (B, C, hs*ws), float32, from the features ``nn_features`` names (before any
+        positional encoding: appearance only)."""
         source, target = (trunk_S, trunk_T) if self.config.nn_features == "trunk" else (H_S, H_T)
         desc = sample_descriptors(source.contiguous(), keypoints, image_hw)
-        return desc, F.normalize(target.float().flatten(2), dim=1)
+        return desc, F.normalize(target.float().flatten(2), dim=1), F.normalize(source.float().flatten(2), dim=1)
 
     def forward(
         self, source: torch.Tensor, target: torch.Tensor, keypoints: torch.Tensor, keypoint_chunk: int | None = None
@@ -173,8 +198,9 @@ class NeurHal(nn.Module):
     def maps_and_visibility(
         self, source: torch.Tensor, target: torch.Tensor, keypoints: torch.Tensor, keypoint_chunk: int | None = None
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The log maps of ``forward`` and, with ``visibility_gate``, each keypoint's visibility logit (B, N),
-        float32 (the gate is its sigmoid; training may supervise it with the covisibility labels), else None."""
+        """The log maps of ``forward`` and, with ``visibility_gate`` or ``evidence_calibration = "mixture"``, each
+        keypoint's visibility logit (B, N), float32 (the gate is its sigmoid; training may supervise it with the
+        covisibility labels), else None."""
         B, _, Ht, Wt = target.shape
         plane = self.plane((Wt, Ht))
         if source.shape[-2:] == target.shape[-2:]:
@@ -192,7 +218,8 @@ class NeurHal(nn.Module):
         # positionally encoded likewise
         desc = sample_descriptors(H_S, keypoints, source.shape[-2:])
         if self.config.residual_nn:
-            desc0, target_unit = self.nn_descriptors(trunk_S, H_S, trunk_T, H_T, keypoints, source.shape[-2:])
+            desc0, target_unit, source_unit = self.nn_descriptors(trunk_S, H_S, trunk_T, H_T, keypoints, source.shape[-2:])
+            keypoint_cells = (keypoints.float() + 0.5) / self.config.stride - 0.5  # on the source feature grid
         pe_S = self.positional(H_S.shape[-1:-3:-1], (0, 0), H_S.device)
         H_S = H_S + pe_S
         desc = desc + sample_descriptors(pe_S.expand(B, -1, -1, -1), keypoints, source.shape[-2:])
@@ -218,13 +245,25 @@ class NeurHal(nn.Module):
             if self.config.visibility_gate:
                 visibility = F.linear(desc, self.visibility.weight.float(), self.visibility.bias.float())  # (B, N, 1)
                 visible = torch.sigmoid(visibility)
-            maps = []
+            maps, gates = [], []
             for i in range(0, desc.shape[1], chunk):
                 logits = (desc[:, i : i + chunk] @ tokens_T) * scale
                 if self.config.residual_nn:  # per chunk, as the maps: (B, N, cells) floats add up at 640x480
                     nn_term = self.nn_logits(desc0[:, i : i + chunk], target_unit, H_T.shape[-2:], plane)
                     logits = logits + (nn_term * visible[:, i : i + chunk] if self.config.visibility_gate else nn_term)
-                maps.append(torch.log_softmax(logits, dim=-1))
+                log_map = torch.log_softmax(logits, dim=-1)
+                if self.config.evidence_calibration != "none":
+                    evidence = match_evidence(desc0[:, i : i + chunk], target_unit, H_T.shape[-2:], source_unit,
+                                              trunk_S.shape[-2:], keypoint_cells[:, i : i + chunk], log_map)
+                    gate = self.evidence_gate.float()(evidence)  # (B, n, 1)
+                    gates.append(gate)
+                    if self.config.evidence_calibration == "mixture":
+                        log_map = torch.logaddexp(F.logsigmoid(gate) + log_map, F.logsigmoid(-gate) - math.log(hp * wp))
+                    else:  # bounded: a runaway factor would turn a map into a one-cell spike or a flat plane
+                        log_map = torch.log_softmax(logits * gate.clamp(-TEMPERATURE_BOUND, TEMPERATURE_BOUND).exp(), dim=-1)
+                maps.append(log_map)
+        if self.config.evidence_calibration == "mixture":
+            visibility = torch.cat(gates, 1)
         return torch.cat(maps, 1).view(B, -1, hp, wp), None if visibility is None else visibility[..., 0]
 
     def nn_logits(self, desc: torch.Tensor, target_unit: torch.Tensor, feature_hw: tuple[int, int], plane: MapPlane) -> torch.Tensor:
@@ -248,6 +287,33 @@ class NeurHal(nn.Module):
         desc = sample_descriptors(H_S.contiguous(), keypoints, source.shape[-2:])
         pad = self.plane(target.shape[-1:-3:-1]).pad
         return cosine_plane(desc, F.normalize(H_T.float().flatten(2), dim=1), H_T.shape[-2:], pad, outside=-2.0)
+
+
+@torch.no_grad()
+def match_evidence(desc: torch.Tensor, target_unit: torch.Tensor, target_hw: tuple[int, int], source_unit: torch.Tensor,
+                   source_hw: tuple[int, int], keypoint_cells: torch.Tensor, log_map: torch.Tensor) -> torch.Tensor:
+    """What the trunk's nearest-neighbour search says about each keypoint being visible, (B, n, 5) float32:
+    the peak cosine over the target; its margin over the best cell outside the peak's 3x3 neighbourhood
+    (a ratio test); 1 where the match is mutual (the peak cell's own nearest source cell lies within 1.5
+    cells of the keypoint), else 0; how much better the peak cell matches its nearest source cell than
+    this keypoint; and the map's peak log-probability above uniform, divided by 4 (all about unit scale).
+    ``desc`` (B, n, C) keypoint descriptors, unit features (B, C, h*w) of the target and the source,
+    ``keypoint_cells`` (B, n, 2) the keypoints on the source feature grid, ``log_map`` (B, n, cells)."""
+    h, w = target_hw
+    cos = F.normalize(desc.float(), dim=-1) @ target_unit  # (B, n, h*w)
+    peak, arg = cos.max(-1)
+    ax, ay = arg % w, torch.div(arg, w, rounding_mode="floor")
+    xs = torch.arange(w, device=cos.device).view(1, 1, 1, w)
+    ys = torch.arange(h, device=cos.device).view(1, 1, h, 1)
+    near = ((xs - ax[..., None, None]).abs() <= 1) & ((ys - ay[..., None, None]).abs() <= 1)
+    second = cos.masked_fill(near.flatten(2), -2.0).max(-1).values
+    peak_cells = target_unit.transpose(1, 2).gather(1, arg[..., None].expand(-1, -1, target_unit.shape[1]))
+    back_peak, back_arg = (peak_cells @ source_unit).max(-1)  # the peak cell's nearest source cell
+    ws = source_hw[1]
+    back_xy = torch.stack([back_arg % ws, torch.div(back_arg, ws, rounding_mode="floor")], -1).float()
+    mutual = ((back_xy - keypoint_cells).norm(dim=-1) <= 1.5).float()
+    map_peak = (log_map.max(-1).values + math.log(log_map.shape[-1])) / 4.0
+    return torch.stack([peak, peak - second, mutual, back_peak - peak, map_peak], -1)
 
 
 def cosine_plane(desc: torch.Tensor, target_unit: torch.Tensor, feature_hw: tuple[int, int], pad: tuple[int, int],
@@ -288,6 +354,7 @@ def parameter_counts(model: NeurHal) -> dict[str, int]:
         extra = [model.attention_gate] if model.config.gated_head else []
         extra += list(model.visibility.parameters()) if model.config.visibility_gate else []
         extra += [model.nn_padding_cosine] if model.config.padding_cosine else []
+        extra += list(model.evidence_gate.parameters()) if model.config.evidence_calibration != "none" else []
         counts["Residual NN scale and gates"] = model.nn_log_scale.numel() + sum(p.numel() for p in extra)
     counts["Total"] = sum(counts.values())
     return counts

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from ..errors import DatasetError
 from ..model.backbone import TRUNKS
+from ..model.loss import VISIBILITY_TARGETS
 from ..model.neurhal import NeurHalConfig
 from ..model.precision import PRECISIONS
 
@@ -64,6 +65,12 @@ class OptimConfig:
     # Weight of the visibility gate's cross-entropy against the covisibility labels (model.visibility_gate);
     # 0 leaves the gate to learn from the NRE loss alone, which barely moved it (issue 14, run B).
     visibility_loss: float = 0.0
+    # What that cross-entropy teaches: "identified" the covisibility label, "peak" whether the map's argmax
+    # lies within 1.5 cells of the truth (model/loss.py visibility_targets)
+    visibility_target: str = "identified"
+    # Fine-tuning (init_from): train only the parameters the config adds to the checkpoint's architecture
+    # (such as model.evidence_calibration's gate), every other weight as the checkpoint has it.
+    train_added_only: bool = False
 
 
 @dataclass
@@ -127,8 +134,14 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
         raise DatasetError(where, f"model: {model.problem()}")
     optim = _build(OptimConfig, doc.pop("optim", {}), where)
     cfg = _build(TrainConfig, doc, where)
-    if optim.visibility_loss and not model.visibility_gate:
-        raise DatasetError(where, "optim.visibility_loss needs model.visibility_gate = true (it trains that gate)")
+    if optim.visibility_loss and not (model.visibility_gate or model.evidence_calibration == "mixture"):
+        raise DatasetError(where, "optim.visibility_loss needs model.visibility_gate = true or model.evidence_calibration "
+                                  "= \"mixture\" (it trains that gate)")
+    if optim.visibility_target not in VISIBILITY_TARGETS:
+        raise DatasetError(where, f"optim.visibility_target must be one of {', '.join(VISIBILITY_TARGETS)}, "
+                                  f"got {optim.visibility_target!r}")
+    if optim.train_added_only and not cfg.init_from:
+        raise DatasetError(where, "optim.train_added_only needs init_from (the checkpoint whose weights stay fixed)")
     if cfg.precision not in PRECISIONS:
         raise DatasetError(where, f"precision must be one of {', '.join(PRECISIONS)}, got {cfg.precision!r}")
     if cfg.init_from and not Path(cfg.init_from).is_absolute():

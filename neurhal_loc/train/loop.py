@@ -18,7 +18,7 @@ import torch
 from ..data import load_dataset
 from ..data.synthetic import SceneConfig, SyntheticScene
 from ..errors import DatasetError
-from ..model.loss import nre_loss, visibility_loss
+from ..model.loss import nre_loss, visibility_loss, visibility_targets
 from ..model.metrics import MapStatistics
 from ..model.neurhal import NeurHal
 from ..model.precision import autocast, resolve_precision
@@ -132,6 +132,7 @@ def _truncate_csv(path: Path, key: str, keep_at_most: float) -> None:
 
 @torch.no_grad()
 def validate(model: NeurHal, samples, device, batch_size: int, precision: str = "fp32") -> tuple[float, dict]:
+    was_training = model.training
     model.eval()
     plane = model.plane(samples[0].target.shape[1::-1])
     stats = MapStatistics(plane)
@@ -144,7 +145,7 @@ def validate(model: NeurHal, samples, device, batch_size: int, precision: str = 
         losses.append(float(loss) * n["used"])
         weights.append(n["used"])
         stats.add(log_maps, batch["cells"], batch["labels"], batch["valid"])
-    model.train()
+    model.train(was_training)
     return sum(losses) / max(1, sum(weights)), stats.summary()
 
 
@@ -174,10 +175,23 @@ class _StopFlag:
 
 # Parameters a fine-tune may add to its starting checkpoint's architecture: they keep their initial values.
 ADDABLE_PARAMETERS = {"residual_nn": {"nn_log_scale"}, "visibility_gate": {"visibility.weight", "visibility.bias"},
-                      "padding_cosine": {"nn_padding_cosine"}}
+                      "padding_cosine": {"nn_padding_cosine"},
+                      "evidence_calibration": {f"evidence_gate.{i}.{k}" for i in (0, 2) for k in ("weight", "bias")}}
 # Single scalars that set how much of each term the maps take; at the base rate Adam moves them about
 # lr per step, far too slowly (nn_scale_lr_factor).
 FAST_SCALARS = {"nn_log_scale", "attention_gate", "nn_padding_cosine"}
+
+
+def _switched_on(model_config: dict, switch: str) -> bool:
+    return model_config.get(switch) not in (None, False, "none")
+
+
+def added_parameters(model_config, initial_config: dict) -> set[str]:
+    """Names of the parameters ``model_config`` switches on (ADDABLE_PARAMETERS) that a checkpoint of
+    ``initial_config`` lacks."""
+    wanted = model_config.to_dict()
+    return {name for switch, names in ADDABLE_PARAMETERS.items()
+            if _switched_on(wanted, switch) and not _switched_on(initial_config, switch) for name in names}
 
 
 def _load_initial_weights(model: NeurHal, path: Path, device) -> None:
@@ -187,7 +201,7 @@ def _load_initial_weights(model: NeurHal, path: Path, device) -> None:
         raise DatasetError(path, "missing checkpoint named by init_from")
     initial, meta = load_model(path, device)  # a foreign or truncated file is a clear error there
     wanted = model.config.to_dict()
-    added = {k for k in ADDABLE_PARAMETERS if wanted.get(k) and not meta["model_config"].get(k)}
+    added = {k for k in ADDABLE_PARAMETERS if _switched_on(wanted, k) and not _switched_on(meta["model_config"], k)}
     if {**meta["model_config"], **{k: wanted[k] for k in added}} != wanted:
         raise DatasetError(path, f"init_from checkpoint has model {meta['model_config']}, the config asks for {wanted}")
     missing, unexpected = model.load_state_dict(initial.state_dict(), strict=False)
@@ -220,6 +234,10 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
     model = NeurHal(config.model).to(device)
     if config.init_from and not (resume and (output / LAST).exists()):
         _load_initial_weights(model, Path(config.init_from), device)
+    if opt.train_added_only:  # the checkpoint's own weights stay as they are: only what the config adds learns
+        added = added_parameters(config.model, load_model(Path(config.init_from), device)[1]["model_config"])
+        for name, p in model.named_parameters():
+            p.requires_grad_(name in added)
     plane = model.plane(data.image_size)
     cache = output / "cache"
     sources, weights = pair_sources(data.train, data.image_size, cache)
@@ -233,6 +251,8 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
 
     decay, no_decay, scale = [], [], []
     for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
         if name in FAST_SCALARS:
             scale.append(p)
         else:
@@ -279,7 +299,8 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
     total_steps = opt.epochs * opt.steps_per_epoch
     started = time.perf_counter()
     wall_at_start = state["wall_s"]
-    model.train()
+    # With train_added_only the checkpoint's part stays in eval mode, BatchNorm statistics included
+    model.train(not opt.train_added_only)
     with _StopFlag() as flag:
         while state["step"] < total_steps:
             step = state["step"]
@@ -294,7 +315,8 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
             loss, n = nre_loss(log_maps, batch["cells"], batch["valid"])
             total = loss
             if opt.visibility_loss and visibility is not None:
-                vis_loss = visibility_loss(visibility, batch["labels"], batch["valid"])
+                targets = visibility_targets(opt.visibility_target, batch["labels"], log_maps, batch["cells"])
+                vis_loss = visibility_loss(visibility, targets, batch["valid"])
                 total = loss + opt.visibility_loss * vis_loss
             optimizer.zero_grad(set_to_none=True)
             total.backward()
