@@ -278,6 +278,22 @@ def test_the_evidence_mixture_mixes_each_map_with_the_uniform_map(small_scene_di
         torch.testing.assert_close(gated(*args), torch.full_like(maps, -math.log(cells)))
 
 
+def test_the_off_image_mixture_gives_an_untrusted_map_to_the_padding(small_scene_dir):
+    """evidence_calibration = "off-image-mixture": 0.95 * the map + 0.05 * the padding's uniform map at the
+    start; a closed gate puts all of a map's mass on the padding, evenly."""
+    plain, gated, args = _with_and_without(small_scene_dir, "evidence_calibration", EVIDENCE_GATE, "off-image-mixture")
+    plane = plain.plane((96, 72))
+    px, py = plane.pad
+    padding = torch.ones(plane.size[1], plane.size[0], dtype=torch.bool)
+    padding[py : plane.size[1] - py, px : plane.size[0] - px] = False
+    uniform_padding = padding.float() / padding.sum()
+    with torch.no_grad():
+        expected = plain(*args)
+        torch.testing.assert_close(gated(*args).exp(), 0.95 * expected.exp() + 0.05 * uniform_padding, atol=1e-6, rtol=1e-4)
+        gated.evidence_gate[2].bias.fill_(-40.0)
+        torch.testing.assert_close(gated(*args).exp(), uniform_padding.expand_as(expected), atol=1e-6, rtol=0)
+
+
 def test_the_evidence_temperature_flattens_or_sharpens_each_map(small_scene_dir):
     """evidence_calibration = "temperature": the maps without it at the start; a lower factor flattens
     every map (its peak falls), a higher one sharpens it, the argmax stays; the factor is bounded."""

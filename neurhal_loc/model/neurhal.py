@@ -20,8 +20,8 @@ that starts at 0, so an untrained head's maps are exactly that nearest-neighbour
 ``padding_cosine`` gives the padding a learned cosine instead of 0, so a keypoint with no good match
 in the image can put its mass off it. ``evidence_calibration`` reshapes each keypoint's map by the
 trunk's own match evidence for that keypoint (its peak cosine, the peak's margin, whether the match is
-mutual, the map's peak), mixing it with the uniform map ("mixture") or flattening or sharpening it
-("temperature"): a keypoint the target does not show keeps no false in-image peak for the pose
+mutual, the map's peak), mixing it with the uniform map ("mixture"), with the uniform map of the
+padding ("off-image-mixture") or flattening or sharpening it ("temperature"): a keypoint the target does not show keeps no false in-image peak for the pose
 estimator to line up with.
 
 Only the keypoints attend in the cross-attention layers; the target map is updated by its
@@ -43,7 +43,8 @@ from .plane import MapPlane
 
 
 NN_FEATURES = ("compressed", "trunk")  # what the residual cosine compares (NeurHalConfig.nn_features)
-EVIDENCE_CALIBRATIONS = ("none", "mixture", "temperature")  # NeurHalConfig.evidence_calibration
+EVIDENCE_CALIBRATIONS = ("none", "mixture", "off-image-mixture", "temperature")  # NeurHalConfig.evidence_calibration
+EVIDENCE_MIXTURES = ("mixture", "off-image-mixture")  # those whose gate is a visibility v (its logit returned)
 
 
 @dataclass(frozen=True)
@@ -74,7 +75,8 @@ class NeurHalConfig:
     padding_cosine: bool = False
     # residual_nn only: each keypoint's map reshaped by a of its trunk's match evidence, a = MLP(match_evidence)
     # (no gradient into the network through the evidence): "mixture" v * map + (1 - v) * uniform with
-    # v = sigmoid(a), 0.95 at the start; "temperature" log_softmax(exp(a) * logits), 1 at the start; both
+    # v = sigmoid(a), 0.95 at the start; "off-image-mixture" the same with the uniform map of the padding
+    # (a keypoint whose map is not trusted is taken to lie out of view); "temperature" log_softmax(exp(a) * logits), 1 at the start; both
     # keep each map's argmax. With the ground truth's out-of-view keypoints flattened to uniform, NRE posed
     # 15 of the 22 HoloLens validation-half pairs under 20% overlap against 7 with the maps as they were.
     evidence_calibration: str = "none"
@@ -91,8 +93,8 @@ class NeurHalConfig:
         if (self.gated_head or self.visibility_gate or self.padding_cosine or self.evidence_calibration != "none"
                 or self.nn_features != "compressed") and not self.residual_nn:
             return "gated_head, visibility_gate, padding_cosine, evidence_calibration and nn_features need residual_nn = true"
-        if self.visibility_gate and self.evidence_calibration == "mixture":
-            return "visibility_gate and evidence_calibration = \"mixture\" are two visibility estimates: choose one"
+        if self.visibility_gate and self.evidence_calibration in EVIDENCE_MIXTURES:
+            return "visibility_gate and an evidence_calibration mixture are two visibility estimates: choose one"
         return None
 
     @classmethod
@@ -168,7 +170,7 @@ class NeurHal(nn.Module):
             self.evidence_gate = nn.Sequential(nn.Linear(EVIDENCE_FEATURES, EVIDENCE_HIDDEN), nn.ReLU(),
                                                nn.Linear(EVIDENCE_HIDDEN, 1))
             nn.init.zeros_(self.evidence_gate[2].weight)
-            start = VISIBILITY_INITIAL_LOGIT if config.evidence_calibration == "mixture" else 0.0
+            start = VISIBILITY_INITIAL_LOGIT if config.evidence_calibration in EVIDENCE_MIXTURES else 0.0
             nn.init.constant_(self.evidence_gate[2].bias, start)
 
     def plane(self, target_size: tuple[int, int]) -> MapPlane:
@@ -198,7 +200,7 @@ class NeurHal(nn.Module):
     def maps_and_visibility(
         self, source: torch.Tensor, target: torch.Tensor, keypoints: torch.Tensor, keypoint_chunk: int | None = None
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The log maps of ``forward`` and, with ``visibility_gate`` or ``evidence_calibration = "mixture"``, each
+        """The log maps of ``forward`` and, with ``visibility_gate`` or an ``evidence_calibration`` mixture, each
         keypoint's visibility logit (B, N), float32 (the gate is its sigmoid; training may supervise it with the
         covisibility labels), else None."""
         B, _, Ht, Wt = target.shape
@@ -246,6 +248,7 @@ class NeurHal(nn.Module):
                 visibility = F.linear(desc, self.visibility.weight.float(), self.visibility.bias.float())  # (B, N, 1)
                 visible = torch.sigmoid(visibility)
             maps, gates = [], []
+            log_uniform = self.mixture_log_uniform(plane, H_T.device)
             for i in range(0, desc.shape[1], chunk):
                 logits = (desc[:, i : i + chunk] @ tokens_T) * scale
                 if self.config.residual_nn:  # per chunk, as the maps: (B, N, cells) floats add up at 640x480
@@ -257,14 +260,23 @@ class NeurHal(nn.Module):
                                               trunk_S.shape[-2:], keypoint_cells[:, i : i + chunk], log_map)
                     gate = self.evidence_gate.float()(evidence)  # (B, n, 1)
                     gates.append(gate)
-                    if self.config.evidence_calibration == "mixture":
-                        log_map = torch.logaddexp(F.logsigmoid(gate) + log_map, F.logsigmoid(-gate) - math.log(hp * wp))
+                    if self.config.evidence_calibration in EVIDENCE_MIXTURES:
+                        log_map = torch.logaddexp(F.logsigmoid(gate) + log_map, F.logsigmoid(-gate) + log_uniform)
                     else:  # bounded: a runaway factor would turn a map into a one-cell spike or a flat plane
                         log_map = torch.log_softmax(logits * gate.clamp(-TEMPERATURE_BOUND, TEMPERATURE_BOUND).exp(), dim=-1)
                 maps.append(log_map)
-        if self.config.evidence_calibration == "mixture":
+        if self.config.evidence_calibration in EVIDENCE_MIXTURES:
             visibility = torch.cat(gates, 1)
         return torch.cat(maps, 1).view(B, -1, hp, wp), None if visibility is None else visibility[..., 0]
+
+    def mixture_log_uniform(self, plane: MapPlane, device) -> torch.Tensor | float:
+        """The uniform map an evidence mixture mixes in, flattened log-probabilities over the plane: the
+        whole plane's ("mixture"), or the padding's, -inf on the image ("off-image-mixture")."""
+        W, H = plane.size
+        if self.config.evidence_calibration != "off-image-mixture":
+            return -math.log(W * H)
+        padding = padding_mask((H, W), plane.pad, device).flatten()
+        return torch.where(padding > 0, -torch.log(padding.sum()), torch.tensor(-math.inf, device=device))
 
     def nn_logits(self, desc: torch.Tensor, target_unit: torch.Tensor, feature_hw: tuple[int, int], plane: MapPlane) -> torch.Tensor:
         """s * cos(keypoint descriptor (B, N, C), unit target features (B, C, h*w)) over the padded plane,
