@@ -48,6 +48,10 @@ def test_bf16_maps_are_the_fp32_maps_within_rounding(small_scene_dir):
     assert maps["bf16"].dtype == torch.float32  # the maps' head stays float32
     p = maps["fp32"].exp()
     kl = (p * (maps["fp32"] - maps["bf16"])).sum(-1)
-    assert kl.max() < 0.01, kl.max()  # nats (measured 0.0004, 0.0008 and 0.0007 with the stage-1, 2 and 3 weights)
+    # nats: max 0.0004, 0.0008 and 0.0007 with the stage-1, 2 and 3 weights; with the evidence gate a few
+    # keypoints' gate moves when bfloat16 rounding flips their nearest neighbour between two near-equal
+    # cells (the mutual-match flag is 0 or 1): max 0.045 on this pair, the rest as before
+    assert kl.max() < 0.1, kl.max()
+    assert torch.quantile(kl, 0.95) < 0.01, torch.quantile(kl, 0.95)
     same_peak = maps["fp32"].argmax(-1) == maps["bf16"].argmax(-1)
     assert same_peak.float().mean() > 0.8
