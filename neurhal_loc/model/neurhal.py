@@ -21,8 +21,8 @@ that starts at 0, so an untrained head's maps are exactly that nearest-neighbour
 in the image can put its mass off it. ``evidence_calibration`` reshapes each keypoint's map by the
 trunk's own match evidence for that keypoint (its peak cosine, the peak's margin, whether the match is
 mutual, the map's peak), mixing it with the uniform map ("mixture"), with the uniform map of the
-padding ("off-image-mixture") or flattening or sharpening it ("temperature"): a keypoint the target does not show keeps no false in-image peak for the pose
-estimator to line up with.
+padding ("off-image-mixture") or flattening or sharpening it ("temperature"): a keypoint whose peak
+the evidence does not trust stops offering the pose estimator a false correspondence.
 
 Only the keypoints attend in the cross-attention layers; the target map is updated by its
 self-attention. Map logits are divided by sqrt(dim) (a fixed temperature) for stable training.
@@ -73,12 +73,13 @@ class NeurHalConfig:
     # it) instead of 0, a "no match in the image" score spread over the plane's padding: a keypoint whose
     # best in-image cosine is below t puts its mass off the image, where the head's logits place it
     padding_cosine: bool = False
-    # residual_nn only: each keypoint's map reshaped by a of its trunk's match evidence, a = MLP(match_evidence)
+    # residual_nn only: each keypoint's map reshaped by a = MLP(match_evidence) of the trunk's match evidence
     # (no gradient into the network through the evidence): "mixture" v * map + (1 - v) * uniform with
     # v = sigmoid(a), 0.95 at the start; "off-image-mixture" the same with the uniform map of the padding
-    # (a keypoint whose map is not trusted is taken to lie out of view); "temperature" log_softmax(exp(a) * logits), 1 at the start; both
-    # keep each map's argmax. With the ground truth's out-of-view keypoints flattened to uniform, NRE posed
-    # 15 of the 22 HoloLens validation-half pairs under 20% overlap against 7 with the maps as they were.
+    # (a keypoint whose map is not trusted is taken to lie out of view); "temperature"
+    # log_softmax(exp(a) * logits), 1 at the start. All keep each map's argmax. With the ground truth's
+    # out-of-view keypoints flattened to uniform, NRE posed 15 of the 22 HoloLens validation-half pairs
+    # under 20% overlap against 7 with the maps as they were (scripts/nre_at_truth.py).
     evidence_calibration: str = "none"
 
     def to_dict(self) -> dict:
