@@ -321,7 +321,7 @@ def test_the_residual_scale_learns_at_its_own_rate(small_scene_dir, tmp_path):
 def test_real_frame_configs_keep_validation_and_the_unseen_scene_out_of_training():
     root = Path(__file__).resolve().parents[1] / "configs"
     for name in ("neurhal-real.toml", "neurhal-real-b.toml", "neurhal-xfeat.toml", "neurhal-xfeat-vis.toml", "neurhal-xfeat-sup.toml",
-                 "neurhal-xfeat-pad.toml", "neurhal-xfeat-anneal.toml", "neurhal-xfeat-288.toml"):
+                 "neurhal-xfeat-pad.toml", "neurhal-xfeat-anneal.toml", "neurhal-xfeat-288.toml", "neurhal-xfeat-evidence.toml"):
         cfg = load_config(root / name)
         assert cfg.model.residual_nn and (cfg.init_from or cfg.model.gated_head)
         holo_train = [s for s in cfg.data.train if "hololens" in s.path]
