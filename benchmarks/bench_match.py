@@ -18,12 +18,11 @@ from pathlib import Path
 
 from neurhal_loc.data import load_dataset
 from neurhal_loc.data.synthetic import SceneConfig, SyntheticScene
-from neurhal_loc.geometry import default_network_size
 from neurhal_loc.matching import match_pairs, match_pairs_local
 from neurhal_loc.matchers import MatcherSpec
 from neurhal_loc.matchers.sift import SiftMatcher
 from neurhal_loc.model.precision import cpu_has_native_bf16
-from neurhal_loc.model.weights import load_model
+from neurhal_loc.model.weights import load_model, weights_network_size
 from neurhal_loc.pairs import overlap_bin_pairs
 from neurhal_loc.stores.maps import MapsReader
 
@@ -53,7 +52,7 @@ def main() -> None:
             print(f"{name}: {rate:.2f} pairs/s; ratio to SIFT: {rate / sift_rate:.3f}x")
         precisions = ["fp32", "bf16"] if cpu_has_native_bf16() else ["fp32"]  # emulated bf16 is not worth timing
         _, meta = load_model(args.weights)
-        default = default_network_size((640, 480), meta["image_size"], meta["model_config"]["stride"], meta["network_height"])
+        default = weights_network_size(meta, (640, 480))
         for (size, cell), precision in itertools.product([((640, 480), 16), (default, 8), ((320, 240), 8)], precisions):
             out = tmp / f"maps-{size[0]}-{precision}.h5"
             t0 = time.perf_counter()

@@ -25,7 +25,7 @@ from .covisibility import grid_keypoints
 from .data.dataset import Dataset, check_pair_names
 from .errors import DatasetError, StoreWriteError, UsageError
 from .execution import ExecutorOptions, execute
-from .geometry import Size, default_network_size, pixel_to_network
+from .geometry import Size, pixel_to_network
 from .matchers import LOCAL_MATCHERS, MatcherSpec
 from .matchers.worker import LocalMatchWorker, PairMatches
 from .model.precision import PRECISIONS, resolve_precision
@@ -186,12 +186,12 @@ def match_pairs(
     (autocast) or auto (bf16 where the device runs it natively; each worker asks its own hardware)."""
     import torch  # here, not at the top: the CLI imports this module for its options
 
-    from .model.weights import load_model
+    from .model.weights import load_model, weights_network_size
 
     model, meta = load_model(weights, device)
     stride = model.config.stride
     first_ref = references[pairs[0][1]] if pairs and pairs[0][1] in references else references.frames[0]
-    size = tuple(network_size) if network_size else default_network_size(first_ref.image_size, meta["image_size"], stride, meta["network_height"])
+    size = tuple(network_size) if network_size else weights_network_size(meta, first_ref.image_size)
     if size[0] % stride or size[1] % stride:
         down = f"{size[0] // stride * stride}x{size[1] // stride * stride}"
         up = f"{-(-size[0] // stride) * stride}x{-(-size[1] // stride) * stride}"

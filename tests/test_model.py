@@ -11,7 +11,7 @@ import torch.nn.functional as F
 from neurhal_loc.data import load_dataset
 from neurhal_loc.model.attention import GatedAttentionLayer, gated_attention
 from neurhal_loc.model.loss import nre_loss, read_log_maps, visibility_targets
-from neurhal_loc.model.neurhal import NeurHal, NeurHalConfig, match_evidence, parameter_counts
+from neurhal_loc.model.neurhal import NeurHal, NeurHalConfig, match_evidence, parameter_counts, unit_cosine
 from neurhal_loc.model.plane import MapPlane
 from neurhal_loc.train.data import build_sample, collate
 
@@ -327,12 +327,12 @@ def test_match_evidence_tells_a_shown_keypoint_from_one_the_target_does_not_show
     index = (cells[..., 1] * w + cells[..., 0]).long()
     desc = source.transpose(1, 2)[0, index[0]][None]  # the keypoints' own source features
     log_map = torch.log_softmax(torch.randn(1, 3, 50), -1)
-    same = match_evidence(desc, source, (h, w), source, (h, w), cells, log_map)
+    same = match_evidence(unit_cosine(desc, source), source, (h, w), source, (h, w), cells, log_map)
     assert same.shape == (1, 3, 5)
     torch.testing.assert_close(same[0, :, 0], torch.ones(3))
     assert torch.equal(same[0, :, 2], torch.ones(3))  # mutual
     assert bool((same[0, :, 1] > 0).all()) and bool((same[0, :, 3].abs() < 1e-5).all())
-    different = match_evidence(desc, other, (h, w), source, (h, w), cells, log_map)
+    different = match_evidence(unit_cosine(desc, other), other, (h, w), source, (h, w), cells, log_map)
     assert bool((different[0, :, 0] < 0.9).all())
 
 

@@ -5,9 +5,8 @@ import pytest
 
 from neurhal_loc.data import load_dataset
 from neurhal_loc.data.synthetic import SceneConfig, SyntheticScene
-from neurhal_loc.geometry import default_network_size
 from neurhal_loc.model.validation import validate_on_dataset
-from neurhal_loc.model.weights import SHIPPED, load_model
+from neurhal_loc.model.weights import SHIPPED, load_model, weights_network_size
 
 
 @pytest.mark.skipif(not SHIPPED.is_file(), reason=f"no shipped weights at {SHIPPED}")
@@ -33,7 +32,7 @@ def test_shipped_weights_on_real_frames_never_trained_on(hololens_dir):
     assert meta["localize_defaults"]["min_support_fraction"] > 0  # calibrated thresholds travel with the weights
     # and the network height they were calibrated at, which match uses by default: 432x288 for the walk's 540x360
     assert meta["localize_defaults"]["calibration"]["network_height"] == meta["network_height"] == 288
-    assert default_network_size(load_dataset(hololens_dir).frames[0].image_size, meta["image_size"], 8, meta["network_height"]) == (432, 288)
+    assert weights_network_size(meta, load_dataset(hololens_dir).frames[0].image_size) == (432, 288)
     figures = validate_on_dataset(model, load_dataset(hololens_dir), (288, 192), pairs=12, overlap=(0.02, 0.7), seed=2,
                                   precision="fp32", time_range=(0.5, 1.0), max_frame_gap=15)
     identified, outpainted = figures["tasks"]["identified"], figures["tasks"]["outpainted"]

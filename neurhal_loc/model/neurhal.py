@@ -253,12 +253,13 @@ class NeurHal(nn.Module):
             for i in range(0, desc.shape[1], chunk):
                 logits = (desc[:, i : i + chunk] @ tokens_T) * scale
                 if self.config.residual_nn:  # per chunk, as the maps: (B, N, cells) floats add up at 640x480
-                    nn_term = self.nn_logits(desc0[:, i : i + chunk], target_unit, H_T.shape[-2:], plane)
+                    cos = unit_cosine(desc0[:, i : i + chunk], target_unit)  # the residual term's and the evidence's
+                    nn_term = self.nn_logits(cos, H_T.shape[-2:], plane)
                     logits = logits + (nn_term * visible[:, i : i + chunk] if self.config.visibility_gate else nn_term)
                 log_map = torch.log_softmax(logits, dim=-1)
                 if self.config.evidence_calibration != "none":
-                    evidence = match_evidence(desc0[:, i : i + chunk], target_unit, H_T.shape[-2:], source_unit,
-                                              trunk_S.shape[-2:], keypoint_cells[:, i : i + chunk], log_map)
+                    evidence = match_evidence(cos, target_unit, H_T.shape[-2:], source_unit, trunk_S.shape[-2:],
+                                              keypoint_cells[:, i : i + chunk], log_map)
                     gate = self.evidence_gate.float()(evidence)  # (B, n, 1)
                     gates.append(gate)
                     if self.config.evidence_calibration in EVIDENCE_MIXTURES:
@@ -279,12 +280,12 @@ class NeurHal(nn.Module):
         padding = padding_mask((H, W), plane.pad, device).flatten()
         return torch.where(padding > 0, -torch.log(padding.sum()), torch.tensor(-math.inf, device=device))
 
-    def nn_logits(self, desc: torch.Tensor, target_unit: torch.Tensor, feature_hw: tuple[int, int], plane: MapPlane) -> torch.Tensor:
-        """s * cos(keypoint descriptor (B, N, C), unit target features (B, C, h*w)) over the padded plane,
-        flattened (B, N, Hp * Wp), float32; on the padding, where the trunk sees nothing, s * t with
-        ``padding_cosine`` (t learned), else 0."""
-        with torch.autocast(desc.device.type, enabled=False):
-            cos = cosine_plane(desc, target_unit, feature_hw, plane.pad)
+    def nn_logits(self, cos: torch.Tensor, feature_hw: tuple[int, int], plane: MapPlane) -> torch.Tensor:
+        """s * cos over the padded plane, flattened (B, N, Hp * Wp), float32, from the keypoints' cosines
+        (B, N, h*w) to the target cells (unit_cosine); on the padding, where the trunk sees nothing, s * t
+        with ``padding_cosine`` (t learned), else 0."""
+        with torch.autocast(cos.device.type, enabled=False):
+            cos = pad_to_plane(cos, feature_hw, plane.pad)
             if self.config.padding_cosine:
                 cos = cos + self.nn_padding_cosine.float() * padding_mask(cos.shape[-2:], plane.pad, cos.device)
             return self.nn_log_scale.float().exp() * cos.flatten(2)
@@ -303,17 +304,17 @@ class NeurHal(nn.Module):
 
 
 @torch.no_grad()
-def match_evidence(desc: torch.Tensor, target_unit: torch.Tensor, target_hw: tuple[int, int], source_unit: torch.Tensor,
+def match_evidence(cos: torch.Tensor, target_unit: torch.Tensor, target_hw: tuple[int, int], source_unit: torch.Tensor,
                    source_hw: tuple[int, int], keypoint_cells: torch.Tensor, log_map: torch.Tensor) -> torch.Tensor:
     """What the trunk's nearest-neighbour search says about each keypoint being visible, (B, n, 5) float32:
     the peak cosine over the target; its margin over the best cell outside the peak's 3x3 neighbourhood
     (a ratio test); 1 where the match is mutual (the peak cell's own nearest source cell lies within 1.5
     cells of the keypoint), else 0; how much better the peak cell matches its nearest source cell than
     this keypoint; and the map's peak log-probability above uniform, divided by 4 (all about unit scale).
-    ``desc`` (B, n, C) keypoint descriptors, unit features (B, C, h*w) of the target and the source,
-    ``keypoint_cells`` (B, n, 2) the keypoints on the source feature grid, ``log_map`` (B, n, cells)."""
+    ``cos`` (B, n, h*w) the keypoints' cosines to the target cells (unit_cosine), unit features (B, C, h*w)
+    of the target and the source, ``keypoint_cells`` (B, n, 2) the keypoints on the source feature grid,
+    ``log_map`` (B, n, cells)."""
     h, w = target_hw
-    cos = F.normalize(desc.float(), dim=-1) @ target_unit  # (B, n, h*w)
     peak, arg = cos.max(-1)
     ax, ay = arg % w, torch.div(arg, w, rounding_mode="floor")
     xs = torch.arange(w, device=cos.device).view(1, 1, 1, w)
@@ -329,11 +330,21 @@ def match_evidence(desc: torch.Tensor, target_unit: torch.Tensor, target_hw: tup
     return torch.stack([peak, peak - second, mutual, back_peak - peak, map_peak], -1)
 
 
+def unit_cosine(desc: torch.Tensor, target_unit: torch.Tensor) -> torch.Tensor:
+    """cos(keypoint descriptors (B, N, C), unit target features (B, C, h*w)): (B, N, h*w), float32."""
+    return F.normalize(desc.float(), dim=-1) @ target_unit
+
+
 def cosine_plane(desc: torch.Tensor, target_unit: torch.Tensor, feature_hw: tuple[int, int], pad: tuple[int, int],
                  outside: float = 0.0) -> torch.Tensor:
     """cos(keypoint descriptors (B, N, C), unit target features (B, C, h*w)) over the padded plane
     (B, N, h + 2 pad_y, w + 2 pad_x), float32, ``outside`` on the padding."""
-    cos = F.normalize(desc.float(), dim=-1) @ target_unit
+    return pad_to_plane(unit_cosine(desc, target_unit), feature_hw, pad, outside)
+
+
+def pad_to_plane(cos: torch.Tensor, feature_hw: tuple[int, int], pad: tuple[int, int], outside: float = 0.0) -> torch.Tensor:
+    """Cosines (B, N, h*w) to the target cells laid out on the padded plane (B, N, h + 2 pad_y, w + 2 pad_x),
+    ``outside`` on the padding."""
     px, py = pad
     return F.pad(cos.view(*cos.shape[:2], *feature_hw), (px, px, py, py), value=outside)
 

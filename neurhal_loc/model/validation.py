@@ -44,16 +44,14 @@ def validate_checkpoint(weights: Path | None, datasets: dict[str, Dataset], opti
     """``model validate``: the figures of checkpoint ``weights`` (default: the shipped ones) on each dataset,
     at ``options.network_size`` or the weights' default height at the dataset's aspect; also written to ``output``
     as JSON when given."""
-    from ..geometry import default_network_size
     from .precision import resolve_precision
-    from .weights import load_model
+    from .weights import load_model, weights_network_size
 
     net, meta = load_model(weights)
     precision = resolve_precision(options.precision, "cpu")
     results = {"weights": meta, "precision": precision, "datasets": {}}
     for name, dataset in datasets.items():
-        size = options.network_size or default_network_size(dataset.frames[0].image_size, meta["image_size"], meta["model_config"]["stride"],
-                                                            meta["network_height"])
+        size = options.network_size or weights_network_size(meta, dataset.frames[0].image_size)
         results["datasets"][name] = validate_on_dataset(net, dataset, size, options.pair_count, tuple(options.overlap), options.seed,
                                                         precision=precision, time_range=tuple(options.time_range),
                                                         max_frame_gap=options.max_frame_gap)

@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 
 from ..errors import DatasetError, UsageError
+from ..geometry import Size, default_network_size
 from .neurhal import NeurHal, NeurHalConfig
 
 SHIPPED = Path(__file__).resolve().parents[1] / "weights" / "neurhal-cpu.pt"
@@ -54,3 +55,9 @@ def load_model(path: str | Path | None = None, device: str | torch.device = "cpu
         "localize_defaults": dict(ckpt.get("localize_defaults") or {}),
     }
     return model.to(device).eval(), meta
+
+
+def weights_network_size(meta: dict, image_size: Size) -> Size:
+    """The network input size these weights (``meta`` from load_model) run at by default on images of
+    ``image_size``: their network height, else their training height, at the images' aspect."""
+    return default_network_size(image_size, meta["image_size"], meta["model_config"]["stride"], meta["network_height"])
