@@ -11,7 +11,7 @@ import torch.nn.functional as F
 from neurhal_loc.data import load_dataset
 from neurhal_loc.model.attention import GatedAttentionLayer, gated_attention
 from neurhal_loc.model.loss import nre_loss, read_log_maps, visibility_targets
-from neurhal_loc.model.neurhal import NeurHal, NeurHalConfig, match_evidence, parameter_counts, unit_cosine
+from neurhal_loc.model.neurhal import NeurHal, NeurHalConfig, match_evidence, parameter_counts, region_evidence, unit_cosine
 from neurhal_loc.model.plane import MapPlane
 from neurhal_loc.train.data import build_sample, collate
 
@@ -211,14 +211,14 @@ def test_gated_head_and_nn_features_need_the_residual_path():
         NeurHal(NeurHalConfig(dim=32, cross_layers=1, pe_widths=(16, 32), residual_nn=True, nn_features="raw"))
 
 
-def _with_and_without(scene_dir, option: str, added: set[str], value=True):
-    """A small gated head on the XFeat trunk without and with ``option`` (same weights, the option's
-    parameters ``added`` at their start), and the arguments of one synthetic pair at 96x72."""
+def _with_and_without(scene_dir, option: str, added: set[str], value=True, **more):
+    """A small gated head on the XFeat trunk without and with ``option`` (and the options ``more``; same
+    weights, the option's parameters ``added`` at their start), and the arguments of one synthetic pair at 96x72."""
     ds = load_dataset(scene_dir)
     torch.manual_seed(0)
     config = NeurHalConfig(dim=32, cross_layers=1, pe_widths=(16, 32), residual_nn=True, nn_features="trunk", gated_head=True)
     plain = NeurHal(config).eval()
-    extended = NeurHal(dataclasses.replace(config, **{option: value})).eval()
+    extended = NeurHal(dataclasses.replace(config, **{option: value}, **more)).eval()
     missing, unexpected = extended.load_state_dict(plain.state_dict(), strict=False)
     assert set(missing) == added and not unexpected
     batch = collate([build_sample(ds.frames[0], ds.frames[2], (96, 72), plain.plane((96, 72)), 20, np.random.default_rng(0), grid_cell=8)])
@@ -334,6 +334,52 @@ def test_match_evidence_tells_a_shown_keypoint_from_one_the_target_does_not_show
     assert bool((same[0, :, 1] > 0).all()) and bool((same[0, :, 3].abs() < 1e-5).all())
     different = match_evidence(unit_cosine(desc, other), other, (h, w), source, (h, w), cells, log_map)
     assert bool((different[0, :, 0] < 0.9).all())
+
+
+def test_region_evidence_tells_the_part_of_the_source_the_target_shows_from_the_rest():
+    """A target showing the source's right two thirds shifted left by 4 cells (its other columns other
+    features): keypoints in the shown part have neighbours that match with them and mutually, those in the
+    hidden left third do not; the pair's mutual share is about the shown share."""
+    torch.manual_seed(0)
+    C, h, w = 32, 6, 12
+    source = torch.nn.functional.normalize(torch.randn(1, C, h, w), dim=1)
+    target = torch.nn.functional.normalize(torch.randn(1, C, h, w), dim=1)
+    target[..., :8] = source[..., 4:]
+    cells = torch.tensor([[[9.0, 2.0], [6.0, 4.0], [0.0, 2.0], [1.0, 4.0]]])  # (x, y): two shown, two hidden
+    region = region_evidence(source.flatten(2), (h, w), target.flatten(2), (h, w), cells)
+    assert region.shape == (1, 4, 4)
+    shown, hidden = region[0, :2], region[0, 2:]
+    torch.testing.assert_close(shown[:, 0], torch.ones(2))  # every neighbour moves with the keypoint
+    assert bool((hidden[:, 0] < 0.5).all())
+    assert bool((shown[:, 1:3].min(0).values > hidden[:, 1:3].max(0).values).all())  # the neighbourhood's shares
+    assert 0.5 < float(region[0, 0, 3]) < 0.8 and torch.equal(region[0, :, 3], region[0, :1, 3].expand(4))
+
+
+def test_the_region_evidence_gate_starts_as_the_mixture_and_sees_the_neighbourhood(small_scene_dir):
+    """evidence_features = "region": 9 inputs to the gate, the same maps at the start (0.95 * the map +
+    0.05 * uniform), and a gate weight on a region column moves the visibility logits."""
+    plain, gated, args = _with_and_without(small_scene_dir, "evidence_calibration", EVIDENCE_GATE, "mixture",
+                                           evidence_features="region")
+    assert gated.evidence_gate[0].in_features == 9
+    with torch.no_grad():
+        expected = plain(*args)
+        maps, logits = gated.maps_and_visibility(*args, keypoint_chunk=7)
+        cells = expected[0, 0].numel()
+        torch.testing.assert_close(maps, torch.log(0.95 * expected.exp() + 0.05 / cells), atol=1e-5, rtol=1e-4)
+        gated.evidence_gate[0].weight.zero_()
+        gated.evidence_gate[0].bias.fill_(1.0)
+        gated.evidence_gate[0].weight[0, 6] = 5.0  # the neighbourhood's mutual share
+        gated.evidence_gate[2].weight.fill_(1.0)
+        _, moved = gated.maps_and_visibility(*args)
+        assert float((moved - logits).abs().max()) > 0.1
+
+
+def test_evidence_features_need_an_evidence_gate():
+    with pytest.raises(ValueError, match="evidence_features"):
+        NeurHal(NeurHalConfig(dim=32, cross_layers=1, pe_widths=(16, 32), residual_nn=True, evidence_features="region"))
+    with pytest.raises(ValueError, match="evidence_features must be one of"):
+        NeurHal(NeurHalConfig(dim=32, cross_layers=1, pe_widths=(16, 32), residual_nn=True,
+                              evidence_calibration="mixture", evidence_features="global"))
 
 
 def test_visibility_targets_are_the_labels_or_whether_each_maps_peak_is_right():

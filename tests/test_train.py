@@ -321,7 +321,8 @@ def test_the_residual_scale_learns_at_its_own_rate(small_scene_dir, tmp_path):
 def test_real_frame_configs_keep_validation_and_the_unseen_scene_out_of_training():
     root = Path(__file__).resolve().parents[1] / "configs"
     for name in ("neurhal-real.toml", "neurhal-real-b.toml", "neurhal-xfeat.toml", "neurhal-xfeat-vis.toml", "neurhal-xfeat-sup.toml",
-                 "neurhal-xfeat-pad.toml", "neurhal-xfeat-anneal.toml", "neurhal-xfeat-288.toml", "neurhal-xfeat-evidence.toml"):
+                 "neurhal-xfeat-pad.toml", "neurhal-xfeat-anneal.toml", "neurhal-xfeat-288.toml", "neurhal-xfeat-evidence.toml",
+                 "neurhal-xfeat-region.toml"):
         cfg = load_config(root / name)
         assert cfg.model.residual_nn and (cfg.init_from or cfg.model.gated_head)
         holo_train = [s for s in cfg.data.train if "hololens" in s.path]
@@ -349,13 +350,14 @@ def test_the_visibility_loss_teaches_the_gate_the_covisibility_labels(small_scen
 
 def test_train_added_only_trains_the_evidence_gate_and_nothing_else(small_scene_dir, tmp_path):
     """A fine-tune with optim.train_added_only: the gate the config adds moves, every weight of the
-    checkpoint it starts from (BatchNorm statistics included) stays as it was."""
+    checkpoint it starts from (BatchNorm statistics included) stays as it was; the gate's own options
+    (evidence_features) come with it."""
     config = tiny_config(small_scene_dir)
     config.model = dataclasses.replace(config.model, residual_nn=True)
     config.optim.epochs, config.optim.steps_per_epoch = 1, 2
     config.data.validation = []
     start = train(config, tmp_path / "start")
-    config.model = dataclasses.replace(config.model, evidence_calibration="temperature")
+    config.model = dataclasses.replace(config.model, evidence_calibration="mixture", evidence_features="region")
     config.init_from, config.optim.train_added_only, config.optim.lr = str(start), True, 1e-2
     config.optim.steps_per_epoch = 5
     tuned = train(config, tmp_path / "tuned")
@@ -365,6 +367,7 @@ def test_train_added_only_trains_the_evidence_gate_and_nothing_else(small_scene_
     for name, value in before.items():
         assert torch.equal(after[name], value), name
     assert float(after["evidence_gate.2.weight"].abs().sum()) > 0  # it started at 0
+    assert after["evidence_gate.0.weight"].shape[1] == 9  # the region evidence's inputs
     with pytest.raises(DatasetError, match="init_from") as err:
         config_from_dict({"optim": {"train_added_only": True}, "data": {"train": [{"path": str(tmp_path)}]}}, tmp_path / "bad.toml")
     assert "bad.toml" in str(err.value)

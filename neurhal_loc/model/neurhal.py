@@ -22,7 +22,10 @@ in the image can put its mass off it. ``evidence_calibration`` reshapes each key
 trunk's own match evidence for that keypoint (its peak cosine, the peak's margin, whether the match is
 mutual, the map's peak), mixing it with the uniform map ("mixture"), with the uniform map of the
 padding ("off-image-mixture") or flattening or sharpening it ("temperature"): a keypoint whose peak
-the evidence does not trust stops offering the pose estimator a false correspondence.
+the evidence does not trust stops offering the pose estimator a false correspondence. With
+``evidence_features = "region"`` the evidence also says how well the keypoint's neighbourhood matches
+(``region_evidence``): a part of the source the target shows matches mutually and moves as one, one it
+does not show finds nearest neighbours scattered over the target.
 
 Only the keypoints attend in the cross-attention layers; the target map is updated by its
 self-attention. Map logits are divided by sqrt(dim) (a fixed temperature) for stable training.
@@ -45,6 +48,9 @@ from .plane import MapPlane
 NN_FEATURES = ("compressed", "trunk")  # what the residual cosine compares (NeurHalConfig.nn_features)
 EVIDENCE_CALIBRATIONS = ("none", "mixture", "off-image-mixture", "temperature")  # NeurHalConfig.evidence_calibration
 EVIDENCE_MIXTURES = ("mixture", "off-image-mixture")  # those whose gate is a visibility v (its logit returned)
+# NeurHalConfig.evidence_features -> the evidence gate's inputs: match_evidence's 5 columns, with "region"
+# also region_evidence's 4
+EVIDENCE_FEATURES = {"keypoint": 5, "region": 9}
 
 
 @dataclass(frozen=True)
@@ -81,6 +87,10 @@ class NeurHalConfig:
     # out-of-view keypoints flattened to uniform, NRE posed 15 of the 22 HoloLens validation-half pairs
     # under 20% overlap against 7 with the maps as they were (scripts/nre_at_truth.py).
     evidence_calibration: str = "none"
+    # what the evidence gate sees: "keypoint" the keypoint's own match (match_evidence), "region" that and
+    # how its neighbourhood and the whole pair match (region_evidence): under 10% overlap the keypoint's own
+    # peak cosine and margin tell a false peak from a true one poorly (model card, the evidence gate)
+    evidence_features: str = "keypoint"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -91,6 +101,10 @@ class NeurHalConfig:
             return f"nn_features must be one of {', '.join(NN_FEATURES)}, got {self.nn_features!r}"
         if self.evidence_calibration not in EVIDENCE_CALIBRATIONS:
             return f"evidence_calibration must be one of {', '.join(EVIDENCE_CALIBRATIONS)}, got {self.evidence_calibration!r}"
+        if self.evidence_features not in EVIDENCE_FEATURES:
+            return f"evidence_features must be one of {', '.join(EVIDENCE_FEATURES)}, got {self.evidence_features!r}"
+        if self.evidence_features != "keypoint" and self.evidence_calibration == "none":
+            return "evidence_features chooses what an evidence_calibration gate sees: it needs one"
         if (self.gated_head or self.visibility_gate or self.padding_cosine or self.evidence_calibration != "none"
                 or self.nn_features != "compressed") and not self.residual_nn:
             return "gated_head, visibility_gate, padding_cosine, evidence_calibration and nn_features need residual_nn = true"
@@ -133,8 +147,8 @@ class PositionalEncoding(nn.Module):
 
 
 VISIBILITY_INITIAL_LOGIT = math.log(19.0)  # sigmoid = 0.95: a fine-tune starts close to its checkpoint
-EVIDENCE_FEATURES = 5  # match_evidence's columns
 EVIDENCE_HIDDEN = 16
+REGION_WINDOW = 7  # region_evidence: the neighbourhood's side, in source cells (56 px at stride 8)
 TEMPERATURE_BOUND = 4.0  # evidence_calibration = "temperature": the logits' factor lies in [e^-4, e^4]
 
 # Initial scale s of the residual cosine, measured with the stage-3 weights on 20 real HoloLens pairs:
@@ -168,7 +182,7 @@ class NeurHal(nn.Module):
         if config.padding_cosine:
             self.nn_padding_cosine = nn.Parameter(torch.zeros(()))
         if config.evidence_calibration != "none":
-            self.evidence_gate = nn.Sequential(nn.Linear(EVIDENCE_FEATURES, EVIDENCE_HIDDEN), nn.ReLU(),
+            self.evidence_gate = nn.Sequential(nn.Linear(EVIDENCE_FEATURES[config.evidence_features], EVIDENCE_HIDDEN), nn.ReLU(),
                                                nn.Linear(EVIDENCE_HIDDEN, 1))
             nn.init.zeros_(self.evidence_gate[2].weight)
             start = VISIBILITY_INITIAL_LOGIT if config.evidence_calibration in EVIDENCE_MIXTURES else 0.0
@@ -250,6 +264,9 @@ class NeurHal(nn.Module):
                 visible = torch.sigmoid(visibility)
             maps, gates = [], []
             log_uniform = self.mixture_log_uniform(plane, H_T.device)
+            region = None
+            if self.config.evidence_features == "region":  # once per pair: it looks at every source cell
+                region = region_evidence(source_unit, trunk_S.shape[-2:], target_unit, H_T.shape[-2:], keypoint_cells)
             for i in range(0, desc.shape[1], chunk):
                 logits = (desc[:, i : i + chunk] @ tokens_T) * scale
                 if self.config.residual_nn:  # per chunk, as the maps: (B, N, cells) floats add up at 640x480
@@ -260,6 +277,8 @@ class NeurHal(nn.Module):
                 if self.config.evidence_calibration != "none":
                     evidence = match_evidence(cos, target_unit, H_T.shape[-2:], source_unit, trunk_S.shape[-2:],
                                               keypoint_cells[:, i : i + chunk], log_map)
+                    if region is not None:
+                        evidence = torch.cat([evidence, region[:, i : i + chunk]], -1)
                     gate = self.evidence_gate.float()(evidence)  # (B, n, 1)
                     gates.append(gate)
                     if self.config.evidence_calibration in EVIDENCE_MIXTURES:
@@ -328,6 +347,47 @@ def match_evidence(cos: torch.Tensor, target_unit: torch.Tensor, target_hw: tupl
     mutual = ((back_xy - keypoint_cells).norm(dim=-1) <= 1.5).float()
     map_peak = (log_map.max(-1).values + math.log(log_map.shape[-1])) / 4.0
     return torch.stack([peak, peak - second, mutual, back_peak - peak, map_peak], -1)
+
+
+@torch.no_grad()
+def region_evidence(source_unit: torch.Tensor, source_hw: tuple[int, int], target_unit: torch.Tensor,
+                    target_hw: tuple[int, int], keypoint_cells: torch.Tensor, window: int = REGION_WINDOW) -> torch.Tensor:
+    """How the keypoints' neighbourhoods match, (B, N, 4) float32, from the nearest-neighbour search of every
+    source cell: the share of the keypoint's 8 neighbour cells whose nearest target cell lies within 1.5
+    cells of where the keypoint's own plus their offset would put it (the match moves with its
+    neighbours); the share of mutual nearest neighbours in the ``window`` x ``window`` source cells around
+    the keypoint; the mean of the first over that window; the share of mutual nearest neighbours over the
+    whole source (how much of it the target shows at all). Unit features (B, C, cells) of the source and
+    the target, ``keypoint_cells`` (B, N, 2) the keypoints on the source feature grid (x, y)."""
+    (hs, ws), w = source_hw, target_hw[1]
+    similarity = source_unit.float().transpose(1, 2) @ target_unit.float()  # (B, source cells, target cells)
+    forward = similarity.argmax(-1)  # each source cell's nearest target cell
+    back = similarity.argmax(-2).gather(1, forward)  # and that cell's nearest source cell
+    del similarity
+    cells = torch.arange(hs * ws, device=forward.device)
+    back_distance = torch.hypot((back % ws - cells % ws).float(), (torch.div(back, ws, rounding_mode="floor")
+                                                                  - torch.div(cells, ws, rounding_mode="floor")).float())
+    mutual = (back_distance <= 1.5).float().view(-1, 1, hs, ws)
+    target_xy = torch.stack([forward % w, torch.div(forward, w, rounding_mode="floor")], 1).float().view(-1, 2, hs, ws)
+    padded = F.pad(target_xy, (1, 1, 1, 1), value=math.nan)
+    agree = torch.zeros_like(mutual)
+    neighbours = torch.zeros_like(mutual)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dx or dy:
+                neighbour = padded[:, :, 1 + dy : 1 + dy + hs, 1 + dx : 1 + dx + ws]
+                offset = torch.tensor([dx, dy], dtype=torch.float32, device=mutual.device).view(1, 2, 1, 1)
+                distance = (neighbour - offset - target_xy).norm(dim=1, keepdim=True)  # nan beyond the border
+                agree += (distance <= 1.5).float()
+                neighbours += (~distance.isnan()).float()
+    coherence = agree / neighbours
+    box = lambda m: F.avg_pool2d(m, window, 1, window // 2, count_include_pad=False)  # noqa: E731
+    dense = torch.cat([coherence, box(mutual), box(coherence)], 1)
+    grid = torch.stack([(keypoint_cells[..., 0] + 0.5) / ws * 2 - 1, (keypoint_cells[..., 1] + 0.5) / hs * 2 - 1], -1)
+    at_keypoints = F.grid_sample(dense, grid[:, :, None].float(), mode="bilinear", padding_mode="border",
+                                 align_corners=False)[..., 0]
+    pair_share = mutual.flatten(1).mean(1).view(-1, 1, 1).expand(-1, keypoint_cells.shape[1], 1)
+    return torch.cat([at_keypoints.transpose(1, 2), pair_share], -1)
 
 
 def unit_cosine(desc: torch.Tensor, target_unit: torch.Tensor) -> torch.Tensor:

@@ -177,6 +177,9 @@ class _StopFlag:
 ADDABLE_PARAMETERS = {"residual_nn": {"nn_log_scale"}, "visibility_gate": {"visibility.weight", "visibility.bias"},
                       "padding_cosine": {"nn_padding_cosine"},
                       "evidence_calibration": {f"evidence_gate.{i}.{k}" for i in (0, 2) for k in ("weight", "bias")}}
+# Fields that come with a switch: what the added parameters are, so an init_from checkpoint without the
+# switch has only its default.
+SWITCH_FIELDS = {"evidence_calibration": ("evidence_features",)}
 # Single scalars that set how much of each term the maps take; at the base rate Adam moves them about
 # lr per step, far too slowly (nn_scale_lr_factor).
 FAST_SCALARS = {"nn_log_scale", "attention_gate", "nn_padding_cosine"}
@@ -202,7 +205,8 @@ def _load_initial_weights(model: NeurHal, path: Path, device) -> None:
     initial, meta = load_model(path, device)  # a foreign or truncated file is a clear error there
     wanted = model.config.to_dict()
     added = {k for k in ADDABLE_PARAMETERS if _switched_on(wanted, k) and not _switched_on(meta["model_config"], k)}
-    if {**meta["model_config"], **{k: wanted[k] for k in added}} != wanted:
+    with_switches = added | {field for k in added for field in SWITCH_FIELDS.get(k, ())}
+    if {**meta["model_config"], **{k: wanted[k] for k in with_switches}} != wanted:
         raise DatasetError(path, f"init_from checkpoint has model {meta['model_config']}, the config asks for {wanted}")
     missing, unexpected = model.load_state_dict(initial.state_dict(), strict=False)
     if unexpected or set(missing) - set().union(*(ADDABLE_PARAMETERS[k] for k in added)):
