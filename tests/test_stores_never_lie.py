@@ -48,7 +48,8 @@ def test_crafted_weights_never_run_code(small_scene_dir, pairs_file, tmp_path):
     torch.save({"model": _WritesMarker(marker), "model_config": {}}, weights)
     r = CliRunner().invoke(main, ["match", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file), "--output",
                                   str(tmp_path / "maps.h5"), "--weights", str(weights)])
-    assert r.exit_code == 2 and "not a NeurHal checkpoint" in r.output and "Python objects" in r.output, r.output
+    text = " ".join(r.output.split())  # the console wraps the message at its width, after a long tmp path
+    assert r.exit_code == 2 and "not a NeurHal checkpoint" in text and "Python objects" in text, r.output
     assert not marker.exists()
 
 

@@ -88,8 +88,8 @@ class NeurHalConfig:
     # under 20% overlap against 7 with the maps as they were (scripts/nre_at_truth.py).
     evidence_calibration: str = "none"
     # what the evidence gate sees: "keypoint" the keypoint's own match (match_evidence), "region" that and
-    # how its neighbourhood and the whole pair match (region_evidence): under 10% overlap the keypoint's own
-    # peak cosine and margin tell a false peak from a true one poorly (model card, the evidence gate)
+    # how its neighbourhood and the whole pair match (region_evidence). Run J (model card): it tells a right
+    # peak from a false one better (cross-entropy 0.41 against 0.47) but posed the same queries as "keypoint"
     evidence_features: str = "keypoint"
 
     def to_dict(self) -> dict:
