@@ -357,7 +357,8 @@ def test_region_evidence_tells_the_part_of_the_source_the_target_shows_from_the_
 
 def test_the_region_evidence_gate_starts_as_the_mixture_and_sees_the_neighbourhood(small_scene_dir):
     """evidence_features = "region": 9 inputs to the gate, the same maps at the start (0.95 * the map +
-    0.05 * uniform), and a gate weight on a region column moves the visibility logits."""
+    0.05 * uniform), and a gate weight on a region column adds that column times the weight to each
+    keypoint's visibility logit: the gate is fed the region evidence of its own keypoint."""
     plain, gated, args = _with_and_without(small_scene_dir, "evidence_calibration", EVIDENCE_GATE, "mixture",
                                            evidence_features="region")
     assert gated.evidence_gate[0].in_features == 9
@@ -367,11 +368,18 @@ def test_the_region_evidence_gate_starts_as_the_mixture_and_sees_the_neighbourho
         cells = expected[0, 0].numel()
         torch.testing.assert_close(maps, torch.log(0.95 * expected.exp() + 0.05 / cells), atol=1e-5, rtol=1e-4)
         gated.evidence_gate[0].weight.zero_()
-        gated.evidence_gate[0].bias.fill_(1.0)
+        gated.evidence_gate[0].bias.fill_(1.0)  # hidden units in their linear range, output = their sum + bias
+        gated.evidence_gate[2].weight.zero_()
+        gated.evidence_gate[2].weight[0, 0] = 1.0
+        _, before = gated.maps_and_visibility(*args)
         gated.evidence_gate[0].weight[0, 6] = 5.0  # the neighbourhood's mutual share
-        gated.evidence_gate[2].weight.fill_(1.0)
-        _, moved = gated.maps_and_visibility(*args)
-        assert float((moved - logits).abs().max()) > 0.1
+        _, after = gated.maps_and_visibility(*args)
+        trunk_S, trunk_T = gated.trunk_features(args[0]), gated.trunk_features(args[1])
+        unit = lambda f: torch.nn.functional.normalize(f.float().flatten(2), dim=1)  # noqa: E731
+        cells = (args[2].float() + 0.5) / 8 - 0.5
+        region = region_evidence(unit(trunk_S), trunk_S.shape[-2:], unit(trunk_T), trunk_T.shape[-2:], cells)
+        torch.testing.assert_close(after - before, 5.0 * region[..., 1], atol=1e-5, rtol=1e-5)
+        assert float(region[..., 1].std()) > 0  # keypoints differ, so the check sees which keypoint got which
 
 
 def test_evidence_features_need_an_evidence_gate():

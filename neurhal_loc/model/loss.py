@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from ..covisibility import Label
+from .plane import cell_xy
 
 
 def read_log_maps(log_maps: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
@@ -64,9 +65,7 @@ def visibility_targets(kind: str, labels: torch.Tensor, log_maps: torch.Tensor, 
     the pose estimator a false correspondence, a keypoint seen or not)."""
     if kind == "identified":
         return (labels == Label.IDENTIFIED).float()
-    W = log_maps.shape[-1]
-    arg = log_maps.detach().flatten(2).argmax(-1)
-    peak = torch.stack([arg % W, torch.div(arg, W, rounding_mode="floor")], -1).float()
+    peak = cell_xy(log_maps.detach().flatten(2).argmax(-1), log_maps.shape[-1])
     distance = (peak - cells).norm(dim=-1)  # NaN cells (no correspondent) compare False
     return (distance <= PEAK_RADIUS_CELLS).float()
 

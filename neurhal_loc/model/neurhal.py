@@ -42,7 +42,7 @@ import torch.nn.functional as F
 
 from .attention import GatedAttentionLayer, pooled_tokens
 from .backbone import build_trunk
-from .plane import MapPlane
+from .plane import MapPlane, cell_xy
 
 
 NN_FEATURES = ("compressed", "trunk")  # what the residual cosine compares (NeurHalConfig.nn_features)
@@ -335,7 +335,7 @@ def match_evidence(cos: torch.Tensor, target_unit: torch.Tensor, target_hw: tupl
     ``log_map`` (B, n, cells)."""
     h, w = target_hw
     peak, arg = cos.max(-1)
-    ax, ay = arg % w, torch.div(arg, w, rounding_mode="floor")
+    ax, ay = cell_xy(arg, w).unbind(-1)
     xs = torch.arange(w, device=cos.device).view(1, 1, 1, w)
     ys = torch.arange(h, device=cos.device).view(1, 1, h, 1)
     near = ((xs - ax[..., None, None]).abs() <= 1) & ((ys - ay[..., None, None]).abs() <= 1)
@@ -343,8 +343,7 @@ def match_evidence(cos: torch.Tensor, target_unit: torch.Tensor, target_hw: tupl
     peak_cells = target_unit.transpose(1, 2).gather(1, arg[..., None].expand(-1, -1, target_unit.shape[1]))
     back_peak, back_arg = (peak_cells @ source_unit).max(-1)  # the peak cell's nearest source cell
     ws = source_hw[1]
-    back_xy = torch.stack([back_arg % ws, torch.div(back_arg, ws, rounding_mode="floor")], -1).float()
-    mutual = ((back_xy - keypoint_cells).norm(dim=-1) <= 1.5).float()
+    mutual = ((cell_xy(back_arg, ws) - keypoint_cells).norm(dim=-1) <= 1.5).float()
     map_peak = (log_map.max(-1).values + math.log(log_map.shape[-1])) / 4.0
     return torch.stack([peak, peak - second, mutual, back_peak - peak, map_peak], -1)
 
@@ -364,11 +363,9 @@ def region_evidence(source_unit: torch.Tensor, source_hw: tuple[int, int], targe
     forward = similarity.argmax(-1)  # each source cell's nearest target cell
     back = similarity.argmax(-2).gather(1, forward)  # and that cell's nearest source cell
     del similarity
-    cells = torch.arange(hs * ws, device=forward.device)
-    back_distance = torch.hypot((back % ws - cells % ws).float(), (torch.div(back, ws, rounding_mode="floor")
-                                                                  - torch.div(cells, ws, rounding_mode="floor")).float())
-    mutual = (back_distance <= 1.5).float().view(-1, 1, hs, ws)
-    target_xy = torch.stack([forward % w, torch.div(forward, w, rounding_mode="floor")], 1).float().view(-1, 2, hs, ws)
+    cells = cell_xy(torch.arange(hs * ws, device=forward.device), ws)
+    mutual = ((cell_xy(back, ws) - cells).norm(dim=-1) <= 1.5).float().view(-1, 1, hs, ws)
+    target_xy = cell_xy(forward, w).transpose(1, 2).reshape(-1, 2, hs, ws)
     padded = F.pad(target_xy, (1, 1, 1, 1), value=math.nan)
     agree = torch.zeros_like(mutual)
     neighbours = torch.zeros_like(mutual)

@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from ..geometry import Size
 
@@ -58,3 +59,8 @@ class MapPlane:
         x, y = cells[..., 0], cells[..., 1]
         with np.errstate(invalid="ignore"):
             return (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+
+
+def cell_xy(index: torch.Tensor, width: int) -> torch.Tensor:
+    """(x, y) float cells (..., 2) of flat indices into a row-major grid ``width`` cells wide."""
+    return torch.stack([index % width, torch.div(index, width, rounding_mode="floor")], -1).float()
