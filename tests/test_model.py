@@ -10,6 +10,7 @@ import torch.nn.functional as F
 
 from neurhal_loc.data import load_dataset
 from neurhal_loc.model.attention import GatedAttentionLayer, gated_attention
+from neurhal_loc.model.extrapolation import fit_homography, homography_log_prior, pair_homography
 from neurhal_loc.model.loss import nre_loss, read_log_maps, visibility_targets
 from neurhal_loc.model.neurhal import NeurHal, NeurHalConfig, match_evidence, parameter_counts, region_evidence, unit_cosine
 from neurhal_loc.model.plane import MapPlane
@@ -401,3 +402,70 @@ def test_visibility_targets_are_the_labels_or_whether_each_maps_peak_is_right():
     labels = torch.tensor([[0, 0, 2, 1]])
     assert visibility_targets("identified", labels, log_maps, cells).tolist() == [[1.0, 1.0, 0.0, 0.0]]
     assert visibility_targets("peak", labels, log_maps, cells).tolist() == [[1.0, 0.0, 1.0, 0.0]]
+
+
+def test_the_homography_fit_finds_the_dominant_motion_and_refuses_too_few_agreeing_points():
+    """60 points moved by a homography among 40 random ones: the fit carries the 60 to within 0.05 cells;
+    7 agreeing points are too few to believe any fit."""
+    rng = np.random.default_rng(0)
+    H = np.array([[0.9, 0.05, 12.0], [-0.03, 1.05, -4.0], [2e-4, -1e-4, 1.0]])
+    source = rng.uniform(0, 400, (100, 2))
+    moved = np.c_[source, np.ones(100)] @ H.T
+    target = moved[:, :2] / moved[:, 2:]
+    target[60:] = rng.uniform(0, 60, (40, 2))
+    fit = fit_homography(source, target)
+    carried = np.c_[source[:60], np.ones(60)] @ fit.T
+    assert np.abs(carried[:, :2] / carried[:, 2:] - target[:60]).max() < 0.05
+    few = np.r_[target[:7], rng.uniform(0, 60, (20, 2))]
+    assert fit_homography(np.r_[source[:7], source[60:80]], few) is None
+
+
+def test_the_homography_prior_is_a_distribution_peaked_where_the_fit_sends_each_keypoint():
+    """Each keypoint's prior sums to 1 over the plane, peaks at the cell nearest H(x), keeps the floor's
+    share of the uniform map far from it; a keypoint sent off the plane, or a pair without a fit, gets
+    the uniform map."""
+    W, Hp = 40, 30
+    H = np.array([[0.1, 0.0, 2.0], [0.0, 0.1, 3.0], [0.0, 0.0, 1.0]])  # pixels / 10, shifted by (2, 3) cells
+    keypoints = torch.tensor([[100.0, 50.0], [231.0, 140.0], [900.0, 50.0]])
+    prior = homography_log_prior(keypoints, H, (W, Hp), sigma=2.0, floor=0.1)
+    assert prior.shape == (3, W * Hp)
+    torch.testing.assert_close(prior.logsumexp(-1), torch.zeros(3))
+    peaks = prior.argmax(-1)
+    assert peaks[0] == 8 * W + 12 and peaks[1] == 17 * W + 25  # (12, 8) and (25.1, 17) rounded
+    assert float(prior[0, 29 * W + 39]) == pytest.approx(math.log(0.1 / (W * Hp)), abs=1e-4)
+    torch.testing.assert_close(prior[2], torch.full((W * Hp,), -math.log(W * Hp)))  # x = 92 cells: off the plane
+    torch.testing.assert_close(homography_log_prior(keypoints, None, (W, Hp), 2.0, 0.1),
+                               torch.full((3, W * Hp), -math.log(W * Hp)))
+
+
+def test_extrapolation_mixes_each_map_with_the_prior_fitted_to_its_pairs_trusted_peaks(small_scene_dir):
+    """extrapolation = "homography": each map is v * the map + (1 - v) * the homography prior instead of
+    (1 - v) * uniform, v the evidence gate's, the prior fitted to the peaks of the keypoints it trusts;
+    keypoint chunks see the whole pair's fit; the maps stay distributions."""
+    _, mixed, args = _with_and_without(small_scene_dir, "evidence_calibration", EVIDENCE_GATE, "mixture")
+    extrapolated = NeurHal(dataclasses.replace(mixed.config, extrapolation="homography")).eval()
+    extrapolated.load_state_dict(mixed.state_dict())
+    plane = mixed.plane((96, 72))
+    with torch.no_grad():
+        maps, logits = extrapolated.maps_and_visibility(*args, keypoint_chunk=7)
+        uniform_mixture, same_logits = mixed.maps_and_visibility(*args)
+        torch.testing.assert_close(logits, same_logits)
+        v = torch.sigmoid(logits)[..., None]
+        cells = plane.cells
+        plain = torch.log((uniform_mixture.flatten(2).exp() - (1 - v) / cells) / v)  # the map before the mixture
+        fit = pair_homography(args[2][0], plain[0], logits[0], plane.size[0])
+        assert fit is not None
+        prior = homography_log_prior(args[2][0], fit, plane.size, 3.0, 0.1)
+        expected = torch.log(v * plain.exp() + (1 - v) * prior.exp())
+        torch.testing.assert_close(maps.flatten(2), expected, atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(maps.exp().flatten(2).sum(-1), torch.ones(logits.shape))
+
+
+def test_extrapolation_needs_the_evidence_mixture_and_a_sane_prior():
+    base = dict(dim=32, cross_layers=1, pe_widths=(16, 32), residual_nn=True)
+    with pytest.raises(ValueError, match="needs evidence_calibration"):
+        NeurHal(NeurHalConfig(**base, evidence_calibration="temperature", extrapolation="homography"))
+    with pytest.raises(ValueError, match="extrapolation must be one of"):
+        NeurHal(NeurHalConfig(**base, evidence_calibration="mixture", extrapolation="affine"))
+    with pytest.raises(ValueError, match="extrapolation_floor in"):
+        NeurHal(NeurHalConfig(**base, evidence_calibration="mixture", extrapolation="homography", extrapolation_floor=0.0))

@@ -42,6 +42,7 @@ import torch.nn.functional as F
 
 from .attention import GatedAttentionLayer, pooled_tokens
 from .backbone import build_trunk
+from .extrapolation import homography_log_prior, pair_homography
 from .plane import MapPlane, cell_xy
 
 
@@ -51,6 +52,7 @@ EVIDENCE_MIXTURES = ("mixture", "off-image-mixture")  # those whose gate is a vi
 # NeurHalConfig.evidence_features -> the evidence gate's inputs: match_evidence's 5 columns, with "region"
 # also region_evidence's 4
 EVIDENCE_FEATURES = {"keypoint": 5, "region": 9}
+EXTRAPOLATIONS = ("none", "homography")  # NeurHalConfig.extrapolation
 
 
 @dataclass(frozen=True)
@@ -91,6 +93,12 @@ class NeurHalConfig:
     # how its neighbourhood and the whole pair match (region_evidence). Run J (model card): it tells a right
     # peak from a false one better (cross-entropy 0.41 against 0.47) but posed the same queries as "keypoint"
     evidence_features: str = "keypoint"
+    # "mixture" only: "homography" replaces the uniform part of the gate's mixture by a prior fitted to the
+    # pair (model/extrapolation.py): a Gaussian of extrapolation_sigma cells where the homography from the
+    # trusted keypoints to their peaks carries each keypoint, plus extrapolation_floor of the uniform map
+    extrapolation: str = "none"
+    extrapolation_sigma: float = 3.0
+    extrapolation_floor: float = 0.1
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -110,6 +118,13 @@ class NeurHalConfig:
             return "gated_head, visibility_gate, padding_cosine, evidence_calibration and nn_features need residual_nn = true"
         if self.visibility_gate and self.evidence_calibration in EVIDENCE_MIXTURES:
             return "visibility_gate and an evidence_calibration mixture are two visibility estimates: choose one"
+        if self.extrapolation not in EXTRAPOLATIONS:
+            return f"extrapolation must be one of {', '.join(EXTRAPOLATIONS)}, got {self.extrapolation!r}"
+        if self.extrapolation != "none" and self.evidence_calibration != "mixture":
+            return "extrapolation replaces the uniform part of the evidence gate's mixture: it needs evidence_calibration = \"mixture\""
+        if not self.extrapolation_sigma > 0 or not 0 < self.extrapolation_floor < 1:
+            return (f"extrapolation_sigma must be positive and extrapolation_floor in (0, 1), got {self.extrapolation_sigma!r} "
+                    f"and {self.extrapolation_floor!r}")
         return None
 
     @classmethod
@@ -282,13 +297,30 @@ class NeurHal(nn.Module):
                     gate = self.evidence_gate.float()(evidence)  # (B, n, 1)
                     gates.append(gate)
                     if self.config.evidence_calibration in EVIDENCE_MIXTURES:
-                        log_map = torch.logaddexp(F.logsigmoid(gate) + log_map, F.logsigmoid(-gate) + log_uniform)
+                        if self.config.extrapolation == "none":  # else mixed below, once every trusted peak is known
+                            log_map = torch.logaddexp(F.logsigmoid(gate) + log_map, F.logsigmoid(-gate) + log_uniform)
                     else:  # bounded: a runaway factor would turn a map into a one-cell spike or a flat plane
                         log_map = torch.log_softmax(logits * gate.clamp(-TEMPERATURE_BOUND, TEMPERATURE_BOUND).exp(), dim=-1)
                 maps.append(log_map)
+            if self.config.extrapolation != "none":
+                maps = self.extrapolated_mixture(maps, gates, keypoints, plane, chunk)
         if self.config.evidence_calibration in EVIDENCE_MIXTURES:
             visibility = torch.cat(gates, 1)
         return torch.cat(maps, 1).view(B, -1, hp, wp), None if visibility is None else visibility[..., 0]
+
+    def extrapolated_mixture(self, maps: list[torch.Tensor], gates: list[torch.Tensor], keypoints: torch.Tensor,
+                             plane: MapPlane, chunk: int) -> list[torch.Tensor]:
+        """The evidence mixture v * map + (1 - v) * prior per chunk of ``maps`` (B, n, cells) and ``gates``
+        (B, n, 1), the prior fitted to each pair's trusted peaks (model/extrapolation.py)."""
+        log_maps, logits = torch.cat(maps, 1), torch.cat(gates, 1)[..., 0]
+        fits = [pair_homography(keypoints[b], log_maps[b], logits[b], plane.size[0]) for b in range(len(log_maps))]
+        mixed = []
+        for i, (log_map, gate) in enumerate(zip(maps, gates)):
+            prior = torch.stack([homography_log_prior(keypoints[b, i * chunk : i * chunk + log_map.shape[1]], fits[b],
+                                                      plane.size, self.config.extrapolation_sigma,
+                                                      self.config.extrapolation_floor) for b in range(len(fits))])
+            mixed.append(torch.logaddexp(F.logsigmoid(gate) + log_map, F.logsigmoid(-gate) + prior))
+        return mixed
 
     def mixture_log_uniform(self, plane: MapPlane, device) -> torch.Tensor | float:
         """The uniform map an evidence mixture mixes in, flattened log-probabilities over the plane: the

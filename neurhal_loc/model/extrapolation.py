@@ -1,0 +1,78 @@
+"""A pair's trusted correspondences carried to every keypoint: the evidence gate's prior (not in the paper).
+
+The evidence gate (neurhal.py, ``evidence_calibration = "mixture"``) mixes each keypoint's map with the
+uniform map by how far the trunk's evidence trusts its peak, so a keypoint out of the query's view got
+the uniform map and the maps outpainted nothing. With ``extrapolation = "homography"`` the uniform part
+is replaced by a prior fitted to the pair: a homography (MAGSAC, OpenCV) from the trusted keypoints
+(gate above 1/2) to their maps' peaks carries every keypoint to where the pair's dominant motion puts
+it, and the prior is a Gaussian of ``sigma`` cells there, mixed with a share ``floor`` of the uniform
+map so that a wrong fit costs at most ln(1 / floor) nats above uniform per keypoint. A homography is
+exact for a rotating camera and for a plane, and only roughly right for a translating camera in a deep
+room: the Gaussian's width absorbs that. A pair with too few consistent trusted peaks, or a keypoint
+the homography sends off the plane or to infinity, keeps the uniform map.
+
+The fit sees only the maps and the gate, never the reference depth or poses, so the prior adds no
+information the pose estimator lacks; it states where the maps' own trusted peaks put the rest.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import torch
+
+from .plane import cell_xy
+
+# MAGSAC's inlier threshold, in plane cells (a peak within it agrees with the fit)
+FIT_THRESHOLD_CELLS = 1.5
+# below this many agreeing trusted peaks a pair's fit is not believed
+MIN_FIT_INLIERS = 8
+
+
+def fit_homography(source_xy: np.ndarray, target_cells: np.ndarray) -> np.ndarray | None:
+    """The homography (3, 3) from source points (n, 2) to plane cells (n, 2), robust to outliers, or None
+    when fewer than MIN_FIT_INLIERS points agree with any fit."""
+    if len(source_xy) < MIN_FIT_INLIERS:
+        return None
+    H, inliers = cv2.findHomography(source_xy.astype(np.float64), target_cells.astype(np.float64), cv2.USAC_MAGSAC,
+                                    FIT_THRESHOLD_CELLS)
+    if H is None or inliers is None or int(inliers.sum()) < MIN_FIT_INLIERS:
+        return None
+    return H
+
+
+def pair_homography(keypoints: torch.Tensor, log_maps: torch.Tensor, gates: torch.Tensor, plane_width: int) -> np.ndarray | None:
+    """The homography of one pair from its trusted keypoints to their maps' peaks: ``keypoints`` (N, 2)
+    source pixels, ``log_maps`` (N, cells) the maps before the gate's mixture, ``gates`` (N,) its logits."""
+    trusted = (gates > 0).cpu().numpy()
+    if trusted.sum() < MIN_FIT_INLIERS:
+        return None
+    peak_cells = cell_xy(log_maps[trusted].argmax(-1).cpu(), plane_width)
+    return fit_homography(keypoints[trusted].cpu().double().numpy(), peak_cells.double().numpy())
+
+
+def homography_log_prior(keypoints: torch.Tensor, H: np.ndarray | None, plane_size: tuple[int, int], sigma: float,
+                         floor: float) -> torch.Tensor:
+    """The prior's log-probabilities (N, cells) over the plane (``plane_size`` = (W, H) cells) for keypoints
+    (N, 2) source pixels: (1 - floor) of a Gaussian of ``sigma`` cells at H(x), normalised over the plane,
+    plus floor of the uniform map; the uniform map where H is None or sends the keypoint off the plane."""
+    W, Hp = plane_size
+    log_uniform = -math.log(W * Hp)
+    n = keypoints.shape[0]
+    if H is None:
+        return torch.full((n, W * Hp), log_uniform, device=keypoints.device)
+    homogeneous = torch.cat([keypoints.double(), torch.ones(n, 1, dtype=torch.float64, device=keypoints.device)], 1)
+    projected = homogeneous @ torch.from_numpy(H).to(keypoints.device).T
+    w = projected[:, 2:]
+    centre = (projected[:, :2] / w).float()
+    on_plane = ((w[:, 0] > 1e-9) & (centre[:, 0] >= 0) & (centre[:, 0] <= W - 1) & (centre[:, 1] >= 0)
+                & (centre[:, 1] <= Hp - 1))
+    centre = torch.where(on_plane[:, None], centre, torch.zeros_like(centre))
+    xs = torch.arange(W, device=keypoints.device, dtype=torch.float32)
+    ys = torch.arange(Hp, device=keypoints.device, dtype=torch.float32)
+    d2 = (ys.view(1, Hp, 1) - centre[:, 1].view(n, 1, 1)) ** 2 + (xs.view(1, 1, W) - centre[:, 0].view(n, 1, 1)) ** 2
+    gaussian = torch.log_softmax((-0.5 / sigma**2) * d2.view(n, -1), -1)
+    prior = torch.logaddexp(gaussian + math.log1p(-floor), torch.tensor(math.log(floor) + log_uniform))
+    return torch.where(on_plane[:, None], prior, torch.tensor(log_uniform, device=keypoints.device))
