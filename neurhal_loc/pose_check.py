@@ -5,7 +5,10 @@ disagree with their own images; every score and threshold measured on them is sk
 For a pair (query, reference), the reference's matched keypoints with valid depth are warped into
 the query with the ground-truth depth and poses; a match agrees when it lands within ``tolerance``
 pixels of the warp. A pair is *inconsistent* when enough matches exist and too few agree,
-*untestable* when the matcher finds too few, *consistent* otherwise.
+*untestable* when the matcher finds too few, *consistent* otherwise. With a second matcher, a pair the
+first leaves untestable is asked again: matchers fail on different pairs (on the HoloLens walk's 2-10%
+overlap pairs XFeat left 7 of 10 untestable, DISK + LightGlue 3 of them), and the report says whose
+verdict each line is.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from .stores.atomic import write_text_atomic
 logger = logging.getLogger(__name__)
 
 CONSISTENT, INCONSISTENT, UNTESTABLE = "consistent", "inconsistent", "untestable"
+NO_SECOND_MATCHER = "none"
 
 
 @dataclass(frozen=True)
@@ -41,6 +45,8 @@ class PoseCheckOptions:
     min_matches: int = setting(20, "Fewer matches with depth: the pair is untestable.", low=1)
     min_agreeing_share: float = setting(0.2, "Below this share of agreeing matches the pair is inconsistent.",
                                         flag="--min-share", low=0.0, high=1.0)
+    second_matcher: str = setting(NO_SECOND_MATCHER, "Local matcher asked about the pairs the first leaves untestable "
+                                  f"({NO_SECOND_MATCHER!r}: none).", choices=(NO_SECOND_MATCHER, *LOCAL_MATCHERS))
 
 
 @dataclass(frozen=True)
@@ -50,6 +56,7 @@ class PairCheck:
     matches: int  # matches whose reference keypoint has valid depth
     agreeing: int
     verdict: str
+    matcher: str  # whose matches these are
 
     @property
     def share(self) -> float:
@@ -89,26 +96,45 @@ class PoseChecker:
     """Checks pairs of one query set against one reference set; features are extracted once per frame."""
 
     def __init__(self, queries: Dataset, references: Dataset, options: PoseCheckOptions = PoseCheckOptions()):
-        from .matchers import MatcherSpec
-        from .matchers.worker import LocalMatchWorker
-
         for ds in {id(queries): queries, id(references): references}.values():
             if any(not f.has_pose for f in ds.frames):
                 raise DatasetError(ds.root, "checking poses needs a pose for every frame")
         self.queries, self.references, self.options = queries, references, options
+        from .matchers import MatcherSpec
+
+        for name in {options.matcher, options.second_matcher} - {NO_SECOND_MATCHER}:
+            MatcherSpec(name).check_installed()  # both, before any pair: a missing extra is one clear error
         # match's worker: its matcher and per-image feature cache, at the images' own resolution
-        self.worker = LocalMatchWorker(references, queries, MatcherSpec(options.matcher, options.max_keypoints), None)
+        self.worker = self._worker(options.matcher)
+        self.second_worker = None  # built when a pair first needs the second matcher
+
+    def _worker(self, matcher: str):
+        from .matchers import MatcherSpec
+        from .matchers.worker import LocalMatchWorker
+
+        return LocalMatchWorker(self.references, self.queries, MatcherSpec(matcher, self.options.max_keypoints), None)
 
     def check(self, query_name: str, reference_name: str) -> PairCheck:
-        query, reference = self.queries[query_name], self.references[reference_name]
+        reference = self.references[reference_name]
         if not reference.has_depth:
             raise DatasetError(reference.color_path, "reference has no depth to warp with")
-        (fq, _), (fr, _) = self.worker.describe(query_name, query), self.worker.describe(reference_name, reference)
-        matches0, _ = self.worker.matcher.match(fr, fq)  # reference -> query: the reference has the depth
+        first = self._check_with(self.worker, query_name, reference_name)
+        second = self.options.second_matcher
+        if first.verdict != UNTESTABLE or second in (NO_SECOND_MATCHER, self.options.matcher):
+            return first
+        if self.second_worker is None:
+            self.second_worker = self._worker(second)
+        again = self._check_with(self.second_worker, query_name, reference_name)
+        return again if again.verdict != UNTESTABLE else first
+
+    def _check_with(self, worker, query_name: str, reference_name: str) -> PairCheck:
+        query, reference = self.queries[query_name], self.references[reference_name]
+        (fq, _), (fr, _) = worker.describe(query_name, query), worker.describe(reference_name, reference)
+        matches0, _ = worker.matcher.match(fr, fq)  # reference -> query: the reference has the depth
         m = matches0 >= 0
         n, agree = agreeing_matches(query, reference, fr.keypoints[m].astype(np.float64),
                                     fq.keypoints[matches0[m]].astype(np.float64), self.options.tolerance_px)
-        return PairCheck(query_name, reference_name, n, agree, verdict(n, agree, self.options))
+        return PairCheck(query_name, reference_name, n, agree, verdict(n, agree, self.options), worker.spec.name)
 
 
 @dataclass
@@ -121,6 +147,9 @@ class PoseCheckSummary:
         skipped = f", {self.skipped} skipped" if self.skipped else ""
         out = [f"{len(self.checks)} pairs checked ({', '.join(f'{n} {v}' for v, n in sorted(counts.items()))}){skipped}; "
                f"report in {output}"]
+        deciders = Counter(c.matcher for c in self.checks)
+        if len(deciders) > 1:
+            out.append("verdicts by matcher: " + ", ".join(f"{n} {m}" for m, n in deciders.most_common()))
         if counts[INCONSISTENT]:
             out.append(f"exclude the inconsistent ones with: pairs overlap ... --exclude {output}")
         return out
@@ -142,18 +171,18 @@ def check_poses(references: Dataset, queries: Dataset, pairs: Iterable[Pair], ou
     return summary
 
 
-HEADER = "# query reference matches agreeing share verdict\n"
+HEADER = "# query reference matches agreeing share verdict matcher\n"
 
 
 def write_checks(path: Path, checks: Sequence[PairCheck]) -> Path:
     """One line per pair; written beside and renamed, so a kill never leaves half a report."""
     return write_text_atomic(path, HEADER + "".join(f"{c.query} {c.reference} {c.matches} {c.agreeing} {c.share:.3f} "
-                                                   f"{c.verdict}\n" for c in checks))
+                                                   f"{c.verdict} {c.matcher}\n" for c in checks))
 
 
 def read_flagged(path: str | Path) -> set[Pair]:
-    """The pairs to exclude from a file: a check-poses report (its inconsistent pairs) or a plain pairs
-    file (every pair in it)."""
+    """The pairs to exclude from a file: a check-poses report (its inconsistent pairs; reports written before
+    the matcher column have 6 columns) or a plain pairs file (every pair in it)."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(path, "missing file of pairs to exclude")
@@ -162,8 +191,8 @@ def read_flagged(path: str | Path) -> set[Pair]:
         parts = line.split()
         if not parts or parts[0].startswith("#"):
             continue
-        if len(parts) == 2 or (len(parts) == 6 and parts[5] == INCONSISTENT):
+        if len(parts) == 2 or (len(parts) in (6, 7) and parts[5] == INCONSISTENT):
             flagged.add((parts[0], parts[1]))
-        elif len(parts) != 6:
+        elif len(parts) not in (6, 7):
             raise DatasetError(path, f"line {lineno} is neither 'query reference' nor a check-poses line: {line!r}")
     return flagged
