@@ -423,19 +423,23 @@ def test_the_homography_fit_finds_the_dominant_motion_and_refuses_too_few_agreei
 def test_the_homography_prior_is_a_distribution_peaked_where_the_fit_sends_each_keypoint():
     """Each keypoint's prior sums to 1 over the plane, peaks at the cell nearest H(x), keeps the floor's
     share of the uniform map far from it; a keypoint sent off the plane, or a pair without a fit, gets
-    the uniform map."""
-    W, Hp = 40, 30
+    the uniform map; with outside_only so does a keypoint sent into the query image."""
+    plane = MapPlane((160, 128), 8, (10, 7))  # 20 x 16 image cells on a 40 x 30 plane
+    W, Hp = plane.size
     H = np.array([[0.1, 0.0, 2.0], [0.0, 0.1, 3.0], [0.0, 0.0, 1.0]])  # pixels / 10, shifted by (2, 3) cells
-    keypoints = torch.tensor([[100.0, 50.0], [231.0, 140.0], [900.0, 50.0]])
-    prior = homography_log_prior(keypoints, H, (W, Hp), sigma=2.0, floor=0.1)
-    assert prior.shape == (3, W * Hp)
-    torch.testing.assert_close(prior.logsumexp(-1), torch.zeros(3))
+    keypoints = torch.tensor([[100.0, 50.0], [231.0, 140.0], [900.0, 50.0], [10.0, 0.0]])
+    prior = homography_log_prior(keypoints, H, plane, sigma=2.0, floor=0.1)
+    assert prior.shape == (4, W * Hp)
+    torch.testing.assert_close(prior.logsumexp(-1), torch.zeros(4))
     peaks = prior.argmax(-1)
-    assert peaks[0] == 8 * W + 12 and peaks[1] == 17 * W + 25  # (12, 8) and (25.1, 17) rounded
+    assert peaks[0] == 8 * W + 12 and peaks[1] == 17 * W + 25 and peaks[3] == 3 * W + 3  # (25.1, 17) rounded
     assert float(prior[0, 29 * W + 39]) == pytest.approx(math.log(0.1 / (W * Hp)), abs=1e-4)
-    torch.testing.assert_close(prior[2], torch.full((W * Hp,), -math.log(W * Hp)))  # x = 92 cells: off the plane
-    torch.testing.assert_close(homography_log_prior(keypoints, None, (W, Hp), 2.0, 0.1),
-                               torch.full((3, W * Hp), -math.log(W * Hp)))
+    uniform = torch.full((W * Hp,), -math.log(W * Hp))
+    torch.testing.assert_close(prior[2], uniform)  # x = 92 cells: off the plane
+    torch.testing.assert_close(homography_log_prior(keypoints, None, plane, 2.0, 0.1), uniform.expand(4, -1))
+    outside = homography_log_prior(keypoints, H, plane, 2.0, 0.1, outside_only=True)
+    torch.testing.assert_close(outside[:3], uniform.expand(3, -1))  # (12, 8) and (25.1, 17) lie in the image
+    torch.testing.assert_close(outside[3], prior[3])
 
 
 def test_extrapolation_mixes_each_map_with_the_prior_fitted_to_its_pairs_trusted_peaks(small_scene_dir):
@@ -455,7 +459,7 @@ def test_extrapolation_mixes_each_map_with_the_prior_fitted_to_its_pairs_trusted
         plain = torch.log((uniform_mixture.flatten(2).exp() - (1 - v) / cells) / v)  # the map before the mixture
         fit = pair_homography(args[2][0], plain[0], logits[0], plane.size[0])
         assert fit is not None
-        prior = homography_log_prior(args[2][0], fit, plane.size, 3.0, 0.1)
+        prior = homography_log_prior(args[2][0], fit, plane, 3.0, 0.1)
         expected = torch.log(v * plain.exp() + (1 - v) * prior.exp())
         torch.testing.assert_close(maps.flatten(2), expected, atol=1e-4, rtol=1e-4)
         torch.testing.assert_close(maps.exp().flatten(2).sum(-1), torch.ones(logits.shape))

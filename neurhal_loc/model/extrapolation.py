@@ -13,6 +13,13 @@ the homography sends off the plane or to infinity, keeps the uniform map.
 
 The fit sees only the maps and the gate, never the reference depth or poses, so the prior adds no
 information the pose estimator lacks; it states where the maps' own trusted peaks put the rest.
+
+Measured on the shipped weights (model card, "Stage 6 with the extrapolation prior"): on the HoloLens
+validation half it takes the outpainted keypoints' mean NRE from 8.79 to 6.66 (uniform 8.96) at sigma 3,
+and NRE's poses from 85.7 / 75.8% to 79.1 / 49.5% right at (1.5 m, 20 deg) / (0.25 m, 5 deg): the many
+prior terms pull the pose towards one that explains a homography, which a translating camera in a deep
+room is not. Wider priors (sigma 8, 12) and priors for the outpainted keypoints alone hurt less, never
+nothing. Off by default; kept so that the card's figures can be made again.
 """
 
 from __future__ import annotations
@@ -23,7 +30,7 @@ import cv2
 import numpy as np
 import torch
 
-from .plane import cell_xy
+from .plane import MapPlane, cell_xy
 
 # MAGSAC's inlier threshold, in plane cells (a peak within it agrees with the fit)
 FIT_THRESHOLD_CELLS = 1.5
@@ -53,12 +60,13 @@ def pair_homography(keypoints: torch.Tensor, log_maps: torch.Tensor, gates: torc
     return fit_homography(keypoints[trusted].cpu().double().numpy(), peak_cells.double().numpy())
 
 
-def homography_log_prior(keypoints: torch.Tensor, H: np.ndarray | None, plane_size: tuple[int, int], sigma: float,
-                         floor: float) -> torch.Tensor:
-    """The prior's log-probabilities (N, cells) over the plane (``plane_size`` = (W, H) cells) for keypoints
-    (N, 2) source pixels: (1 - floor) of a Gaussian of ``sigma`` cells at H(x), normalised over the plane,
-    plus floor of the uniform map; the uniform map where H is None or sends the keypoint off the plane."""
-    W, Hp = plane_size
+def homography_log_prior(keypoints: torch.Tensor, H: np.ndarray | None, plane: MapPlane, sigma: float,
+                         floor: float, outside_only: bool = False) -> torch.Tensor:
+    """The prior's log-probabilities (N, cells) over ``plane`` for keypoints (N, 2) source pixels: (1 - floor)
+    of a Gaussian of ``sigma`` cells at H(x), normalised over the plane, plus floor of the uniform map; the
+    uniform map where H is None or sends the keypoint off the plane, and with ``outside_only`` where it
+    sends it into the query image (only the keypoints the fit outpaints get a prior)."""
+    W, Hp = plane.size
     log_uniform = -math.log(W * Hp)
     n = keypoints.shape[0]
     if H is None:
@@ -69,6 +77,10 @@ def homography_log_prior(keypoints: torch.Tensor, H: np.ndarray | None, plane_si
     centre = (projected[:, :2] / w).float()
     on_plane = ((w[:, 0] > 1e-9) & (centre[:, 0] >= 0) & (centre[:, 0] <= W - 1) & (centre[:, 1] >= 0)
                 & (centre[:, 1] <= Hp - 1))
+    if outside_only:
+        (px, py), (fw, fh) = plane.pad, plane.feature_size
+        in_image = (centre[:, 0] > px - 0.5) & (centre[:, 0] < px + fw - 0.5) & (centre[:, 1] > py - 0.5) & (centre[:, 1] < py + fh - 0.5)
+        on_plane = on_plane & ~in_image
     centre = torch.where(on_plane[:, None], centre, torch.zeros_like(centre))
     xs = torch.arange(W, device=keypoints.device, dtype=torch.float32)
     ys = torch.arange(Hp, device=keypoints.device, dtype=torch.float32)

@@ -52,7 +52,7 @@ EVIDENCE_MIXTURES = ("mixture", "off-image-mixture")  # those whose gate is a vi
 # NeurHalConfig.evidence_features -> the evidence gate's inputs: match_evidence's 5 columns, with "region"
 # also region_evidence's 4
 EVIDENCE_FEATURES = {"keypoint": 5, "region": 9}
-EXTRAPOLATIONS = ("none", "homography")  # NeurHalConfig.extrapolation
+EXTRAPOLATIONS = ("none", "homography", "homography-outside")  # NeurHalConfig.extrapolation
 
 
 @dataclass(frozen=True)
@@ -95,7 +95,10 @@ class NeurHalConfig:
     evidence_features: str = "keypoint"
     # "mixture" only: "homography" replaces the uniform part of the gate's mixture by a prior fitted to the
     # pair (model/extrapolation.py): a Gaussian of extrapolation_sigma cells where the homography from the
-    # trusted keypoints to their peaks carries each keypoint, plus extrapolation_floor of the uniform map
+    # trusted keypoints to their peaks carries each keypoint, plus extrapolation_floor of the uniform map;
+    # "homography-outside" only for the keypoints it carries out of the query image. Both outpaint (HoloLens
+    # validation half: outpainted NRE 8.79 -> 6.66 of uniform 8.96) and both cost NRE poses (85.7 / 75.8% ->
+    # 79.1 / 49.5% and 80.2 / 58.2%): off by default (model card, "Stage 6 with the extrapolation prior")
     extrapolation: str = "none"
     extrapolation_sigma: float = 3.0
     extrapolation_floor: float = 0.1
@@ -317,8 +320,9 @@ class NeurHal(nn.Module):
         mixed = []
         for i, (log_map, gate) in enumerate(zip(maps, gates)):
             prior = torch.stack([homography_log_prior(keypoints[b, i * chunk : i * chunk + log_map.shape[1]], fits[b],
-                                                      plane.size, self.config.extrapolation_sigma,
-                                                      self.config.extrapolation_floor) for b in range(len(fits))])
+                                                      plane, self.config.extrapolation_sigma, self.config.extrapolation_floor,
+                                                      self.config.extrapolation == "homography-outside")
+                                 for b in range(len(fits))])
             mixed.append(torch.logaddexp(F.logsigmoid(gate) + log_map, F.logsigmoid(-gate) + prior))
         return mixed
 
