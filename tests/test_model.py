@@ -10,7 +10,8 @@ import torch.nn.functional as F
 
 from neurhal_loc.data import load_dataset
 from neurhal_loc.model.attention import GatedAttentionLayer, gated_attention
-from neurhal_loc.model.extrapolation import fit_homography, homography_log_prior, pair_homography
+from neurhal_loc.model.extrapolation import (epipolar_log_prior, fit_fundamental, fit_homography, homography_log_prior,
+                                             pair_homography, trusted_peaks)
 from neurhal_loc.model.loss import nre_loss, read_log_maps, visibility_targets
 from neurhal_loc.model.neurhal import NeurHal, NeurHalConfig, match_evidence, parameter_counts, region_evidence, unit_cosine
 from neurhal_loc.model.plane import MapPlane
@@ -442,12 +443,13 @@ def test_the_homography_prior_is_a_distribution_peaked_where_the_fit_sends_each_
     torch.testing.assert_close(outside[3], prior[3])
 
 
-def test_extrapolation_mixes_each_map_with_the_prior_fitted_to_its_pairs_trusted_peaks(small_scene_dir):
-    """extrapolation = "homography": each map is v * the map + (1 - v) * the homography prior instead of
-    (1 - v) * uniform, v the evidence gate's, the prior fitted to the peaks of the keypoints it trusts;
-    keypoint chunks see the whole pair's fit; the maps stay distributions."""
+@pytest.mark.parametrize("kind", ["homography", "epipolar"])
+def test_extrapolation_mixes_each_map_with_the_prior_fitted_to_its_pairs_trusted_peaks(small_scene_dir, kind):
+    """extrapolation: each map is v * the map + (1 - v) * the prior instead of (1 - v) * uniform, v the
+    evidence gate's, the prior fitted to the peaks of the keypoints it trusts; keypoint chunks see the
+    whole pair's fit; the maps stay distributions."""
     _, mixed, args = _with_and_without(small_scene_dir, "evidence_calibration", EVIDENCE_GATE, "mixture")
-    extrapolated = NeurHal(dataclasses.replace(mixed.config, extrapolation="homography")).eval()
+    extrapolated = NeurHal(dataclasses.replace(mixed.config, extrapolation=kind, extrapolation_along_sigma=5.0)).eval()
     extrapolated.load_state_dict(mixed.state_dict())
     plane = mixed.plane((96, 72))
     with torch.no_grad():
@@ -459,7 +461,13 @@ def test_extrapolation_mixes_each_map_with_the_prior_fitted_to_its_pairs_trusted
         plain = torch.log((uniform_mixture.flatten(2).exp() - (1 - v) / cells) / v)  # the map before the mixture
         fit = pair_homography(args[2][0], plain[0], logits[0], plane.size[0])
         assert fit is not None
-        prior = homography_log_prior(args[2][0], fit, plane, 3.0, 0.1)
+        if kind == "epipolar":
+            fundamental = fit_fundamental(*trusted_peaks(args[2][0], plain[0], logits[0], plane.size[0]))
+            assert fundamental is not None
+            prior = epipolar_log_prior(args[2][0], fundamental, fit, plane, 3.0, 5.0, 0.1)
+        else:
+            prior = homography_log_prior(args[2][0], fit, plane, 3.0, 0.1)
+        assert float((prior.exp() - 1 / cells).abs().max()) > 1e-3  # a prior, not the uniform map
         expected = torch.log(v * plain.exp() + (1 - v) * prior.exp())
         torch.testing.assert_close(maps.flatten(2), expected, atol=1e-4, rtol=1e-4)
         torch.testing.assert_close(maps.exp().flatten(2).sum(-1), torch.ones(logits.shape))
@@ -473,3 +481,43 @@ def test_extrapolation_needs_the_evidence_mixture_and_a_sane_prior():
         NeurHal(NeurHalConfig(**base, evidence_calibration="mixture", extrapolation="affine"))
     with pytest.raises(ValueError, match="extrapolation_floor in"):
         NeurHal(NeurHalConfig(**base, evidence_calibration="mixture", extrapolation="homography", extrapolation_floor=0.0))
+
+
+def _two_views(n: int, seed: int):
+    """n points seen by a source camera (pixels, 384x288) and a target camera turned 10 deg and moved 0.5 m
+    (cells of the 8 px plane with 24 x 18 cells of padding): what a pair with depth shows."""
+    rng = np.random.default_rng(seed)
+    points = np.c_[rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(2, 6, n)]
+    K = np.array([[300.0, 0, 192], [0, 300.0, 144], [0, 0, 1]])
+    a = np.radians(10)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    target = points @ R.T + np.array([0.5, 0.1, 0.2])
+    plane = MapPlane((384, 288), 8, (24, 18))
+    project = lambda X: (X @ K.T)[:, :2] / X[:, 2:]  # noqa: E731
+    return project(points), plane.pixel_to_cell(project(target)), plane
+
+
+def test_the_epipolar_prior_holds_each_keypoints_correspondent_at_any_depth():
+    """A fundamental matrix fitted to 80 correspondences (20 more are outliers) puts each new keypoint's
+    prior on a line through its true correspondent, whatever its depth; the homography's point says
+    where along the line; without a fit the prior is uniform."""
+    source, target, plane = _two_views(140, 0)
+    rng = np.random.default_rng(1)
+    noisy = target[:100].copy()
+    noisy[80:] = rng.uniform(0, 90, (20, 2))
+    F = fit_fundamental(source[:100], noisy)
+    assert F is not None
+    new = torch.from_numpy(source[100:]).float()
+    prior = epipolar_log_prior(new, F, None, plane, sigma=1.0, along_sigma=0.0, floor=0.1)
+    W, Hp = plane.size
+    torch.testing.assert_close(prior.logsumexp(-1), torch.zeros(40))
+    truth = torch.from_numpy(target[100:]).float()
+    on_plane = torch.from_numpy(plane.contains(target[100:]))
+    assert int(on_plane.sum()) >= 20
+    at_truth = read_log_maps(prior.view(1, 40, Hp, W), truth[None])[0]
+    uniform = -math.log(W * Hp)
+    assert bool((at_truth[on_plane] > uniform + 2.5).all()), at_truth[on_plane]  # a line is ~1/60 of the plane
+    H = fit_homography(source[:100], noisy)
+    along = epipolar_log_prior(new, F, H, plane, sigma=1.0, along_sigma=6.0, floor=0.1)
+    assert float(read_log_maps(along.view(1, 40, Hp, W), truth[None])[0][on_plane].mean()) > float(at_truth[on_plane].mean())
+    torch.testing.assert_close(epipolar_log_prior(new, None, H, plane, 1.0, 6.0, 0.1), torch.full((40, W * Hp), uniform))

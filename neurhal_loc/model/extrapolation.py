@@ -50,14 +50,68 @@ def fit_homography(source_xy: np.ndarray, target_cells: np.ndarray) -> np.ndarra
     return H
 
 
-def pair_homography(keypoints: torch.Tensor, log_maps: torch.Tensor, gates: torch.Tensor, plane_width: int) -> np.ndarray | None:
-    """The homography of one pair from its trusted keypoints to their maps' peaks: ``keypoints`` (N, 2)
-    source pixels, ``log_maps`` (N, cells) the maps before the gate's mixture, ``gates`` (N,) its logits."""
-    trusted = (gates > 0).cpu().numpy()
-    if trusted.sum() < MIN_FIT_INLIERS:
-        return None
+def trusted_peaks(keypoints: torch.Tensor, log_maps: torch.Tensor, gates: torch.Tensor,
+                  plane_width: int) -> tuple[np.ndarray, np.ndarray]:
+    """One pair's trusted keypoints (n, 2) source pixels and their maps' peaks (n, 2) plane cells, float64:
+    ``keypoints`` (N, 2), ``log_maps`` (N, cells) the maps before the gate's mixture, ``gates`` (N,) its
+    logits (trusted: above 0, v above 1/2)."""
+    trusted = (gates > 0).cpu()
     peak_cells = cell_xy(log_maps[trusted].argmax(-1).cpu(), plane_width)
-    return fit_homography(keypoints[trusted].cpu().double().numpy(), peak_cells.double().numpy())
+    return keypoints[trusted].cpu().double().numpy(), peak_cells.double().numpy()
+
+
+def pair_homography(keypoints: torch.Tensor, log_maps: torch.Tensor, gates: torch.Tensor, plane_width: int) -> np.ndarray | None:
+    """The homography of one pair from its trusted keypoints to their maps' peaks (trusted_peaks)."""
+    return fit_homography(*trusted_peaks(keypoints, log_maps, gates, plane_width))
+
+
+def fit_fundamental(source_xy: np.ndarray, target_cells: np.ndarray) -> np.ndarray | None:
+    """The fundamental matrix (3, 3) with target_cells^T F source = 0, robust to outliers, or None when
+    fewer than MIN_FIT_INLIERS points agree with any fit."""
+    if len(source_xy) < MIN_FIT_INLIERS:
+        return None
+    F, inliers = cv2.findFundamentalMat(source_xy.astype(np.float64), target_cells.astype(np.float64), cv2.USAC_MAGSAC,
+                                        FIT_THRESHOLD_CELLS, 0.999)
+    if F is None or F.shape != (3, 3) or inliers is None or int(inliers.sum()) < MIN_FIT_INLIERS:
+        return None
+    return F
+
+
+def _plane_grid(plane: MapPlane, device) -> torch.Tensor:
+    """(cells, 2) float32 (x, y) of every plane cell, row-major."""
+    W, Hp = plane.size
+    return cell_xy(torch.arange(W * Hp, device=device), W)
+
+
+def epipolar_log_prior(keypoints: torch.Tensor, F: np.ndarray | None, H: np.ndarray | None, plane: MapPlane,
+                       sigma: float, along_sigma: float, floor: float) -> torch.Tensor:
+    """The epipolar prior's log-probabilities (N, cells) over ``plane`` for keypoints (N, 2) source pixels:
+    (1 - floor) of a band of ``sigma`` cells about the keypoint's epipolar line F x, times a Gaussian of
+    ``along_sigma`` cells about H(x) that says where along the line (none without H or with along_sigma 0),
+    normalised over the plane, plus floor of the uniform map; the uniform map without F or where the line
+    misses the plane. Unlike the homography's point, the line holds the truth for any depth: a pose that
+    agrees with the pair's epipolar geometry pays nothing for it."""
+    W, Hp = plane.size
+    n, log_uniform = keypoints.shape[0], -math.log(W * Hp)
+    uniform = torch.full((n, W * Hp), log_uniform, device=keypoints.device)
+    if F is None:
+        return uniform
+    homogeneous = torch.cat([keypoints.double(), torch.ones(n, 1, dtype=torch.float64, device=keypoints.device)], 1)
+    lines = homogeneous @ torch.from_numpy(F).to(keypoints.device).T  # (N, 3): a x + b y + c = 0
+    norm = lines[:, :2].norm(dim=1, keepdim=True)
+    grid = _plane_grid(plane, keypoints.device).double()
+    distance = (grid @ lines[:, :2].T + lines[:, 2]).T / norm.clamp_min(1e-12)  # (N, cells), signed
+    logits = (-0.5 / sigma**2) * distance.float() ** 2
+    if H is not None and along_sigma > 0:
+        carried = homogeneous @ torch.from_numpy(H).to(keypoints.device).T
+        w = carried[:, 2:]
+        centre = (carried[:, :2] / torch.where(w.abs() > 1e-9, w, torch.ones_like(w))).float()
+        near = (w[:, 0].abs() > 1e-9)[:, None]
+        logits = logits + torch.where(near, (-0.5 / along_sigma**2) * torch.cdist(centre, grid.float()) ** 2, 0.0)
+    band = torch.log_softmax(logits, -1)
+    prior = torch.logaddexp(band + math.log1p(-floor), torch.tensor(math.log(floor) + log_uniform))
+    crosses = (norm[:, 0] > 1e-12) & (distance.abs().min(-1).values <= 1.0)  # the line passes through the plane
+    return torch.where(crosses[:, None], prior, uniform)
 
 
 def homography_log_prior(keypoints: torch.Tensor, H: np.ndarray | None, plane: MapPlane, sigma: float,

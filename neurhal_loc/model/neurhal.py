@@ -42,7 +42,7 @@ import torch.nn.functional as F
 
 from .attention import GatedAttentionLayer, pooled_tokens
 from .backbone import build_trunk
-from .extrapolation import homography_log_prior, pair_homography
+from .extrapolation import epipolar_log_prior, fit_fundamental, fit_homography, homography_log_prior, trusted_peaks
 from .plane import MapPlane, cell_xy
 
 
@@ -52,7 +52,7 @@ EVIDENCE_MIXTURES = ("mixture", "off-image-mixture")  # those whose gate is a vi
 # NeurHalConfig.evidence_features -> the evidence gate's inputs: match_evidence's 5 columns, with "region"
 # also region_evidence's 4
 EVIDENCE_FEATURES = {"keypoint": 5, "region": 9}
-EXTRAPOLATIONS = ("none", "homography", "homography-outside")  # NeurHalConfig.extrapolation
+EXTRAPOLATIONS = ("none", "homography", "homography-outside", "epipolar")  # NeurHalConfig.extrapolation
 
 
 @dataclass(frozen=True)
@@ -102,6 +102,10 @@ class NeurHalConfig:
     extrapolation: str = "none"
     extrapolation_sigma: float = 3.0
     extrapolation_floor: float = 0.1
+    # "epipolar": a band of extrapolation_sigma cells about each keypoint's epipolar line (a fundamental
+    # matrix fitted as the homography is), times a Gaussian of this many cells about the homography's point
+    # (0: the whole line)
+    extrapolation_along_sigma: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -125,9 +129,9 @@ class NeurHalConfig:
             return f"extrapolation must be one of {', '.join(EXTRAPOLATIONS)}, got {self.extrapolation!r}"
         if self.extrapolation != "none" and self.evidence_calibration != "mixture":
             return "extrapolation replaces the uniform part of the evidence gate's mixture: it needs evidence_calibration = \"mixture\""
-        if not self.extrapolation_sigma > 0 or not 0 < self.extrapolation_floor < 1:
-            return (f"extrapolation_sigma must be positive and extrapolation_floor in (0, 1), got {self.extrapolation_sigma!r} "
-                    f"and {self.extrapolation_floor!r}")
+        if not self.extrapolation_sigma > 0 or not 0 < self.extrapolation_floor < 1 or self.extrapolation_along_sigma < 0:
+            return (f"extrapolation_sigma must be positive, extrapolation_floor in (0, 1) and extrapolation_along_sigma at "
+                    f"least 0, got {self.extrapolation_sigma!r}, {self.extrapolation_floor!r} and {self.extrapolation_along_sigma!r}")
         return None
 
     @classmethod
@@ -315,15 +319,23 @@ class NeurHal(nn.Module):
                              plane: MapPlane, chunk: int) -> list[torch.Tensor]:
         """The evidence mixture v * map + (1 - v) * prior per chunk of ``maps`` (B, n, cells) and ``gates``
         (B, n, 1), the prior fitted to each pair's trusted peaks (model/extrapolation.py)."""
+        c = self.config
         log_maps, logits = torch.cat(maps, 1), torch.cat(gates, 1)[..., 0]
-        fits = [pair_homography(keypoints[b], log_maps[b], logits[b], plane.size[0]) for b in range(len(log_maps))]
+        peaks = [trusted_peaks(keypoints[b], log_maps[b], logits[b], plane.size[0]) for b in range(len(log_maps))]
+        homographies = [fit_homography(*p) for p in peaks]
+        fundamentals = [fit_fundamental(*p) for p in peaks] if c.extrapolation == "epipolar" else None
+
+        def prior(b: int, kps: torch.Tensor) -> torch.Tensor:
+            if fundamentals is not None:
+                return epipolar_log_prior(kps, fundamentals[b], homographies[b], plane, c.extrapolation_sigma,
+                                          c.extrapolation_along_sigma, c.extrapolation_floor)
+            return homography_log_prior(kps, homographies[b], plane, c.extrapolation_sigma, c.extrapolation_floor,
+                                        c.extrapolation == "homography-outside")
+
         mixed = []
         for i, (log_map, gate) in enumerate(zip(maps, gates)):
-            prior = torch.stack([homography_log_prior(keypoints[b, i * chunk : i * chunk + log_map.shape[1]], fits[b],
-                                                      plane, self.config.extrapolation_sigma, self.config.extrapolation_floor,
-                                                      self.config.extrapolation == "homography-outside")
-                                 for b in range(len(fits))])
-            mixed.append(torch.logaddexp(F.logsigmoid(gate) + log_map, F.logsigmoid(-gate) + prior))
+            priors = torch.stack([prior(b, keypoints[b, i * chunk : i * chunk + log_map.shape[1]]) for b in range(len(peaks))])
+            mixed.append(torch.logaddexp(F.logsigmoid(gate) + log_map, F.logsigmoid(-gate) + priors))
         return mixed
 
     def mixture_log_uniform(self, plane: MapPlane, device) -> torch.Tensor | float:
