@@ -479,8 +479,9 @@ def test_extrapolation_needs_the_evidence_mixture_and_a_sane_prior():
         NeurHal(NeurHalConfig(**base, evidence_calibration="temperature", extrapolation="homography"))
     with pytest.raises(ValueError, match="extrapolation must be one of"):
         NeurHal(NeurHalConfig(**base, evidence_calibration="mixture", extrapolation="affine"))
-    with pytest.raises(ValueError, match="extrapolation_floor in"):
-        NeurHal(NeurHalConfig(**base, evidence_calibration="mixture", extrapolation="homography", extrapolation_floor=0.0))
+    for bad in ({"extrapolation_floor": 0.0}, {"extrapolation_trust": 1.0}, {"extrapolation_along_sigma": -1.0}):
+        with pytest.raises(ValueError, match="extrapolation_floor and extrapolation_trust in"):
+            NeurHal(NeurHalConfig(**base, evidence_calibration="mixture", extrapolation="epipolar", **bad))
 
 
 def _two_views(n: int, seed: int):

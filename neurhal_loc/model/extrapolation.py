@@ -50,12 +50,12 @@ def fit_homography(source_xy: np.ndarray, target_cells: np.ndarray) -> np.ndarra
     return H
 
 
-def trusted_peaks(keypoints: torch.Tensor, log_maps: torch.Tensor, gates: torch.Tensor,
-                  plane_width: int) -> tuple[np.ndarray, np.ndarray]:
+def trusted_peaks(keypoints: torch.Tensor, log_maps: torch.Tensor, gates: torch.Tensor, plane_width: int,
+                  trust: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """One pair's trusted keypoints (n, 2) source pixels and their maps' peaks (n, 2) plane cells, float64:
     ``keypoints`` (N, 2), ``log_maps`` (N, cells) the maps before the gate's mixture, ``gates`` (N,) its
-    logits (trusted: above 0, v above 1/2)."""
-    trusted = (gates > 0).cpu()
+    logits; trusted: the gate's v above ``trust``."""
+    trusted = (gates > math.log(trust / (1 - trust))).cpu()
     peak_cells = cell_xy(log_maps[trusted].argmax(-1).cpu(), plane_width)
     return keypoints[trusted].cpu().double().numpy(), peak_cells.double().numpy()
 

@@ -106,6 +106,9 @@ class NeurHalConfig:
     # matrix fitted as the homography is), times a Gaussian of this many cells about the homography's point
     # (0: the whole line)
     extrapolation_along_sigma: float = 0.0
+    # the fits see the peaks of the keypoints whose gate v is above this (on HoloLens pairs at 15-35% overlap
+    # 0.5 trusts peaks of which 20-30% are right, 0.8 ones of which 40-70% are)
+    extrapolation_trust: float = 0.5
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -129,9 +132,11 @@ class NeurHalConfig:
             return f"extrapolation must be one of {', '.join(EXTRAPOLATIONS)}, got {self.extrapolation!r}"
         if self.extrapolation != "none" and self.evidence_calibration != "mixture":
             return "extrapolation replaces the uniform part of the evidence gate's mixture: it needs evidence_calibration = \"mixture\""
-        if not self.extrapolation_sigma > 0 or not 0 < self.extrapolation_floor < 1 or self.extrapolation_along_sigma < 0:
-            return (f"extrapolation_sigma must be positive, extrapolation_floor in (0, 1) and extrapolation_along_sigma at "
-                    f"least 0, got {self.extrapolation_sigma!r}, {self.extrapolation_floor!r} and {self.extrapolation_along_sigma!r}")
+        if not self.extrapolation_sigma > 0 or not 0 < self.extrapolation_floor < 1 or self.extrapolation_along_sigma < 0 \
+                or not 0 < self.extrapolation_trust < 1:
+            return (f"extrapolation_sigma must be positive, extrapolation_floor and extrapolation_trust in (0, 1) and "
+                    f"extrapolation_along_sigma at least 0, got {self.extrapolation_sigma!r}, {self.extrapolation_floor!r}, "
+                    f"{self.extrapolation_trust!r} and {self.extrapolation_along_sigma!r}")
         return None
 
     @classmethod
@@ -321,7 +326,8 @@ class NeurHal(nn.Module):
         (B, n, 1), the prior fitted to each pair's trusted peaks (model/extrapolation.py)."""
         c = self.config
         log_maps, logits = torch.cat(maps, 1), torch.cat(gates, 1)[..., 0]
-        peaks = [trusted_peaks(keypoints[b], log_maps[b], logits[b], plane.size[0]) for b in range(len(log_maps))]
+        peaks = [trusted_peaks(keypoints[b], log_maps[b], logits[b], plane.size[0], c.extrapolation_trust)
+                 for b in range(len(log_maps))]
         homographies = [fit_homography(*p) for p in peaks]
         fundamentals = [fit_fundamental(*p) for p in peaks] if c.extrapolation == "epipolar" else None
 
