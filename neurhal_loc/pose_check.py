@@ -5,7 +5,10 @@ disagree with their own images; every score and threshold measured on them is sk
 For a pair (query, reference), the reference's matched keypoints with valid depth are warped into
 the query with the ground-truth depth and poses; a match agrees when it lands within ``tolerance``
 pixels of the warp. A pair is *inconsistent* when enough matches exist and too few agree,
-*untestable* when the matcher finds too few, *consistent* otherwise. With a second matcher, a pair the
+*untestable* when the matcher finds too few, *consistent* otherwise. Inconsistent needs the matches to
+be coherent too: most of them must fit one essential matrix, or the matcher found noise (on motion-blurred
+TUM pairs DISK + LightGlue returns 20-35 matches of which 18-47% fit one; where tracking drifted, 135-586
+matches of which 59-87% do), and such a pair is untestable. With a second matcher, a pair the
 first leaves untestable is asked again: matchers fail on different pairs (on the HoloLens walk's 2-10%
 overlap pairs XFeat left 7 of 10 untestable, DISK + LightGlue 3 of them), and the report says whose
 verdict each line is.
@@ -45,6 +48,9 @@ class PoseCheckOptions:
     min_matches: int = setting(20, "Fewer matches with depth: the pair is untestable.", low=1)
     min_agreeing_share: float = setting(0.2, "Below this share of agreeing matches the pair is inconsistent.",
                                         flag="--min-share", low=0.0, high=1.0)
+    min_coherent_share: float = setting(0.5, "A pair is inconsistent only when at least this share of its matches fit "
+                                        "one essential matrix (within 2 px): matches that fit no rigid motion are the "
+                                        "matcher's noise, and the pair is untestable.", low=0.0, high=1.0)
     second_matcher: str = setting(NO_SECOND_MATCHER, "Local matcher asked about the pairs the first leaves untestable "
                                   f"({NO_SECOND_MATCHER!r}: none).", choices=(NO_SECOND_MATCHER, *LOCAL_MATCHERS))
 
@@ -55,6 +61,7 @@ class PairCheck:
     reference: str
     matches: int  # matches whose reference keypoint has valid depth
     agreeing: int
+    coherent: float  # share of the matches that fit one essential matrix (nan: too few to fit)
     verdict: str
     matcher: str  # whose matches these are
 
@@ -86,10 +93,30 @@ def agreeing_matches(query: Frame, reference: Frame, ref_points: np.ndarray, que
     return int(ok.sum()), int(close.sum())
 
 
-def verdict(matches: int, agreeing: int, options: PoseCheckOptions) -> str:
+COHERENCE_PX = 2.0  # a match fits the essential matrix within this many query pixels
+MIN_ESSENTIAL_MATCHES = 8
+
+
+def coherent_share(query: Frame, reference: Frame, ref_points: np.ndarray, query_points: np.ndarray) -> float:
+    """The share of matches (pixels of each frame's own resolution) that fit one essential matrix (MAGSAC,
+    within COHERENCE_PX), whatever the poses say; nan with too few matches to fit one."""
+    import cv2
+
+    if len(ref_points) < MIN_ESSENTIAL_MATCHES:
+        return float("nan")
+    K_query = query.intrinsics()
+    normalised = [cv2.undistortPoints(p.reshape(-1, 1, 2), K, None).reshape(-1, 2)
+                  for p, K in ((ref_points, reference.intrinsics()), (query_points, K_query))]
+    E, inliers = cv2.findEssentialMat(*normalised, np.eye(3), cv2.USAC_MAGSAC, 0.999, COHERENCE_PX / K_query[0, 0])
+    return float(inliers.mean()) if E is not None and inliers is not None else 0.0
+
+
+def verdict(matches: int, agreeing: int, coherent: float, options: PoseCheckOptions) -> str:
     if matches < options.min_matches:
         return UNTESTABLE
-    return INCONSISTENT if agreeing < options.min_agreeing_share * matches else CONSISTENT
+    if agreeing >= options.min_agreeing_share * matches:
+        return CONSISTENT
+    return INCONSISTENT if coherent >= options.min_coherent_share else UNTESTABLE
 
 
 class PoseChecker:
@@ -132,9 +159,11 @@ class PoseChecker:
         (fq, _), (fr, _) = worker.describe(query_name, query), worker.describe(reference_name, reference)
         matches0, _ = worker.matcher.match(fr, fq)  # reference -> query: the reference has the depth
         m = matches0 >= 0
-        n, agree = agreeing_matches(query, reference, fr.keypoints[m].astype(np.float64),
-                                    fq.keypoints[matches0[m]].astype(np.float64), self.options.tolerance_px)
-        return PairCheck(query_name, reference_name, n, agree, verdict(n, agree, self.options), worker.spec.name)
+        ref_points, query_points = fr.keypoints[m].astype(np.float64), fq.keypoints[matches0[m]].astype(np.float64)
+        n, agree = agreeing_matches(query, reference, ref_points, query_points, self.options.tolerance_px)
+        coherent = coherent_share(query, reference, ref_points, query_points)
+        return PairCheck(query_name, reference_name, n, agree, coherent, verdict(n, agree, coherent, self.options),
+                         worker.spec.name)
 
 
 @dataclass
@@ -171,18 +200,21 @@ def check_poses(references: Dataset, queries: Dataset, pairs: Iterable[Pair], ou
     return summary
 
 
-HEADER = "# query reference matches agreeing share verdict matcher\n"
+HEADER = "# query reference matches agreeing share coherent verdict matcher\n"
 
 
 def write_checks(path: Path, checks: Sequence[PairCheck]) -> Path:
     """One line per pair; written beside and renamed, so a kill never leaves half a report."""
     return write_text_atomic(path, HEADER + "".join(f"{c.query} {c.reference} {c.matches} {c.agreeing} {c.share:.3f} "
-                                                   f"{c.verdict} {c.matcher}\n" for c in checks))
+                                                   f"{c.coherent:.3f} {c.verdict} {c.matcher}\n" for c in checks))
+
+
+REPORT_VERDICT_COLUMN = {6: 5, 8: 6}  # report columns -> the verdict's: before the coherence column, and since
 
 
 def read_flagged(path: str | Path) -> set[Pair]:
     """The pairs to exclude from a file: a check-poses report (its inconsistent pairs; reports written before
-    the matcher column have 6 columns) or a plain pairs file (every pair in it)."""
+    the coherence and matcher columns have 6 columns, the verdict last) or a plain pairs file (every pair in it)."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(path, "missing file of pairs to exclude")
@@ -191,8 +223,8 @@ def read_flagged(path: str | Path) -> set[Pair]:
         parts = line.split()
         if not parts or parts[0].startswith("#"):
             continue
-        if len(parts) == 2 or (len(parts) in (6, 7) and parts[5] == INCONSISTENT):
+        if len(parts) == 2 or (len(parts) in REPORT_VERDICT_COLUMN and parts[REPORT_VERDICT_COLUMN[len(parts)]] == INCONSISTENT):
             flagged.add((parts[0], parts[1]))
-        elif len(parts) not in (6, 7):
+        elif len(parts) not in REPORT_VERDICT_COLUMN:
             raise DatasetError(path, f"line {lineno} is neither 'query reference' nor a check-poses line: {line!r}")
     return flagged

@@ -34,6 +34,35 @@ def test_a_drifted_pose_is_flagged_and_the_true_one_passes(hololens_dir):
     bad = PoseChecker(drifted, ds, options).check(query.name, reference.name)
     assert good.verdict == CONSISTENT and good.share > 0.6 and good.matches >= 100, good
     assert bad.verdict == INCONSISTENT and bad.share < 0.2 and bad.matches == good.matches, bad
+    assert bad.coherent > 0.8  # the matches fit one rigid motion: the poses, not the matcher, are wrong
+
+
+class _Shuffled:
+    """A matcher that pairs each keypoint with another one's match: what a matcher lost on a blurred
+    pair returns (its matches fit no rigid motion)."""
+
+    def __init__(self, matcher):
+        self.matcher = matcher
+        self.extract = matcher.extract
+
+    def match(self, a, b):
+        matches0, scores0 = self.matcher.match(a, b)
+        found = np.flatnonzero(matches0 >= 0)
+        shuffled = matches0.copy()
+        shuffled[found] = matches0[np.random.default_rng(0).permutation(found)]
+        return shuffled, scores0
+
+
+def test_matches_that_fit_no_rigid_motion_leave_a_pair_untestable_not_inconsistent(hololens_dir):
+    """The same pair and matcher as above with the matches shuffled among themselves: as many matches, few
+    agree with the warp, and few fit one essential matrix, so the matcher, not the ground truth, is at fault."""
+    ds = load_dataset(hololens_dir)
+    checker = PoseChecker(ds, ds, PoseCheckOptions())
+    checker.worker.describe(ds.frames[40].name, ds.frames[40])  # builds the matcher
+    checker.worker.matcher = _Shuffled(checker.worker.matcher)
+    noise = checker.check(ds.frames[40].name, ds.frames[42].name)
+    assert noise.matches >= 100 and noise.share < 0.2 and noise.coherent < 0.3, noise
+    assert noise.verdict == UNTESTABLE
 
 
 def test_check_poses_report_feeds_pairs_overlap_exclude(hololens_dir, tmp_path):
@@ -45,7 +74,7 @@ def test_check_poses_report_feeds_pairs_overlap_exclude(hololens_dir, tmp_path):
     assert result.exit_code == 0, result.output
     assert "skipped images/missing.png" in result.output and "2 pairs checked (2 consistent)" in result.output
     lines = [line.split() for line in report.read_text().splitlines() if not line.startswith("#")]
-    assert [(q, r, v, m) for q, r, _, _, _, v, m in lines] == [(ds.names[10], ds.names[12], CONSISTENT, "xfeat"),
+    assert [(q, r, v, m) for q, r, _, _, _, _, v, m in lines] == [(ds.names[10], ds.names[12], CONSISTENT, "xfeat"),
                                                                (ds.names[70], ds.names[71], CONSISTENT, "xfeat")]
     assert read_flagged(report) == set()  # consistent pairs are never excluded
 
@@ -93,10 +122,14 @@ def test_a_second_matcher_decides_the_pairs_the_first_leaves_untestable(hololens
     assert near.verdict == CONSISTENT and near.matcher == "xfeat"
 
 
-def test_reports_before_the_matcher_column_still_exclude_their_inconsistent_pairs(tmp_path):
+def test_reports_old_and_new_exclude_their_inconsistent_pairs(tmp_path):
     old = tmp_path / "old.txt"
     old.write_text("# query reference matches agreeing share verdict\na b 50 2 0.040 inconsistent\nc d 50 45 0.900 consistent\n")
     assert read_flagged(old) == {("a", "b")}
+    new = tmp_path / "new.txt"
+    new.write_text("# query reference matches agreeing share coherent verdict matcher\n"
+                   "a b 50 2 0.040 0.900 inconsistent xfeat\nc d 50 2 0.040 0.100 untestable xfeat\n")
+    assert read_flagged(new) == {("a", "b")}
 
 
 def test_a_malformed_exclude_file_names_itself(tmp_path):
