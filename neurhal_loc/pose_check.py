@@ -6,9 +6,10 @@ For a pair (query, reference), the reference's matched keypoints with valid dept
 the query with the ground-truth depth and poses; a match agrees when it lands within ``tolerance``
 pixels of the warp. A pair is *inconsistent* when enough matches exist and too few agree,
 *untestable* when the matcher finds too few, *consistent* otherwise. Inconsistent needs the matches to
-be coherent too: most of them must fit one essential matrix, or the matcher found noise (on motion-blurred
-TUM pairs DISK + LightGlue returns 20-35 matches of which 18-47% fit one; where tracking drifted, 135-586
-matches of which 59-87% do), and such a pair is untestable. With a second matcher, a pair the
+be coherent too: most of them must fit one essential matrix, or the matcher found noise, and such a pair
+is untestable (on 12 motion-blurred TUM pairs DISK + LightGlue returned 20-35 matches, 0-3 of them on the
+warp and 18-44% on one essential matrix; on the pairs XFeat flags with hundreds of matches, 135-586 DISK
+matches of which 59-87% fit one). With a second matcher, a pair the
 first leaves untestable is asked again: matchers fail on different pairs (on the HoloLens walk's 2-10%
 overlap pairs XFeat left 7 of 10 untestable, DISK + LightGlue 3 of them), and the report says whose
 verdict each line is.
