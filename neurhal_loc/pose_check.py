@@ -9,10 +9,9 @@ pixels of the warp. A pair is *inconsistent* when enough matches exist and too f
 be coherent too: most of them must fit one essential matrix, or the matcher found noise, and such a pair
 is untestable (on 12 motion-blurred TUM pairs DISK + LightGlue returned 20-35 matches, 0-3 of them on the
 warp and 18-44% on one essential matrix; on the pairs XFeat flags with hundreds of matches, 135-586 DISK
-matches of which 59-87% fit one). With a second matcher, a pair the
-first leaves untestable is asked again: matchers fail on different pairs (on the HoloLens walk's 2-10%
-overlap pairs XFeat left 7 of 10 untestable, DISK + LightGlue 3 of them), and the report says whose
-verdict each line is.
+matches of which 59-87% fit one). With a second matcher, a pair the first leaves untestable is asked
+again: matchers fail on different pairs (on the HoloLens walk's 2-10% overlap pairs XFeat left 7 of 10
+untestable, DISK + LightGlue 3 of them), and the report says whose verdict each line is.
 """
 
 from __future__ import annotations
@@ -124,12 +123,12 @@ class PoseChecker:
     """Checks pairs of one query set against one reference set; features are extracted once per frame."""
 
     def __init__(self, queries: Dataset, references: Dataset, options: PoseCheckOptions = PoseCheckOptions()):
+        from .matchers import MatcherSpec
+
         for ds in {id(queries): queries, id(references): references}.values():
             if any(not f.has_pose for f in ds.frames):
                 raise DatasetError(ds.root, "checking poses needs a pose for every frame")
         self.queries, self.references, self.options = queries, references, options
-        from .matchers import MatcherSpec
-
         for name in {options.matcher, options.second_matcher} - {NO_SECOND_MATCHER}:
             MatcherSpec(name).check_installed()  # both, before any pair: a missing extra is one clear error
         # match's worker: its matcher and per-image feature cache, at the images' own resolution

@@ -11,7 +11,7 @@ import torch.nn.functional as F
 from neurhal_loc.data import load_dataset
 from neurhal_loc.model.attention import GatedAttentionLayer, gated_attention
 from neurhal_loc.model.extrapolation import (epipolar_log_prior, fit_fundamental, fit_homography, homography_log_prior,
-                                             pair_homography, trusted_peaks)
+                                             trusted_peaks)
 from neurhal_loc.model.loss import nre_loss, read_log_maps, visibility_targets
 from neurhal_loc.model.neurhal import NeurHal, NeurHalConfig, match_evidence, parameter_counts, region_evidence, unit_cosine
 from neurhal_loc.model.plane import MapPlane
@@ -459,7 +459,7 @@ def test_extrapolation_mixes_each_map_with_the_prior_fitted_to_its_pairs_trusted
         v = torch.sigmoid(logits)[..., None]
         cells = plane.cells
         plain = torch.log((uniform_mixture.flatten(2).exp() - (1 - v) / cells) / v)  # the map before the mixture
-        fit = pair_homography(args[2][0], plain[0], logits[0], plane.size[0])
+        fit = fit_homography(*trusted_peaks(args[2][0], plain[0], logits[0], plane.size[0]))
         assert fit is not None
         if kind == "epipolar":
             fundamental = fit_fundamental(*trusted_peaks(args[2][0], plain[0], logits[0], plane.size[0]))

@@ -4,22 +4,24 @@ The evidence gate (neurhal.py, ``evidence_calibration = "mixture"``) mixes each 
 uniform map by how far the trunk's evidence trusts its peak, so a keypoint out of the query's view got
 the uniform map and the maps outpainted nothing. With ``extrapolation = "homography"`` the uniform part
 is replaced by a prior fitted to the pair: a homography (MAGSAC, OpenCV) from the trusted keypoints
-(gate above 1/2) to their maps' peaks carries every keypoint to where the pair's dominant motion puts
-it, and the prior is a Gaussian of ``sigma`` cells there, mixed with a share ``floor`` of the uniform
+(gate above ``extrapolation_trust``) to their maps' peaks carries every keypoint to where the pair's
+dominant motion puts it, and the prior is a Gaussian of ``sigma`` cells there, mixed with a share ``floor`` of the uniform
 map so that a wrong fit costs at most ln(1 / floor) nats above uniform per keypoint. A homography is
 exact for a rotating camera and for a plane, and only roughly right for a translating camera in a deep
-room: the Gaussian's width absorbs that. A pair with too few consistent trusted peaks, or a keypoint
-the homography sends off the plane or to infinity, keeps the uniform map.
+room: the Gaussian's width absorbs that. ``"epipolar"`` puts the prior on the keypoint's epipolar line
+(a fitted fundamental matrix), right at any depth. A pair with too few consistent trusted peaks, or a
+keypoint sent off the plane or to infinity, keeps the uniform map.
 
 The fit sees only the maps and the gate, never the reference depth or poses, so the prior adds no
 information the pose estimator lacks; it states where the maps' own trusted peaks put the rest.
 
-Measured on the shipped weights (model card, "Stage 6 with the extrapolation prior"): on the HoloLens
+Measured on the shipped weights (model card, "Stage 6 with an extrapolation prior"): on the HoloLens
 validation half it takes the outpainted keypoints' mean NRE from 8.79 to 6.66 (uniform 8.96) at sigma 3,
 and NRE's poses from 85.7 / 75.8% to 79.1 / 49.5% right at (1.5 m, 20 deg) / (0.25 m, 5 deg): the many
 prior terms pull the pose towards one that explains a homography, which a translating camera in a deep
-room is not. Wider priors (sigma 8, 12) and priors for the outpainted keypoints alone hurt less, never
-nothing. Off by default; kept so that the card's figures can be made again.
+room is not. Wider priors (sigma 8, 12), priors for the outpainted keypoints alone and the epipolar band
+(whose fits from whole cells of the 1/8 plane are 1-9 cells off) hurt less, never nothing. Off by
+default; kept so that the card's figures can be made again.
 """
 
 from __future__ import annotations
@@ -60,11 +62,6 @@ def trusted_peaks(keypoints: torch.Tensor, log_maps: torch.Tensor, gates: torch.
     return keypoints[trusted].cpu().double().numpy(), peak_cells.double().numpy()
 
 
-def pair_homography(keypoints: torch.Tensor, log_maps: torch.Tensor, gates: torch.Tensor, plane_width: int) -> np.ndarray | None:
-    """The homography of one pair from its trusted keypoints to their maps' peaks (trusted_peaks)."""
-    return fit_homography(*trusted_peaks(keypoints, log_maps, gates, plane_width))
-
-
 def fit_fundamental(source_xy: np.ndarray, target_cells: np.ndarray) -> np.ndarray | None:
     """The fundamental matrix (3, 3) with target_cells^T F source = 0, robust to outliers, or None when
     fewer than MIN_FIT_INLIERS points agree with any fit."""
@@ -83,6 +80,11 @@ def _plane_grid(plane: MapPlane, device) -> torch.Tensor:
     return cell_xy(torch.arange(W * Hp, device=device), W)
 
 
+def _homogeneous(keypoints: torch.Tensor) -> torch.Tensor:
+    """(N, 3) float64 [x, y, 1] of keypoints (N, 2)."""
+    return torch.cat([keypoints.double(), torch.ones(len(keypoints), 1, dtype=torch.float64, device=keypoints.device)], 1)
+
+
 def epipolar_log_prior(keypoints: torch.Tensor, F: np.ndarray | None, H: np.ndarray | None, plane: MapPlane,
                        sigma: float, along_sigma: float, floor: float) -> torch.Tensor:
     """The epipolar prior's log-probabilities (N, cells) over ``plane`` for keypoints (N, 2) source pixels:
@@ -96,7 +98,7 @@ def epipolar_log_prior(keypoints: torch.Tensor, F: np.ndarray | None, H: np.ndar
     uniform = torch.full((n, W * Hp), log_uniform, device=keypoints.device)
     if F is None:
         return uniform
-    homogeneous = torch.cat([keypoints.double(), torch.ones(n, 1, dtype=torch.float64, device=keypoints.device)], 1)
+    homogeneous = _homogeneous(keypoints)
     lines = homogeneous @ torch.from_numpy(F).to(keypoints.device).T  # (N, 3): a x + b y + c = 0
     norm = lines[:, :2].norm(dim=1, keepdim=True)
     grid = _plane_grid(plane, keypoints.device).double()
@@ -125,8 +127,7 @@ def homography_log_prior(keypoints: torch.Tensor, H: np.ndarray | None, plane: M
     n = keypoints.shape[0]
     if H is None:
         return torch.full((n, W * Hp), log_uniform, device=keypoints.device)
-    homogeneous = torch.cat([keypoints.double(), torch.ones(n, 1, dtype=torch.float64, device=keypoints.device)], 1)
-    projected = homogeneous @ torch.from_numpy(H).to(keypoints.device).T
+    projected = _homogeneous(keypoints) @ torch.from_numpy(H).to(keypoints.device).T
     w = projected[:, 2:]
     centre = (projected[:, :2] / w).float()
     on_plane = ((w[:, 0] > 1e-9) & (centre[:, 0] >= 0) & (centre[:, 0] <= W - 1) & (centre[:, 1] >= 0)
@@ -136,9 +137,6 @@ def homography_log_prior(keypoints: torch.Tensor, H: np.ndarray | None, plane: M
         in_image = (centre[:, 0] > px - 0.5) & (centre[:, 0] < px + fw - 0.5) & (centre[:, 1] > py - 0.5) & (centre[:, 1] < py + fh - 0.5)
         on_plane = on_plane & ~in_image
     centre = torch.where(on_plane[:, None], centre, torch.zeros_like(centre))
-    xs = torch.arange(W, device=keypoints.device, dtype=torch.float32)
-    ys = torch.arange(Hp, device=keypoints.device, dtype=torch.float32)
-    d2 = (ys.view(1, Hp, 1) - centre[:, 1].view(n, 1, 1)) ** 2 + (xs.view(1, 1, W) - centre[:, 0].view(n, 1, 1)) ** 2
-    gaussian = torch.log_softmax((-0.5 / sigma**2) * d2.view(n, -1), -1)
+    gaussian = torch.log_softmax((-0.5 / sigma**2) * torch.cdist(centre, _plane_grid(plane, keypoints.device)) ** 2, -1)
     prior = torch.logaddexp(gaussian + math.log1p(-floor), torch.tensor(math.log(floor) + log_uniform))
     return torch.where(on_plane[:, None], prior, torch.tensor(log_uniform, device=keypoints.device))

@@ -98,7 +98,7 @@ class NeurHalConfig:
     # trusted keypoints to their peaks carries each keypoint, plus extrapolation_floor of the uniform map;
     # "homography-outside" only for the keypoints it carries out of the query image. Both outpaint (HoloLens
     # validation half: outpainted NRE 8.79 -> 6.66 of uniform 8.96) and both cost NRE poses (85.7 / 75.8% ->
-    # 79.1 / 49.5% and 80.2 / 58.2%): off by default (model card, "Stage 6 with the extrapolation prior")
+    # 79.1 / 49.5% and 80.2 / 58.2%): off by default (model card, "Stage 6 with an extrapolation prior")
     extrapolation: str = "none"
     extrapolation_sigma: float = 3.0
     extrapolation_floor: float = 0.1
@@ -107,7 +107,7 @@ class NeurHalConfig:
     # (0: the whole line)
     extrapolation_along_sigma: float = 0.0
     # the fits see the peaks of the keypoints whose gate v is above this (on HoloLens pairs at 15-35% overlap
-    # 0.5 trusts peaks of which 20-30% are right, 0.8 ones of which 40-70% are)
+    # 0.5 trusts peaks of which 20-30% are right, 0.8 ones of which 39-70% are)
     extrapolation_trust: float = 0.5
 
     def to_dict(self) -> dict:
