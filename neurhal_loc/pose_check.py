@@ -107,7 +107,10 @@ def coherent_share(query: Frame, reference: Frame, ref_points: np.ndarray, query
     K_query = query.intrinsics()
     normalised = [cv2.undistortPoints(p.reshape(-1, 1, 2), K, None).reshape(-1, 2)
                   for p, K in ((ref_points, reference.intrinsics()), (query_points, K_query))]
-    E, inliers = cv2.findEssentialMat(*normalised, np.eye(3), cv2.USAC_MAGSAC, 0.999, COHERENCE_PX / K_query[0, 0])
+    try:
+        E, inliers = cv2.findEssentialMat(*normalised, np.eye(3), cv2.USAC_MAGSAC, 0.999, COHERENCE_PX / K_query[0, 0])
+    except cv2.error:  # USAC asserts on some degenerate samples: no rigid motion found
+        return 0.0
     return float(inliers.mean()) if E is not None and inliers is not None else 0.0
 
 

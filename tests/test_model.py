@@ -421,6 +421,38 @@ def test_the_homography_fit_finds_the_dominant_motion_and_refuses_too_few_agreei
     assert fit_homography(np.r_[source[:7], source[60:80]], few) is None
 
 
+def test_trusted_peaks_are_the_trusted_keypoints_maps_argmax_or_their_mean_over_the_peaks_cells():
+    """Only keypoints whose gate v is above the trust threshold; a map whose mass is split between two
+    neighbouring cells peaks at one of them, and half-way between them with subcell."""
+    W, Hp = 10, 8
+    logits = torch.full((3, W * Hp), -30.0)
+    logits[0, 3 * W + 4] = logits[0, 3 * W + 5] = 0.0  # split between (4, 3) and (5, 3)
+    logits[1, 6 * W + 2] = 0.0
+    logits[2, 0] = 0.0
+    maps = torch.log_softmax(logits, -1)
+    keypoints = torch.tensor([[10.0, 20.0], [30.0, 40.0], [50.0, 60.0]])
+    gates = torch.tensor([3.0, 1.0, -1.0])  # v = 0.95, 0.73, 0.27
+    source, peaks = trusted_peaks(keypoints, maps, gates, W, trust=0.5)
+    assert source.tolist() == [[10.0, 20.0], [30.0, 40.0]] and peaks.tolist() == [[4.0, 3.0], [2.0, 6.0]]
+    _, refined = trusted_peaks(keypoints, maps, gates, W, trust=0.9, subcell=True)
+    np.testing.assert_allclose(refined, [[4.5, 3.0]], atol=1e-6)
+
+
+def test_a_fit_that_opencv_refuses_is_no_fit(monkeypatch):
+    """OpenCV's USAC raised "(-215) !model.empty()" on 3 of 91 real pairs: the pair keeps the uniform map
+    instead of failing (a fault injected where the real call raises)."""
+    import cv2
+
+    def refuse(*args, **kwargs):
+        raise cv2.error("(-215:Assertion failed) !model.empty() in function 'setModelParameters'")
+
+    source, target, _ = _two_views(60, 0)
+    assert fit_fundamental(source, target) is not None and fit_homography(source, target) is not None
+    monkeypatch.setattr(cv2, "findFundamentalMat", refuse)
+    monkeypatch.setattr(cv2, "findHomography", refuse)
+    assert fit_fundamental(source, target) is None and fit_homography(source, target) is None
+
+
 def test_the_homography_prior_is_a_distribution_peaked_where_the_fit_sends_each_keypoint():
     """Each keypoint's prior sums to 1 over the plane, peaks at the cell nearest H(x), keeps the floor's
     share of the uniform map far from it; a keypoint sent off the plane, or a pair without a fit, gets

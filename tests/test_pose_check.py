@@ -101,6 +101,22 @@ def test_check_poses_report_feeds_pairs_overlap_exclude(hololens_dir, tmp_path):
     assert near and all(abs(position[q] - position[r]) <= 10 for q, r in near)
 
 
+def test_an_essential_matrix_opencv_refuses_leaves_a_drifted_pair_untestable(hololens_dir, monkeypatch):
+    """USAC can assert on degenerate samples: check-poses then finds the matches incoherent and says the pair
+    is untestable instead of stopping (a fault injected where the real call raises)."""
+    import cv2
+
+    def refuse(*args, **kwargs):
+        raise cv2.error("(-215:Assertion failed) !model.empty() in function 'setModelParameters'")
+
+    monkeypatch.setattr(cv2, "findEssentialMat", refuse)
+    ds = load_dataset(hololens_dir)
+    query, reference = ds.frames[40], ds.frames[42]
+    drifted = Dataset(ds.root, ds.layout, [_drifted(query, 0.3, 6.0), reference])
+    check = PoseChecker(drifted, ds, PoseCheckOptions()).check(query.name, reference.name)
+    assert check.coherent == 0.0 and check.verdict == UNTESTABLE and check.matches >= 100, check
+
+
 def test_a_second_matcher_decides_the_pairs_the_first_leaves_untestable(hololens_dir):
     """A HoloLens pair at 2-10% overlap where XFeat finds 12 matches (untestable) and DISK + LightGlue 35,
     most of them on the warp: asked second, DISK passes it, and flags the same pair with a drifted pose; a

@@ -45,21 +45,36 @@ def fit_homography(source_xy: np.ndarray, target_cells: np.ndarray) -> np.ndarra
     when fewer than MIN_FIT_INLIERS points agree with any fit."""
     if len(source_xy) < MIN_FIT_INLIERS:
         return None
-    H, inliers = cv2.findHomography(source_xy.astype(np.float64), target_cells.astype(np.float64), cv2.USAC_MAGSAC,
-                                    FIT_THRESHOLD_CELLS)
+    try:
+        H, inliers = cv2.findHomography(source_xy.astype(np.float64), target_cells.astype(np.float64), cv2.USAC_MAGSAC,
+                                        FIT_THRESHOLD_CELLS)
+    except cv2.error:  # USAC asserts on some degenerate samples: no fit, as for too few points
+        return None
     if H is None or inliers is None or int(inliers.sum()) < MIN_FIT_INLIERS:
         return None
     return H
 
 
 def trusted_peaks(keypoints: torch.Tensor, log_maps: torch.Tensor, gates: torch.Tensor, plane_width: int,
-                  trust: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+                  trust: float = 0.5, subcell: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """One pair's trusted keypoints (n, 2) source pixels and their maps' peaks (n, 2) plane cells, float64:
     ``keypoints`` (N, 2), ``log_maps`` (N, cells) the maps before the gate's mixture, ``gates`` (N,) its
-    logits; trusted: the gate's v above ``trust``."""
+    logits; trusted: the gate's v above ``trust``. With ``subcell`` each peak is the mean of the map over its
+    3x3 cells (a whole cell of the 1/8 plane is 8 network pixels)."""
     trusted = (gates > math.log(trust / (1 - trust))).cpu()
-    peak_cells = cell_xy(log_maps[trusted].argmax(-1).cpu(), plane_width)
-    return keypoints[trusted].cpu().double().numpy(), peak_cells.double().numpy()
+    maps = log_maps[trusted]
+    peak = maps.argmax(-1)
+    peak_cells = cell_xy(peak, plane_width)
+    if subcell and len(peak):
+        plane_height = maps.shape[-1] // plane_width
+        offsets = torch.tensor([(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], device=maps.device, dtype=torch.float32)
+        neighbours = (peak_cells[:, None] + offsets).round().long()
+        inside = ((neighbours[..., 0] >= 0) & (neighbours[..., 0] < plane_width) & (neighbours[..., 1] >= 0)
+                  & (neighbours[..., 1] < plane_height))
+        flat = (neighbours[..., 1].clamp(0, plane_height - 1) * plane_width + neighbours[..., 0].clamp(0, plane_width - 1))
+        weights = torch.where(inside, maps.gather(1, flat).float().exp(), 0.0)
+        peak_cells = peak_cells + (weights[..., None] * offsets).sum(1) / weights.sum(1, keepdim=True)
+    return keypoints[trusted].cpu().double().numpy(), peak_cells.cpu().double().numpy()
 
 
 def fit_fundamental(source_xy: np.ndarray, target_cells: np.ndarray) -> np.ndarray | None:
@@ -67,8 +82,11 @@ def fit_fundamental(source_xy: np.ndarray, target_cells: np.ndarray) -> np.ndarr
     fewer than MIN_FIT_INLIERS points agree with any fit."""
     if len(source_xy) < MIN_FIT_INLIERS:
         return None
-    F, inliers = cv2.findFundamentalMat(source_xy.astype(np.float64), target_cells.astype(np.float64), cv2.USAC_MAGSAC,
-                                        FIT_THRESHOLD_CELLS, 0.999)
+    try:
+        F, inliers = cv2.findFundamentalMat(source_xy.astype(np.float64), target_cells.astype(np.float64),
+                                            cv2.USAC_MAGSAC, FIT_THRESHOLD_CELLS, 0.999)
+    except cv2.error:  # on 3 of 91 HoloLens pairs with sub-cell peaks: "(-215) !model.empty()" in USAC
+        return None
     if F is None or F.shape != (3, 3) or inliers is None or int(inliers.sum()) < MIN_FIT_INLIERS:
         return None
     return F

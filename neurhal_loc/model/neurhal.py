@@ -109,6 +109,8 @@ class NeurHalConfig:
     # the fits see the peaks of the keypoints whose gate v is above this (on HoloLens pairs at 15-35% overlap
     # 0.5 trusts peaks of which 20-30% are right, 0.8 ones of which 39-70% are)
     extrapolation_trust: float = 0.5
+    # the fits see each trusted peak refined to the mean of its map over the peak's 3x3 cells
+    extrapolation_subcell: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -326,8 +328,8 @@ class NeurHal(nn.Module):
         (B, n, 1), the prior fitted to each pair's trusted peaks (model/extrapolation.py)."""
         c = self.config
         log_maps, logits = torch.cat(maps, 1), torch.cat(gates, 1)[..., 0]
-        peaks = [trusted_peaks(keypoints[b], log_maps[b], logits[b], plane.size[0], c.extrapolation_trust)
-                 for b in range(len(log_maps))]
+        peaks = [trusted_peaks(keypoints[b], log_maps[b], logits[b], plane.size[0], c.extrapolation_trust,
+                               c.extrapolation_subcell) for b in range(len(log_maps))]
         homographies = [fit_homography(*p) for p in peaks]
         fundamentals = [fit_fundamental(*p) for p in peaks] if c.extrapolation == "epipolar" else None
 
