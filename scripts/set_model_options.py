@@ -37,10 +37,11 @@ def main() -> None:
     parser.add_argument("options", nargs="+", help="NAME=VALUE")
     args = parser.parse_args()
     ckpt = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
-    unknown = [name for name, _ in map(parse_option, args.options) if name not in NeurHalConfig.__dataclass_fields__]
+    options = dict(map(parse_option, args.options))
+    unknown = [name for name in options if name not in NeurHalConfig.__dataclass_fields__]
     if unknown:
         raise SystemExit(f"not model options: {', '.join(unknown)}")
-    config = NeurHalConfig.from_dict(dict(ckpt["model_config"], **dict(map(parse_option, args.options))))
+    config = NeurHalConfig.from_dict(dict(ckpt["model_config"], **options))
     try:
         model = NeurHal(config)
     except ValueError as exc:

@@ -40,19 +40,23 @@ FIT_THRESHOLD_CELLS = 1.5
 MIN_FIT_INLIERS = 8
 
 
-def fit_homography(source_xy: np.ndarray, target_cells: np.ndarray) -> np.ndarray | None:
-    """The homography (3, 3) from source points (n, 2) to plane cells (n, 2), robust to outliers, or None
-    when fewer than MIN_FIT_INLIERS points agree with any fit."""
+def _robust_fit(estimate, source_xy: np.ndarray, target_cells: np.ndarray) -> np.ndarray | None:
+    """A (3, 3) model from OpenCV's ``estimate`` (MAGSAC, FIT_THRESHOLD_CELLS) of source points (n, 2) to
+    plane cells (n, 2), or None when fewer than MIN_FIT_INLIERS points agree with it."""
     if len(source_xy) < MIN_FIT_INLIERS:
         return None
     try:
-        H, inliers = cv2.findHomography(source_xy.astype(np.float64), target_cells.astype(np.float64), cv2.USAC_MAGSAC,
-                                        FIT_THRESHOLD_CELLS)
-    except cv2.error:  # USAC asserts on some degenerate samples: no fit, as for too few points
+        model, inliers = estimate(source_xy.astype(np.float64), target_cells.astype(np.float64))
+    except cv2.error:  # USAC asserts on some degenerate samples (3 of 91 HoloLens pairs): no fit
         return None
-    if H is None or inliers is None or int(inliers.sum()) < MIN_FIT_INLIERS:
+    if model is None or model.shape != (3, 3) or inliers is None or int(inliers.sum()) < MIN_FIT_INLIERS:
         return None
-    return H
+    return model
+
+
+def fit_homography(source_xy: np.ndarray, target_cells: np.ndarray) -> np.ndarray | None:
+    """The homography (3, 3) from source points (n, 2) to plane cells (n, 2), robust to outliers (_robust_fit)."""
+    return _robust_fit(lambda s, t: cv2.findHomography(s, t, cv2.USAC_MAGSAC, FIT_THRESHOLD_CELLS), source_xy, target_cells)
 
 
 def trusted_peaks(keypoints: torch.Tensor, log_maps: torch.Tensor, gates: torch.Tensor, plane_width: int,
@@ -78,18 +82,9 @@ def trusted_peaks(keypoints: torch.Tensor, log_maps: torch.Tensor, gates: torch.
 
 
 def fit_fundamental(source_xy: np.ndarray, target_cells: np.ndarray) -> np.ndarray | None:
-    """The fundamental matrix (3, 3) with target_cells^T F source = 0, robust to outliers, or None when
-    fewer than MIN_FIT_INLIERS points agree with any fit."""
-    if len(source_xy) < MIN_FIT_INLIERS:
-        return None
-    try:
-        F, inliers = cv2.findFundamentalMat(source_xy.astype(np.float64), target_cells.astype(np.float64),
-                                            cv2.USAC_MAGSAC, FIT_THRESHOLD_CELLS, 0.999)
-    except cv2.error:  # on 3 of 91 HoloLens pairs with sub-cell peaks: "(-215) !model.empty()" in USAC
-        return None
-    if F is None or F.shape != (3, 3) or inliers is None or int(inliers.sum()) < MIN_FIT_INLIERS:
-        return None
-    return F
+    """The fundamental matrix (3, 3) with target_cells^T F source = 0, robust to outliers (_robust_fit)."""
+    return _robust_fit(lambda s, t: cv2.findFundamentalMat(s, t, cv2.USAC_MAGSAC, FIT_THRESHOLD_CELLS, 0.999),
+                       source_xy, target_cells)
 
 
 def _plane_grid(plane: MapPlane, device) -> torch.Tensor:
@@ -148,8 +143,7 @@ def homography_log_prior(keypoints: torch.Tensor, H: np.ndarray | None, plane: M
     projected = _homogeneous(keypoints) @ torch.from_numpy(H).to(keypoints.device).T
     w = projected[:, 2:]
     centre = (projected[:, :2] / w).float()
-    on_plane = ((w[:, 0] > 1e-9) & (centre[:, 0] >= 0) & (centre[:, 0] <= W - 1) & (centre[:, 1] >= 0)
-                & (centre[:, 1] <= Hp - 1))
+    on_plane = (w[:, 0] > 1e-9) & plane.contains(centre)
     if outside_only:
         (px, py), (fw, fh) = plane.pad, plane.feature_size
         in_image = (centre[:, 0] > px - 0.5) & (centre[:, 0] < px + fw - 0.5) & (centre[:, 1] > py - 0.5) & (centre[:, 1] < py + fh - 0.5)
