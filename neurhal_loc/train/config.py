@@ -134,9 +134,9 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
         raise DatasetError(where, f"model: {model.problem()}")
     optim = _build(OptimConfig, doc.pop("optim", {}), where)
     cfg = _build(TrainConfig, doc, where)
-    if optim.visibility_loss and not (model.visibility_gate or model.evidence_calibration in EVIDENCE_MIXTURES):
-        raise DatasetError(where, "optim.visibility_loss needs model.visibility_gate = true or an evidence_calibration "
-                                  f"mixture ({', '.join(EVIDENCE_MIXTURES)}): it trains that gate")
+    if optim.visibility_loss and not model.has_visibility:
+        raise DatasetError(where, "optim.visibility_loss needs model.visibility_gate = true, an evidence_calibration "
+                                  f"mixture ({', '.join(EVIDENCE_MIXTURES)}) or head = \"lighterglue\": it trains that gate")
     if optim.visibility_target not in VISIBILITY_TARGETS:
         raise DatasetError(where, f"optim.visibility_target must be one of {', '.join(VISIBILITY_TARGETS)}, "
                                   f"got {optim.visibility_target!r}")
