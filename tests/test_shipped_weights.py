@@ -12,7 +12,7 @@ from neurhal_loc.model.weights import SHIPPED, load_model, weights_network_size
 @pytest.mark.skipif(not SHIPPED.is_file(), reason=f"no shipped weights at {SHIPPED}")
 def test_shipped_weights_beat_uniform_and_random_on_an_unseen_scene(tmp_path):
     model, meta = load_model()
-    # the head trained at 256x192; its evidence gate, the last fine-tune, at 384x288
+    # the calibration of the lighterglue head trained at 384x288
     assert tuple(meta["image_size"]) == (384, 288)
     scene = SyntheticScene.generate(424242, SceneConfig(frames=16, width=256, height=192)).write(tmp_path / "room")
     figures = validate_on_dataset(model, load_dataset(scene), (256, 192), pairs=6, overlap=(0.1, 0.6), seed=1)
@@ -25,19 +25,23 @@ def test_shipped_weights_beat_uniform_and_random_on_an_unseen_scene(tmp_path):
 @pytest.mark.skipif(not SHIPPED.is_file(), reason=f"no shipped weights at {SHIPPED}")
 def test_shipped_weights_on_real_frames_never_trained_on(hololens_dir):
     """The second half of the HoloLens walk (never trained on; pairs at most 15 frames apart, whose
-    poses agree with their images): identified keypoints far better than uniform, outpainted ones
-    below uniform, and the maps' argmax at least as often right as the trunk's own nearest
-    neighbour (the gated head starts from that search and adds to it)."""
+    poses agree with their images), at the size match runs the weights at: identified keypoints far
+    better than uniform, outpainted ones not worse than uniform, and the maps' argmax more often right
+    than the trunk's own nearest neighbour (LighterGlue's layers over the same XFeat features)."""
     model, meta = load_model()
+    assert meta["model_config"]["head"] == "lighterglue"
     assert meta["localize_defaults"]["min_support_fraction"] > 0  # calibrated thresholds travel with the weights
     # and the network height they were calibrated at, which match uses by default: 432x288 for the walk's 540x360
     assert meta["localize_defaults"]["calibration"]["network_height"] == meta["network_height"] == 288
-    assert weights_network_size(meta, load_dataset(hololens_dir).frames[0].image_size) == (432, 288)
-    figures = validate_on_dataset(model, load_dataset(hololens_dir), (288, 192), pairs=12, overlap=(0.02, 0.7), seed=2,
+    size = weights_network_size(meta, load_dataset(hololens_dir).frames[0].image_size)
+    assert size == (432, 288)
+    figures = validate_on_dataset(model, load_dataset(hololens_dir), size, pairs=16, overlap=(0.02, 0.7), seed=2,
                                   precision="fp32", time_range=(0.5, 1.0), max_frame_gap=15)
     identified, outpainted = figures["tasks"]["identified"], figures["tasks"]["outpainted"]
-    # 5.05 against 8.15 here; 4.28 before the evidence gate, which trades mean NRE for fewer false peaks
-    assert identified["nre_mean"] < identified["uniform_nre"] - 2.5
-    # weak: 8.07 against 8.15 here (7.94 before the evidence gate; the fifth stage's passed at 0.3 below)
-    assert outpainted["nre_mean"] < outpainted["uniform_nre"]
-    assert identified["within_cell_share"] >= figures["nearest_neighbour"]["identified"]["within_cell_share"]
+    # 5.19 against 8.96 here (model validate, 40 pairs at 0.02-0.7: 3.97)
+    assert identified["nre_mean"] < identified["uniform_nre"] - 3.0
+    # weak: 8.93 against 8.96 here; the maps still do not outpaint (model card, "Stage 7")
+    assert outpainted["nre_mean"] <= outpainted["uniform_nre"]
+    # 0.433 against 0.317 here (40 pairs: 0.679 against 0.523); at 288x192 LighterGlue sees too few cells and
+    # loses to the nearest neighbour (0.26 against 0.34 on 12 pairs)
+    assert identified["within_cell_share"] >= figures["nearest_neighbour"]["identified"]["within_cell_share"] + 0.05

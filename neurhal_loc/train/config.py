@@ -65,6 +65,9 @@ class OptimConfig:
     # Weight of the visibility gate's cross-entropy against the covisibility labels (model.visibility_gate);
     # 0 leaves the gate to learn from the NRE loss alone, which barely moved it (issue 14, run B).
     visibility_loss: float = 0.0
+    # Weight of the NRE loss: 0 (with visibility_loss) teaches the visibility alone, as for the lighterglue
+    # head, whose maps the NRE loss flattens at the poses' expense (model card, "LighterGlue head")
+    nre_loss: float = 1.0
     # What that cross-entropy teaches: "identified" the covisibility label, "peak" whether the map's argmax
     # lies within 1.5 cells of the truth (model/loss.py visibility_targets)
     visibility_target: str = "identified"
@@ -137,6 +140,9 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
     if optim.visibility_loss and not model.has_visibility:
         raise DatasetError(where, "optim.visibility_loss needs model.visibility_gate = true, an evidence_calibration "
                                   f"mixture ({', '.join(EVIDENCE_MIXTURES)}) or head = \"lighterglue\": it trains that gate")
+    if optim.nre_loss < 0 or optim.visibility_loss < 0 or not (optim.nre_loss or optim.visibility_loss):
+        raise DatasetError(where, f"optim.nre_loss and optim.visibility_loss must be at least 0 and not both 0, got "
+                                  f"{optim.nre_loss!r} and {optim.visibility_loss!r}")
     if optim.visibility_target not in VISIBILITY_TARGETS:
         raise DatasetError(where, f"optim.visibility_target must be one of {', '.join(VISIBILITY_TARGETS)}, "
                                   f"got {optim.visibility_target!r}")
