@@ -50,8 +50,11 @@ def test_bf16_maps_are_the_fp32_maps_within_rounding(small_scene_dir):
     kl = (p * (maps["fp32"] - maps["bf16"])).sum(-1)
     # nats: max 0.0004, 0.0008 and 0.0007 with the stage-1, 2 and 3 weights; with the evidence gate a few
     # keypoints' gate moves when bfloat16 rounding flips their nearest neighbour between two near-equal
-    # cells (the mutual-match flag is 0 or 1): max 0.045 on this pair, the rest as before
+    # cells (the mutual-match flag is 0 or 1): max 0.045 on this pair, the rest as before. The lighterglue
+    # head (stage 7) runs in float32 on the bfloat16 trunk's features; its peaks are one cell wide, so the
+    # rounding moves more mass: max 0.044, 95th percentile 0.013, median 0.0009, 93% of the peaks the same
     assert kl.max() < 0.1, kl.max()
-    assert torch.quantile(kl, 0.95) < 0.01, torch.quantile(kl, 0.95)
+    assert torch.quantile(kl, 0.95) < 0.02, torch.quantile(kl, 0.95)
+    assert torch.quantile(kl, 0.5) < 0.002, torch.quantile(kl, 0.5)
     same_peak = maps["fp32"].argmax(-1) == maps["bf16"].argmax(-1)
     assert same_peak.float().mean() > 0.8

@@ -31,7 +31,7 @@ def test_options_without_new_parameters_are_set_and_every_tensor_kept(tmp_path):
 
 @pytest.mark.skipif(not SHIPPED.is_file(), reason=f"no shipped weights at {SHIPPED}")
 @pytest.mark.parametrize("option, message", [
-    ("evidence_features=region", "change the parameters"),  # the gate's first layer would grow
+    ("head=attention", "change the parameters"),  # the file holds no weights for the attention head
     ("extrapolation=affine", "not a valid model configuration"),
     ("sharpness=2", "not model options: sharpness"),
     ("extrapolation", "expected NAME=VALUE"),
