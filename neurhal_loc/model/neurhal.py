@@ -27,6 +27,10 @@ the evidence does not trust stops offering the pose estimator a false correspond
 (``region_evidence``): a part of the source the target shows matches mutually and moves as one, one it
 does not show finds nearest neighbours scattered over the target.
 
+``head = "lighterglue"`` (not in the paper; model/lighterglue_head.py) replaces everything after the trunk
+by LighterGlue's pretrained layers over XFeat's features, whose dual softmax gives each keypoint's map on the
+image and whose matchability its visibility: the shipped weights since stage 7.
+
 Only the keypoints attend in the cross-attention layers; the target map is updated by its
 self-attention. Map logits are divided by sqrt(dim) (a fixed temperature) for stable training.
 """
@@ -148,8 +152,8 @@ class NeurHalConfig:
             return "gated_head, visibility_gate, padding_cosine, evidence_calibration and nn_features need residual_nn = true"
         if self.visibility_gate and self.evidence_calibration in EVIDENCE_MIXTURES:
             return "visibility_gate and an evidence_calibration mixture are two visibility estimates: choose one"
-        if self._extrapolation_problem():
-            return self._extrapolation_problem()
+        if problem := self._extrapolation_problem():
+            return problem
         if self.extrapolation != "none" and self.evidence_calibration != "mixture":
             return "extrapolation replaces the uniform part of the evidence gate's mixture: it needs evidence_calibration = \"mixture\""
         return None
@@ -538,8 +542,8 @@ def parameter_counts(model: NeurHal) -> dict[str, int]:
     count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
     if model.config.head == "lighterglue":
         head = model.head
-        counts = {"CNN": count(model.trunk), "LighterGlue layers": count(head) - 3,
-                  "Map calibration": 3}  # log_temperature, visibility_scale, visibility_offset
+        calibration = sum(p.numel() for p in (head.log_temperature, head.visibility_scale, head.visibility_offset))
+        counts = {"CNN": count(model.trunk), "LighterGlue layers": count(head) - calibration, "Map calibration": calibration}
         counts["Total"] = sum(counts.values())
         return counts
     counts = {
