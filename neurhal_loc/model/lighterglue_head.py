@@ -11,10 +11,10 @@ visibility logit is a * z + b of its own matchability logit z. NeurHal then mixe
 v * map + (1 - v) * uniform over the padded plane (or the extrapolation prior), as the evidence gate does.
 
 Why: trained on CPU from synthetic rooms and a few real scenes, NeurHal's own attention head placed
-identified keypoints no better than the trunk's nearest neighbour and found no low-overlap pair that a
-local matcher misses; LighterGlue's layers learned the matchable/unmatchable decision on a million real
-pairs. Untrained here, its maps cut the identified keypoints' mean NRE on the HoloLens validation half
-from 3.95 to 3.19 nats (model card, "LighterGlue head").
+identified keypoints barely better than the trunk's nearest neighbour and found no low-overlap pair that a
+local matcher misses; LighterGlue's layers learned the matchable/unmatchable decision on MegaDepth's real
+image pairs. Untrained here, its maps' argmax lands 12.8 px from the truth on average for the identified
+keypoints of the HoloLens validation half, against 40.6 px for stage 6's head (model card, "Stage 7").
 
 The keypoints attend to each other, so all of a pair's keypoints go through the layers together (no
 keypoint chunks there; the maps are laid out chunk by chunk afterwards).
