@@ -66,7 +66,7 @@ class OptimConfig:
     # 0 leaves the gate to learn from the NRE loss alone, which barely moved it (issue 14, run B).
     visibility_loss: float = 0.0
     # Weight of the NRE loss: 0 (with visibility_loss) teaches the visibility alone, as for the lighterglue
-    # head, whose maps the NRE loss flattens at the poses' expense (model card, "LighterGlue head")
+    # head, whose maps the NRE loss flattens at the poses' expense (model card, "Stage 7")
     nre_loss: float = 1.0
     # What that cross-entropy teaches: "identified" the covisibility label, "peak" whether the map's argmax
     # lies within 1.5 cells of the truth (model/loss.py visibility_targets)
