@@ -79,9 +79,11 @@ def main() -> None:
             maps = model(b["source"], b["target"], kp)
             hits["maps argmax"].setdefault(bin_name, []).append(within_one_cell(maps, cells))
             raw = [model.trunk(x.contiguous(memory_format=torch.channels_last)).contiguous() for x in (b["source"], b["target"])]
-            comp = [model.compress(r) for r in raw]
             xf = [xfeat(x) for x in (b["source"], b["target"])]
-            for name, (fs, ft) in (("compressed trunk NN", comp), ("768-d trunk NN", raw), ("XFeat 1/8 NN", xf)):
+            searches = [("768-d trunk NN", raw), ("XFeat 1/8 NN", xf)]
+            if model.config.head == "attention":  # the lighterglue head has no compress layer
+                searches.insert(0, ("compressed trunk NN", [model.compress(r) for r in raw]))
+            for name, (fs, ft) in searches:
                 hits[name].setdefault(bin_name, []).append(within_one_cell(nearest_neighbour(fs, ft, kp, hw, plane.pad), cells))
     print(f"{args.dataset}: {len(picks)} pairs at {size[0]}x{size[1]}, weights {meta['weights_id']}, identified keypoints on the 8 px grid")
     print("share of identified keypoints whose best cell is within one cell of the truth")

@@ -36,6 +36,9 @@ def test_a_lighterglue_head_needs_the_xfeat_trunk_and_none_of_the_attention_head
     assert message in config.problem()
     with pytest.raises(ValueError, match="visibility|trunk|head"):
         NeurHal(config)
+
+
+def test_head_trainable_needs_the_lighterglue_head():
     assert "head_trainable" in NeurHalConfig(head_trainable=True).problem()
 
 
@@ -76,11 +79,12 @@ def test_only_the_calibration_learns_unless_the_head_is_trainable(small_scene_di
 
 
 def test_lighterglue_maps_place_identified_keypoints_better_than_the_trunks_nearest_neighbour(hololens_dir):
-    """The second half of the HoloLens walk (pairs at most 15 frames apart), untrained calibration: the maps'
-    argmax is right more often than the nearest neighbour of the same XFeat features, and a keypoint the query
-    shows gets a far more peaked map than uniform."""
-    figures = validate_on_dataset(_model().eval(), load_dataset(hololens_dir), (288, 192), pairs=8, overlap=(0.1, 0.7),
+    """The second half of the HoloLens walk (pairs at most 15 frames apart), untrained calibration, at the
+    walk's default network size: the maps' argmax is right more often than the nearest neighbour of the same
+    XFeat features, and a keypoint the query shows gets a far more peaked map than uniform."""
+    figures = validate_on_dataset(_model().eval(), load_dataset(hololens_dir), (432, 288), pairs=8, overlap=(0.1, 0.7),
                                   seed=3, time_range=(0.5, 1.0), max_frame_gap=15)
     identified = figures["tasks"]["identified"]
+    # 0.653 against 0.463, NRE 4.28 against 8.96 here
     assert identified["within_cell_share"] >= figures["nearest_neighbour"]["identified"]["within_cell_share"] + 0.05
     assert identified["nre_mean"] < identified["uniform_nre"] - 3.0

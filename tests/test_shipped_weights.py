@@ -42,6 +42,6 @@ def test_shipped_weights_on_real_frames_never_trained_on(hololens_dir):
     assert identified["nre_mean"] < identified["uniform_nre"] - 3.0
     # weak: 8.93 against 8.96 here; the maps still do not outpaint (model card, "Stage 7")
     assert outpainted["nre_mean"] <= outpainted["uniform_nre"]
-    # 0.433 against 0.317 here (40 pairs: 0.679 against 0.523); at 288x192 LighterGlue sees too few cells and
-    # loses to the nearest neighbour (0.26 against 0.34 on 12 pairs)
+    # 0.433 against 0.317 here (40 pairs: 0.679 against 0.523); at 288x192 only 0.334 against 0.311, too close
+    # for this margin
     assert identified["within_cell_share"] >= figures["nearest_neighbour"]["identified"]["within_cell_share"] + 0.05

@@ -317,7 +317,7 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
             with autocast(precision, device):  # the maps come out float32, so the loss is float32
                 log_maps, visibility = model.maps_and_visibility(batch["source"], batch["target"], batch["keypoints"])
             loss, n = nre_loss(log_maps, batch["cells"], batch["valid"])
-            total = loss * opt.nre_loss
+            total, vis_loss = loss * opt.nre_loss, None
             if opt.visibility_loss and visibility is not None:
                 targets = visibility_targets(opt.visibility_target, batch["labels"], log_maps, batch["cells"])
                 vis_loss = visibility_loss(visibility, targets, batch["valid"])
@@ -330,7 +330,7 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
             state["wall_s"] = wall_at_start + time.perf_counter() - started
             row = {"step": step, "epoch": round(epoch, 4), "lr": lr, "loss": loss.item(), "used": n["used"],
                    "outside": n["outside"], "seconds": round(time.perf_counter() - t0, 3)}
-            if opt.visibility_loss and visibility is not None:
+            if vis_loss is not None:
                 row["visibility_loss"] = round(vis_loss.item(), 4)
             _append_csv(output / "train_log.csv", row)
             if progress:
