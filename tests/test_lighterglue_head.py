@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from neurhal_loc.data import load_dataset
-from neurhal_loc.model.loss import nre_loss
+from neurhal_loc.covisibility import Label
+from neurhal_loc.model.loss import assignment_loss, nre_loss
 from neurhal_loc.model.neurhal import NeurHal, NeurHalConfig, parameter_counts
 from neurhal_loc.model.validation import validate_on_dataset
 from neurhal_loc.train.data import build_sample, collate
@@ -88,3 +89,36 @@ def test_lighterglue_maps_place_identified_keypoints_better_than_the_trunks_near
     # 0.653 against 0.463, NRE 4.28 against 8.96 here
     assert identified["within_cell_share"] >= figures["nearest_neighbour"]["identified"]["within_cell_share"] + 0.05
     assert identified["nre_mean"] < identified["uniform_nre"] - 3.0
+
+
+def test_the_assignment_loss_reads_the_in_image_map_at_the_true_cell_of_identified_keypoints(small_scene_dir):
+    """LightGlue's own loss, for fine-tuning the head: -ln of the in-image map at the cell nearest the truth,
+    identified keypoints only; the maps it reads are the ones match's plane maps are mixed from."""
+    model = _model().eval()
+    batch = _batch(small_scene_dir, model)
+    plane = model.plane((96, 72))
+    with torch.no_grad():
+        in_image, gate = model.in_image_maps_and_visibility(batch["source"], batch["target"], batch["keypoints"])
+        maps, visibility = model.maps_and_visibility(batch["source"], batch["target"], batch["keypoints"])
+    mixed, mixed_visibility = model.lighterglue_maps(in_image, gate, batch["keypoints"], plane)
+    torch.testing.assert_close(mixed, maps)
+    torch.testing.assert_close(mixed_visibility, visibility)
+
+    labels, cells, valid = batch["labels"], batch["cells"], batch["valid"]
+    identified = valid & (labels == Label.IDENTIFIED)
+    assert 0 < int(identified.sum()) < int(valid.sum())  # the pair has both kinds
+    loss, used = assignment_loss(in_image, cells, labels, valid, plane.pad, plane.feature_size)
+    w, h = plane.feature_size
+    expected = []
+    for k in torch.nonzero(identified[0])[:, 0].tolist():
+        x, y = (cells[0, k] - torch.tensor(plane.pad, dtype=torch.float32)).round().long().tolist()
+        expected.append(-float(in_image[0, k, min(max(y, 0), h - 1) * w + min(max(x, 0), w - 1)]))
+    assert used == len(expected)
+    assert float(loss) == pytest.approx(np.mean(expected), rel=1e-5)
+    # a map with all its mass on the right cell costs nothing; what the other keypoints' maps hold does not count
+    perfect = torch.full_like(in_image, -1e4)
+    for k in torch.nonzero(identified[0])[:, 0].tolist():
+        x, y = (cells[0, k] - torch.tensor(plane.pad, dtype=torch.float32)).round().long().tolist()
+        perfect[0, k, min(max(y, 0), h - 1) * w + min(max(x, 0), w - 1)] = 0.0
+    perfect[0, ~identified[0]] = torch.log_softmax(torch.randn(int((~identified[0]).sum()), w * h), -1)
+    assert float(assignment_loss(perfect, cells, labels, valid, plane.pad, plane.feature_size)[0]) == 0.0

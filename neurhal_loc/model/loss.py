@@ -54,6 +54,25 @@ def nre_loss(log_maps: torch.Tensor, cells: torch.Tensor, valid: torch.Tensor) -
     return nre[ok].mean(), stats
 
 
+def assignment_loss(in_image_log_maps: torch.Tensor, cells: torch.Tensor, labels: torch.Tensor, valid: torch.Tensor,
+                    pad: tuple[int, int], feature_size: tuple[int, int]) -> tuple[torch.Tensor, int]:
+    """LightGlue's matching loss on the lighterglue head's in-image maps (B, N, h*w): the mean -ln of the map
+    at the query cell nearest the ground truth, over valid identified keypoints. ``cells`` (B, N, 2) are on
+    the padded plane (``pad`` cells a side); ``feature_size`` = (w, h). Unlike the NRE loss it reads the map
+    at one cell, not between four, so it rewards a one-cell peak on the right cell rather than a flatter map.
+
+    Returns (loss, number of keypoints used)."""
+    w, h = feature_size
+    ok = valid & (labels == Label.IDENTIFIED) & torch.isfinite(cells).all(-1)
+    if not bool(ok.any()):
+        return in_image_log_maps.sum() * 0.0, 0
+    xy = torch.where(ok[..., None], cells, torch.zeros_like(cells)) - cells.new_tensor(pad)
+    x = xy[..., 0].round().clamp(0, w - 1).long()
+    y = xy[..., 1].round().clamp(0, h - 1).long()
+    picked = in_image_log_maps.gather(2, (y * w + x).unsqueeze(-1)).squeeze(-1)
+    return -picked[ok].mean(), int(ok.sum())
+
+
 VISIBILITY_TARGETS = ("identified", "peak")  # what visibility_loss teaches (OptimConfig.visibility_target)
 PEAK_RADIUS_CELLS = 1.5  # visibility target "peak": the map's argmax within this many cells of the truth
 

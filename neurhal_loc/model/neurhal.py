@@ -264,6 +264,12 @@ class NeurHal(nn.Module):
         # (bfloat16) faster on CPU; the attention layers want the default layout back (forward()).
         return self.trunk(images.contiguous(memory_format=torch.channels_last))
 
+    def pair_trunk_features(self, source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The trunk's features of both images, in one pass where their sizes agree."""
+        if source.shape[-2:] == target.shape[-2:]:
+            return self.trunk_features(torch.cat([source, target])).split(len(source))
+        return self.trunk_features(source), self.trunk_features(target)
+
     def nn_descriptors(self, trunk_S: torch.Tensor, H_S: torch.Tensor, trunk_T: torch.Tensor, H_T: torch.Tensor,
                        keypoints: torch.Tensor, image_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The residual path's keypoint descriptors (B, N, C), unit target features (B, C, h*w) and unit
@@ -288,12 +294,10 @@ class NeurHal(nn.Module):
         covisibility labels), else None."""
         B, _, Ht, Wt = target.shape
         plane = self.plane((Wt, Ht))
-        if source.shape[-2:] == target.shape[-2:]:
-            trunk_S, trunk_T = self.trunk_features(torch.cat([source, target])).split(B)
-        else:
-            trunk_S, trunk_T = self.trunk_features(source), self.trunk_features(target)
+        trunk_S, trunk_T = self.pair_trunk_features(source, target)
         if self.config.head == "lighterglue":
-            return self.lighterglue_maps(trunk_S, trunk_T, keypoints, source.shape[-2:], plane, keypoint_chunk)
+            in_image, gate = self.head(trunk_S, trunk_T, keypoints, source.shape[-2:], self.config.stride)
+            return self.lighterglue_maps(in_image, gate, keypoints, plane, keypoint_chunk)
         H_S, H_T = self.compress(trunk_S).contiguous(), self.compress(trunk_T).contiguous()
         px, py = plane.pad
         H_T_pad = F.pad(H_T, (px, px, py, py))
@@ -363,12 +367,19 @@ class NeurHal(nn.Module):
             visibility = torch.cat(gates, 1)
         return torch.cat(maps, 1).view(B, -1, hp, wp), None if visibility is None else visibility[..., 0]
 
-    def lighterglue_maps(self, trunk_S: torch.Tensor, trunk_T: torch.Tensor, keypoints: torch.Tensor,
-                         source_hw: tuple[int, int], plane: MapPlane, keypoint_chunk: int | None
-                         ) -> tuple[torch.Tensor, torch.Tensor]:
-        """head = "lighterglue": maps_and_visibility from the trunk's features, each keypoint's map mixed by
-        its visibility v with the uniform map (or the extrapolation prior), laid out chunk by chunk."""
-        in_image, gate = self.head(trunk_S, trunk_T, keypoints, source_hw, self.config.stride)
+    def in_image_maps_and_visibility(self, source: torch.Tensor, target: torch.Tensor, keypoints: torch.Tensor
+                                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """head = "lighterglue" only: each keypoint's log-probabilities over the query cells given that it is
+        visible (B, N, h*w) and its visibility logit (B, N, 1), before the mixture over the padded plane
+        (lighterglue_maps); training's assignment loss reads the first."""
+        trunk_S, trunk_T = self.pair_trunk_features(source, target)
+        return self.head(trunk_S, trunk_T, keypoints, source.shape[-2:], self.config.stride)
+
+    def lighterglue_maps(self, in_image: torch.Tensor, gate: torch.Tensor, keypoints: torch.Tensor,
+                         plane: MapPlane, keypoint_chunk: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """head = "lighterglue": maps_and_visibility from the head's in-image maps and visibility logits, each
+        keypoint's map mixed by its visibility v with the uniform map (or the extrapolation prior), laid out
+        chunk by chunk."""
         chunk = keypoint_chunk or in_image.shape[1]
         starts = range(0, in_image.shape[1], chunk)
         maps = [plane_log_maps(in_image[:, i : i + chunk], plane) for i in starts]
@@ -376,7 +387,7 @@ class NeurHal(nn.Module):
         if self.config.extrapolation != "none":
             maps = self.extrapolated_mixture(maps, gates, keypoints, plane, chunk)
         else:
-            log_uniform = self.mixture_log_uniform(plane, trunk_T.device)
+            log_uniform = self.mixture_log_uniform(plane, in_image.device)
             maps = [torch.logaddexp(F.logsigmoid(g) + m, F.logsigmoid(-g) + log_uniform) for m, g in zip(maps, gates)]
         wp, hp = plane.size
         return torch.cat(maps, 1).view(len(in_image), -1, hp, wp), gate[..., 0]

@@ -68,6 +68,10 @@ class OptimConfig:
     # Weight of the NRE loss: 0 (with visibility_loss) teaches the visibility alone, as for the lighterglue
     # head, whose maps the NRE loss flattens at the poses' expense (model card, "Stage 7")
     nre_loss: float = 1.0
+    # Weight of LightGlue's own matching loss on the lighterglue head's in-image maps (model/loss.py
+    # assignment_loss), to fine-tune its layers (model.head_trainable) with the loss they were trained with;
+    # the maps' temperature then stays as it starts.
+    assignment_loss: float = 0.0
     # What that cross-entropy teaches: "identified" the covisibility label, "peak" whether the map's argmax
     # lies within 1.5 cells of the truth (model/loss.py visibility_targets)
     visibility_target: str = "identified"
@@ -140,9 +144,12 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
     if optim.visibility_loss and not model.has_visibility:
         raise DatasetError(where, "optim.visibility_loss needs model.visibility_gate = true, an evidence_calibration "
                                   f"mixture ({', '.join(EVIDENCE_MIXTURES)}) or head = \"lighterglue\": it trains that gate")
-    if optim.nre_loss < 0 or optim.visibility_loss < 0 or not (optim.nre_loss or optim.visibility_loss):
-        raise DatasetError(where, f"optim.nre_loss and optim.visibility_loss must be at least 0 and not both 0, got "
-                                  f"{optim.nre_loss!r} and {optim.visibility_loss!r}")
+    losses = {"nre_loss": optim.nre_loss, "visibility_loss": optim.visibility_loss, "assignment_loss": optim.assignment_loss}
+    if min(losses.values()) < 0 or not any(losses.values()):
+        raise DatasetError(where, "optim.nre_loss, optim.visibility_loss and optim.assignment_loss must be at least 0 "
+                                  f"and not all 0, got {', '.join(f'{k} = {v!r}' for k, v in losses.items())}")
+    if optim.assignment_loss and model.head != "lighterglue":
+        raise DatasetError(where, "optim.assignment_loss trains the lighterglue head's maps: it needs model.head = \"lighterglue\"")
     if optim.visibility_target not in VISIBILITY_TARGETS:
         raise DatasetError(where, f"optim.visibility_target must be one of {', '.join(VISIBILITY_TARGETS)}, "
                                   f"got {optim.visibility_target!r}")

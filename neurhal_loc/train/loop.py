@@ -18,7 +18,7 @@ import torch
 from ..data import load_dataset
 from ..data.synthetic import SceneConfig, SyntheticScene
 from ..errors import DatasetError
-from ..model.loss import nre_loss, visibility_loss, visibility_targets
+from ..model.loss import assignment_loss, nre_loss, visibility_loss, visibility_targets
 from ..model.metrics import MapStatistics
 from ..model.neurhal import NeurHal
 from ..model.precision import autocast, resolve_precision
@@ -205,7 +205,8 @@ def _load_initial_weights(model: NeurHal, path: Path, device) -> None:
     initial, meta = load_model(path, device)  # a foreign or truncated file is a clear error there
     wanted = model.config.to_dict()
     added = {k for k in ADDABLE_PARAMETERS if _switched_on(wanted, k) and not _switched_on(meta["model_config"], k)}
-    with_switches = added | {field for k in added for field in SWITCH_FIELDS.get(k, ())}
+    # head_trainable says what learns, not what the network is: a frozen head's checkpoint fine-tunes
+    with_switches = added | {field for k in added for field in SWITCH_FIELDS.get(k, ())} | {"head_trainable"}
     if {**meta["model_config"], **{k: wanted[k] for k in with_switches}} != wanted:
         raise DatasetError(path, f"init_from checkpoint has model {meta['model_config']}, the config asks for {wanted}")
     missing, unexpected = model.load_state_dict(initial.state_dict(), strict=False)
@@ -242,6 +243,8 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
         added = added_parameters(config.model, load_model(Path(config.init_from), device)[1]["model_config"])
         for name, p in model.named_parameters():
             p.requires_grad_(name in added)
+    if opt.assignment_loss:  # LightGlue's loss has no temperature: the layers learn their own sharpness
+        model.head.log_temperature.requires_grad_(False)
     plane = model.plane(data.image_size)
     cache = output / "cache"
     sources, weights = pair_sources(data.train, data.image_size, cache)
@@ -315,9 +318,17 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
             t0 = time.perf_counter()
             batch = {k: v.to(device) for k, v in collate([sampler.sample(step, k) for k in range(opt.batch_size)]).items()}
             with autocast(precision, device):  # the maps come out float32, so the loss is float32
-                log_maps, visibility = model.maps_and_visibility(batch["source"], batch["target"], batch["keypoints"])
+                if opt.assignment_loss:
+                    in_image, gate = model.in_image_maps_and_visibility(batch["source"], batch["target"], batch["keypoints"])
+                    log_maps, visibility = model.lighterglue_maps(in_image, gate, batch["keypoints"], plane)
+                else:
+                    log_maps, visibility = model.maps_and_visibility(batch["source"], batch["target"], batch["keypoints"])
             loss, n = nre_loss(log_maps, batch["cells"], batch["valid"])
-            total, vis_loss = loss * opt.nre_loss, None
+            total, vis_loss, match_loss = loss * opt.nre_loss, None, None
+            if opt.assignment_loss:
+                match_loss, n["matched"] = assignment_loss(in_image, batch["cells"], batch["labels"], batch["valid"],
+                                                           plane.pad, plane.feature_size)
+                total = total + opt.assignment_loss * match_loss
             if opt.visibility_loss and visibility is not None:
                 targets = visibility_targets(opt.visibility_target, batch["labels"], log_maps, batch["cells"])
                 vis_loss = visibility_loss(visibility, targets, batch["valid"])
@@ -332,6 +343,8 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
                    "outside": n["outside"], "seconds": round(time.perf_counter() - t0, 3)}
             if vis_loss is not None:
                 row["visibility_loss"] = round(vis_loss.item(), 4)
+            if match_loss is not None:
+                row["assignment_loss"], row["matched"] = round(match_loss.item(), 4), n["matched"]
             _append_csv(output / "train_log.csv", row)
             if progress:
                 progress({**row, "total_steps": total_steps})
