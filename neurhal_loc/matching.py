@@ -59,6 +59,8 @@ class MatchOptions:
     max_keypoints: int = setting(2048, "Local matchers: keypoint budget.", low=1)
     sharded: bool = setting(False, "NeurHal with --executor ray: each worker writes its own shard (OUTPUT.shards/), "
                             "read with OUTPUT as one store; 'maps merge OUTPUT' makes one file.", negatable=False)
+    rotation_search: bool = setting(False, "NeurHal: turn each query by the quarter turn that faces its reference most "
+                                    "nearly upright (from the trunk's features) before its maps, for cameras that roll.")
 
 
 @dataclass
@@ -156,7 +158,7 @@ def match(
     o = options
     if o.method == "neurhal":
         return match_pairs(references, queries, pairs, output, o.weights, o.network_size, o.grid_cell, o.max_cells,
-                           o.device, progress, executor, o.sharded, o.precision)
+                           o.device, progress, executor, o.sharded, o.precision, o.rotation_search)
     if o.sharded:
         raise UsageError("--sharded is for --method neurhal")
     return match_pairs_local(references, queries, pairs, output, MatcherSpec(o.method, o.max_keypoints), o.features,
@@ -177,13 +179,16 @@ def match_pairs(
     executor: ExecutorOptions | None = None,
     sharded: bool = MatchOptions.sharded,
     precision: str = MatchOptions.precision,
+    rotation_search: bool = MatchOptions.rotation_search,
 ) -> MatchSummary:
     """Write the maps of every (query, reference) pair into ``output``; returns what was done.
 
     ``sharded`` (Ray executor only): each worker writes its own store in OUTPUT.shards/ instead of
     sending its maps to this process, for when one writer would hold many workers back; readers
     see the store and its shards as one, and ``merge_shards`` makes them one file. ``precision``: fp32, bf16
-    (autocast) or auto (bf16 where the device runs it natively; each worker asks its own hardware)."""
+    (autocast) or auto (bf16 where the device runs it natively; each worker asks its own hardware).
+    ``rotation_search``: each query is turned by the quarter turn nearest upright against its reference
+    (model/rotation.py) and its maps turned back, so the store's maps are in the query's own frame."""
     import torch  # here, not at the top: the CLI imports this module for its options
 
     from .model.weights import load_model, weights_network_size
@@ -210,9 +215,10 @@ def match_pairs(
         "precision": resolve_precision(precision, device),  # bf16 maps differ from fp32 ones within rounding
         "device_kind": torch.device(device).type,  # cpu and cuda kernels differ in the last bits
         "localize_defaults": meta["localize_defaults"],  # travel with the maps to localize
+        "rotation_search": rotation_search,
     }
     worker = NeurHalPairWorker(references, queries, weights, size, grid_cell, max_cells, device, settings["log_omega"],
-                               precision)
+                               precision, rotation_search)
     if sharded:
         return _match_sharded(pairs, worker, Path(output), settings, executor, progress)
     if executor is None or executor.kind == "local":
@@ -270,8 +276,9 @@ class NeurHalPairWorker:
     dense maps). Picklable before its model is loaded; each worker loads the weights once."""
 
     def __init__(self, references: Dataset, queries: Dataset, weights, size: Size, grid_cell: int, max_cells: int,
-                 device: str, log_omega: float, precision: str = "auto"):
+                 device: str, log_omega: float, precision: str = "auto", rotation_search: bool = False):
         self.references, self.queries, self.weights = references, queries, weights
+        self.rotation_search = rotation_search
         self.size, self.grid_cell, self.max_cells, self.device, self.log_omega = size, grid_cell, max_cells, device, log_omega
         resolve_precision(precision, device)  # a bad value fails here, before any work
         self.precision = precision  # resolved where the model is loaded: a Ray worker asks its own hardware
@@ -287,6 +294,7 @@ class NeurHalPairWorker:
         import torch
 
         from .model.precision import autocast
+        from .model.rotation import quarter_turn_scores, upright_quarter_turns
         from .model.weights import load_model
 
         if self.model is None:
@@ -305,7 +313,13 @@ class NeurHalPairWorker:
         tgt = torch.from_numpy(query.load_color(size)).permute(2, 0, 1)[None].float().div(255).to(self.device)
         kps = torch.from_numpy(points.astype(np.float32))[None].to(self.device)
         with torch.no_grad(), autocast(resolve_precision(self.precision, self.device), self.device):
-            log_maps = self.model(src, tgt, kps, keypoint_chunk=512)[0]
+            turns = upright_quarter_turns(quarter_turn_scores(self.model, src, tgt)) if self.rotation_search else 0
+            log_maps = self.model(src, torch.rot90(tgt, turns, dims=(-2, -1)).contiguous(), kps, keypoint_chunk=512)[0]
+        # Maps of the turned query over its plane, turned back onto the query's own plane: the grid and
+        # its padding are symmetric, so a quarter turn maps cells onto cells exactly.
+        log_maps = torch.rot90(log_maps, -turns, dims=(-2, -1))
+        if turns:
+            logger.debug("%s: query turned %d quarter turn(s) against %s", q, turns, r)
         # keypoints back to reference pixels; K_C from query pixels through the network resize
         to_ref = np.linalg.inv(pixel_to_network(ref.image_size, size))
         keypoints = points @ to_ref[:2, :2].T + to_ref[:2, 2]

@@ -42,9 +42,10 @@ NAME_BYTES = 256
 PAIR_DTYPE = np.dtype([("key", f"S{2 * NAME_BYTES + 1}"), ("query", f"S{NAME_BYTES}"), ("reference", f"S{NAME_BYTES}"),
                        ("start", "<i8"), ("count", "<i4")])
 # Settings a resumed run must share with the file, or mixing would corrupt the results.
-SETTINGS = ("weights_id", "gamma", "network_size", "plane_size", "max_cells", "grid_cell", "precision", "device_kind")
+SETTINGS = ("weights_id", "gamma", "network_size", "plane_size", "max_cells", "grid_cell", "precision", "device_kind",
+            "rotation_search")
 # Settings recorded only since a later version: a store without them is resumed as it is.
-LATER_SETTINGS = ("precision", "device_kind")
+LATER_SETTINGS = ("precision", "device_kind", "rotation_search")
 
 
 @dataclass
