@@ -1,6 +1,6 @@
 """match throughput and store size: NeurHal pairs/s and MB per pair in maps.h5, at 640x480, at the
 weights' default size for 640x480 frames (384x288 for the shipped ones) and at 320x240 network input
-(float32, and bfloat16 where the CPU runs it natively), and the installed
+(float32, and bfloat16 where the CPU runs it natively; at the default size also with --rotation-search), and the installed
 local matchers (XFeat, DISK+LightGlue) at 640x480, against SIFT matching (the baseline) on the
 same pairs in the same run.
 
@@ -53,16 +53,23 @@ def main() -> None:
         precisions = ["fp32", "bf16"] if cpu_has_native_bf16() else ["fp32"]  # emulated bf16 is not worth timing
         _, meta = load_model(args.weights)
         default = weights_network_size(meta, (640, 480))
+        rates = {}
         for (size, cell), precision in itertools.product([((640, 480), 16), (default, 8), ((320, 240), 8)], precisions):
             out = tmp / f"maps-{size[0]}-{precision}.h5"
             t0 = time.perf_counter()
             s = match_pairs(ds, ds, pairs, out, args.weights, network_size=size, grid_cell=cell, precision=precision)
-            rate = s.done / (time.perf_counter() - t0)
+            rate = rates[size, precision] = s.done / (time.perf_counter() - t0)
             with MapsReader(out) as r:
                 kps = sum(len(r.read(q, rr).keypoints) for q, rr in r.pairs) / len(r)
             mb = out.stat().st_size / 1e6 / s.done
             print(f"NeurHal at {size[0]}x{size[1]} {precision} ({kps:.0f} keypoints/pair, grid {cell} px): {rate:.2f} "
                   f"pairs/s, {mb:.2f} MB/pair in maps.h5; ratio to SIFT: {rate / sift_rate:.3f}x")
+        t0 = time.perf_counter()  # the quarter-turn search costs four trunk passes of the query a pair
+        s = match_pairs(ds, ds, pairs, tmp / "maps-turns.h5", args.weights, network_size=default, precision="fp32",
+                        rotation_search=True)
+        rate = s.done / (time.perf_counter() - t0)
+        print(f"NeurHal at {default[0]}x{default[1]} fp32 with --rotation-search: {rate:.2f} pairs/s; ratio to without: "
+              f"{rate / rates[default, 'fp32']:.3f}x")
 
 
 if __name__ == "__main__":

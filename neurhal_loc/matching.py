@@ -313,7 +313,10 @@ class NeurHalPairWorker:
         tgt = torch.from_numpy(query.load_color(size)).permute(2, 0, 1)[None].float().div(255).to(self.device)
         kps = torch.from_numpy(points.astype(np.float32))[None].to(self.device)
         with torch.no_grad(), autocast(resolve_precision(self.precision, self.device), self.device):
-            turns = upright_quarter_turns(quarter_turn_scores(self.model, src, tgt)) if self.rotation_search else 0
+            turns = 0
+            if self.rotation_search:
+                scores = quarter_turn_scores(self.model, src, tgt, depth, ref.intrinsics(size), query.intrinsics(size))
+                turns = upright_quarter_turns(scores)
             log_maps = self.model(src, torch.rot90(tgt, turns, dims=(-2, -1)).contiguous(), kps, keypoint_chunk=512)[0]
         # Maps of the turned query over its plane, turned back onto the query's own plane: the grid and
         # its padding are symmetric, so a quarter turn maps cells onto cells exactly.

@@ -8,7 +8,7 @@ import torch
 from neurhal_loc.data import load_dataset
 from neurhal_loc.errors import DatasetError
 from neurhal_loc.matching import match_pairs
-from neurhal_loc.model.rotation import TURN_MARGIN, quarter_turn_scores, upright_quarter_turns
+from neurhal_loc.model.rotation import MIN_TURN_INLIERS, TURN_MARGIN, quarter_turn_scores, upright_quarter_turns
 from neurhal_loc.model.weights import load_model
 from neurhal_loc.stores.maps import MapsReader
 
@@ -17,7 +17,20 @@ def test_a_turn_is_taken_only_when_it_clearly_beats_the_untouched_query():
     assert upright_quarter_turns([100, 120, 90, 80]) == 0  # a lead under the margin: keep the query as it is
     assert upright_quarter_turns([100, int(TURN_MARGIN * 100) + 1, 90, 80]) == 1
     assert upright_quarter_turns([10, 5, 40, 60]) == 3
+    assert upright_quarter_turns([5, 2, MIN_TURN_INLIERS - 1, 3]) == 0  # too few for a pose: chance
     assert upright_quarter_turns([0, 0, 0, 0]) == 0
+
+
+SIZE = (432, 288)
+
+
+def _turned_intrinsics(frame, k: int) -> np.ndarray:
+    """Pinhole intrinsics of the frame at SIZE after k counter-clockwise quarter turns (torch.rot90 of the
+    image): a pixel (x, y) goes to (y, w - 1 - x), the camera turns about its axis."""
+    (fx, fy, cx, cy), (w, h) = frame.intrinsics(SIZE)[[0, 1, 0, 1], [0, 1, 2, 2]], SIZE
+    for _ in range(k):
+        (fx, fy, cx, cy), (w, h) = (fy, fx, cy, w - 1 - cx), (h, w)
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
 def _image(frame, size):
@@ -33,10 +46,16 @@ def test_the_search_undoes_a_quarter_turn_of_the_query_and_leaves_an_upright_one
     chosen = {}
     with torch.no_grad():
         for i in (10, 60, 110, 150):
-            source, target = _image(frames[i], (432, 288)), _image(frames[i + 3], (432, 288))
+            reference, query = frames[i], frames[i + 3]
+            source, target = _image(reference, SIZE), _image(query, SIZE)
+            depth, K_source = reference.load_depth(SIZE), reference.intrinsics(SIZE)
             for k in range(4):
-                scores = quarter_turn_scores(model, source, torch.rot90(target, k, dims=(-2, -1)))
+                # the query turned by hand has its intrinsics turned too; the search solves in the turned frame
+                turned = torch.rot90(target, k, dims=(-2, -1))
+                scores = quarter_turn_scores(model, source, turned, depth, K_source, _turned_intrinsics(query, k))
                 chosen[i, k] = upright_quarter_turns(scores)
+                if k == 0:
+                    assert max(scores) >= 2 * MIN_TURN_INLIERS  # the pair overlaps: a pose explains many
     assert chosen == {(i, k): (4 - k) % 4 for i, k in chosen}, chosen
 
 

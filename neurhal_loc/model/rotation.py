@@ -3,44 +3,88 @@
 Neither XFeat's features nor LighterGlue's layers are rotation invariant: on TUM fr1/rpy (a handheld camera
 rolled on purpose) NeurHal+NRE poses 91% of the pairs whose relative roll is under 45 degrees and 21% of those
 over 60 (XFeat 96% and 17%; SIFT, rotation invariant, 83% and 83%). Turning the query by the quarter turn
-that undoes most of the roll brings such a pair back under 45 degrees. The turn is chosen from the trunk's
-1/8 features alone (cheap next to the head): the count of confident mutual nearest neighbours between the
-reference's cells and each turned query's cells peaks at the turn nearest upright.
+that undoes most of the roll brings such a pair back under 45 degrees.
+
+The turn is chosen from the trunk's 1/8 features alone (cheap next to the head): for each turn, the confident
+mutual nearest neighbours between the reference's cells (lifted to 3D by its depth) and the turned query's
+cells, and how many of them one camera pose explains (P3P RANSAC). Counting the mutual neighbours alone is
+not enough under 20% overlap: there a hundred or so chance neighbours outnumber the true ones at every turn,
+while a pose explains only the true ones.
 """
 
 from __future__ import annotations
 
+import cv2
+import numpy as np
 import torch
 import torch.nn.functional as F
 
 # A mutual nearest neighbour counts when its cosine is above this: XFeat's 1/8 features of matching cells
 # lie around 0.9, while at a wrong turn most mutual pairs are chance ones, under 0.8.
 CONFIDENT_COSINE = 0.8
-# A turn is taken only when it has this many times the untouched query's count: near 45 degrees of roll
-# two turns score alike, and a scene without roll must never pay for a chance lead.
-TURN_MARGIN = 1.25
+# A turn is taken only when a pose explains this many times the untouched query's count, and at least
+# MIN_TURN_INLIERS: near 45 degrees of roll two turns score alike, and a scene without roll must never
+# pay for a chance lead.
+TURN_MARGIN = 1.5
+MIN_TURN_INLIERS = 30
+RANSAC_ITERATIONS = 300
 
 
-def quarter_turn_scores(model, source: torch.Tensor, target: torch.Tensor) -> list[int]:
-    """For k = 0..3: how many of the source's 1/8 cells have a confident mutual nearest neighbour among the
-    cells of the target turned k quarter turns counter-clockwise (torch.rot90). ``source`` and ``target`` are
-    (1, 3, H, W) RGB in [0, 1]."""
-    def unit_cells(image: torch.Tensor) -> torch.Tensor:
-        features = model.trunk_features(image)[0].float()
-        return F.normalize(features.flatten(1), dim=0)  # (C, cells)
-
-    reference = unit_cells(source)
+def quarter_turn_scores(model, source: torch.Tensor, target: torch.Tensor, source_depth: np.ndarray,
+                        K_source: np.ndarray, K_target: np.ndarray) -> list[int]:
+    """For k = 0..3: how many confident mutual nearest neighbours between the source's 1/8 cells and the
+    cells of the target turned k quarter turns counter-clockwise (torch.rot90) one pose of the target
+    camera explains within one cell. ``source`` and ``target`` are (1, 3, H, W) RGB in [0, 1] at the
+    network size, ``source_depth`` (Hs, Ws) the source's depth there (NaN or 0 where unknown), ``K_source`` and
+    ``K_target`` the intrinsics at that size."""
+    stride = model.config.stride
+    source_cells, source_xy = _unit_cells(model, source, stride)
+    d = source_depth[source_xy[:, 1].astype(int), source_xy[:, 0].astype(int)]
+    known = np.isfinite(d) & (d > 0)
+    rays = np.c_[source_xy[known], np.ones(int(known.sum()))] @ np.linalg.inv(K_source).T
+    points = rays * d[known, None]
+    source_cells = source_cells[:, torch.from_numpy(known)]
+    h, w = target.shape[-2] // stride, target.shape[-1] // stride
+    untouched_index = torch.arange(h * w).view(h, w)
+    target_xy = _cell_centres(h, w, stride)
     scores = []
     for k in range(4):
-        cos = reference.T @ unit_cells(torch.rot90(target, k, dims=(-2, -1)))
+        turned_cells, _ = _unit_cells(model, torch.rot90(target, k, dims=(-2, -1)), stride)
+        # each turned cell's index in the untouched query's grid: the pose is solved in the query's own frame
+        back = torch.rot90(untouched_index, k).flatten().numpy()
+        cos = source_cells.T @ turned_cells
         best, forward = cos.max(1)
-        mutual = cos.argmax(0)[forward] == torch.arange(len(forward), device=cos.device)
-        scores.append(int((mutual & (best > CONFIDENT_COSINE)).sum()))
+        mutual = (cos.argmax(0)[forward] == torch.arange(len(forward))) & (best > CONFIDENT_COSINE)
+        pairs = torch.nonzero(mutual)[:, 0].numpy()
+        scores.append(_pose_inliers(points[pairs], target_xy[back[forward.numpy()[pairs]]], K_target, stride))
     return scores
 
 
 def upright_quarter_turns(scores: list[int]) -> int:
     """The quarter turn (0..3) to apply to the query: the best-scoring one if it beats the untouched query's
-    score by TURN_MARGIN, else 0."""
+    score by TURN_MARGIN and reaches MIN_TURN_INLIERS, else 0."""
     best = max(range(4), key=lambda k: scores[k])
-    return best if scores[best] > TURN_MARGIN * scores[0] else 0
+    return best if scores[best] > TURN_MARGIN * scores[0] and scores[best] >= MIN_TURN_INLIERS else 0
+
+
+def _cell_centres(h: int, w: int, stride: int) -> np.ndarray:
+    """The pixel centres (h*w, 2) of a 1/stride grid's cells, row by row."""
+    ys, xs = np.mgrid[0:h, 0:w]
+    return np.stack([(xs.ravel() + 0.5) * stride - 0.5, (ys.ravel() + 0.5) * stride - 0.5], -1)
+
+
+def _unit_cells(model, image: torch.Tensor, stride: int) -> tuple[torch.Tensor, np.ndarray]:
+    """The trunk's unit feature per cell (C, cells), float32, and the cells' pixel centres (cells, 2)."""
+    features = model.trunk_features(image)[0].float()
+    return F.normalize(features.flatten(1), dim=0), _cell_centres(*features.shape[-2:], stride)
+
+
+def _pose_inliers(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, stride: int) -> int:
+    """How many 3D-2D correspondences the best P3P RANSAC pose reprojects within one cell; 0 below 6."""
+    if len(points) < 6:
+        return 0
+    cv2.setRNGSeed(0)  # the same pair gets the same turn on every run
+    ok, _, _, inliers = cv2.solvePnPRansac(points.astype(np.float64), pixels.astype(np.float64), K, None,
+                                           iterationsCount=RANSAC_ITERATIONS, reprojectionError=float(stride),
+                                           confidence=0.999, flags=cv2.SOLVEPNP_AP3P)
+    return int(len(inliers)) if ok and inliers is not None else 0
