@@ -59,7 +59,7 @@ class MatchOptions:
     max_keypoints: int = setting(2048, "Local matchers: keypoint budget.", low=1)
     sharded: bool = setting(False, "NeurHal with --executor ray: each worker writes its own shard (OUTPUT.shards/), "
                             "read with OUTPUT as one store; 'maps merge OUTPUT' makes one file.", negatable=False)
-    rotation_search: bool = setting(False, "NeurHal: turn each query by the quarter turn that faces its reference most "
+    rotation_search: bool = setting(True, "NeurHal: turn each query by the quarter turn that faces its reference most "
                                     "nearly upright (from the trunk's features) before its maps, for cameras that roll.")
 
 

@@ -59,12 +59,12 @@ def test_the_search_undoes_a_quarter_turn_of_the_query_and_leaves_an_upright_one
     assert chosen == {(i, k): (4 - k) % 4 for i, k in chosen}, chosen
 
 
-def test_match_records_the_search_and_refuses_to_mix_it_into_a_store_written_without(small_scene_dir, tiny_weights, tmp_path):
+def test_match_searches_by_default_records_it_and_refuses_to_mix_it_into_a_store_written_without(small_scene_dir, tiny_weights, tmp_path):
     ds = load_dataset(small_scene_dir)
     pairs = [(ds.frames[i + 1].name, ds.frames[i].name) for i in range(0, 6, 2)]
     out = tmp_path / "maps.h5"
-    plain = match_pairs(ds, ds, pairs[:2], tmp_path / "plain.h5", tiny_weights, network_size=(96, 72))
-    searched = match_pairs(ds, ds, pairs[:2], out, tiny_weights, network_size=(96, 72), rotation_search=True)
+    plain = match_pairs(ds, ds, pairs[:2], tmp_path / "plain.h5", tiny_weights, network_size=(96, 72), rotation_search=False)
+    searched = match_pairs(ds, ds, pairs[:2], out, tiny_weights, network_size=(96, 72))  # the default: search
     assert plain.done == searched.done == 2
     with MapsReader(out) as r, MapsReader(tmp_path / "plain.h5") as p:
         for q, ref in pairs[:2]:
@@ -73,4 +73,4 @@ def test_match_records_the_search_and_refuses_to_mix_it_into_a_store_written_wit
             assert np.asarray(a.dense_nll()).shape == np.asarray(b.dense_nll()).shape
     with pytest.raises(DatasetError, match="rotation_search"):
         match_pairs(ds, ds, pairs, tmp_path / "plain.h5", tiny_weights, network_size=(96, 72), rotation_search=True)
-    assert match_pairs(ds, ds, pairs, out, tiny_weights, network_size=(96, 72), rotation_search=True).done == 1
+    assert match_pairs(ds, ds, pairs, out, tiny_weights, network_size=(96, 72)).done == 1
