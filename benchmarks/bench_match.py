@@ -57,14 +57,15 @@ def main() -> None:
         for (size, cell), precision in itertools.product([((640, 480), 16), (default, 8), ((320, 240), 8)], precisions):
             out = tmp / f"maps-{size[0]}-{precision}.h5"
             t0 = time.perf_counter()
-            s = match_pairs(ds, ds, pairs, out, args.weights, network_size=size, grid_cell=cell, precision=precision)
+            s = match_pairs(ds, ds, pairs, out, args.weights, network_size=size, grid_cell=cell, precision=precision,
+                            rotation_search=False)
             rate = rates[size, precision] = s.done / (time.perf_counter() - t0)
             with MapsReader(out) as r:
                 kps = sum(len(r.read(q, rr).keypoints) for q, rr in r.pairs) / len(r)
             mb = out.stat().st_size / 1e6 / s.done
-            print(f"NeurHal at {size[0]}x{size[1]} {precision} ({kps:.0f} keypoints/pair, grid {cell} px): {rate:.2f} "
+            print(f"NeurHal at {size[0]}x{size[1]} {precision} without rotation search ({kps:.0f} keypoints/pair, grid {cell} px): {rate:.2f} "
                   f"pairs/s, {mb:.2f} MB/pair in maps.h5; ratio to SIFT: {rate / sift_rate:.3f}x")
-        t0 = time.perf_counter()  # the quarter-turn search costs four trunk passes of the query a pair
+        t0 = time.perf_counter()  # match's default: the quarter-turn search, four trunk passes of the query a pair
         s = match_pairs(ds, ds, pairs, tmp / "maps-turns.h5", args.weights, network_size=default, precision="fp32",
                         rotation_search=True)
         rate = s.done / (time.perf_counter() - t0)

@@ -276,7 +276,8 @@ class NeurHalPairWorker:
     dense maps). Picklable before its model is loaded; each worker loads the weights once."""
 
     def __init__(self, references: Dataset, queries: Dataset, weights, size: Size, grid_cell: int, max_cells: int,
-                 device: str, log_omega: float, precision: str = "auto", rotation_search: bool = False):
+                 device: str, log_omega: float, precision: str = "auto",
+                 rotation_search: bool = MatchOptions.rotation_search):
         self.references, self.queries, self.weights = references, queries, weights
         self.rotation_search = rotation_search
         self.size, self.grid_cell, self.max_cells, self.device, self.log_omega = size, grid_cell, max_cells, device, log_omega

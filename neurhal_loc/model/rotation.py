@@ -41,9 +41,11 @@ def quarter_turn_scores(model, source: torch.Tensor, target: torch.Tensor, sourc
     source_cells, source_xy = _unit_cells(model, source, stride)
     d = source_depth[source_xy[:, 1].astype(int), source_xy[:, 0].astype(int)]
     known = np.isfinite(d) & (d > 0)
+    if not known.any():  # nothing to lift to 3D: no turn can be told from another
+        return [0, 0, 0, 0]
     rays = np.c_[source_xy[known], np.ones(int(known.sum()))] @ np.linalg.inv(K_source).T
     points = rays * d[known, None]
-    source_cells = source_cells[:, torch.from_numpy(known)]
+    source_cells = source_cells[:, torch.from_numpy(known).to(source_cells.device)]
     h, w = target.shape[-2] // stride, target.shape[-1] // stride
     untouched_index = torch.arange(h * w).view(h, w)
     target_xy = _cell_centres(h, w, stride)
@@ -54,9 +56,9 @@ def quarter_turn_scores(model, source: torch.Tensor, target: torch.Tensor, sourc
         back = torch.rot90(untouched_index, k).flatten().numpy()
         cos = source_cells.T @ turned_cells
         best, forward = cos.max(1)
-        mutual = (cos.argmax(0)[forward] == torch.arange(len(forward))) & (best > CONFIDENT_COSINE)
-        pairs = torch.nonzero(mutual)[:, 0].numpy()
-        scores.append(_pose_inliers(points[pairs], target_xy[back[forward.numpy()[pairs]]], K_target, stride))
+        mutual = (cos.argmax(0)[forward] == torch.arange(len(forward), device=cos.device)) & (best > CONFIDENT_COSINE)
+        pairs = torch.nonzero(mutual)[:, 0].cpu().numpy()
+        scores.append(_pose_inliers(points[pairs], target_xy[back[forward.cpu().numpy()[pairs]]], K_target, stride))
     return scores
 
 
