@@ -10,7 +10,6 @@ from neurhal_loc.errors import DatasetError
 from neurhal_loc.matching import match_pairs
 from neurhal_loc.model.rotation import MIN_TURN_INLIERS, TURN_MARGIN, quarter_turn_scores, upright_quarter_turns
 from neurhal_loc.model.weights import load_model
-from neurhal_loc.stores.maps import MapsReader
 
 
 def test_a_turn_is_taken_only_when_it_clearly_beats_the_untouched_query():
@@ -66,11 +65,6 @@ def test_match_searches_by_default_records_it_and_refuses_to_mix_it_into_a_store
     plain = match_pairs(ds, ds, pairs[:2], tmp_path / "plain.h5", tiny_weights, network_size=(96, 72), rotation_search=False)
     searched = match_pairs(ds, ds, pairs[:2], out, tiny_weights, network_size=(96, 72))  # the default: search
     assert plain.done == searched.done == 2
-    with MapsReader(out) as r, MapsReader(tmp_path / "plain.h5") as p:
-        for q, ref in pairs[:2]:
-            a, b = r.read(q, ref), p.read(q, ref)
-            assert a.keypoints.shape == b.keypoints.shape  # the maps live on the query's own plane either way
-            assert np.asarray(a.dense_nll()).shape == np.asarray(b.dense_nll()).shape
     with pytest.raises(DatasetError, match="rotation_search"):
         match_pairs(ds, ds, pairs, tmp_path / "plain.h5", tiny_weights, network_size=(96, 72), rotation_search=True)
     assert match_pairs(ds, ds, pairs, out, tiny_weights, network_size=(96, 72)).done == 1

@@ -2,7 +2,7 @@
 
 Neither XFeat's features nor LighterGlue's layers are rotation invariant: on TUM fr1/rpy (a handheld camera
 rolled on purpose) NeurHal+NRE poses 91% of the pairs whose relative roll is under 45 degrees and 21% of those
-over 60 (XFeat 96% and 17%; SIFT, rotation invariant, 83% and 83%). Turning the query by the quarter turn
+over 60 (XFeat 95-96% and 17%; SIFT, rotation invariant, 83% and 83%). Turning the query by the quarter turn
 that undoes most of the roll brings such a pair back under 45 degrees.
 
 The turn is chosen from the trunk's 1/8 features alone (cheap next to the head): for each turn, the confident
@@ -18,6 +18,8 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from .lighterglue_head import cell_centres
 
 # A mutual nearest neighbour counts when its cosine is above this: XFeat's 1/8 features of matching cells
 # lie around 0.9, while at a wrong turn most mutual pairs are chance ones, under 0.8.
@@ -48,7 +50,7 @@ def quarter_turn_scores(model, source: torch.Tensor, target: torch.Tensor, sourc
     source_cells = source_cells[:, torch.from_numpy(known).to(source_cells.device)]
     h, w = target.shape[-2] // stride, target.shape[-1] // stride
     untouched_index = torch.arange(h * w).view(h, w)
-    target_xy = _cell_centres(h, w, stride)
+    target_xy = cell_centres(h, w, stride, "cpu")[0].numpy()
     scores = []
     for k in range(4):
         turned_cells, _ = _unit_cells(model, torch.rot90(target, k, dims=(-2, -1)), stride)
@@ -69,16 +71,10 @@ def upright_quarter_turns(scores: list[int]) -> int:
     return best if scores[best] > TURN_MARGIN * scores[0] and scores[best] >= MIN_TURN_INLIERS else 0
 
 
-def _cell_centres(h: int, w: int, stride: int) -> np.ndarray:
-    """The pixel centres (h*w, 2) of a 1/stride grid's cells, row by row."""
-    ys, xs = np.mgrid[0:h, 0:w]
-    return np.stack([(xs.ravel() + 0.5) * stride - 0.5, (ys.ravel() + 0.5) * stride - 0.5], -1)
-
-
 def _unit_cells(model, image: torch.Tensor, stride: int) -> tuple[torch.Tensor, np.ndarray]:
     """The trunk's unit feature per cell (C, cells), float32, and the cells' pixel centres (cells, 2)."""
     features = model.trunk_features(image)[0].float()
-    return F.normalize(features.flatten(1), dim=0), _cell_centres(*features.shape[-2:], stride)
+    return F.normalize(features.flatten(1), dim=0), cell_centres(*features.shape[-2:], stride, "cpu")[0].numpy()
 
 
 def _pose_inliers(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, stride: int) -> int:
