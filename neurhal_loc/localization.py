@@ -41,6 +41,9 @@ FALLBACKS = ("none", "reference-pose")
 # when they change (every record keeps support_fraction, and a rejected pose, for that).
 DEFAULT_MIN_SUPPORT = 12
 DEFAULT_MIN_SUPPORT_FRACTION = 0.3
+# NRE over maps alone: a pose needs this many confident keypoints (pose/nre.py CONFIDENT_PEAK_NATS). Off
+# (0) unless the weights carry a calibrated value: the count depends on how peaked a network's maps are.
+DEFAULT_MIN_CONFIDENT_SUPPORT = 0
 ARGMAX_THRESHOLD_CELLS = 1.5  # LO-RANSAC on NeurHal's argmax: threshold in map cells
 # LO-RANSAC on NeurHal's argmax (every keypoint gives a correspondence, most of them wrong when the
 # maps are diffuse): a pose needs this share of inliers. With the shipped weights 0.2 kept all 79
@@ -49,7 +52,7 @@ ARGMAX_THRESHOLD_CELLS = 1.5  # LO-RANSAC on NeurHal's argmax: threshold in map 
 # matcher already drops unmatched keypoints.
 DEFAULT_ARGMAX_MIN_INLIER_RATIO = 0.2
 # The thresholds above belong to the weights: a checkpoint may carry its own calibrated values (its
-# "localize_defaults": min_support_fraction, argmax_min_inlier_ratio); match copies them into maps.h5,
+# "localize_defaults": min_support_fraction, min_confident_support, argmax_min_inlier_ratio); match copies them into maps.h5,
 # and localize uses them unless the user gives a value (with_calibrated_thresholds).
 # auto: the matches' LO-RANSAC pose is confident with at least this many inliers and this share of
 # them; else NRE over maps and matches decides. Measured with the shipped weights and XFeat + LighterGlue
@@ -85,6 +88,10 @@ class LocalizeOptions:
     min_support_fraction: float | None = setting(
         None, "NRE: a smaller share of supporting keypoints is a failure (0 keeps every pose; default: the value "
         f"calibrated on the weights, else {DEFAULT_MIN_SUPPORT_FRACTION}).", low=0.0, high=1.0)
+    min_confident_support: int | None = setting(
+        None, "NRE on maps alone: fewer confident keypoints at the pose (maps peaked at 0.37 or more that the pose lands "
+        f"on) is a failure (0 keeps every pose; default: the value calibrated on the weights, else "
+        f"{DEFAULT_MIN_CONFIDENT_SUPPORT}).", low=0)
     ransac_max_error_px: float | None = setting(
         None, f"LO-RANSAC max error (px); default {DEFAULT_MAX_ERROR_PX:g} px on --matches, {ARGMAX_THRESHOLD_CELLS} map "
         "cells on NeurHal's argmax.", flag="--ransac-threshold", low=0.0, low_open=True)
@@ -244,10 +251,13 @@ def with_calibrated_thresholds(options: LocalizeOptions, calibrated: dict) -> Lo
     support = options.min_support_fraction
     if support is None:
         support = float(calibrated.get("min_support_fraction", DEFAULT_MIN_SUPPORT_FRACTION))
+    confident = options.min_confident_support
+    if confident is None:
+        confident = int(calibrated.get("min_confident_support", DEFAULT_MIN_CONFIDENT_SUPPORT))
     ratio = options.ransac_min_inlier_ratio
     if ratio is None and options.matches is None:  # local-feature matches have no inlier-share default
         ratio = float(calibrated.get("argmax_min_inlier_ratio", DEFAULT_ARGMAX_MIN_INLIER_RATIO))
-    return replace(options, min_support_fraction=support, ransac_min_inlier_ratio=ratio)
+    return replace(options, min_support_fraction=support, min_confident_support=confident, ransac_min_inlier_ratio=ratio)
 
 
 class QueryLocalizer:
@@ -377,6 +387,9 @@ def _localize_nre(query, pair_maps: list[PairMaps], frames: list, matched: Match
     if not result.matches:
         if result.support < needed:
             return _rejected(details, f"low support ({result.support} < {needed} keypoints)", result.cam_from_world)
+        if result.confident_support < (options.min_confident_support or 0):
+            return _rejected(details, f"few confident keypoints ({result.confident_support} < "
+                             f"{options.min_confident_support})", result.cam_from_world)
         return result.cam_from_world, {**details, "status": "ok"}
     maps_share = (result.support / needed if needed else 1.0) if result.keypoints else 0.0
     evidence = maps_share + result.match_support / options.min_match_support
@@ -417,7 +430,8 @@ def _confident_matches_pose(ransac, corr, estimator: NREEstimator, options, deta
 
 
 def _nre_details(details: dict, result) -> None:
-    details.update(cost=result.cost, support=result.support, keypoints=result.keypoints, start=result.start,
+    details.update(cost=result.cost, support=result.support, confident_support=result.confident_support,
+                   keypoints=result.keypoints, start=result.start,
                    support_fraction=round(result.support / max(result.keypoints, 1), 4),
                    timings={k: round(v, 4) for k, v in result.timings.items()})
     if result.matches:

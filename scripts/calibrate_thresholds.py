@@ -7,7 +7,14 @@ threshold chosen is the highest that still keeps ``--keep`` of the right poses (
 match copies into maps.h5 and localize uses unless the user gives a value.
 
     python scripts/calibrate_thresholds.py DATASET --nre RESULTS.txt --argmax RESULTS.txt \
-        --weights IN.pt --output OUT.pt [--keep 0.95] [--right 0.25,5] [--pairs CHECKED_PAIRS] [--network-height H]
+        --weights IN.pt --output OUT.pt [--keep 0.95] [--right 0.25,5] [--pairs CHECKED_PAIRS] [--network-height H] \
+        [--nre-test confident|share]
+
+NRE's test is one of two: ``confident`` (default) calibrates the count of confident keypoints at the pose
+(localize --min-confident-support) and stores a support share of 0; ``share`` calibrates the share of
+supporting keypoints (--min-support-fraction), which fails low-overlap queries whose few visible keypoints
+are all a right pose has. The NRE records must come from a localize run that keeps every pose (both
+thresholds 0) and records confident_support.
 
 With ``--network-height`` (the height the results were matched at), that height becomes the weights'
 default network height: match and model validate run them at it unless given --resize.
@@ -69,6 +76,8 @@ def main() -> None:
     parser.add_argument("--keep", type=float, default=0.95)
     parser.add_argument("--right", default="0.25,5", help="metres,degrees of a right pose")
     parser.add_argument("--pairs", type=Path, default=None, help="only the queries of these pairs (e.g. those check-poses passed)")
+    parser.add_argument("--nre-test", choices=("confident", "share"), default="confident",
+                        help="which NRE statistic is calibrated (the other is switched off)")
     parser.add_argument("--network-height", type=int, default=None,
                         help="the network height the results were matched at (match --resize): stored as the weights' "
                              "default, since the thresholds hold at that size")
@@ -76,12 +85,15 @@ def main() -> None:
     queries = {q for q, _ in read_pairs(args.pairs)} if args.pairs else None
     right = tuple(float(v) for v in args.right.split(","))
     ds = load_dataset(args.dataset)
-    support, support_counts = choose(scored(ds, args.nre, "support_fraction", right, queries), args.keep)
+    key = "confident_support" if args.nre_test == "confident" else "support_fraction"
+    nre_threshold, support_counts = choose(scored(ds, args.nre, key, right, queries), args.keep)
     ratio, ratio_counts = choose(scored(ds, args.argmax, "inlier_ratio", right, queries), args.keep)
     ckpt = torch.load(args.weights, map_location="cpu", weights_only=True)
-    ckpt["localize_defaults"] = {"min_support_fraction": round(support, 3), "argmax_min_inlier_ratio": round(ratio, 3),
+    nre_defaults = ({"min_confident_support": int(nre_threshold), "min_support_fraction": 0.0} if args.nre_test == "confident"
+                    else {"min_support_fraction": round(nre_threshold, 3), "min_confident_support": 0})
+    ckpt["localize_defaults"] = {**nre_defaults, "argmax_min_inlier_ratio": round(ratio, 3),
                                  "calibration": {"dataset": str(args.dataset), "pairs": str(args.pairs), "keep": args.keep, "right": list(right),
-                                                 "nre": support_counts, "argmax": ratio_counts,
+                                                 "nre_test": args.nre_test, "nre": support_counts, "argmax": ratio_counts,
                                                  "network_height": args.network_height}}
     if args.network_height:
         ckpt["network_height"] = args.network_height

@@ -207,3 +207,57 @@ def test_thresholds_calibrated_in_the_checkpoint_reach_localize(small_scene_dir,
     assert calibrated and all(r.startswith("low support") for r in calibrated), calibrated
     assert all(r.startswith("low inlier share") and "< 1.01" in r for r in reasons("argmax", LocalizeOptions("lo-ransac"))), "argmax"
     assert not any(r.startswith("low support") for r in reasons("given", LocalizeOptions("nre", 200, min_support=0, min_support_fraction=0.0)))
+
+
+def test_confident_support_counts_the_peaked_maps_a_pose_lands_on(scene, PAIRS, tmp_path):
+    """A keypoint is confident at a pose when its map peaks at probability e^-1 or more and the pose lands
+    on that peak: sharp maps at the truth count at the truth and hardly at a pose 5 deg off; flat maps never."""
+    from neurhal_loc.pose.nre import correspondences_from_dense, project_cells
+
+    corr, truth = oracle_correspondences(scene, PAIRS[1], tmp_path, seed=4)
+    cells, z = project_cells(truth[:3, :3], truth[:3, 3], corr.points3d, corr.Kp)
+    W, H = corr.plane_size
+    inside = (z > 0) & (cells[:, 0] >= 1) & (cells[:, 0] <= W - 2) & (cells[:, 1] >= 1) & (cells[:, 1] <= H - 2)
+    plane = MapPlane.for_image(NETWORK, 8, 0.5)
+    sharp = oracle_nll(np.where(inside[:, None], cells, np.nan), plane, np.random.default_rng(0), outliers=0.0, noise=0.0, sigma=0.4)
+    flat = np.full_like(sharp, corr.log_omega - 0.01)
+    half = np.arange(len(sharp)) % 2 == 0
+    nll = np.where(half[:, None, None], sharp, flat)
+    dense = correspondences_from_dense(corr.points3d, corr.Kp, nll, corr.log_omega)
+    estimator = NREEstimator()
+    assert inside.sum() > 50
+    at_truth = estimator.evaluate(dense, truth)
+    # the flat half never counts; of the sharp half, those whose truth lies near a cell's corner peak below e^-1
+    assert 0.85 * (inside & half).sum() <= at_truth.confident_support <= (inside & half).sum()
+    off = make_pose(qvec_to_rotmat([1.0, 0.0, 0.044, 0.0]), [0.0, 0.0, 0.0]) @ truth  # 5 deg about y
+    assert estimator.evaluate(dense, off).confident_support < 0.1 * at_truth.confident_support
+    assert estimator.evaluate(replace(dense, nll=flat, cell_w=np.full(len(dense.cell_w), 0.01)), truth).confident_support == 0
+
+
+def test_confident_keypoint_threshold_from_the_checkpoint_reaches_localize(small_scene_dir, tiny_weights, tmp_path):
+    """A checkpoint's min_confident_support fails NRE poses with fewer confident keypoints, with the reason
+    and the rejected pose in the record; --min-confident-support 0 keeps them."""
+    import torch
+
+    from neurhal_loc.matching import match_pairs
+    from neurhal_loc.pairs import exhaustive_pairs
+
+    ckpt = torch.load(tiny_weights, weights_only=False)
+    ckpt["localize_defaults"] = {"min_support_fraction": 0.0, "min_confident_support": 100_000}
+    strict = tmp_path / "strict.pt"
+    torch.save(ckpt, strict)
+    ds = load_dataset(small_scene_dir)
+    pairs = exhaustive_pairs(ds.names[:2], ds.names[3:4])
+    maps = tmp_path / "maps.h5"
+    match_pairs(ds, ds, pairs, maps, strict, network_size=(96, 72))
+
+    def records(name, options):
+        out = tmp_path / f"{name}.txt"
+        localize(ds, ds, pairs, out, replace(options, maps=maps))
+        return [json.loads(line) for line in records_path(out).read_text().splitlines()]
+
+    strict_records = records("calibrated", LocalizeOptions("nre", 200, min_support=0))
+    assert strict_records and all(r["reason"].startswith("few confident keypoints") and "< 100000" in r["reason"]
+                                  and len(r["rejected_pose"]) == 7 for r in strict_records), strict_records
+    kept = records("kept", LocalizeOptions("nre", 200, min_support=0, min_confident_support=0))
+    assert all(r["status"] == "ok" and r["confident_support"] >= 0 for r in kept), kept

@@ -135,6 +135,27 @@ def test_resuming_localize_with_other_settings_or_references_is_refused(small_sc
     assert summary.skipped == 0 and summary.localized + len(summary.failed) == 3
 
 
+def test_results_made_before_a_setting_existed_resume_with_its_old_behaviour(small_scene_dir, tmp_path):
+    """A settings file written before min_confident_support existed resumes with 0 (what those runs did),
+    and refuses another value."""
+    from neurhal_loc.data import load_dataset
+    from neurhal_loc.naming import settings_path
+    from neurhal_loc.pairs import overlap_bin_pairs
+
+    ds = load_dataset(small_scene_dir)
+    pairs, _ = overlap_bin_pairs(ds.frames, ds.frames, total=3, bins=(0.15, 0.3, 0.45, 0.6), seed=0)
+    maps = write_oracle_store(ds, pairs, tmp_path / "maps.h5")
+    out = tmp_path / "results.txt"
+    localize(ds, ds, pairs[:2], out, LocalizeOptions("nre", p3p_iterations=300, maps=maps))
+    stored = json.loads(settings_path(out).read_text())
+    assert stored.pop("min_confident_support") == 0
+    settings_path(out).write_text(json.dumps(stored))  # as an earlier version wrote it
+    with pytest.raises(DatasetError, match="made with min_confident_support = 0, this run has 5"):
+        localize(ds, ds, pairs, out, LocalizeOptions("nre", p3p_iterations=300, min_confident_support=5, maps=maps))
+    summary = localize(ds, ds, pairs, out, LocalizeOptions("nre", p3p_iterations=300, maps=maps))
+    assert summary.skipped == 2 and summary.localized + len(summary.failed) == 1
+
+
 def test_a_query_without_maps_yet_is_tried_again(small_scene_dir, tmp_path):
     """localize run while match has written only some pairs: the others are not final failures."""
     from neurhal_loc.data import load_dataset

@@ -46,6 +46,13 @@ SUPPORT_NATS = 3.0
 # beside 1,200 maps it took the fused estimator from 1.8x to 1.2x the time of the maps alone
 # (benchmarks/bench_fused.py).
 MAX_SCORED_MATCHES = 150
+# A confident keypoint of a pose: its map peaks at this NLL or lower (a peak of probability e^-1 = 0.37 or
+# more) and its NRE at the pose is at most CONFIDENT_FIT_NATS (the pose lands on that peak). Support as a
+# share of all keypoints fails low-overlap queries, whose few visible keypoints are all a right pose has;
+# confident keypoints that agree with the pose tell right from wrong poses there (model card, "Confident
+# support"): on the re-checked HoloLens and TUM pairs, no wrong pose of 23 had more than 2 of them.
+CONFIDENT_PEAK_NATS = 1.0
+CONFIDENT_FIT_NATS = 2.0
 
 
 @dataclass
@@ -68,6 +75,11 @@ class Correspondences:
     @property
     def match_count(self) -> int:
         return 0 if self.matches is None else len(self.matches)
+
+    @property
+    def peaked(self) -> np.ndarray:
+        """(N,) bool: the keypoints whose map peaks at CONFIDENT_PEAK_NATS or lower."""
+        return self.nll.reshape(len(self.nll), -1).min(1, initial=self.log_omega) <= CONFIDENT_PEAK_NATS
 
 
 def correspondences_from_dense(points3d: np.ndarray, Kp: np.ndarray, nll: np.ndarray, log_omega: float) -> Correspondences:
@@ -121,6 +133,7 @@ class PoseScore(NamedTuple):
     support: int  # keypoints whose NRE is at least SUPPORT_NATS below ln|Omega|
     match_support: int  # the same count over the matches
     match_cost: float  # the matches' share of the cost
+    confident_support: int  # peaked keypoints whose NRE is at most CONFIDENT_FIT_NATS (CONFIDENT_PEAK_NATS)
 
 
 @dataclass
@@ -135,6 +148,7 @@ class NREResult:
     timings: dict[str, float] = field(default_factory=dict)
     status: str = "ok"
     start: str = "p3p"  # which start the returned pose was refined from: "p3p", "given", "extra", or "extra-unrefined"
+    confident_support: int = 0  # peaked keypoints (CONFIDENT_PEAK_NATS) whose NRE at the pose is at most CONFIDENT_FIT_NATS
 
 
 def project_cells(R: np.ndarray, t: np.ndarray, X: np.ndarray, Kp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -365,12 +379,13 @@ class NREEstimator:
         cells, z = project_cells(R, t, c.points3d, c.Kp)
         nre = truncated_nre(c.nll, np.arange(len(c.points3d)), cells, z, c.log_omega)
         map_cost, support = self._map_weight(c) * float(nre.sum()), int((nre <= c.log_omega - SUPPORT_NATS).sum())
+        confident = int((c.peaked & (nre <= CONFIDENT_FIT_NATS)).sum())
         match_cost, match_support = 0.0, 0
         if c.match_count:
             m_cells, m_z = project_cells(R, t, c.matches.points3d, c.matches.Kp)
             m_nre = match_nll(m_cells, m_z, c.matches, c.log_omega)
             match_cost, match_support = float(m_nre.sum()), int((m_nre <= c.log_omega - SUPPORT_NATS).sum())
-        return PoseScore(map_cost + match_cost, support, match_support, match_cost)
+        return PoseScore(map_cost + match_cost, support, match_support, match_cost, confident)
 
     def estimate(self, c: Correspondences, initial_pose: np.ndarray | None = None,
                  extra_starts: Sequence[np.ndarray] = ()) -> NREResult:
@@ -398,14 +413,14 @@ class NREEstimator:
             unrefined = label == "extra" and c.match_count > 0
             candidates = [(self.refine(c, start), label)] + [(start, "extra-unrefined")] * unrefined
             for pose, name in candidates:
-                cost, support, match_support, _ = self.evaluate(c, pose)
-                if best is None or cost < best[1]:
-                    best = (pose, cost, support, match_support, name)
+                score = self.evaluate(c, pose)
+                if best is None or score.cost < best[1].cost:
+                    best = (pose, score, name)
         timings["refine_s"] = time.perf_counter() - t1
         timings["total_s"] = time.perf_counter() - t0
-        pose, cost, support, match_support, start = best
-        return NREResult(pose, cost, support, len(c.points3d), match_support, c.match_count, init_cost, timings,
-                         start=start)
+        pose, score, start = best
+        return NREResult(pose, score.cost, score.support, len(c.points3d), score.match_support, c.match_count, init_cost,
+                         timings, start=start, confident_support=score.confident_support)
 
 
 def _draw_triplets(rng: np.random.Generator, weights: np.ndarray, count: int) -> np.ndarray:

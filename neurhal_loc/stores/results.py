@@ -17,6 +17,10 @@ from ..naming import records_path, settings_path
 from .atomic import write_text_atomic
 from .lock import OutputLock
 
+# Settings added in a later version, with the value that gives the earlier behaviour: a settings file
+# written before one existed was made with that value, and resumes with it.
+LATER_SETTINGS = {"min_confident_support": 0}
+
 logger = logging.getLogger(__name__)
 
 
@@ -110,8 +114,9 @@ class ResultsWriter:
             except ValueError:
                 raise DatasetError(path, "is not JSON: it records the settings of the results beside it") from None
             for key in sorted(set(stored) | set(settings)):
-                if stored.get(key) != settings.get(key):
-                    raise DatasetError(self.path, f"holds results made with {key} = {stored.get(key)!r}, this run has "
+                made_with = stored.get(key, LATER_SETTINGS.get(key))
+                if made_with != settings.get(key):
+                    raise DatasetError(self.path, f"holds results made with {key} = {made_with!r}, this run has "
                                        f"{settings.get(key)!r}; resuming would mix them: use another --output")
             return
         write_text_atomic(path, json.dumps(settings, indent=1, sort_keys=True))
