@@ -30,7 +30,8 @@ def test_shipped_weights_on_real_frames_never_trained_on(hololens_dir):
     than the trunk's own nearest neighbour (LighterGlue's layers over the same XFeat features)."""
     model, meta = load_model()
     assert meta["model_config"]["head"] == "lighterglue"
-    assert meta["localize_defaults"]["min_support_fraction"] > 0  # calibrated thresholds travel with the weights
+    # calibrated thresholds travel with the weights: NRE's confident-keypoint count, its support share off
+    assert meta["localize_defaults"]["min_confident_support"] > 0 and meta["localize_defaults"]["min_support_fraction"] == 0
     # and the network height they were calibrated at, which match uses by default: 432x288 for the walk's 540x360
     assert meta["localize_defaults"]["calibration"]["network_height"] == meta["network_height"] == 288
     size = weights_network_size(meta, load_dataset(hololens_dir).frames[0].image_size)
