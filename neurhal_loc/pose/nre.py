@@ -79,7 +79,8 @@ class Correspondences:
     @property
     def peaked(self) -> np.ndarray:
         """(N,) bool: the keypoints whose map peaks at CONFIDENT_PEAK_NATS or lower."""
-        return self.nll.reshape(len(self.nll), -1).min(1, initial=self.log_omega) <= CONFIDENT_PEAK_NATS
+        n, h, w = self.nll.shape  # n may be 0 (matches alone): no -1 in the reshape
+        return self.nll.reshape(n, h * w).min(1, initial=self.log_omega) <= CONFIDENT_PEAK_NATS
 
 
 def correspondences_from_dense(points3d: np.ndarray, Kp: np.ndarray, nll: np.ndarray, log_omega: float) -> Correspondences:
