@@ -41,7 +41,7 @@ FALLBACKS = ("none", "reference-pose")
 # when they change (every record keeps support_fraction, and a rejected pose, for that).
 DEFAULT_MIN_SUPPORT = 12
 DEFAULT_MIN_SUPPORT_FRACTION = 0.3
-# NRE over maps alone: a pose needs this many confident keypoints (pose/nre.py CONFIDENT_PEAK_NATS). Off
+# NRE: a pose needs this many confident keypoints (pose/nre.py CONFIDENT_PEAK_NATS). Off
 # (0) unless the weights carry a calibrated value: the count depends on how peaked a network's maps are.
 DEFAULT_MIN_CONFIDENT_SUPPORT = 0
 ARGMAX_THRESHOLD_CELLS = 1.5  # LO-RANSAC on NeurHal's argmax: threshold in map cells
@@ -64,7 +64,8 @@ DEFAULT_AUTO_MIN_INLIERS = DEFAULT_MIN_INLIERS
 DEFAULT_AUTO_MIN_INLIER_RATIO = 0.2
 # NRE over maps and matches. A pose passes the support test when its supporting keypoints, as a share
 # of the maps' requirement (above), plus its supporting matches, as a share of this count, reach one:
-# each kind of evidence in units of its own threshold, so many maps do not raise the bar for matches.
+# each kind of evidence in units of its own threshold, so many maps do not raise the bar for matches. With a
+# confident-keypoint count (min_confident_support), the maps' share is the smaller of their two shares.
 DEFAULT_MIN_MATCH_SUPPORT = 30
 DEFAULT_MAP_WEIGHT = 0.03
 # A query without maps (matches alone under NRE) gets the plane NeurHal would give it: cells of
@@ -89,9 +90,9 @@ class LocalizeOptions:
         None, "NRE: a smaller share of supporting keypoints is a failure (0 keeps every pose; default: the value "
         f"calibrated on the weights, else {DEFAULT_MIN_SUPPORT_FRACTION}).", low=0.0, high=1.0)
     min_confident_support: int | None = setting(
-        None, "NRE on maps alone: fewer confident keypoints at the pose (maps peaked at 0.37 or more that the pose lands "
-        f"on) is a failure (0 keeps every pose; default: the value calibrated on the weights, else "
-        f"{DEFAULT_MIN_CONFIDENT_SUPPORT}).", low=0)
+        None, "NRE: fewer confident keypoints at the pose (maps peaked at 0.37 or more that the pose lands on) is a "
+        "failure; with --matches it is the maps' share of the support test (0 keeps every pose; default: the value "
+        f"calibrated on the weights, else {DEFAULT_MIN_CONFIDENT_SUPPORT}).", low=0)
     ransac_max_error_px: float | None = setting(
         None, f"LO-RANSAC max error (px); default {DEFAULT_MAX_ERROR_PX:g} px on --matches, {ARGMAX_THRESHOLD_CELLS} map "
         "cells on NeurHal's argmax.", flag="--ransac-threshold", low=0.0, low_open=True)
@@ -392,10 +393,14 @@ def _localize_nre(query, pair_maps: list[PairMaps], frames: list, matched: Match
                              f"{options.min_confident_support})", result.cam_from_world)
         return result.cam_from_world, {**details, "status": "ok"}
     maps_share = (result.support / needed if needed else 1.0) if result.keypoints else 0.0
+    confident = options.min_confident_support or 0
+    if confident and result.keypoints:  # the maps' share is that of their weaker test
+        maps_share = min(maps_share, result.confident_support / confident)
     evidence = maps_share + result.match_support / options.min_match_support
     if evidence >= 1.0:
         return result.cam_from_world, {**details, "status": "ok"}
-    reason = (f"low support ({result.support} of {needed} keypoints and {result.match_support} of "
+    confident_part = f", {result.confident_support} of {confident} confident keypoints" if confident else ""
+    reason = (f"low support ({result.support} of {needed} keypoints{confident_part} and {result.match_support} of "
               f"{options.min_match_support} matches add up to {evidence:.2f} < 1)")
     if options.estimator == "auto" and ransac is not None and ransac.cam_from_world is not None:
         # the matches' pose passed LO-RANSAC's own test (its minimum inliers): auto never gives less than the matcher

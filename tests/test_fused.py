@@ -139,6 +139,23 @@ def test_auto_falls_back_to_fused_nre_when_matches_are_few(scene, pair, tmp_path
     assert records[q]["matches"] == 8
 
 
+def test_fused_support_counts_the_maps_confident_keypoints_when_asked(scene, pair, tmp_path):
+    """NRE over maps and few matches: with a confident-keypoint count required, the maps' share of the
+    support test is their weaker one, so maps without sharp peaks (the oracle's sigma 0.8 cells peaks at
+    about 0.25) cannot carry 8 matches over the bar; without it they do."""
+    q, r = pair
+    rng = np.random.default_rng(2)
+    kq, kr = true_matches(scene, q, r, 8, rng)
+    matches = write_matches(tmp_path / "m.h5", scene, q, r, kq, kr)
+    maps = write_oracle_store(scene, [pair], tmp_path / "maps.h5")
+    base = LocalizeOptions("nre", p3p_iterations=1500, matches=matches, min_support_fraction=0.0)
+    kept, kept_records = localize_one_scene(scene, [pair], tmp_path / "share.txt", maps, replace(base, min_confident_support=0))
+    assert right(kept.get(q), scene[q].cam_from_world), kept_records[q]
+    strict, records = localize_one_scene(scene, [pair], tmp_path / "confident.txt", maps, replace(base, min_confident_support=5))
+    assert q not in strict and records[q]["confident_support"] == 0
+    assert "0 of 5 confident keypoints" in records[q]["reason"] and len(records[q]["rejected_pose"]) == 7
+
+
 def test_matches_without_reference_depth(scene, pair, tmp_path, small_scene_dir):
     """Matched reference keypoints where the depth is missing are dropped and counted; with no maps and no
     match left, the query fails with a reason, and the batch goes on."""
