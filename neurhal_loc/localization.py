@@ -385,15 +385,15 @@ def _localize_nre(query, pair_maps: list[PairMaps], frames: list, matched: Match
     if result.cam_from_world is None:
         return None, {**details, "status": "failed", "reason": result.status}
     needed = max(options.min_support, int(np.ceil(options.min_support_fraction * result.keypoints)))
+    confident = options.min_confident_support or 0
     if not result.matches:
         if result.support < needed:
             return _rejected(details, f"low support ({result.support} < {needed} keypoints)", result.cam_from_world)
-        if result.confident_support < (options.min_confident_support or 0):
-            return _rejected(details, f"few confident keypoints ({result.confident_support} < "
-                             f"{options.min_confident_support})", result.cam_from_world)
+        if result.confident_support < confident:
+            return _rejected(details, f"few confident keypoints ({result.confident_support} < {confident})",
+                             result.cam_from_world)
         return result.cam_from_world, {**details, "status": "ok"}
     maps_share = (result.support / needed if needed else 1.0) if result.keypoints else 0.0
-    confident = options.min_confident_support or 0
     if confident and result.keypoints:  # the maps' share is that of their weaker test
         maps_share = min(maps_share, result.confident_support / confident)
     evidence = maps_share + result.match_support / options.min_match_support

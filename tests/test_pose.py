@@ -174,29 +174,34 @@ def test_resuming_with_another_estimator_is_refused(scene, PAIRS, tmp_path):
         localize(scene, scene, PAIRS, out, LocalizeOptions("nre", maps=store))
 
 
+def maps_with_localize_defaults(scene_dir, weights, tmp_path, defaults: dict, queries: int):
+    """maps.h5 of ``queries`` queries against one reference, matched with ``weights`` carrying ``defaults``
+    as their calibrated localize thresholds: (dataset, pairs, maps path)."""
+    import torch
+
+    from neurhal_loc.matching import match_pairs
+    from neurhal_loc.pairs import exhaustive_pairs
+
+    ckpt = torch.load(weights, weights_only=False)
+    ckpt["localize_defaults"] = defaults
+    calibrated = tmp_path / "calibrated.pt"
+    torch.save(ckpt, calibrated)
+    ds = load_dataset(scene_dir)
+    pairs = exhaustive_pairs(ds.names[:queries], ds.names[3:4])
+    maps = tmp_path / "maps.h5"
+    match_pairs(ds, ds, pairs, maps, calibrated, network_size=(96, 72))
+    return ds, pairs, maps
+
+
 def test_thresholds_calibrated_in_the_checkpoint_reach_localize(small_scene_dir, tiny_weights, tmp_path):
     """A checkpoint's localize_defaults travel through maps.h5 and are localize's defaults; a value the
     user gives still wins."""
-    import json
-
-    import torch
-
-    from neurhal_loc.data import load_dataset
-    from neurhal_loc.localization import LocalizeOptions, localize
-    from neurhal_loc.matching import match_pairs
-    from neurhal_loc.pairs import exhaustive_pairs
     from neurhal_loc.stores.maps import MapsReader
 
-    ckpt = torch.load(tiny_weights, weights_only=False)
-    ckpt["localize_defaults"] = {"min_support_fraction": 1.01, "argmax_min_inlier_ratio": 1.01}  # nothing can pass
-    strict = tmp_path / "strict.pt"
-    torch.save(ckpt, strict)
-    ds = load_dataset(small_scene_dir)
-    pairs = exhaustive_pairs(ds.names[:3], ds.names[3:4])
-    maps = tmp_path / "maps.h5"
-    match_pairs(ds, ds, pairs, maps, strict, network_size=(96, 72))
+    defaults = {"min_support_fraction": 1.01, "argmax_min_inlier_ratio": 1.01}  # nothing can pass
+    ds, pairs, maps = maps_with_localize_defaults(small_scene_dir, tiny_weights, tmp_path, defaults, queries=3)
     with MapsReader(maps) as reader:
-        assert reader.attrs["localize_defaults"] == ckpt["localize_defaults"]
+        assert reader.attrs["localize_defaults"] == defaults
 
     def reasons(name, options):
         out = tmp_path / f"{name}.txt"
@@ -237,19 +242,8 @@ def test_confident_support_counts_the_peaked_maps_a_pose_lands_on(scene, PAIRS, 
 def test_confident_keypoint_threshold_from_the_checkpoint_reaches_localize(small_scene_dir, tiny_weights, tmp_path):
     """A checkpoint's min_confident_support fails NRE poses with fewer confident keypoints, with the reason
     and the rejected pose in the record; --min-confident-support 0 keeps them."""
-    import torch
-
-    from neurhal_loc.matching import match_pairs
-    from neurhal_loc.pairs import exhaustive_pairs
-
-    ckpt = torch.load(tiny_weights, weights_only=False)
-    ckpt["localize_defaults"] = {"min_support_fraction": 0.0, "min_confident_support": 100_000}
-    strict = tmp_path / "strict.pt"
-    torch.save(ckpt, strict)
-    ds = load_dataset(small_scene_dir)
-    pairs = exhaustive_pairs(ds.names[:2], ds.names[3:4])
-    maps = tmp_path / "maps.h5"
-    match_pairs(ds, ds, pairs, maps, strict, network_size=(96, 72))
+    defaults = {"min_support_fraction": 0.0, "min_confident_support": 100_000}
+    ds, pairs, maps = maps_with_localize_defaults(small_scene_dir, tiny_weights, tmp_path, defaults, queries=2)
 
     def records(name, options):
         out = tmp_path / f"{name}.txt"

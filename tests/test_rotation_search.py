@@ -68,3 +68,19 @@ def test_match_searches_by_default_records_it_and_refuses_to_mix_it_into_a_store
     with pytest.raises(DatasetError, match="rotation_search"):
         match_pairs(ds, ds, pairs, tmp_path / "plain.h5", tiny_weights, network_size=(96, 72), rotation_search=True)
     assert match_pairs(ds, ds, pairs, out, tiny_weights, network_size=(96, 72)).done == 1
+
+
+def test_a_store_written_before_the_search_existed_resumes_only_without_it(small_scene_dir, tiny_weights, tmp_path):
+    """A maps.h5 of an earlier version has no rotation_search setting: its maps are of untouched queries, so
+    resuming it with the search would mix turned and untouched maps."""
+    import h5py
+
+    ds = load_dataset(small_scene_dir)
+    pairs = [(ds.frames[i + 1].name, ds.frames[i].name) for i in range(0, 6, 2)]
+    old = tmp_path / "old.h5"
+    match_pairs(ds, ds, pairs[:2], old, tiny_weights, network_size=(96, 72), rotation_search=False)
+    with h5py.File(old, "a") as f:
+        del f.attrs["rotation_search"]  # as an earlier version wrote it
+    with pytest.raises(DatasetError, match="rotation_search: file False, now True"):
+        match_pairs(ds, ds, pairs, old, tiny_weights, network_size=(96, 72))
+    assert match_pairs(ds, ds, pairs, old, tiny_weights, network_size=(96, 72), rotation_search=False).done == 1

@@ -44,8 +44,9 @@ PAIR_DTYPE = np.dtype([("key", f"S{2 * NAME_BYTES + 1}"), ("query", f"S{NAME_BYT
 # Settings a resumed run must share with the file, or mixing would corrupt the results.
 SETTINGS = ("weights_id", "gamma", "network_size", "plane_size", "max_cells", "grid_cell", "precision", "device_kind",
             "rotation_search")
-# Settings recorded only since a later version: a store without them is resumed as it is.
-LATER_SETTINGS = ("precision", "device_kind", "rotation_search")
+# Settings recorded only since a later version, with the value a store written before then was made with,
+# so that it resumes only with that value; None where it is not known (the store is resumed as it is).
+LATER_SETTINGS = {"precision": None, "device_kind": None, "rotation_search": False}
 
 
 @dataclass
@@ -191,10 +192,12 @@ class MapsWriter:
                 _recover(self.path)  # the previous writer died: its lock is gone but HDF5's flag stays
                 f = h5py.File(self.path, "a", libver="latest")
             attrs = _read_attrs(f, self.path)
-            diff = [k for k in SETTINGS if attrs.get(k) != settings.get(k) and (k in attrs or k not in LATER_SETTINGS)]
+            made_with = {k: attrs.get(k, LATER_SETTINGS.get(k)) for k in SETTINGS}
+            unknown = {k for k in LATER_SETTINGS if k not in attrs and LATER_SETTINGS[k] is None}
+            diff = [k for k in SETTINGS if k not in unknown and made_with[k] != settings.get(k)]
             if diff:
                 f.close()
-                detail = "; ".join(f"{k}: file {attrs.get(k)!r}, now {settings.get(k)!r}" for k in diff)
+                detail = "; ".join(f"{k}: file {made_with[k]!r}, now {settings.get(k)!r}" for k in diff)
                 raise DatasetError(self.path, f"was written with other settings ({detail}); use another --output or the same settings")
             n, k, c = _committed_sizes(f)
             for name, size in [("K_C", n), ("keypoints", k), ("depth", k), ("cell_start", k), ("cell_count", k),
