@@ -385,14 +385,15 @@ def model_params(dim: int | None, cross_layers: int | None) -> None:
 def model_validate(datasets, weights, output, **params) -> None:
     """Per-task NRE and argmax error of a checkpoint on DATASETS (the paper's Fig. 3 figures)."""
     from .model.validation import validate_checkpoint
-    from .tables import validation_table
+    from .tables import validation_tables
 
     o = build(ValidateOptions, params)
     with console.status(f"validating on {len(datasets)} dataset(s)"):
         results = validate_checkpoint(weights, {str(root): _load_dataset(root) for root in datasets}, o, output)
     for root, res in results["datasets"].items():
-        console.print(validation_table(res, f"{root}: {res['pairs']} pairs, overlap {o.overlap[0]:.2f}-{o.overlap[1]:.2f}, "
-                                            f"at {'x'.join(map(str, res['image_size']))} ({results['precision']})"))
+        for table in validation_tables(res, f"{root}: {res['pairs']} pairs, overlap {o.overlap[0]:.2f}-{o.overlap[1]:.2f}, "
+                                            f"at {'x'.join(map(str, res['image_size']))} ({results['precision']})"):
+            console.print(table)
 
 
 if __name__ == "__main__":

@@ -222,13 +222,20 @@ def write_report(metrics: dict, plots: list[Path], out_dir: Path) -> Path:
     if hal and hal["tasks"]:
         lines += ["", f"Correspondence maps on {hal['pairs']} pairs (the paper's Fig. 3): NRE at the true correspondent "
                   "and argmax error, per task", "",
-                  "| task | keypoints | NRE mean | NRE median | uniform ln|Omega| | argmax error (px) | random (px) |",
+                  "| task | keypoints | NRE mean | NRE median | uniform ln|Omega| | argmax error mean / median (px) | random (px) |",
                   "|---|---|---|---|---|---|---|"]
-        for task in ("identified", "inpainted", "outpainted"):
-            t = hal["tasks"].get(task)
-            if t:
-                lines.append(f"| {task} | {t['keypoints']} | {t['nre_mean']:.2f} | {t['nre_median']:.2f} | {t['uniform_nre']:.2f} | "
-                             f"{t['argmax_px_mean']:.1f} | {t['random_px_mean']:.1f} |")
+        outpainted = hal.get("outpainted_maps", {})
+        for tasks, suffix in ((hal["tasks"], ""), (outpainted.get("tasks", {}), ", outpainted maps")):
+            for task in ("identified", "inpainted", "outpainted"):
+                t = tasks.get(task)
+                if t:
+                    lines.append(f"| {task}{suffix} | {t['keypoints']} | {t['nre_mean']:.2f} | {t['nre_median']:.2f} | "
+                                 f"{t['uniform_nre']:.2f} | {t['argmax_px_mean']:.1f} / {t['argmax_px_median']:.1f} | "
+                                 f"{t['random_px_mean']:.1f} |")
+        if outpainted.get("tasks"):
+            lines += ["", f"Outpainted maps: each map's uniform part replaced by where the pair's motion (a homography "
+                      f"fitted to its confident peaks, on {outpainted['fitted_pairs']} of the {hal['pairs']} pairs) "
+                      "puts the keypoint; the pose estimators read the maps as stored."]
     matchers = metrics.get("matcher_correspondences")
     if matchers:
         right = next(iter(matchers.values()))["right_px"]
@@ -252,17 +259,20 @@ def write_report(metrics: dict, plots: list[Path], out_dir: Path) -> Path:
 def hallucination_metrics(dataset: Dataset, pairs: list[tuple[str, str]], maps: Path) -> dict:
     """The paper's Fig. 3 on stored maps: per task (identified / inpainted / outpainted, from the
     ground-truth covisibility), the NRE at the true correspondent against ln|Omega|, and the argmax
-    error (query pixels) against a random prediction's. Pairs whose query has no depth are skipped."""
+    error (query pixels) against a random prediction's; the same for the maps with their uniform part
+    outpainted by the pair's own motion (model/outpainting.py) under "outpainted_maps", with the number
+    of pairs whose maps gave a fit. Pairs whose query has no depth are skipped."""
     import torch
 
     from .covisibility import label_keypoints
     from .geometry import relative_pose, warp
     from .model.metrics import MapStatistics
+    from .model.outpainting import outpainted_log_maps
     from .model.plane import MapPlane
     from .stores.maps import MapsReader
 
-    stats = None
-    used = 0
+    stats = outpainted_stats = None
+    used = fitted = 0
     with MapsReader(maps) as reader:
         W, H = reader.attrs["plane_size"]
         net_w, net_h = reader.attrs["network_size"]
@@ -289,11 +299,17 @@ def hallucination_metrics(dataset: Dataset, pairs: list[tuple[str, str]], maps: 
                                      query.intrinsics(ref.image_size), T)
             if stats is None:
                 stats = MapStatistics(plane, pixel_scale=(1.0 / pm.K_C[0, 0]) / stride)
+                outpainted_stats = MapStatistics(plane, pixel_scale=stats.pixel_scale)
             to = lambda a: torch.from_numpy(np.ascontiguousarray(a))[None]  # noqa: E731
-            stats.add(to(-pm.dense_nll()), to(cells.astype(np.float32)), to(labels.astype(np.int64)),
-                      torch.ones(1, len(kps), dtype=torch.bool))
+            log_maps = to(-pm.dense_nll())
+            truth = to(cells.astype(np.float32)), to(labels.astype(np.int64)), torch.ones(1, len(kps), dtype=torch.bool)
+            stats.add(log_maps, *truth)
+            outpainted, H = outpainted_log_maps(log_maps[0], torch.from_numpy(kps.astype(np.float32)), plane)
+            outpainted_stats.add(outpainted[None], *truth)
             used += 1
-    return {"pairs": used, "tasks": stats.summary() if stats else {}}
+            fitted += H is not None
+    return {"pairs": used, "tasks": stats.summary() if stats else {},
+            "outpainted_maps": {"fitted_pairs": fitted, "tasks": outpainted_stats.summary() if outpainted_stats else {}}}
 
 
 MATCH_RIGHT_PX = 8.0  # a local match within this many query pixels of the true correspondent is right

@@ -72,18 +72,33 @@ def metrics_table(metrics: dict) -> Table:
     return table
 
 
-def validation_table(res: dict, title: str) -> Table:
-    """``model.validation.validate_on_dataset``'s figures per task, the maps beside the trunk's nearest neighbour."""
+def validation_tables(res: dict, title: str) -> list[Table]:
+    """``model.validation.validate_on_dataset``'s figures per task: the maps beside the trunk's nearest
+    neighbour, then the maps outpainted by the pair's own motion (model/outpainting.py)."""
+    outpainted = res.get("outpainted_maps", {})
+    tables = [_task_table(res["tasks"], title, res["nearest_neighbour"])]
+    if outpainted.get("tasks"):
+        tables.append(_task_table(outpainted["tasks"], f"the same maps outpainted by the pair's motion (a fit on "
+                                  f"{outpainted['fitted_pairs']} of {res['pairs']} pairs)"))
+    return tables
+
+
+def _task_table(tasks: dict, title: str, nearest: dict | None = None) -> Table:
     table = Table(title=title, title_justify="left")
-    for col in ("task", "keypoints", "NRE mean", "NRE median", "uniform ln|Omega|", "argmax err mean / median (px)",
-                "random err (px)", "argmax within 1 cell", "trunk NN within 1 cell"):
+    columns = ["task", "keypoints", "NRE mean", "NRE median", "uniform ln|Omega|", "argmax err mean / median (px)",
+               "random err (px)", "argmax within 1 cell"]
+    for col in columns + (["trunk NN within 1 cell"] if nearest is not None else []):
         table.add_column(col, justify="right")
     for task in ("identified", "inpainted", "outpainted"):
-        t, nn = res["tasks"].get(task), res["nearest_neighbour"].get(task)
+        t = tasks.get(task)
         if t:
-            table.add_row(task, str(t["keypoints"]), f"{t['nre_mean']:.2f}", f"{t['nre_median']:.2f}", f"{t['uniform_nre']:.2f}",
-                          f"{t['argmax_px_mean']:.1f} / {t['argmax_px_median']:.1f}", f"{t['random_px_mean']:.1f}",
-                          f"{t['within_cell_share']:.3f}", f"{nn['within_cell_share']:.3f}")
+            row = [task, str(t["keypoints"]), f"{t['nre_mean']:.2f}", f"{t['nre_median']:.2f}", f"{t['uniform_nre']:.2f}",
+                   f"{t['argmax_px_mean']:.1f} / {t['argmax_px_median']:.1f}", f"{t['random_px_mean']:.1f}",
+                   f"{t['within_cell_share']:.3f}"]
+            if nearest is not None:
+                nn = nearest.get(task)
+                row.append(f"{nn['within_cell_share']:.3f}" if nn else "-")
+            table.add_row(*row)
     return table
 
 

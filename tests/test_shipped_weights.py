@@ -41,8 +41,13 @@ def test_shipped_weights_on_real_frames_never_trained_on(hololens_dir):
     identified, outpainted = figures["tasks"]["identified"], figures["tasks"]["outpainted"]
     # 5.19 against 8.96 here (model validate, 40 pairs at 0.02-0.7: 3.97)
     assert identified["nre_mean"] < identified["uniform_nre"] - 3.0
-    # weak: 8.93 against 8.96 here; the maps still do not outpaint (model card, "Stage 7")
+    # weak: 8.93 against 8.96 here; the network's maps do not outpaint (model card, "Stage 7")
     assert outpainted["nre_mean"] <= outpainted["uniform_nre"]
+    # the same maps outpainted by each pair's own motion (model/outpainting.py, a fit on 11 of the 16 pairs):
+    # 6.79 against 8.96, argmax median 58 px against a random prediction's 462 px
+    by_motion = figures["outpainted_maps"]["tasks"]["outpainted"]
+    assert by_motion["nre_mean"] < outpainted["uniform_nre"] - 1.0
+    assert by_motion["argmax_px_median"] < by_motion["random_px_mean"] / 3
     # 0.433 against 0.317 here (40 pairs: 0.679 against 0.523); at 288x192 only 0.334 against 0.311, too close
     # for this margin
     assert identified["within_cell_share"] >= figures["nearest_neighbour"]["identified"]["within_cell_share"] + 0.05

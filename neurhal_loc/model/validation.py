@@ -80,7 +80,8 @@ def validate_on_dataset(
     """Per-task statistics over ``pairs`` pairs drawn at random among those with overlap in range (of
     the frames in ``time_range``, at most ``max_frame_gap`` frames apart), for the maps and for a raw
     nearest-neighbour search on the same trunk's compressed features (``nearest_neighbour``: its
-    argmax figures; its NRE is not a probability and is left out).
+    argmax figures; its NRE is not a probability and is left out), and for the maps outpainted by the
+    pair's own motion (``outpainted_maps``, model/outpainting.py; ``fitted_pairs`` of them had a fit).
 
     Errors are in pixels of the dataset's own resolution; ``precision`` is a resolved one (fp32 or bf16).
     """
@@ -88,6 +89,7 @@ def validate_on_dataset(
 
     from ..train.data import PairSource, build_sample, collate
     from .metrics import MapStatistics
+    from .outpainting import outpainted_log_maps
     from .precision import autocast
 
     source = PairSource(dataset, overlap, cache_dir, time_range=time_range, max_frame_gap=max_frame_gap)
@@ -96,6 +98,8 @@ def validate_on_dataset(
     plane = model.plane(image_size)
     stats = MapStatistics(plane, pixel_scale=source.frames[0].image_size[0] / image_size[0])
     nn_stats = MapStatistics(plane, pixel_scale=stats.pixel_scale)
+    outpainted_stats = MapStatistics(plane, pixel_scale=stats.pixel_scale)
+    fitted = 0
     device = next(model.parameters()).device
     for p in picks:
         i, j = source.pairs[p]
@@ -105,9 +109,13 @@ def validate_on_dataset(
         with torch.no_grad(), autocast(precision, device):
             log_maps = model(batch["source"], batch["target"], batch["keypoints"])
         stats.add(log_maps, batch["cells"], batch["labels"], batch["valid"])
+        outpainted, H = outpainted_log_maps(log_maps[0], batch["keypoints"][0], plane, usable=batch["valid"][0])
+        outpainted_stats.add(outpainted[None], batch["cells"], batch["labels"], batch["valid"])
+        fitted += H is not None
         with torch.no_grad(), autocast(precision, device):
             similarity = model.nearest_neighbour_maps(batch["source"], batch["target"], batch["keypoints"])
         nn_stats.add(similarity, batch["cells"], batch["labels"], batch["valid"])
     nearest = {task: {k: v for k, v in s.items() if not k.startswith("nre")} for task, s in nn_stats.summary().items()}
     return {"pairs": len(picks), "overlap": list(overlap), "image_size": list(image_size), "tasks": stats.summary(),
-            "nearest_neighbour": nearest}
+            "nearest_neighbour": nearest,
+            "outpainted_maps": {"fitted_pairs": fitted, "tasks": outpainted_stats.summary()}}

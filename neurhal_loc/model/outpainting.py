@@ -1,0 +1,84 @@
+"""Outpainting from the maps themselves: where a pair's confident maps say the rest of the keypoints land.
+
+NeurHal's maps are v * map + (1 - v) * uniform (the lighterglue head's visibility v, or the evidence gate's):
+a keypoint the network does not see in the query image gets the uniform map, so out-of-view keypoints sit
+at ln|Omega| and the maps outpaint nothing (model card, every stage). This module adds, after the network,
+what its own confident keypoints imply: a homography fitted (model/extrapolation.py's fit, MAGSAC) from the
+keypoints whose visibility is above ``trust`` to their maps' peaks carries every keypoint to where the
+pair's dominant motion puts it, and the uniform part of each map, (1 - v) of it, is replaced by the prior
+there (a Gaussian of ``sigma`` cells plus ``floor`` of the uniform map):
+
+    outpainted(x) = map(x) + (1 - v) * (prior(x) - uniform(x))
+
+It works on any maps of that form, the network's dense maps or the stored truncated ones (whose cells at
+ln|Omega| read as uniform), and it needs no weights, since v is read off the map: the mass a map holds
+above the uniform level, less the uniform share of those cells, is v's share (exact for the network's
+maps up to the small in-image mass below uniform).
+
+Why the pose estimator does not read these maps: the prior is a function of the same maps' peaks, so it
+adds no information about the pose, and mixed into the maps NRE reads it pulls the pose towards one that
+explains a homography, which a translating camera in a room is not (model card, "Stage 6 with an
+extrapolation prior": 85.7 / 75.8% -> 79.1 / 49.5% right poses on the HoloLens validation half). It serves
+what outpainting is for besides the pose: saying where an out-of-view point lies (``evaluate --maps``
+scores it, as the paper's Fig. 3).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .extrapolation import fit_homography, homography_log_prior
+from .plane import MapPlane, cell_xy
+
+# The prior's width, uniform floor and the visibility a keypoint needs to take part in the fit: the
+# extrapolation prior's, chosen on 60 pairs of the HoloLens walk's first half (sigma 2-6 cells gave
+# outpainted NRE 6.53-6.88 there, floor 0.05-0.3 moved it by under 0.15; model card).
+OUTPAINTING_SIGMA_CELLS = 3.0
+OUTPAINTING_FLOOR = 0.1
+OUTPAINTING_TRUST = 0.5
+
+
+def map_visibility(log_maps: torch.Tensor) -> torch.Tensor:
+    """(N,) estimated v of maps v * map + (1 - v) * uniform, log-probabilities (N, cells): the mass above
+    the uniform level, less the uniform share of the cells that hold it, over what is left of one."""
+    p = log_maps.float().exp()
+    uniform = 1.0 / log_maps.shape[-1]
+    above = p > uniform * (1 + 1e-3)  # a stored map's truncated cells read ln(cells + 1): not above
+    count = above.sum(-1).float()
+    mass = (p * above).sum(-1)
+    return ((mass - uniform * count) / (1 - uniform * count).clamp_min(1e-6)).clamp(0.0, 1.0)
+
+
+def maps_homography(log_maps: torch.Tensor, keypoints: torch.Tensor, plane_width: int, visibility: torch.Tensor,
+                    trust: float = OUTPAINTING_TRUST, usable: torch.Tensor | None = None) -> np.ndarray | None:
+    """The homography (3, 3) from source keypoints (N, 2) to the plane cells where their maps (N, cells)
+    peak, fitted to the keypoints whose ``visibility`` (N,) is above ``trust`` (and ``usable``, (N,) bool,
+    where given); None when too few of them agree."""
+    trusted = visibility > trust
+    if usable is not None:
+        trusted = trusted & usable
+    peaks = cell_xy(log_maps[trusted].argmax(-1), plane_width)
+    return fit_homography(keypoints[trusted].double().cpu().numpy(), peaks.double().cpu().numpy())
+
+
+def outpainted_log_maps(log_maps: torch.Tensor, keypoints: torch.Tensor, plane: MapPlane,
+                        sigma: float = OUTPAINTING_SIGMA_CELLS, floor: float = OUTPAINTING_FLOOR,
+                        trust: float = OUTPAINTING_TRUST, usable: torch.Tensor | None = None
+                        ) -> tuple[torch.Tensor, np.ndarray | None]:
+    """One pair's maps (N, H, W) log-probabilities over ``plane`` with their uniform part replaced by the
+    homography prior (module docstring), and the homography; the maps unchanged and None where no fit is
+    believed. ``keypoints`` (N, 2) in any source-image pixels (the fit absorbs the scale)."""
+    flat = log_maps.reshape(len(log_maps), -1).float()
+    if flat.shape[-1] != plane.cells:
+        raise ValueError(f"maps of {flat.shape[-1]} cells do not lie on a plane of {plane.cells}")
+    visibility = map_visibility(flat)
+    H = maps_homography(flat, keypoints, plane.size[0], visibility, trust, usable)
+    if H is None:
+        return log_maps, None
+    prior = homography_log_prior(keypoints.to(flat.device), H, plane, sigma, floor).exp()
+    uniform = 1.0 / flat.shape[-1]
+    p = flat.exp() + (1 - visibility)[:, None] * (prior - uniform)
+    # never below the mixture's own floor: an underestimated v must not make a cell impossible
+    p = torch.maximum(p, (1 - visibility)[:, None] * floor * uniform).clamp_min(1e-30)
+    return p.log().reshape(log_maps.shape), H
