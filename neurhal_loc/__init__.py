@@ -34,7 +34,7 @@ _EXPORTS = {
     "train_model": "train.loop:train", "load_config": "train.config",  # neurhal_loc.train is the subpackage
     "ExecutorOptions": "execution",
     # stores and weights
-    "MapsReader": "stores.maps", "read_matches": "stores.matches", "read_results": "stores.results", "load_model": "model.weights",
+    "MapsReader": "stores.maps", "outpainted_nll": "model.outpainting", "read_matches": "stores.matches", "read_results": "stores.results", "load_model": "model.weights",
     # errors
     "DatasetError": "errors", "UsageError": "errors",
 }

@@ -267,17 +267,15 @@ def hallucination_metrics(dataset: Dataset, pairs: list[tuple[str, str]], maps: 
     from .covisibility import label_keypoints
     from .geometry import relative_pose, warp
     from .model.metrics import MapStatistics
-    from .model.outpainting import outpainted_log_maps
-    from .model.plane import MapPlane
+    from .model.outpainting import outpainted_nll
+    from .model.plane import store_plane
     from .stores.maps import MapsReader
 
     stats = outpainted_stats = None
     used = fitted = 0
     with MapsReader(maps) as reader:
-        W, H = reader.attrs["plane_size"]
-        net_w, net_h = reader.attrs["network_size"]
-        stride = int((reader.attrs.get("model_config") or {}).get("stride", 8))
-        plane = MapPlane.for_image((net_w, net_h), stride, float(reader.attrs["gamma"]))
+        plane = store_plane(reader.attrs)
+        stride = plane.stride
         for q, r in pairs:
             if (q, r) not in reader or q not in dataset or not dataset[q].has_depth:
                 continue
@@ -301,11 +299,10 @@ def hallucination_metrics(dataset: Dataset, pairs: list[tuple[str, str]], maps: 
                 stats = MapStatistics(plane, pixel_scale=(1.0 / pm.K_C[0, 0]) / stride)
                 outpainted_stats = MapStatistics(plane, pixel_scale=stats.pixel_scale)
             to = lambda a: torch.from_numpy(np.ascontiguousarray(a))[None]  # noqa: E731
-            log_maps = to(-pm.dense_nll())
             truth = to(cells.astype(np.float32)), to(labels.astype(np.int64)), torch.ones(1, len(kps), dtype=torch.bool)
-            stats.add(log_maps, *truth)
-            outpainted, H = outpainted_log_maps(log_maps[0], torch.from_numpy(kps.astype(np.float32)), plane)
-            outpainted_stats.add(outpainted[None], *truth)
+            stats.add(to(-pm.dense_nll()), *truth)
+            outpainted, H = outpainted_nll(pm, reader.attrs)
+            outpainted_stats.add(to(-outpainted), *truth)
             used += 1
             fitted += H is not None
     return {"pairs": used, "tasks": stats.summary() if stats else {},

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from neurhal_loc.model.outpainting import map_visibility, outpainted_log_maps
+from neurhal_loc.model.outpainting import map_visibility, outpainted_log_maps, outpainted_nll
 from neurhal_loc.model.plane import MapPlane
 from neurhal_loc.stores.maps import MapsReader, MapsWriter
 
@@ -102,10 +102,9 @@ def test_stored_maps_outpaint_as_the_dense_ones(tmp_path):
     with MapsWriter(tmp_path / "maps.h5", settings) as store:
         store.write("q", "r", kps, np.ones(len(kps)), PLANE.K_C, (-log_maps).numpy())
     with MapsReader(tmp_path / "maps.h5") as reader:
-        stored = reader.read("q", "r")
-    keypoints = torch.from_numpy(stored.keypoints)
-    dense, H_dense = outpainted_log_maps(log_maps, keypoints, PLANE)
-    truncated, H_stored = outpainted_log_maps(torch.from_numpy(-stored.dense_nll()), keypoints, PLANE)
+        nll, H_stored = outpainted_nll(reader.read("q", "r"), reader.attrs)
+    truncated = torch.from_numpy(-nll)
+    dense, H_dense = outpainted_log_maps(log_maps, torch.from_numpy(kps.astype(np.float32)), PLANE)
     assert H_stored is not None
     assert np.allclose(H_stored / H_stored[2, 2], H_dense / H_dense[2, 2], atol=0.05)
     hidden = torch.from_numpy(~seen)

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from .extrapolation import fit_homography, homography_log_prior
-from .plane import MapPlane, cell_xy
+from .plane import MapPlane, cell_xy, store_plane
 
 # The prior's width, uniform floor and the visibility a keypoint needs to take part in the fit: the
 # extrapolation prior's, chosen on 60 pairs of the HoloLens walk's first half (sigma 2-6 cells gave
@@ -82,3 +82,12 @@ def outpainted_log_maps(log_maps: torch.Tensor, keypoints: torch.Tensor, plane: 
     # never below the mixture's own floor: an underestimated v must not make a cell impossible
     p = torch.maximum(p, (1 - visibility)[:, None] * floor * uniform).clamp_min(1e-30)
     return p.log().reshape(log_maps.shape), H
+
+
+def outpainted_nll(pair, store_attrs: dict) -> tuple[np.ndarray, np.ndarray | None]:
+    """A stored pair's maps outpainted: (N, H, W) float32 NLL over the plane, and the homography (None where
+    no fit is believed and the maps are the stored ones). ``pair`` is a ``MapsReader.read`` result,
+    ``store_attrs`` that reader's ``attrs``."""
+    plane = store_plane(store_attrs)
+    log_maps, H = outpainted_log_maps(torch.from_numpy(-pair.dense_nll()), torch.from_numpy(np.asarray(pair.keypoints, np.float32)), plane)
+    return (-log_maps).numpy(), H

@@ -61,6 +61,12 @@ class MapPlane:
             return (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
 
 
+def store_plane(attrs: dict) -> MapPlane:
+    """The plane of a maps store's maps, from its attributes (network size, gamma, the model's stride)."""
+    stride = int((attrs.get("model_config") or {}).get("stride", 8))
+    return MapPlane.for_image(tuple(attrs["network_size"]), stride, float(attrs["gamma"]))
+
+
 def cell_xy(index: torch.Tensor, width: int) -> torch.Tensor:
     """(x, y) float cells (..., 2) of flat indices into a row-major grid ``width`` cells wide."""
     return torch.stack([index % width, torch.div(index, width, rounding_mode="floor")], -1).float()
