@@ -329,6 +329,14 @@ def test_real_frame_configs_keep_validation_and_the_unseen_scene_out_of_training
     cfg = load_config(root / "neurhal-lighterglue.toml")  # the shipped weights' recipe: no synthetic rooms
     assert cfg.model.head == "lighterglue" and cfg.optim.nre_loss == 0 and all(s.kind == "folder" for s in cfg.data.train)
     _check_real_frame_split(cfg)
+    # the fine-tunes after it, each from the file shipped before it (brought back from git history, so that
+    # a stage is made again from its own start, not from whatever is shipped now)
+    for name, start in (("neurhal-lighterglue-finetune.toml", "neurhal-stage7.pt"),
+                        ("neurhal-lighterglue-lowoverlap.toml", "neurhal-stage8.pt")):
+        cfg = load_config(root / name)
+        assert cfg.model.head == "lighterglue" and Path(cfg.init_from).name == start
+        _check_real_frame_split(cfg)
+    _check_real_frame_split(load_config(root / "neurhal-lighterglue-lowoverlap2.toml"))
 
 
 def _check_real_frame_split(cfg) -> None:
