@@ -16,11 +16,12 @@ above the uniform level, less the uniform share of those cells, is v's share (ex
 maps up to the small in-image mass below uniform).
 
 Why the pose estimator does not read these maps: the prior is a function of the same maps' peaks, so it
-adds no information about the pose, and mixed into the maps NRE reads it pulls the pose towards one that
-explains a homography, which a translating camera in a room is not (model card, "Stage 6 with an
-extrapolation prior": 85.7 / 75.8% -> 79.1 / 49.5% right poses on the HoloLens validation half). It serves
-what outpainting is for besides the pose: saying where an out-of-view point lies (``evaluate --maps``
-scores it, as the paper's Fig. 3).
+adds no information about the pose, and read by NRE it pulls the pose towards one that explains a
+homography, which a translating camera in a room is not: with the shipped weights, NRE over the outpainted
+maps poses 89.0 / 73.6% of the HoloLens validation half right at (1.5 m, 20 deg) / (0.25 m, 5 deg) against
+90.1 / 80.2% over the stored ones (model card, "Outpainting from the maps' own motion"). It serves what
+outpainting is for besides the pose: saying where an out-of-view point lies (``evaluate --maps`` and
+``model validate`` score it, as the paper's Fig. 3).
 """
 
 from __future__ import annotations
