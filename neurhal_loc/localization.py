@@ -67,7 +67,11 @@ DEFAULT_AUTO_MIN_INLIER_RATIO = 0.2
 # each kind of evidence in units of its own threshold, so many maps do not raise the bar for matches. With a
 # confident-keypoint count (min_confident_support), the maps' share is the smaller of their two shares.
 DEFAULT_MIN_MATCH_SUPPORT = 30
-DEFAULT_MAP_WEIGHT = 0.03
+# The maps' NLL beside the matches': with the stage 9 maps and XFeat's matches (no thresholds), 0.03 and 0.1
+# tie on the HoloLens validation half (90.1 / 89.0% at (1.5 m, 20 deg) / (0.25 m, 5 deg); 0.3: 91.2 / 86.8),
+# and on TUM 0.1 gives 92.8 / 89.2% against 0.03's 88.5 / 85.6 (0.3: 94.2 / 89.9): sharper maps than the
+# stage 6 ones that chose 0.03 (docs/fused-estimator.md) carry more weight.
+DEFAULT_MAP_WEIGHT = 0.1
 # A query without maps (matches alone under NRE) gets the plane NeurHal would give it: cells of
 # 8 query pixels, padded by half the image on each side.
 MATCHES_ONLY_STRIDE, MATCHES_ONLY_GAMMA = 8, 0.5
