@@ -332,11 +332,11 @@ def test_real_frame_configs_keep_validation_and_the_unseen_scene_out_of_training
     # the fine-tunes after it, each from the file shipped before it (brought back from git history, so that
     # a stage is made again from its own start, not from whatever is shipped now)
     for name, start in (("neurhal-lighterglue-finetune.toml", "neurhal-stage7.pt"),
-                        ("neurhal-lighterglue-lowoverlap.toml", "neurhal-stage8.pt")):
+                        ("neurhal-lighterglue-lowoverlap.toml", "neurhal-stage8.pt"),
+                        ("neurhal-lighterglue-lowoverlap2.toml", "neurhal-stage9.pt")):
         cfg = load_config(root / name)
         assert cfg.model.head == "lighterglue" and Path(cfg.init_from).name == start
         _check_real_frame_split(cfg)
-    _check_real_frame_split(load_config(root / "neurhal-lighterglue-lowoverlap2.toml"))
 
 
 def _check_real_frame_split(cfg) -> None:
