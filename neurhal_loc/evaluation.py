@@ -267,7 +267,7 @@ def hallucination_metrics(dataset: Dataset, pairs: list[tuple[str, str]], maps: 
     from .covisibility import label_keypoints
     from .geometry import relative_pose, warp
     from .model.metrics import MapStatistics
-    from .model.outpainting import outpainted_nll
+    from .model.outpainting import outpainted_log_maps
     from .model.plane import store_plane
     from .stores.maps import MapsReader
 
@@ -300,9 +300,10 @@ def hallucination_metrics(dataset: Dataset, pairs: list[tuple[str, str]], maps: 
                 outpainted_stats = MapStatistics(plane, pixel_scale=stats.pixel_scale)
             to = lambda a: torch.from_numpy(np.ascontiguousarray(a))[None]  # noqa: E731
             truth = to(cells.astype(np.float32)), to(labels.astype(np.int64)), torch.ones(1, len(kps), dtype=torch.bool)
-            stats.add(to(-pm.dense_nll()), *truth)
-            outpainted, H = outpainted_nll(pm, reader.attrs)
-            outpainted_stats.add(to(-outpainted), *truth)
+            log_maps = to(-pm.dense_nll())
+            stats.add(log_maps, *truth)
+            outpainted, H = outpainted_log_maps(log_maps[0], torch.from_numpy(kps.astype(np.float32)), plane)
+            outpainted_stats.add(outpainted[None], *truth)
             used += 1
             fitted += H is not None
     return {"pairs": used, "tasks": stats.summary() if stats else {},

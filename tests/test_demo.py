@@ -25,6 +25,7 @@ def test_demo_small(tmp_path, tiny_weights):
     outpainted = sift["outpainted"]["right_share"]
     assert outpainted is None or outpainted < 0.1, sift  # nothing to find in view (but the image border)
     assert "Local matchers on the same pairs" in report
+    assert "identified, outpainted maps" in report  # the maps outpainted by each pair's motion, beside the stored ones
     # a second run resumes: nothing is redone, the same report comes back
     again = CliRunner().invoke(main, ["demo", "--output", str(out), "--weights", str(tiny_weights), "--frames", "12",
                                       "--size", "160x120", "--pair-count", "5"])

@@ -163,7 +163,7 @@ def test_hallucination_metrics_of_oracle_maps(scene, PAIRS, tmp_path):
     assert identified["nre_mean"] < 0.5 * identified["uniform_nre"]
     assert identified["argmax_px_median"] < 4.0 < identified["random_px_mean"]  # cells are 4 px here
     # oracle maps are all peaked (v near 1 everywhere): outpainting them by the pairs' motion keeps every
-    # identified keypoint's best cell but one in a thousand and its NRE (3.12 against 3.14 here)
+    # identified keypoint's best cell but a few (within one cell 0.7791 against 0.7787 here) and its NRE (3.12 against 3.14)
     outpainted = res["outpainted_maps"]["tasks"]["identified"]
     assert outpainted["keypoints"] == identified["keypoints"]
     assert outpainted["within_cell_share"] == pytest.approx(identified["within_cell_share"], abs=0.005)

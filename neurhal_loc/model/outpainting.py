@@ -29,8 +29,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .extrapolation import fit_homography, homography_log_prior
-from .plane import MapPlane, cell_xy, store_plane
+from .extrapolation import fit_homography, homography_log_prior, trusted_peaks
+from .plane import MapPlane, store_plane
 
 # The prior's width, uniform floor and the visibility a keypoint needs to take part in the fit: the
 # extrapolation prior's, chosen on 60 pairs of the HoloLens walk's first half (sigma 2-6 cells gave
@@ -51,30 +51,22 @@ def map_visibility(log_maps: torch.Tensor) -> torch.Tensor:
     return ((mass - uniform * count) / (1 - uniform * count).clamp_min(1e-6)).clamp(0.0, 1.0)
 
 
-def maps_homography(log_maps: torch.Tensor, keypoints: torch.Tensor, plane_width: int, visibility: torch.Tensor,
-                    trust: float = OUTPAINTING_TRUST, usable: torch.Tensor | None = None) -> np.ndarray | None:
-    """The homography (3, 3) from source keypoints (N, 2) to the plane cells where their maps (N, cells)
-    peak, fitted to the keypoints whose ``visibility`` (N,) is above ``trust`` (and ``usable``, (N,) bool,
-    where given); None when too few of them agree."""
-    trusted = visibility > trust
-    if usable is not None:
-        trusted = trusted & usable
-    peaks = cell_xy(log_maps[trusted].argmax(-1), plane_width)
-    return fit_homography(keypoints[trusted].double().cpu().numpy(), peaks.double().cpu().numpy())
-
-
 def outpainted_log_maps(log_maps: torch.Tensor, keypoints: torch.Tensor, plane: MapPlane,
                         sigma: float = OUTPAINTING_SIGMA_CELLS, floor: float = OUTPAINTING_FLOOR,
                         trust: float = OUTPAINTING_TRUST, usable: torch.Tensor | None = None
                         ) -> tuple[torch.Tensor, np.ndarray | None]:
     """One pair's maps (N, H, W) log-probabilities over ``plane`` with their uniform part replaced by the
     homography prior (module docstring), and the homography; the maps unchanged and None where no fit is
-    believed. ``keypoints`` (N, 2) in any source-image pixels (the fit absorbs the scale)."""
+    believed. ``keypoints`` (N, 2) in any source-image pixels (the fit absorbs the scale); only the ``usable``
+    ones (N,) bool, where given, take part in the fit."""
     flat = log_maps.reshape(len(log_maps), -1).float()
     if flat.shape[-1] != plane.cells:
         raise ValueError(f"maps of {flat.shape[-1]} cells do not lie on a plane of {plane.cells}")
     visibility = map_visibility(flat)
-    H = maps_homography(flat, keypoints, plane.size[0], visibility, trust, usable)
+    gates = torch.logit(visibility)  # trusted_peaks takes the gate's logits
+    if usable is not None:
+        gates = gates.masked_fill(~usable.to(gates.device), -torch.inf)
+    H = fit_homography(*trusted_peaks(keypoints, flat, gates, plane.size[0], trust))
     if H is None:
         return log_maps, None
     prior = homography_log_prior(keypoints.to(flat.device), H, plane, sigma, floor).exp()
