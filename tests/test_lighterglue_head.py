@@ -98,7 +98,7 @@ def test_the_assignment_loss_reads_the_in_image_map_at_the_true_cell_of_identifi
     batch = _batch(small_scene_dir, model)
     plane = model.plane((96, 72))
     with torch.no_grad():
-        in_image, gate = model.in_image_maps_and_visibility(batch["source"], batch["target"], batch["keypoints"])
+        in_image, gate, _ = model.in_image_maps_and_visibility(batch["source"], batch["target"], batch["keypoints"])
         maps, visibility = model.maps_and_visibility(batch["source"], batch["target"], batch["keypoints"])
     mixed, mixed_visibility = model.lighterglue_maps(in_image, gate, batch["keypoints"], plane)
     torch.testing.assert_close(mixed, maps)

@@ -48,6 +48,7 @@ from .attention import GatedAttentionLayer, pooled_tokens
 from .backbone import build_trunk
 from .extrapolation import epipolar_log_prior, fit_fundamental, fit_homography, homography_log_prior, trusted_peaks
 from .lighterglue_head import LighterGlueHead, plane_log_maps
+from .offimage_branch import Hallucination
 from .plane import MapPlane, cell_xy
 
 
@@ -122,6 +123,9 @@ class NeurHalConfig:
     # its maps mixed with the uniform map by its own matchability (or with the extrapolation prior)
     head: str = "attention"
     head_trainable: bool = False
+    # "lighterglue" only: off-image tokens and this many attention layers that give each keypoint a learned
+    # hallucination map over the plane in place of the uniform one (model/offimage_branch.py); 0: uniform
+    outpaint_layers: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -137,8 +141,8 @@ class NeurHalConfig:
             return f"head must be one of {', '.join(HEADS)}, got {self.head!r}"
         if self.head == "lighterglue":
             return self._lighterglue_problem()
-        if self.head_trainable:
-            return "head_trainable fine-tunes the lighterglue head: it needs head = \"lighterglue\""
+        if self.head_trainable or self.outpaint_layers:
+            return "head_trainable and outpaint_layers belong to the lighterglue head: they need head = \"lighterglue\""
         if self.nn_features not in NN_FEATURES:
             return f"nn_features must be one of {', '.join(NN_FEATURES)}, got {self.nn_features!r}"
         if self.evidence_calibration not in EVIDENCE_CALIBRATIONS:
@@ -229,7 +233,7 @@ class NeurHal(nn.Module):
             raise ValueError(config.problem())
         self.trunk = build_trunk(config.trunk, config.stride, config.trunk_trainable)
         if config.head == "lighterglue":  # its own layers: none of the attention head's below
-            self.head = LighterGlueHead(config.head_trainable)
+            self.head = LighterGlueHead(config.head_trainable, config.outpaint_layers)
             return
         self.compress = nn.Conv2d(self.trunk.out_channels, config.dim, 1)
         self.pad_vector = nn.Parameter(torch.zeros(config.dim))  # lambda
@@ -296,8 +300,8 @@ class NeurHal(nn.Module):
         plane = self.plane((Wt, Ht))
         trunk_S, trunk_T = self.pair_trunk_features(source, target)
         if self.config.head == "lighterglue":
-            in_image, gate = self.head(trunk_S, trunk_T, keypoints, source.shape[-2:], self.config.stride)
-            return self.lighterglue_maps(in_image, gate, keypoints, plane, keypoint_chunk)
+            in_image, gate, hallucination = self.head(trunk_S, trunk_T, keypoints, source.shape[-2:], plane)
+            return self.lighterglue_maps(in_image, gate, keypoints, plane, keypoint_chunk, hallucination)
         H_S, H_T = self.compress(trunk_S).contiguous(), self.compress(trunk_T).contiguous()
         px, py = plane.pad
         H_T_pad = F.pad(H_T, (px, px, py, py))
@@ -368,24 +372,29 @@ class NeurHal(nn.Module):
         return torch.cat(maps, 1).view(B, -1, hp, wp), None if visibility is None else visibility[..., 0]
 
     def in_image_maps_and_visibility(self, source: torch.Tensor, target: torch.Tensor, keypoints: torch.Tensor
-                                     ) -> tuple[torch.Tensor, torch.Tensor]:
+                                     ) -> tuple[torch.Tensor, torch.Tensor, Hallucination | None]:
         """head = "lighterglue" only: each keypoint's log-probabilities over the query cells given that it is
-        visible (B, N, h*w) and its visibility logit (B, N, 1), before the mixture over the padded plane
-        (lighterglue_maps); training's assignment loss reads the first."""
+        visible (B, N, h*w), its visibility logit (B, N, 1) and, with outpaint_layers, its hallucination,
+        before the mixture over the padded plane (lighterglue_maps); training's assignment loss reads the first."""
         trunk_S, trunk_T = self.pair_trunk_features(source, target)
-        return self.head(trunk_S, trunk_T, keypoints, source.shape[-2:], self.config.stride)
+        plane = self.plane(target.shape[-1:-3:-1])
+        return self.head(trunk_S, trunk_T, keypoints, source.shape[-2:], plane)
 
     def lighterglue_maps(self, in_image: torch.Tensor, gate: torch.Tensor, keypoints: torch.Tensor,
-                         plane: MapPlane, keypoint_chunk: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                         plane: MapPlane, keypoint_chunk: int | None = None,
+                         hallucination: Hallucination | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """head = "lighterglue": maps_and_visibility from the head's in-image maps and visibility logits, each
-        keypoint's map mixed by its visibility v with the uniform map (or the extrapolation prior), laid out
-        chunk by chunk."""
+        keypoint's map mixed by its visibility v with its hallucination map (outpaint_layers), else the uniform
+        map (or the extrapolation prior), laid out chunk by chunk."""
         chunk = keypoint_chunk or in_image.shape[1]
         starts = range(0, in_image.shape[1], chunk)
         maps = [plane_log_maps(in_image[:, i : i + chunk], plane) for i in starts]
         gates = [gate[:, i : i + chunk] for i in starts]
         if self.config.extrapolation != "none":
             maps = self.extrapolated_mixture(maps, gates, keypoints, plane, chunk)
+        elif hallucination is not None:
+            maps = [torch.logaddexp(F.logsigmoid(g) + m, F.logsigmoid(-g) + hallucination.log_maps(i, i + m.shape[1]))
+                    for i, m, g in zip(starts, maps, gates)]
         else:
             log_uniform = self.mixture_log_uniform(plane, in_image.device)
             maps = [torch.logaddexp(F.logsigmoid(g) + m, F.logsigmoid(-g) + log_uniform) for m, g in zip(maps, gates)]
@@ -554,7 +563,11 @@ def parameter_counts(model: NeurHal) -> dict[str, int]:
     if model.config.head == "lighterglue":
         head = model.head
         calibration = sum(p.numel() for p in (head.log_temperature, head.visibility_scale, head.visibility_offset))
-        counts = {"CNN": count(model.trunk), "LighterGlue layers": count(head) - calibration, "Map calibration": calibration}
+        offimage = count(head.offimage) if head.offimage is not None else 0
+        counts = {"CNN": count(model.trunk), "LighterGlue layers": count(head) - calibration - offimage,
+                  "Map calibration": calibration}
+        if offimage:
+            counts["Off-image tokens and layers"] = offimage
         counts["Total"] = sum(counts.values())
         return counts
     counts = {

@@ -176,13 +176,15 @@ class _StopFlag:
 # Parameters a fine-tune may add to its starting checkpoint's architecture: they keep their initial values.
 ADDABLE_PARAMETERS = {"residual_nn": {"nn_log_scale"}, "visibility_gate": {"visibility.weight", "visibility.bias"},
                       "padding_cosine": {"nn_padding_cosine"},
-                      "evidence_calibration": {f"evidence_gate.{i}.{k}" for i in (0, 2) for k in ("weight", "bias")}}
+                      "evidence_calibration": {f"evidence_gate.{i}.{k}" for i in (0, 2) for k in ("weight", "bias")},
+                      "outpaint_layers": {"head.offimage."}}  # a name ending in "." stands for all those under it
 # Fields that come with a switch: what the added parameters are, so an init_from checkpoint without the
 # switch has only its default.
 SWITCH_FIELDS = {"evidence_calibration": ("evidence_features",)}
 # Single scalars that set how much of each term the maps take; at the base rate Adam moves them about
 # lr per step, far too slowly (nn_scale_lr_factor).
-FAST_SCALARS = {"nn_log_scale", "attention_gate", "nn_padding_cosine"}
+FAST_SCALARS = {"nn_log_scale", "attention_gate", "nn_padding_cosine", "head.offimage.log_scale",
+                "head.offimage.in_image_offset"}
 
 
 def _switched_on(model_config: dict, switch: str) -> bool:
@@ -190,11 +192,16 @@ def _switched_on(model_config: dict, switch: str) -> bool:
 
 
 def added_parameters(model_config, initial_config: dict) -> set[str]:
-    """Names of the parameters ``model_config`` switches on (ADDABLE_PARAMETERS) that a checkpoint of
-    ``initial_config`` lacks."""
+    """Names (or name prefixes ending in ".") of the parameters ``model_config`` switches on (ADDABLE_PARAMETERS)
+    that a checkpoint of ``initial_config`` lacks."""
     wanted = model_config.to_dict()
     return {name for switch, names in ADDABLE_PARAMETERS.items()
             if _switched_on(wanted, switch) and not _switched_on(initial_config, switch) for name in names}
+
+
+def is_added(name: str, added: set[str]) -> bool:
+    """Whether parameter ``name`` is one of ``added`` (names, or prefixes ending in ".")."""
+    return name in added or any(a.endswith(".") and name.startswith(a) for a in added)
 
 
 def _load_initial_weights(model: NeurHal, path: Path, device) -> None:
@@ -205,12 +212,14 @@ def _load_initial_weights(model: NeurHal, path: Path, device) -> None:
     initial, meta = load_model(path, device)  # a foreign or truncated file is a clear error there
     wanted = model.config.to_dict()
     added = {k for k in ADDABLE_PARAMETERS if _switched_on(wanted, k) and not _switched_on(meta["model_config"], k)}
-    # head_trainable says what learns, not what the network is: a frozen head's checkpoint fine-tunes
-    with_switches = added | {field for k in added for field in SWITCH_FIELDS.get(k, ())} | {"head_trainable"}
+    # head_trainable says what learns, not what the network is: a frozen head's checkpoint fine-tunes; gamma
+    # sizes the plane, not a weight (the ablation of outpainting fine-tunes a gamma = 0.5 file at gamma = 0)
+    with_switches = added | {field for k in added for field in SWITCH_FIELDS.get(k, ())} | {"head_trainable", "gamma"}
     if {**meta["model_config"], **{k: wanted[k] for k in with_switches}} != wanted:
         raise DatasetError(path, f"init_from checkpoint has model {meta['model_config']}, the config asks for {wanted}")
     missing, unexpected = model.load_state_dict(initial.state_dict(), strict=False)
-    if unexpected or set(missing) - set().union(*(ADDABLE_PARAMETERS[k] for k in added)):
+    addable = set().union(*(ADDABLE_PARAMETERS[k] for k in added))
+    if unexpected or any(not is_added(name, addable) for name in missing):
         raise DatasetError(path, f"init_from checkpoint does not fit the model: missing {missing}, unexpected {unexpected}")
     logger.info("initialised from %s (step %s)%s", path, meta["step"], f", adding {', '.join(sorted(added))}" if added else "")
 
@@ -242,7 +251,7 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
     if opt.train_added_only:  # the checkpoint's own weights stay as they are: only what the config adds learns
         added = added_parameters(config.model, load_model(Path(config.init_from), device)[1]["model_config"])
         for name, p in model.named_parameters():
-            p.requires_grad_(name in added)
+            p.requires_grad_(is_added(name, added))
     if opt.assignment_loss:  # LightGlue's loss has no temperature: the layers learn their own sharpness
         model.head.log_temperature.requires_grad_(False)
     plane = model.plane(data.image_size)
@@ -319,8 +328,10 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
             batch = {k: v.to(device) for k, v in collate([sampler.sample(step, k) for k in range(opt.batch_size)]).items()}
             with autocast(precision, device):  # the maps come out float32, so the loss is float32
                 if opt.assignment_loss:
-                    in_image, gate = model.in_image_maps_and_visibility(batch["source"], batch["target"], batch["keypoints"])
-                    log_maps, visibility = model.lighterglue_maps(in_image, gate, batch["keypoints"], plane)
+                    in_image, gate, hallucination = model.in_image_maps_and_visibility(
+                        batch["source"], batch["target"], batch["keypoints"])
+                    log_maps, visibility = model.lighterglue_maps(in_image, gate, batch["keypoints"], plane,
+                                                                  hallucination=hallucination)
                 else:
                     log_maps, visibility = model.maps_and_visibility(batch["source"], batch["target"], batch["keypoints"])
             loss, n = nre_loss(log_maps, batch["cells"], batch["valid"])

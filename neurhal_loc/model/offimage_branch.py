@@ -1,0 +1,116 @@
+"""Learned hallucination for the lighterglue head (NeurHalConfig.outpaint_layers): each reference keypoint's
+distribution over the whole padded plane Omega of the paper, its off-image cells included.
+
+The cells of the plane outside the query image become tokens: a learned vector lambda at each, its position
+(outside the image) given to attention as LightGlue's rotary encoding. They read what the matcher found,
+through attention layers initialised from LighterGlue's last ones and trained:
+  - self-attention from the off-image tokens to the query image's tokens (the matcher's last states), each
+    query at its own out-of-image position, so what a token gathers depends on where it lies from each cell;
+  - cross-attention from the off-image tokens to the reference keypoints' last states.
+The matcher itself is untouched (its tokens never attend to the new ones): the identified keypoints' in-image
+maps are those of the weights it starts from.
+
+A keypoint's hallucination map is a softmax over every plane cell of codes scored against the keypoint's:
+the image's cells with the matcher's last states, the others with the branch's tokens; the keypoints' codes
+start at 0, so a fine-tune starts from the uniform map the branch replaces; plus a learned offset on
+the image's cells (how much of the hidden mass lies in view: inpainted against outpainted). NeurHal mixes
+v * in-image map + (1 - v) * hallucination map, v the keypoint's visibility.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+
+@dataclass
+class Hallucination:
+    """What the hallucination maps of a pair batch are made of: keypoint codes (B, N, d), plane-cell codes
+    (B, cells, d) and an offset per cell (cells,); their log maps are made chunk by chunk (log_maps)."""
+
+    keypoint_codes: torch.Tensor
+    cell_codes: torch.Tensor
+    cell_offsets: torch.Tensor
+
+    def log_maps(self, start: int, stop: int) -> torch.Tensor:
+        """Log-probabilities over the plane (B, stop - start, cells) of keypoints start..stop, float32."""
+        logits = self.keypoint_codes[:, start:stop] @ self.cell_codes.transpose(1, 2) + self.cell_offsets
+        return logits.log_softmax(-1)
+
+
+class OffImageBranch(nn.Module):
+    """Off-image tokens and the layers that place hidden keypoints (module docstring)."""
+
+    def __init__(self, layers: nn.ModuleList, final_proj: nn.Linear, input_proj: nn.Linear, layer_count: int):
+        super().__init__()
+        dim = final_proj.in_features
+        # copies of the matcher's last layers: a start that already reads its tokens, trained apart from them
+        picked = [copy.deepcopy(layer) for layer in list(layers)[-layer_count:]]
+        self.self_blocks = nn.ModuleList(layer.self_attn for layer in picked)
+        self.cross_blocks = nn.ModuleList(layer.cross_attn for layer in picked)
+        self.token = nn.Parameter(input_proj.bias.detach().clone())  # lambda: what a zero descriptor projects to
+        self.keypoint_proj = nn.Linear(dim, dim)
+        nn.init.zeros_(self.keypoint_proj.weight)  # every logit 0: a fine-tune starts from the uniform map
+        nn.init.zeros_(self.keypoint_proj.bias)
+        self.cell_proj = copy.deepcopy(final_proj)
+        self.log_scale = nn.Parameter(torch.zeros(()))
+        self.in_image_offset = nn.Parameter(torch.zeros(()))
+        for p in self.parameters():
+            p.requires_grad_(True)  # the matcher's layers it copies may be frozen
+
+    def forward(self, x0: torch.Tensor, x1: torch.Tensor, encoding1: torch.Tensor, off_encoding: torch.Tensor,
+                inside: torch.Tensor) -> Hallucination:
+        """The matcher's last keypoint states x0 (B, N, d) and query-cell states x1 (B, n, d), the rotary
+        encodings of the query cells and of the off-image cells (2, B|1, 1, n|m, d), and the plane's in-image
+        mask (cells,) bool, row-major (n True, m False) -> the Hallucination of the pair batch."""
+        B, m = x1.shape[0], int((~inside).sum())
+        y = self.token.expand(B, m, -1)
+        if m:
+            for self_block, cross_block in zip(self.self_blocks, self.cross_blocks):
+                y = _attend_to_image(self_block, y, off_encoding, x1, encoding1)
+                y = _attend_to_keypoints(cross_block, y, x0)
+        d = x0.shape[-1]
+        scale = self.log_scale.exp() / math.sqrt(d)
+        keypoint_codes = self.keypoint_proj(x0) * scale
+        cell_codes = x1.new_empty(B, inside.numel(), d)
+        cell_codes[:, inside] = self.cell_proj(x1)
+        if m:
+            cell_codes[:, ~inside] = self.cell_proj(y)
+        offsets = torch.where(inside, self.in_image_offset, torch.zeros((), device=inside.device))
+        return Hallucination(keypoint_codes, cell_codes, offsets)
+
+
+def _rotary(encoding: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """LightGlue's rotary position encoding of queries or keys t (B, heads, n, d)."""
+    pairs = t.unflatten(-1, (-1, 2))
+    half_turned = torch.stack((-pairs[..., 1], pairs[..., 0]), -1).flatten(-2)
+    return t * encoding[0] + half_turned * encoding[1]
+
+
+def _attend_to_image(block: nn.Module, y: torch.Tensor, encoding_y: torch.Tensor, x: torch.Tensor,
+                     encoding_x: torch.Tensor) -> torch.Tensor:
+    """A LightGlue self-attention block whose queries are the off-image tokens y and whose keys and values
+    are the image's tokens x, each rotary-encoded at its own position."""
+    heads = block.num_heads
+
+    def qkv(t):
+        return block.Wqkv(t).unflatten(-1, (heads, -1, 3)).transpose(1, 2).unbind(-1)
+
+    q, _, _ = qkv(y)
+    _, k, v = qkv(x)
+    context = F.scaled_dot_product_attention(_rotary(encoding_y, q), _rotary(encoding_x, k), v)
+    message = block.out_proj(context.transpose(1, 2).flatten(-2))
+    return y + block.ffn(torch.cat([y, message], -1))
+
+
+def _attend_to_keypoints(block: nn.Module, y: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
+    """A LightGlue cross-attention block, one way: the off-image tokens y read the reference keypoints x0."""
+    split = lambda t: t.unflatten(-1, (block.heads, -1)).transpose(1, 2)  # noqa: E731
+    context = F.scaled_dot_product_attention(split(block.to_qk(y)), split(block.to_qk(x0)), split(block.to_v(x0)))
+    message = block.to_out(context.transpose(1, 2).flatten(-2))
+    return y + block.ffn(torch.cat([y, message], -1))
