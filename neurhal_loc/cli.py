@@ -8,16 +8,19 @@ import json
 import logging
 import sys
 import time
+from collections import Counter
 from dataclasses import asdict
 from pathlib import Path
 
 import click
 from rich.console import Console
 from rich.logging import RichHandler
+from rich.markup import escape
 
 from . import __version__
 from .click_options import INTRINSICS, SIZE, SIZE_OR_NONE, build, input_options, named_paths, output_dir, output_file, stage_options
 from .data import load_dataset
+from .data.dataset import unknown_pair_names
 from .data.layouts import READERS
 from .data.queries import load_references_and_queries
 from .data.synthetic import SynthOptions
@@ -70,21 +73,54 @@ def say_lines(lines: list[str]) -> None:
         console.print(line, markup=False, highlight=False, soft_wrap=True)
 
 
+def error_line(message: str) -> None:
+    """``error: MESSAGE`` as one line, wrapped by the terminal alone (so a path is never cut), without markup
+    (paths may hold brackets)."""
+    console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+
+
+def exit_if_nothing_succeeded(noun: str, succeeded: int, failed: dict[str, str], inputs: tuple, pairs_path: Path) -> None:
+    """Exit code 1 and one line when every item of a batch failed, so that no script reads the run as done.
+    ``inputs`` are the batch's (references, queries, pairs): pairs naming images their dataset lacks are
+    the likely cause, named with the pairs file and the near name they meant."""
+    if succeeded or not failed:
+        return
+    references, queries, pair_list = inputs
+    unique = list(dict.fromkeys(pair_list))
+    unknown = unknown_pair_names(references, queries, unique)
+    if unknown:
+        why = f"{pairs_path} names images the dataset lacks in {len(unknown)} of {len(unique)} pairs, e.g. {unknown[0]}"
+    else:
+        reason, n = Counter(failed.values()).most_common(1)[0]
+        why = f"the commonest reason ({n}x): {reason}"
+    error_line(f"all {len(failed)} {noun} failed: {why}")
+    sys.exit(1)
+
+
+# The top-level help lists the commands in the order a run uses them, then the others alphabetically.
+PIPELINE_ORDER = ("dataset", "pairs", "match", "localize", "evaluate")
+
+
 class NeurhalGroup(click.Group):
     """Bad input and usage errors from the stages are one clear line and exit code 2, never a traceback."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        first = [name for name in PIPELINE_ORDER if name in self.commands]
+        return first + sorted(name for name in self.commands if name not in first)
 
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
         except (DatasetError, UsageError) as err:
-            console.print(f"[bold red]error:[/] {err}", highlight=False)
+            error_line(str(err))
             sys.exit(2)
 
 
-@click.group(cls=NeurhalGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=NeurhalGroup, context_settings={"help_option_names": ["-h", "--help"]},
+             epilog="Workflow: pairs -> match -> localize -> evaluate")
 @click.version_option(__version__, prog_name="neurhal-loc")
 @click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
-@click.option("--layout", type=click.Choice(list(READERS)), help="Layout of the RGB-D datasets the command reads (default: detected).")
+@click.option("--layout", type=click.Choice(list(READERS), case_sensitive=False), help="Layout of the RGB-D datasets the command reads (default: detected).")
 @click.option("--intrinsics", type=INTRINSICS, metavar="FX,FY,CX,CY",
               help="Intrinsics overriding the RGB-D datasets' own (7-Scenes ships none: 585,585,320,240).")
 @click.pass_context
@@ -203,7 +239,8 @@ def match_command(output, **params) -> None:
     from .model.precision import resolve_precision
 
     options, executor = build(MatchOptions, params), build(ExecutorOptions, params)  # usage errors before any data is read
-    references, queries, pair_list = _load_inputs(params)
+    pairs_path = params["pairs_path"]
+    references, queries, pair_list = inputs = _load_inputs(params)
     if options.method == "neurhal":
         say(f"NeurHal on {options.device} in {resolve_precision(options.precision, options.device)} (--precision {options.precision})")
     bar, update = progress_bar(console, "match", len(pair_list))
@@ -212,6 +249,7 @@ def match_command(output, **params) -> None:
         summary = match(references, queries, pair_list, output, options, executor, lambda done, total: update(
             done, total, f"{done / max(time.perf_counter() - started, 1e-9):.2f} pairs/s"))
     say_lines(summary.lines(output))
+    exit_if_nothing_succeeded("pairs", summary.done + summary.skipped, summary.failed, inputs, pairs_path)
 
 
 @main.group("import")
@@ -262,18 +300,22 @@ def localize_command(output, **params) -> None:
     from .localization import localize
 
     options, executor = build(LocalizeOptions, params), build(ExecutorOptions, params)  # usage errors before any data is read
-    references, queries, pair_list = _load_inputs(params)
+    pairs_path = params["pairs_path"]
+    references, queries, pair_list = inputs = _load_inputs(params)
     bar, update = progress_bar(console, f"localize ({options.estimator})", None)
     with bar:
         summary = localize(references, queries, pair_list, output, options, executor, update)
     say_lines(summary.lines(output))
+    exit_if_nothing_succeeded("queries", summary.localized + summary.skipped, summary.failed, inputs, pairs_path)
 
 
 @main.command("evaluate")
 @click.option("--dataset", "dataset_root", required=True, type=click.Path(path_type=Path), help="Dataset with ground-truth poses.")
-@click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path))
+@click.option("--pairs", "pairs_path", required=True, type=click.Path(path_type=Path),
+              help="The pairs file the results were localized on ('query reference' per line); its overlaps "
+                   "(PAIRS.overlap, from pairs overlap) bin the recall, else they are computed from the ground truth.")
 @click.option("--results", multiple=True, required=True, metavar="NAME=results.txt", callback=named_paths,
-              help="A method's results (repeatable).")
+              help="A method's results, as localize writes them (repeatable).")
 @click.option("--maps", type=click.Path(path_type=Path), help="maps.h5: also the per-task correspondence-map metrics (the paper's Fig. 3).")
 @click.option("--matches", multiple=True, metavar="NAME=matches.h5", callback=named_paths,
               help="A local matcher's matches (features in MATCHES-features.h5): also its per-task correspondence "
@@ -315,8 +357,10 @@ def maps_group() -> None:
 @click.argument("maps_path", type=click.Path(path_type=Path))
 @click.argument("query")
 @click.argument("reference")
-@click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), required=True)
-@click.option("--queries", "queries_root", type=click.Path(path_type=Path))
+@click.option("--dataset", "dataset_root", type=click.Path(path_type=Path), required=True,
+              help="RGB-D dataset holding REFERENCE (and QUERY unless --queries is given), as given to match.")
+@click.option("--queries", "queries_root", type=click.Path(path_type=Path),
+              help="A separate query dataset holding QUERY, as given to match.")
 @click.option("--keypoints", help="Comma-separated keypoint indices (default: three peaked ones).")
 @output_file("PNG to write.", default=Path("pair.png"), show_default=True)
 def maps_show(maps_path, query, reference, dataset_root, queries_root, keypoints, output) -> None:

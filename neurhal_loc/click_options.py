@@ -120,7 +120,7 @@ def _click_option(cls: type, f) -> click.Option:
         else:
             kwargs.update(is_flag=True, show_default=False)
     elif spec.choices:
-        kwargs["type"] = click.Choice(spec.choices)
+        kwargs["type"] = click.Choice(spec.choices, case_sensitive=False)  # names: NRE is nre
     elif kind == "path":
         kwargs["type"] = click.Path(path_type=Path)
     elif kind == "size":

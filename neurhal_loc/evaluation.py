@@ -69,6 +69,9 @@ def evaluate_methods(dataset: Dataset, pairs: list[tuple[str, str]], pairs_path:
     rows = []
     for method, path in results.items():
         poses = read_results(path)
+        if not poses:  # scored 0 on every query: say so, an empty file is more often a mistake than a result
+            logger.warning("%s: results file holds no pose: method %s is scored 0 on all %d queries", path, method,
+                           len(groups))
         priors = prior_queries(path)
         runs = [(method, {q: p for q, p in poses.items() if q not in priors})]
         if priors:  # fallback poses never count silently: the method without them, and beside it with them

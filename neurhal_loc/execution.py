@@ -44,6 +44,7 @@ class Outcome:
     error: str | None = None  # why the item failed; None when it succeeded
     attempts: int = 1
     store_full: bool = False  # the worker could not write its own store (sharded match): stop the batch
+    bad_input: bool = False  # failed on a DatasetError: a rerun fails the same way until the input is fixed
 
     @property
     def ok(self) -> bool:
@@ -117,7 +118,7 @@ def _run_local(factory, items: list, max_attempts: int) -> Iterator[Outcome]:
 def _outcome(item, status: str, value, attempt: int) -> Outcome:
     if status == "ok":
         return Outcome(item, value, attempts=attempt)
-    return Outcome(item, error=value, attempts=attempt, store_full=status == "store")
+    return Outcome(item, error=value, attempts=attempt, store_full=status == "store", bad_input=status == "bad")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -70,6 +70,7 @@ class MatchSummary:
     failed: dict[str, str] = field(default_factory=dict)  # pair key -> reason
     retried: int = 0  # pairs that needed more than one attempt (a worker died or errored)
     seconds: float = 0.0
+    bad_input: set[str] = field(default_factory=set)  # failed pairs whose input is bad: a rerun fails them again
 
     def failure_reasons(self) -> list[tuple[str, int]]:
         return Counter(self.failed.values()).most_common()
@@ -81,8 +82,17 @@ class MatchSummary:
                f"({self.seconds:.1f} s)"]
         out += [f"  failed {n}x: {reason}" for reason, n in self.failure_reasons()]
         if self.failed:
-            out.append(f"failed pairs and reasons: {failures_path(output)} (rerun the command to retry them)")
+            out.append(f"failed pairs and reasons: {failures_path(output)} ({self._next_step()})")
         return out
+
+    def _next_step(self) -> str:
+        """What to do about the failed pairs: a rerun retries them all, but bad input fails again until it is fixed."""
+        bad = len(self.bad_input)
+        if bad == len(self.failed):
+            return "bad input: fix it, then rerun"
+        if bad:
+            return f"rerun the command to retry them; {bad} of them have bad input to fix first"
+        return "rerun the command to retry them"
 
 
 def _write_failures(output: Path, summary: MatchSummary, attempts: dict[str, int]) -> None:
@@ -131,8 +141,11 @@ def run_pairs(pairs: list[tuple[str, str]], done: Callable[[str, str], bool], fa
                     raise  # the output cannot take more: stop, the store keeps what it has
                 except DatasetError as err:
                     summary.failed[key] = str(err)
+                    summary.bad_input.add(key)
             else:
                 summary.failed[key] = outcome.error
+                if outcome.bad_input:
+                    summary.bad_input.add(key)
             if key in summary.failed:
                 logger.warning("skipping pair %s: %s", key, summary.failed[key])
             finished += 1

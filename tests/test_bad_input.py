@@ -227,3 +227,56 @@ def test_disk_full_while_writing_matches_leaves_the_finished_store_alone(small_s
     assert summary.skipped == 2 and summary.done == 1
     for q, r in pairs:
         read_matches(out, tmp_path / "sift-features.h5", q, r)
+
+
+# ---------------------------------------------------------------------------------------------
+# Batches in which nothing succeeded
+
+
+@pytest.fixture
+def nested_scene(small_scene_dir, tmp_path):
+    """The small scene under images/: its frames are named images/frame-*.color.png, like DeepVideoMVS'."""
+    root = tmp_path / "nested"
+    shutil.copytree(small_scene_dir, root / "images")
+    return root
+
+
+def _error_lines(output: str) -> list[str]:
+    return [line for line in output.splitlines() if line.startswith("error:")]
+
+
+@pytest.mark.parametrize("stage, extra, noun", [
+    ("match", ["--resize", "96x72"], "pairs"),
+    ("localize", ["--estimator", "identity"], "queries"),
+])
+def test_a_batch_whose_every_pair_misses_the_folder_prefix_exits_1_naming_the_name_meant(
+        stage, extra, noun, nested_scene, small_scene_dir, tiny_weights, tmp_path):
+    from neurhal_loc.stores.pairs import write_pairs
+
+    flat = load_dataset(small_scene_dir).names  # the names without the images/ prefix
+    pairs_file = write_pairs(tmp_path / "pairs.txt", [(flat[0], flat[1]), (flat[2], flat[3])])
+    out = tmp_path / ("maps.h5" if stage == "match" else "results.txt")
+    weights = ["--weights", str(tiny_weights)] if stage == "match" else []
+    r = CliRunner().invoke(main, [stage, "--dataset", str(nested_scene), "--pairs", str(pairs_file), "--output", str(out),
+                                  *weights, *extra])
+    assert r.exit_code == 1, r.output
+    assert "Traceback" not in r.output
+    errors = _error_lines(r.output)
+    assert len(errors) == 1, r.output  # the summary is one line, naming the pairs file and the name meant
+    assert errors[0].startswith(f"error: all 2 {noun} failed: {pairs_file} names images the dataset lacks in 2 of 2 pairs")
+    assert f"query {flat[0]} is not in the dataset (did you mean images/{flat[0]}?)" in errors[0]
+    assert "rerun the command to retry" not in r.output  # a rerun would fail the same way
+
+
+def test_match_failed_pairs_of_bad_input_are_not_told_to_rerun(nested_scene, tiny_weights, tmp_path):
+    from neurhal_loc.stores.pairs import write_pairs
+
+    names = load_dataset(nested_scene).names
+    pairs_file = write_pairs(tmp_path / "pairs.txt", [(names[0], names[1]), (names[2], "frame-000003.color.png")])
+    r = CliRunner().invoke(main, ["match", "--dataset", str(nested_scene), "--pairs", str(pairs_file), "--output",
+                                  str(tmp_path / "maps.h5"), "--weights", str(tiny_weights), "--resize", "96x72"])
+    assert r.exit_code == 0, r.output  # one pair matched: the batch did something
+    text = " ".join(r.output.split())
+    assert "1 pairs matched" in text and "1 failed" in text and not _error_lines(r.output)
+    assert "reference frame-000003.color.png is not in the dataset (did you mean images/frame-000003.color.png?)" in text
+    assert "(bad input: fix it, then rerun)" in text and "rerun the command to retry" not in text

@@ -54,3 +54,38 @@ def test_bad_options_are_reported():
     assert result.exit_code == 2 and "WIDTHxHEIGHT" in result.output
     result = runner.invoke(main, ["--intrinsics", "1,2", "dataset", "info", "/tmp"])
     assert result.exit_code == 2 and "fx,fy,cx,cy" in result.output
+
+
+def test_help_lists_the_commands_in_pipeline_order_with_the_workflow():
+    result = CliRunner().invoke(main, ["--help"])
+    assert result.exit_code == 0, result.output
+    listed = [line.split()[0] for line in result.output.split("Commands:\n")[1].split("\n\n")[0].splitlines()]
+    assert listed[:5] == ["dataset", "pairs", "match", "localize", "evaluate"]
+    assert sorted(listed) == sorted(main.commands)  # the rest follow, none left out
+    assert "Workflow: pairs -> match -> localize -> evaluate" in result.output
+
+
+def test_evaluate_and_maps_show_say_what_each_option_is():
+    for command, shown in ((["evaluate"], "The pairs file the results were localized on"),
+                           (["maps", "show"], "A separate query dataset holding QUERY")):
+        result = CliRunner().invoke(main, [*command, "--help"])
+        assert result.exit_code == 0 and shown in " ".join(result.output.split()), result.output
+        group = main
+        for name in command:
+            group = group.commands[name]
+        assert all(p.help for p in group.params if p.param_type_name == "option"), command
+
+
+def test_choices_of_names_take_any_case(small_scene_dir, tmp_path):
+    from neurhal_loc.data import load_dataset
+    from neurhal_loc.naming import records_path
+    from neurhal_loc.stores.pairs import write_pairs
+
+    names = load_dataset(small_scene_dir).names
+    pairs = write_pairs(tmp_path / "pairs.txt", [(names[0], names[1])])
+    out = tmp_path / "results.txt"
+    result = CliRunner().invoke(main, ["--layout", "7Scenes", "localize", "--dataset", str(small_scene_dir), "--pairs",
+                                       str(pairs), "--estimator", "IDENTITY", "--executor", "Local", "--output", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "1 queries localized" in result.output
+    assert json.loads(records_path(out).read_text())["estimator"] == "identity"  # stored as the name it is

@@ -1,6 +1,7 @@
 """evaluate on hand-made results with known errors."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -69,6 +70,38 @@ def test_malformed_results_line_is_named(tmp_path):
     bad.write_text("img.png 1 0 0 0 0 0 0\nimg2.png 1 0 0\n")
     with pytest.raises(DatasetError, match="r.txt: line 2 is not 'name qw qx qy qz tx ty tz'"):
         read_results(bad)
+
+
+def _evaluate(dataset, tmp_path, results: Path):
+    ds = load_dataset(dataset)
+    pairs_file = write_pairs(tmp_path / "pairs.txt", [(ds.names[0], ds.names[5]), (ds.names[1], ds.names[6])])
+    return CliRunner(env={"COLUMNS": "1000"}).invoke(main, [  # wide: the log's warning lines stay whole
+        "evaluate", "--dataset", str(dataset), "--pairs", str(pairs_file), "--results", f"X={results}",
+        "--output-dir", str(tmp_path / "report")])
+
+
+def test_a_store_or_binary_file_given_as_results_is_one_line_naming_it(small_scene_dir, tmp_path):
+    import h5py
+
+    with h5py.File(tmp_path / "matches.h5", "w") as f:
+        f["matches0"] = np.arange(3)
+    (tmp_path / "poses.bin").write_bytes(bytes(range(256)))
+    for name, kind in (("matches.h5", "an HDF5 file (maps.h5 or matches.h5?)"), ("poses.bin", "a binary file")):
+        res = _evaluate(small_scene_dir, tmp_path, tmp_path / name)
+        assert res.exit_code == 2 and "Traceback" not in res.output and "UnicodeDecodeError" not in res.output, res.output
+        errors = [line for line in res.output.splitlines() if line.startswith("error:")]
+        assert errors == [f"error: {tmp_path / name}: is not a results text but {kind}: results come from localize "
+                          "('name qw qx qy qz tx ty tz' per line)"], res.output
+
+
+def test_an_empty_results_file_is_scored_0_with_a_warning_naming_it(small_scene_dir, tmp_path):
+    empty = tmp_path / "empty.txt"
+    empty.write_text("")
+    res = _evaluate(small_scene_dir, tmp_path, empty)
+    assert res.exit_code == 0, res.output
+    assert f"{empty}: results file holds no pose: method X is scored 0 on all 2 queries" in res.output
+    metrics = json.loads((tmp_path / "report" / "metrics.json").read_text())
+    assert metrics["methods"]["X"]["localized"] == 0
 
 
 def test_local_matcher_correspondences_per_task_are_exact(small_scene_dir, tmp_path):

@@ -62,6 +62,7 @@ def test_local_executor_retries_unexpected_errors_only():
     assert outcomes[1].value == 2 and outcomes[3].value == 6
     assert outcomes["bad"].error == "bad item" and outcomes["bad"].attempts == 1  # bad input: never retried
     assert outcomes["bug"].error == "ZeroDivisionError: division by zero" and outcomes["bug"].attempts == 3
+    assert outcomes["bad"].bad_input and not outcomes["bug"].bad_input  # the summary tells only the bug to rerun
     assert worker.calls == 2 + 1 + 3
 
 

@@ -30,10 +30,13 @@ def test_pairs_match_localize_chain(small_scene_dir, tiny_weights, tmp_path):
         if estimator != "identity":
             args += ["--maps", str(maps)]
         r = run(main, args)
-        assert r.exit_code == 0, r.output
         records = [json.loads(line) for line in records_path(out).read_text().splitlines()]
         assert len(records) == 4 and all(rec["status"] in ("ok", "failed") for rec in records)
-        assert len(read_results(out)) == sum(rec["status"] == "ok" for rec in records)
+        localized = sum(rec["status"] == "ok" for rec in records)
+        assert len(read_results(out)) == localized
+        # the tiny weights are untrained: where they pose no query, the run says so and exits 1
+        assert r.exit_code == (0 if localized else 1), r.output
+        assert ("error: all 4 queries failed" in r.output) == (not localized), r.output
     assert len(read_results(tmp_path / "results-identity.txt")) == 4
     r = run(main, ["localize", "--dataset", str(small_scene_dir), "--pairs", str(pairs), "--estimator", "nre",
                    "--output", str(tmp_path / "x.txt")])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 from collections import Counter
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Callable, Iterator
 
 from ..errors import DatasetError
@@ -42,6 +42,22 @@ class Dataset:
     @property
     def names(self) -> list[str]:
         return [f.name for f in self.frames]
+
+    def near_names(self, name: str) -> list[str]:
+        """The frames with ``name``'s file name under another folder: what a pair written without (or with
+        another) folder prefix, such as the DeepVideoMVS layout's images/, meant."""
+        if "_by_file_name" not in self.__dict__:  # built on first use: most runs never need it
+            by_file_name: dict[str, list[str]] = {}
+            for n in self._by_name:
+                by_file_name.setdefault(PurePosixPath(n).name, []).append(n)
+            self._by_file_name = by_file_name
+        return [n for n in self._by_file_name.get(PurePosixPath(name).name, []) if n != name]
+
+    def not_found(self, role: str, name: str) -> DatasetError:
+        """The error for a pair's ``role`` image ``name`` that this dataset lacks, with the near name meant."""
+        near = self.near_names(name)
+        hint = f" (did you mean {' or '.join(near[:2])}{', ...' if len(near) > 2 else ''}?)" if near else ""
+        return DatasetError(self.root, f"{role} {name} is not in the dataset{hint}")
 
     def problem_summary(self, examples: int = 3) -> list[tuple[str, int, list[str]]]:
         """Problems grouped by what is wrong: (problem, count, example paths)."""
@@ -86,8 +102,19 @@ def collect_frames(items: list, build: Callable[[object], Frame]) -> tuple[list[
 
 
 def check_pair_names(references: Dataset, queries: Dataset, query: str, reference: str) -> None:
-    """A DatasetError naming the dataset unless both images of the pair are in theirs."""
+    """A DatasetError naming the dataset (and the near name meant) unless both images of the pair are in theirs."""
+    if query not in queries:  # the query first, as localize checks them
+        raise queries.not_found("query", query)
     if reference not in references:
-        raise DatasetError(references.root, f"reference {reference} is not in the dataset")
-    if query not in queries:
-        raise DatasetError(queries.root, f"query {query} is not in the dataset")
+        raise references.not_found("reference", reference)
+
+
+def unknown_pair_names(references: Dataset, queries: Dataset, pairs: list[tuple[str, str]]) -> list[DatasetError]:
+    """check_pair_names' error for each pair that names an image its dataset lacks, in the pairs' order."""
+    errors = []
+    for query, reference in pairs:
+        try:
+            check_pair_names(references, queries, query, reference)
+        except DatasetError as err:
+            errors.append(err)
+    return errors

@@ -33,13 +33,29 @@ def format_pose_line(name: str, cam_from_world: np.ndarray) -> str:
     return f"{name} " + " ".join(f"{v:.10g}" for v in pose_vector(cam_from_world))
 
 
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"  # the first bytes of maps.h5 and matches.h5
+
+
+def _results_text(path: Path) -> str:
+    """The text of a results file; a binary file (a store given where results are expected) is one clear error."""
+    data = path.read_bytes()
+    try:
+        if b"\0" in data:  # valid UTF-8 can still be binary
+            raise ValueError
+        return data.decode("utf-8-sig")
+    except ValueError:  # UnicodeDecodeError included
+        kind = "an HDF5 file (maps.h5 or matches.h5?)" if data.startswith(HDF5_SIGNATURE) else "a binary file"
+        raise DatasetError(path, f"is not a results text but {kind}: results come from localize "
+                           "('name qw qx qy qz tx ty tz' per line)") from None
+
+
 def read_results(path: str | Path) -> dict[str, np.ndarray]:
     """name -> cam_from_world from a results file; a malformed line is an error naming its number."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(path, "missing results file")
     poses = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(_results_text(path).splitlines(), 1):
         parts = line.split()
         if not parts or parts[0].startswith("#"):
             continue
