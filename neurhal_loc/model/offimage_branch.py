@@ -10,11 +10,15 @@ through attention layers initialised from LighterGlue's last ones and trained:
 The matcher itself is untouched (its tokens never attend to the new ones): the identified keypoints' in-image
 maps are those of the weights it starts from.
 
-A keypoint's hallucination map is a softmax over every plane cell of codes scored against the keypoint's:
-the image's cells with the matcher's last states, the others with the branch's tokens; the keypoints' codes
-start at 0, so a fine-tune starts from the uniform map the branch replaces; plus a learned offset on
-the image's cells (how much of the hidden mass lies in view: inpainted against outpainted). NeurHal mixes
-v * in-image map + (1 - v) * hallucination map, v the keypoint's visibility.
+A keypoint's hallucination map is a softmax over every plane cell: on the off-image cells, the branch's
+tokens' codes scored against the keypoint's code (0 at the start, so a fine-tune starts from the uniform map
+the branch replaces); on the image's cells one learned logit, the same for all (how much of the hidden mass
+lies in view). NeurHal mixes v * in-image map + (1 - v) * hallucination map, v the keypoint's visibility.
+
+Why the image's cells get no codes of their own: with the matcher's states as codes there (tried first,
+HoloLens validation half, 200 steps), the branch became a second, worse matcher for the keypoints in view
+(identified NRE 4.96 -> 5.03, argmax error 39 -> 72 px) while it learned to outpaint; placing hidden keypoints
+in view (inpainting) is left to the matcher's map.
 """
 
 from __future__ import annotations
@@ -30,16 +34,20 @@ import torch.nn.functional as F
 
 @dataclass
 class Hallucination:
-    """What the hallucination maps of a pair batch are made of: keypoint codes (B, N, d), plane-cell codes
-    (B, cells, d) and an offset per cell (cells,); their log maps are made chunk by chunk (log_maps)."""
+    """What the hallucination maps of a pair batch are made of: keypoint codes (B, N, d), off-image cell codes
+    (B, m, d), the plane's in-image mask (cells,) and the in-image cells' logit; their log maps are made chunk
+    by chunk (log_maps)."""
 
     keypoint_codes: torch.Tensor
-    cell_codes: torch.Tensor
-    cell_offsets: torch.Tensor
+    offimage_codes: torch.Tensor
+    inside: torch.Tensor
+    in_image_logit: torch.Tensor
 
     def log_maps(self, start: int, stop: int) -> torch.Tensor:
         """Log-probabilities over the plane (B, stop - start, cells) of keypoints start..stop, float32."""
-        logits = self.keypoint_codes[:, start:stop] @ self.cell_codes.transpose(1, 2) + self.cell_offsets
+        codes = self.keypoint_codes[:, start:stop]
+        logits = self.in_image_logit.expand(*codes.shape[:2], self.inside.numel()).clone()
+        logits[..., ~self.inside] = codes @ self.offimage_codes.transpose(1, 2)
         return logits.log_softmax(-1)
 
 
@@ -59,7 +67,7 @@ class OffImageBranch(nn.Module):
         nn.init.zeros_(self.keypoint_proj.bias)
         self.cell_proj = copy.deepcopy(final_proj)
         self.log_scale = nn.Parameter(torch.zeros(()))
-        self.in_image_offset = nn.Parameter(torch.zeros(()))
+        self.in_image_logit = nn.Parameter(torch.zeros(()))
         for p in self.parameters():
             p.requires_grad_(True)  # the matcher's layers it copies may be frozen
 
@@ -67,22 +75,16 @@ class OffImageBranch(nn.Module):
                 inside: torch.Tensor) -> Hallucination:
         """The matcher's last keypoint states x0 (B, N, d) and query-cell states x1 (B, n, d), the rotary
         encodings of the query cells and of the off-image cells (2, B|1, 1, n|m, d), and the plane's in-image
-        mask (cells,) bool, row-major (n True, m False) -> the Hallucination of the pair batch."""
+        mask (cells,) bool, row-major (n True, m False) -> the Hallucination of the pair batch (at gamma = 0,
+        with no off-image cell, the uniform map over the image)."""
         B, m = x1.shape[0], int((~inside).sum())
         y = self.token.expand(B, m, -1)
         if m:
             for self_block, cross_block in zip(self.self_blocks, self.cross_blocks):
                 y = _attend_to_image(self_block, y, off_encoding, x1, encoding1)
                 y = _attend_to_keypoints(cross_block, y, x0)
-        d = x0.shape[-1]
-        scale = self.log_scale.exp() / math.sqrt(d)
-        keypoint_codes = self.keypoint_proj(x0) * scale
-        cell_codes = x1.new_empty(B, inside.numel(), d)
-        cell_codes[:, inside] = self.cell_proj(x1)
-        if m:
-            cell_codes[:, ~inside] = self.cell_proj(y)
-        offsets = torch.where(inside, self.in_image_offset, torch.zeros((), device=inside.device))
-        return Hallucination(keypoint_codes, cell_codes, offsets)
+        scale = self.log_scale.exp() / math.sqrt(x0.shape[-1])
+        return Hallucination(self.keypoint_proj(x0) * scale, self.cell_proj(y), inside, self.in_image_logit)
 
 
 def _rotary(encoding: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

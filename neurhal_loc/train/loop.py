@@ -184,7 +184,7 @@ SWITCH_FIELDS = {"evidence_calibration": ("evidence_features",)}
 # Single scalars that set how much of each term the maps take; at the base rate Adam moves them about
 # lr per step, far too slowly (nn_scale_lr_factor).
 FAST_SCALARS = {"nn_log_scale", "attention_gate", "nn_padding_cosine", "head.offimage.log_scale",
-                "head.offimage.in_image_offset"}
+                "head.offimage.in_image_logit"}
 
 
 def _switched_on(model_config: dict, switch: str) -> bool:
