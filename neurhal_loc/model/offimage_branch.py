@@ -11,14 +11,15 @@ The matcher itself is untouched (its tokens never attend to the new ones): the i
 maps are those of the weights it starts from.
 
 A keypoint's hallucination map is a softmax over every plane cell: on the off-image cells, the branch's
-tokens' codes scored against the keypoint's code (0 at the start, so a fine-tune starts from the uniform map
-the branch replaces); on the image's cells one learned logit, the same for all (how much of the hidden mass
-lies in view). NeurHal mixes v * in-image map + (1 - v) * hallucination map, v the keypoint's visibility.
+tokens' codes scored against the keypoint's code; on the image's cells one logit per keypoint, from its state
+(how much of its hidden mass lies in view). Both start at 0, so a fine-tune starts from the uniform map the
+branch replaces. NeurHal mixes v * in-image map + (1 - v) * hallucination map, v the keypoint's visibility.
 
 Why the image's cells get no codes of their own: with the matcher's states as codes there (tried first,
 HoloLens validation half, 200 steps), the branch became a second, worse matcher for the keypoints in view
 (identified NRE 4.96 -> 5.03, argmax error 39 -> 72 px) while it learned to outpaint; placing hidden keypoints
-in view (inpainting) is left to the matcher's map.
+in view (inpainting) is left to the matcher's map. Why one logit per keypoint: with one for all, the branch
+moved the hidden mass of keypoints in view off the image too (step 100: identified NRE 4.96 -> 5.04).
 """
 
 from __future__ import annotations
@@ -35,8 +36,8 @@ import torch.nn.functional as F
 @dataclass
 class Hallucination:
     """What the hallucination maps of a pair batch are made of: keypoint codes (B, N, d), off-image cell codes
-    (B, m, d), the plane's in-image mask (cells,) and the in-image cells' logit; their log maps are made chunk
-    by chunk (log_maps)."""
+    (B, m, d), the plane's in-image mask (cells,) and each keypoint's logit of the in-image cells (B, N, 1);
+    their log maps are made chunk by chunk (log_maps)."""
 
     keypoint_codes: torch.Tensor
     offimage_codes: torch.Tensor
@@ -46,7 +47,7 @@ class Hallucination:
     def log_maps(self, start: int, stop: int) -> torch.Tensor:
         """Log-probabilities over the plane (B, stop - start, cells) of keypoints start..stop, float32."""
         codes = self.keypoint_codes[:, start:stop]
-        logits = self.in_image_logit.expand(*codes.shape[:2], self.inside.numel()).clone()
+        logits = self.in_image_logit[:, start:stop].expand(-1, -1, self.inside.numel()).clone()
         logits[..., ~self.inside] = codes @ self.offimage_codes.transpose(1, 2)
         return logits.log_softmax(-1)
 
@@ -67,7 +68,9 @@ class OffImageBranch(nn.Module):
         nn.init.zeros_(self.keypoint_proj.bias)
         self.cell_proj = copy.deepcopy(final_proj)
         self.log_scale = nn.Parameter(torch.zeros(()))
-        self.in_image_logit = nn.Parameter(torch.zeros(()))
+        self.in_image_head = nn.Linear(dim, 1)
+        nn.init.zeros_(self.in_image_head.weight)
+        nn.init.zeros_(self.in_image_head.bias)
         for p in self.parameters():
             p.requires_grad_(True)  # the matcher's layers it copies may be frozen
 
@@ -84,7 +87,7 @@ class OffImageBranch(nn.Module):
                 y = _attend_to_image(self_block, y, off_encoding, x1, encoding1)
                 y = _attend_to_keypoints(cross_block, y, x0)
         scale = self.log_scale.exp() / math.sqrt(x0.shape[-1])
-        return Hallucination(self.keypoint_proj(x0) * scale, self.cell_proj(y), inside, self.in_image_logit)
+        return Hallucination(self.keypoint_proj(x0) * scale, self.cell_proj(y), inside, self.in_image_head(x0))
 
 
 def _rotary(encoding: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

@@ -183,8 +183,7 @@ ADDABLE_PARAMETERS = {"residual_nn": {"nn_log_scale"}, "visibility_gate": {"visi
 SWITCH_FIELDS = {"evidence_calibration": ("evidence_features",)}
 # Single scalars that set how much of each term the maps take; at the base rate Adam moves them about
 # lr per step, far too slowly (nn_scale_lr_factor).
-FAST_SCALARS = {"nn_log_scale", "attention_gate", "nn_padding_cosine", "head.offimage.log_scale",
-                "head.offimage.in_image_logit"}
+FAST_SCALARS = {"nn_log_scale", "attention_gate", "nn_padding_cosine", "head.offimage.log_scale"}
 
 
 def _switched_on(model_config: dict, switch: str) -> bool:
