@@ -122,12 +122,14 @@ class NeurhalGroup(click.Group):
 @click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
 @click.option("--layout", type=click.Choice(list(READERS), case_sensitive=False), help="Layout of the RGB-D datasets the command reads (default: detected).")
 @click.option("--intrinsics", type=INTRINSICS, metavar="FX,FY,CX,CY",
-              help="Intrinsics overriding the RGB-D datasets' own (7-Scenes ships none: 585,585,320,240).")
+              help="Colour intrinsics overriding the RGB-D datasets' own; depth is then read as registered to "
+                   "colour. 7-Scenes needs none: its colour camera (525,525,320,240) is the default, each depth map "
+                   "(585 camera) registered to it.")
 @click.pass_context
 def main(ctx: click.Context, verbose: int, layout: str | None, intrinsics: tuple[float, ...] | None) -> None:
     """neurhal-loc: relocalize low-overlap queries against RGB-D references.
 
-    --layout and --intrinsics go before the command (neurhal-loc --intrinsics 585,585,320,240 match ...)
+    --layout and --intrinsics go before the command (neurhal-loc --intrinsics 525,525,319.5,239.5 match ...)
     and apply to every RGB-D dataset it reads. Options name a file --output, a folder --output-dir (or
     --output where the folder is the command's one product: demo, train), and a count --NOUN-count."""
     level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG

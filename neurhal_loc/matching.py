@@ -31,6 +31,7 @@ from .matchers.worker import LocalMatchWorker, PairMatches
 from .model.precision import PRECISIONS, resolve_precision
 from .naming import failures_path, features_path_for, names_to_pair, shard_files, shards_dir
 from .options import setting
+from .stores.atomic import write_text_atomic
 from .stores.maps import SETTINGS, EncodedPair, MapsReader, MapsWriter, encode_pair
 
 logger = logging.getLogger(__name__)
@@ -101,10 +102,8 @@ def _write_failures(output: Path, summary: MatchSummary, attempts: dict[str, int
     if not summary.failed:
         path.unlink(missing_ok=True)
         return
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text("".join(json.dumps({"pair": key, "reason": reason, "attempts": attempts.get(key, 1)}) + "\n"
-                           for key, reason in summary.failed.items()))
-    os.replace(tmp, path)
+    write_text_atomic(path, "".join(json.dumps({"pair": key, "reason": reason, "attempts": attempts.get(key, 1)}) + "\n"
+                                    for key, reason in summary.failed.items()))
 
 
 def run_pairs(pairs: list[tuple[str, str]], done: Callable[[str, str], bool], factory: Callable,

@@ -24,6 +24,8 @@ def dataset_table(report) -> Table:
     table.add_row("depth size", ", ".join(f"{s} ({n})" for s, n in report.depth_sizes.items()) or "-")
     if report.focal_px:
         table.add_row("focal (px)", f"fx {report.focal_px[0]:.1f}, fy {report.focal_px[1]:.1f}")
+    if report.camera:
+        table.add_row("camera", report.camera)
     table.add_row("depth range", f"{_fmt(report.depth_min_m, ' m')} .. {_fmt(report.depth_max_m, ' m')} "
                                  f"(median {_fmt(report.depth_median_m, ' m')})")
     table.add_row("invalid depth", "-" if report.invalid_depth_share is None else f"{report.invalid_depth_share:.1%}")

@@ -25,7 +25,7 @@ def main() -> None:
     parser.add_argument("dataset", type=Path)
     parser.add_argument("out", type=Path)
     parser.add_argument("--layout", default=None)
-    parser.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy (e.g. 585,585,320,240 for 7-Scenes)")
+    parser.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy of the colour camera (7-Scenes needs none: its cameras are the layout's default)")
     parser.add_argument("--pairs", type=int, default=2500)
     add_common_arguments(parser, frame_step=None)
     args = parser.parse_args()

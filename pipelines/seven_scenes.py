@@ -17,9 +17,6 @@ from neurhal_loc.errors import DatasetError
 
 from scenes import Scene, add_common_arguments, compare_scenes, every_nth, installed_matchers, parse_root
 
-SEVEN_SCENES_INTRINSICS = "585,585,320,240"  # its depth camera; 7-Scenes ships no intrinsics file
-
-
 def split_sequences(scene_dir: Path, split_file: str) -> set[str] | None:
     """Sequence folder names ('seq-01') listed in a split file ('sequence1' per line), None if absent."""
     path = scene_dir / split_file
@@ -36,11 +33,11 @@ def split_sequences(scene_dir: Path, split_file: str) -> set[str] | None:
     return names
 
 
-def load_scene(scene_dir: Path, intrinsics: tuple[float, ...], frame_step: int) -> Scene:
-    ds = load_dataset(scene_dir, "7scenes", intrinsics)
+def load_scene(scene_dir: Path, intrinsics: tuple[float, ...] | None, frame_step: int) -> Scene:
     test, train = split_sequences(scene_dir, "TestSplit.txt"), split_sequences(scene_dir, "TrainSplit.txt")
     if test is None or train is None:
         raise DatasetError(scene_dir, "TestSplit.txt and TrainSplit.txt are needed to tell queries from references")
+    ds = load_dataset(scene_dir, "7scenes", intrinsics)  # after the split files: they are read in a moment
     sequence = lambda frame: frame.name.split("/")[0]  # noqa: E731
     queries = [f for f in ds.frames if sequence(f) in test]
     references = [f for f in ds.frames if sequence(f) in train]
@@ -55,10 +52,13 @@ def main() -> None:
     parser.add_argument("out", type=Path)
     parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: every scene folder)")
     parser.add_argument("--pairs-per-scene", type=int, default=500)
-    parser.add_argument("--intrinsics", default=SEVEN_SCENES_INTRINSICS, help="fx,fy,cx,cy")
+    parser.add_argument("--intrinsics", default=None,
+                        help="fx,fy,cx,cy of the colour camera, the depth then read as registered to it (default: the "
+                             "7-Scenes layout's own, colour 525,525,320,240 with each depth map registered from the "
+                             "585 depth camera)")
     add_common_arguments(parser)
     args = parse_root(parser)
-    intrinsics = tuple(float(v) for v in args.intrinsics.split(","))
+    intrinsics = tuple(float(v) for v in args.intrinsics.split(",")) if args.intrinsics else None
     if args.scenes:
         scene_dirs = [args.root / name for name in args.scenes.split(",")]
     else:

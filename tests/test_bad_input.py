@@ -74,7 +74,8 @@ def test_non_rigid_pose(scene_copy):
 
 def test_missing_or_zero_intrinsics(scene_copy):
     (scene_copy / "camera-intrinsics.txt").unlink()
-    with pytest.raises(DatasetError, match="camera-intrinsics.txt: missing intrinsics"):
+    # the 7-Scenes default cameras are for its 640x480 frames only
+    with pytest.raises(DatasetError, match="camera-intrinsics.txt: missing intrinsics; frames of 160x120 are not 7-Scenes' 640x480"):
         load_dataset(scene_copy)
     np.savetxt(scene_copy / "camera-intrinsics.txt", np.array([[0, 0, 80], [0, 0, 60], [0, 0, 1.0]]))
     with pytest.raises(DatasetError, match="non-positive focal length"):

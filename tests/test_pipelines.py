@@ -46,7 +46,7 @@ def test_seven_scenes_pipeline_queries_test_sequences_against_training_ones(smal
     for scene in ("chess", "fire"):
         seven_scenes_like(small_scene_dir, root, scene)
     out = tmp_path / "out"
-    # the synthetic scene's own intrinsics (7-Scenes' default is its depth camera's)
+    # the synthetic scene's own intrinsics (the 7-Scenes default cameras are for its 640x480 Kinect frames)
     K = np.loadtxt(small_scene_dir / "camera-intrinsics.txt")
     done = run_pipeline("seven_scenes.py", root, out, "--pairs-per-scene", 3, "--frame-step", 1, "--weights", tiny_weights,
                         "--iterations", 200, "--intrinsics", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}")

@@ -20,6 +20,7 @@ class Dataset:
     layout: str
     frames: list[Frame]
     problems: list[DatasetError] = field(default_factory=list)
+    camera: str = ""  # where the readers' colour K came from and how depth was registered to it, if they say
 
     def __post_init__(self) -> None:
         self._by_name = {f.name: f for f in self.frames}

@@ -18,7 +18,9 @@ class Frame:
 
     ``K`` belongs to the colour image at ``image_size`` (width, height). A reference frame has a
     depth map and a ``cam_from_world`` pose; a query may have neither. The depth map is the colour
-    image's depth, possibly at another resolution (its intrinsics are ``K`` scaled to its size).
+    image's depth, possibly at another resolution (its intrinsics are ``K`` scaled to its size), unless
+    ``depth_K`` is set: then it was taken by a depth camera with that K (at ``image_size``) beside the
+    colour one, and ``load_depth`` registers it to the colour camera (7-Scenes' Kinect).
     """
 
     name: str
@@ -28,6 +30,7 @@ class Frame:
     depth_path: Path | None = None
     cam_from_world: np.ndarray | None = None
     depth_scale: float = 0.001
+    depth_K: np.ndarray | None = None
 
     @property
     def has_depth(self) -> bool:
@@ -48,14 +51,20 @@ class Frame:
         return io.read_color(self.color_path, size)
 
     def load_depth(self, size: Size | None = None) -> np.ndarray:
-        """Depth in metres (H, W) float32, NaN invalid, at ``size`` (default: the colour image size)."""
+        """Depth in metres (H, W) float32, NaN invalid, at ``size`` (default: the colour image size), seen
+        from the colour camera (``intrinsics(size)``)."""
         if self.depth_path is None:
             raise DatasetError(self.color_path, f"frame {self.name} has no depth map")
         depth = io.read_depth(self.depth_path, self.depth_scale)
-        problem = io.depth_size_problem(self.image_size, (depth.shape[1], depth.shape[0]))
+        depth_size = (depth.shape[1], depth.shape[0])
+        problem = io.depth_size_problem(self.image_size, depth_size)
         if problem:
             raise DatasetError(self.depth_path, problem)
-        return io.resize_depth(depth, size or self.image_size)
+        size = size or self.image_size
+        if self.depth_K is None:
+            return io.resize_depth(depth, size)
+        K_depth = scale_intrinsics(self.depth_K, self.image_size, depth_size)
+        return io.register_depth(depth, K_depth, self.intrinsics(size), size)
 
 
 def checked_pose(T: np.ndarray, path: Path) -> np.ndarray:
@@ -91,6 +100,7 @@ def make_frame(
     depth_path: Path | None = None,
     cam_from_world: np.ndarray | None = None,
     depth_scale: float = 0.001,
+    depth_K: np.ndarray | None = None,
 ) -> Frame:
     """A Frame whose metadata is checked: files exist, headers read, depth size agrees with colour.
 
@@ -114,4 +124,5 @@ def make_frame(
         depth_path=depth_path,
         cam_from_world=cam_from_world,
         depth_scale=depth_scale,
+        depth_K=depth_K,
     )

@@ -26,6 +26,7 @@ class DatasetReport:
     image_sizes: dict[str, int]
     depth_sizes: dict[str, int]
     focal_px: tuple[float, float] | None
+    camera: str | None = None  # where the colour K came from and how depth is registered to it
     depth_min_m: float | None = None
     depth_median_m: float | None = None
     depth_max_m: float | None = None
@@ -82,6 +83,7 @@ def inspect_dataset(dataset: Dataset, max_frames: int | None = None) -> DatasetR
         image_sizes=dict(Counter(_size_str(f.image_size) for f in frames)),
         depth_sizes=dict(depth_sizes),
         focal_px=(float(np.median([f.K[0, 0] for f in frames])), float(np.median([f.K[1, 1] for f in frames]))),
+        camera=dataset.camera or None,
         frames_checked=len(checked),
     )
     if valid_values:

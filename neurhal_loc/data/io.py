@@ -94,6 +94,22 @@ def resize_depth(depth: np.ndarray, size: Size) -> np.ndarray:
     return cv2.resize(depth, tuple(size), interpolation=cv2.INTER_NEAREST)
 
 
+def register_depth(depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, size: Size) -> np.ndarray:
+    """A depth map from a camera at the colour camera's centre and axes but with other intrinsics, resampled to
+    the colour camera at ``size`` (K_color is its K there): colour pixel p takes the depth at K_depth K_color^-1 p,
+    at the nearest pixel (no depth invented across edges), NaN where that falls outside the depth image. For
+    7-Scenes, colour pixel (u, v) reads depth pixel ((u - 320) 585/525 + 320, (v - 240) 585/525 + 240)."""
+    w, h = size
+    M = np.asarray(K_depth, np.float64) @ np.linalg.inv(K_color)  # upper triangular: no v term in the column
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    cols = np.floor(M[0, 0] * u + M[0, 1] * v + M[0, 2] + 0.5).astype(np.intp)
+    rows = np.floor(M[1, 1] * v + M[1, 2] + 0.5).astype(np.intp)
+    inside = (cols >= 0) & (cols < depth.shape[1]) & (rows >= 0) & (rows < depth.shape[0])
+    registered = np.full((h, w), np.nan, np.float32)
+    registered[inside] = depth[rows[inside], cols[inside]]
+    return registered
+
+
 def read_matrix(path: Path, shape: tuple[int, int], what: str) -> np.ndarray:
     """A whitespace-separated matrix file; a flat file of the right length is reshaped."""
     require_file(path, what)

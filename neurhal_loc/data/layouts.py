@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import json
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from ..errors import DatasetError
-from ..geometry import invert_pose, make_pose, qvec_to_rotmat
+from ..geometry import intrinsics_matrix, invert_pose, make_pose, qvec_to_rotmat
 from . import io
 from .dataset import Dataset, collect_frames
 from .frame import checked_intrinsics, checked_pose, make_frame
@@ -42,6 +43,22 @@ def _pose_from_c2w_file(path: Path) -> np.ndarray:
 
 
 SEVENSCENES_COLOR = re.compile(r"^frame-(\d+)\.color\.(png|jpg)$")
+# 7-Scenes ships no intrinsics file. Its Kinect's colour camera is about 525 px, its depth camera 585 px, both
+# centred on 640x480 frames, and its depth maps are not registered to colour: read with 585 as the colour K,
+# XFeat+LO-RANSAC's recall at (0.25 m, 5 deg) was 67.1%; with 525 and registered depth, 83.6% (issue 32).
+SEVENSCENES_SIZE = (640, 480)
+SEVENSCENES_COLOR_INTRINSICS = (525.0, 525.0, 320.0, 240.0)
+SEVENSCENES_DEPTH_INTRINSICS = (585.0, 585.0, 320.0, 240.0)
+SEVENSCENES_DEFAULT_CAMERA = ("7-Scenes' Kinect (no camera-intrinsics.txt): colour fx = fy = 525, cx = 320, cy = 240; "
+                              "each depth map (fx = fy = 585) registered to it on load")
+REGISTERED = "depth maps read as registered to colour"
+
+
+@dataclass(frozen=True)
+class _Camera:
+    K: np.ndarray
+    depth_K: np.ndarray | None  # the depth camera, whose maps are registered to the colour one on load
+    description: str
 
 
 def _find_upwards(folder: Path, root: Path, filename: str) -> Path | None:
@@ -56,40 +73,52 @@ def _find_upwards(folder: Path, root: Path, filename: str) -> Path | None:
 
 def read_sevenscenes(root: Path, intrinsics=None) -> Dataset:
     """frame-XXXXXX.color.{png,jpg} / .depth.png / .pose.txt (camera-to-world), camera-intrinsics.txt,
-    at the root or in nested sequence folders (seq-01/, fragment-1-rgbd-frames/)."""
+    at the root or in nested sequence folders (seq-01/, fragment-1-rgbd-frames/). Without that file (7-Scenes
+    itself) 640x480 frames take 7-Scenes' cameras: colour K 525 and depth registered from the 585 camera;
+    ``intrinsics`` or camera-intrinsics.txt give the colour K, and the depth is then read as registered."""
     colors = sorted(p for p in root.rglob("frame-*.color.*") if SEVENSCENES_COLOR.match(p.name))
     if not colors:
         raise DatasetError(root, "no frame-XXXXXX.color.png/jpg files found (7-Scenes layout)")
-    intrinsics_cache: dict[Path, np.ndarray] = {}
-
-    def frame_intrinsics(folder: Path) -> np.ndarray:
-        if folder not in intrinsics_cache:
-            path = _find_upwards(folder, root, "camera-intrinsics.txt")
-            if intrinsics is not None:
-                intrinsics_cache[folder] = checked_intrinsics(intrinsics, path or folder)
-            elif path is None:
-                raise DatasetError(
-                    folder / "camera-intrinsics.txt",
-                    "missing intrinsics (7-Scenes ships none: give them, e.g. "
-                    "neurhal-loc --intrinsics 585,585,320,240 COMMAND ..., or intrinsics=(fx, fy, cx, cy) to load_dataset)",
-                )
-            else:
-                intrinsics_cache[folder] = checked_intrinsics(io.read_matrix(path, (3, 3), "intrinsics file"), path)
-        return intrinsics_cache[folder]
+    cameras: dict[Path, _Camera] = {}
 
     def build(color: Path):
+        if color.parent not in cameras:
+            cameras[color.parent] = _sevenscenes_camera(color.parent, root, intrinsics)
+        camera = cameras[color.parent]
         stem = color.name.split(".color.")[0]
-        return make_frame(
+        frame = make_frame(
             root,
             color,
-            frame_intrinsics(color.parent),
+            camera.K,
             depth_path=color.with_name(f"{stem}.depth.png"),
             cam_from_world=_pose_from_c2w_file(color.with_name(f"{stem}.pose.txt")),
             depth_scale=MM,
+            depth_K=camera.depth_K,
         )
+        if camera.depth_K is not None and frame.image_size != SEVENSCENES_SIZE:  # the default cameras' size only
+            w, h = frame.image_size
+            raise DatasetError(color.parent / "camera-intrinsics.txt", f"missing intrinsics; frames of {w}x{h} are not "
+                               "7-Scenes' 640x480, whose cameras are the default: give them, e.g. neurhal-loc "
+                               "--intrinsics FX,FY,CX,CY COMMAND ..., or intrinsics=(fx, fy, cx, cy) to load_dataset")
+        return frame
 
     frames, problems = collect_frames(colors, build)
-    return Dataset(root, "7scenes", frames, problems)
+    camera = "; ".join(dict.fromkeys(cameras[f.color_path.parent].description for f in frames))
+    return Dataset(root, "7scenes", frames, problems, camera)
+
+
+def _sevenscenes_camera(folder: Path, root: Path, intrinsics) -> _Camera:
+    """The colour camera of the frames in ``folder``, and the depth camera where depth must be registered."""
+    path = _find_upwards(folder, root, "camera-intrinsics.txt")
+    if intrinsics is not None:
+        K = checked_intrinsics(intrinsics, path or folder)
+        return _Camera(K, None, f"intrinsics given (fx {K[0, 0]:g}, fy {K[1, 1]:g}, cx {K[0, 2]:g}, cy {K[1, 2]:g}); "
+                                f"{REGISTERED}")
+    if path is not None:
+        K = checked_intrinsics(io.read_matrix(path, (3, 3), "intrinsics file"), path)
+        return _Camera(K, None, f"camera-intrinsics.txt; {REGISTERED}")
+    return _Camera(intrinsics_matrix(*SEVENSCENES_COLOR_INTRINSICS), intrinsics_matrix(*SEVENSCENES_DEPTH_INTRINSICS),
+                   SEVENSCENES_DEFAULT_CAMERA)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """Small text outputs (pairs files, reports, metrics) written whole or not at all: into a file beside
 the target, fsynced, then renamed onto it, so a kill or a full disk never leaves half a file that
-reads as a shorter, valid one (half a pairs file is a smaller evaluation set, silently)."""
+reads as a shorter, valid one (half a pairs file is a smaller evaluation set, silently). The file beside
+it is created as every temporary file is (newfile.create_new): a link planted there is never followed."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import os
 from pathlib import Path
 
 from ..errors import StoreWriteError
+from .newfile import create_new
 
 
 def write_text_atomic(path: str | Path, text: str) -> Path:
@@ -15,7 +17,7 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".partial")
     try:
-        with tmp.open("w", newline="") as f:
+        with create_new(tmp) as f:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())

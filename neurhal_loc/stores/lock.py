@@ -1,6 +1,7 @@
 """One writer per output: an exclusive advisory lock in a file beside it (OUTPUT.lock), which the kernel
-drops when its holder dies, so a killed run never leaves a stale lock. The lock file is opened with
-O_NOFOLLOW: a symbolic link planted there is refused, never followed and its target overwritten."""
+drops when its holder dies, so a killed run never leaves a stale lock. The lock file is opened as every
+file beside an output is (newfile.open_nofollow): a symbolic link planted there is refused, never followed
+and its target overwritten."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from pathlib import Path
 
 from ..errors import DatasetError
 from ..naming import lock_path
+from .newfile import open_nofollow
 
 
 class OutputLock:
@@ -21,10 +23,9 @@ class OutputLock:
         self.output = Path(output)
         self.path = lock_path(output)
         try:
-            self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+            # not cleared first as a temporary file is: a second writer must find the holder's lock file
+            self.fd = open_nofollow(self.path, os.O_RDWR | os.O_CREAT, "a lock file")
         except OSError as exc:
-            if exc.errno == errno.ELOOP:
-                raise DatasetError(self.path, "is a symbolic link; a lock file is never followed: remove it") from None
             raise DatasetError(self.path, f"cannot be created ({exc.strerror}): is the folder writable?") from None
         try:
             fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -34,6 +34,7 @@ import numpy as np
 from ..errors import DatasetError, StoreWriteError
 from ..naming import names_to_pair, shard_files, shards_dir
 from .lock import OutputLock
+from .newfile import create_new_hdf5
 from .space import ensure_room
 
 FORMAT = "neurhal-loc maps"
@@ -156,12 +157,13 @@ def _committed_sizes(f: h5py.File) -> tuple[int, int, int]:
 
 
 def _recover(path: Path) -> None:
-    """Rewrite a store whose writer died: committed pairs into a fresh file, swapped in atomically."""
+    """Rewrite a store whose writer died: committed pairs into a fresh file (never through a link planted
+    where it goes), swapped in atomically."""
     tmp = Path(str(path) + ".recover")
     with _open_committed(path) as src:
         attrs = _read_attrs(src, path)
         n, k, c = _committed_sizes(src)
-        with h5py.File(tmp, "w", libver="latest") as dst:
+        with create_new_hdf5(tmp, libver="latest") as dst:
             _create_layout(dst, attrs)
             for name, size in [("pairs", n), ("K_C", n), ("keypoints", k), ("depth", k), ("cell_start", k),
                                ("cell_count", k), ("cells_index", c), ("cells_nll", c)]:

@@ -19,6 +19,7 @@ import numpy as np
 from ..errors import DatasetError, StoreWriteError
 from ..naming import names_to_pair, names_to_pair_old
 from .lock import OutputLock
+from .newfile import clear, create_new, keep_if_ours
 from .space import CONTIGUOUS_MARGIN_BYTES, ensure_room
 
 
@@ -64,8 +65,8 @@ class FeatureMatchWriter:
         for kind, path in self.paths.items():
             part = self.partial[kind]
             if fresh or restart:
-                part.unlink(missing_ok=True)
-            if not fresh and not part.exists() and path.exists():
+                clear(part)
+            if not keep_if_ours(part) and not fresh and path.exists():  # a link there is removed, never written through
                 self._copy_finished(path, part)  # extend a finished store
             try:
                 self.files[kind] = h5py.File(part, "a")
@@ -80,7 +81,8 @@ class FeatureMatchWriter:
         safe = f"{path} as it was before this run is untouched"
         ensure_room(part, path.stat().st_size, safe, CONTIGUOUS_MARGIN_BYTES)
         try:
-            part.write_bytes(path.read_bytes())
+            with create_new(part, binary=True) as f:
+                f.write(path.read_bytes())
         except OSError as exc:  # a full disk between the check and the copy
             part.unlink(missing_ok=True)
             raise StoreWriteError(part, f"cannot be written ({exc.strerror or exc}); {safe}: free space and rerun the "

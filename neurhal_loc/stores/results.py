@@ -151,18 +151,14 @@ class ResultsWriter:
                 # a damaged line loses only its query, which is redone: keep the rest, drop the damage
                 logger.warning("%s: lines %s are not JSON records; their queries will be redone", self.records,
                                ", ".join(map(str, bad[:10])) + (" ..." if len(bad) > 10 else ""))
-                tmp = self.records.with_name(self.records.name + ".tmp")
-                tmp.write_text("".join(json.dumps(rec) + "\n" for rec in self.done.values()))
-                os.replace(tmp, self.records)
+                write_text_atomic(self.records, "".join(json.dumps(rec) + "\n" for rec in self.done.values()))
         # a pose line without its record (killed between the two writes) is rewritten on resume
         if self.path.exists():
             text = self.path.read_text()
             lines = [line for line in text.splitlines() if line.split() and line.split()[0] in self.done]
             kept = "".join(line + "\n" for line in lines)
             if kept != text:  # atomically: a kill while rewriting must not lose the recorded poses
-                tmp = self.path.with_name(self.path.name + ".tmp")
-                tmp.write_text(kept)
-                os.replace(tmp, self.path)
+                write_text_atomic(self.path, kept)
         else:
             self.path.touch()  # a run whose queries all fail still leaves an (empty) results file
         self.records.touch()  # from the start, so a pose line always has its records file beside it

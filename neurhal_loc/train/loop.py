@@ -24,6 +24,7 @@ from ..model.neurhal import NeurHal
 from ..model.precision import autocast, resolve_precision
 from ..model.weights import load_model
 from ..stores.lock import OutputLock
+from ..stores.newfile import create_new
 from .config import DatasetSpec, TrainConfig
 from .data import PairSampler, PairSource, collate
 
@@ -89,16 +90,17 @@ def pair_sources(specs: list[DatasetSpec], image_size, cache_dir: Path) -> tuple
 def save_checkpoint(path: Path, model: NeurHal, optimizer, state: dict, config: TrainConfig) -> None:
     """Atomic: written beside, then renamed, so a kill never leaves a half checkpoint."""
     tmp = path.with_suffix(".tmp")
-    torch.save(
-        {
-            "model": model.state_dict(),
-            "model_config": model.config.to_dict(),
-            "optimizer": optimizer.state_dict() if optimizer is not None else None,
-            "state": state,
-            "train_config": config.to_dict(),
-        },
-        tmp,
-    )
+    with create_new(tmp, binary=True) as f:  # never through a link planted at the temporary path
+        torch.save(
+            {
+                "model": model.state_dict(),
+                "model_config": model.config.to_dict(),
+                "optimizer": optimizer.state_dict() if optimizer is not None else None,
+                "state": state,
+                "train_config": config.to_dict(),
+            },
+            f,
+        )
     os.replace(tmp, path)
 
 
