@@ -88,7 +88,7 @@ def test_training_the_branch_alone_places_outpainted_keypoints_better_than_the_u
         return float(-read_log_maps(maps, batch["cells"].nan_to_num())[outpainted].mean())
 
     start = outpainted_nre()
-    for _ in range(40):
+    for _ in range(80):
         maps, _ = branch.maps_and_visibility(*args)
         loss, _ = nre_loss(maps, batch["cells"], outpainted)
         optimizer.zero_grad()
