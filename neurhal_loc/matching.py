@@ -32,7 +32,7 @@ from .model.precision import PRECISIONS, resolve_precision
 from .naming import failures_path, features_path_for, names_to_pair, shard_files, shards_dir
 from .options import setting
 from .stores.atomic import write_text_atomic
-from .stores.maps import SETTINGS, EncodedPair, MapsReader, MapsWriter, encode_pair
+from .stores.maps import SETTINGS, EncodedPair, MapsReader, MapsWriter, encode_top_cells
 
 logger = logging.getLogger(__name__)
 
@@ -307,7 +307,7 @@ class NeurHalPairWorker:
         import torch
 
         from .model.precision import autocast
-        from .model.rotation import quarter_turn_scores, upright_quarter_turns
+        from .model.rotation import quarter_turn_scores, turn_features, upright_quarter_turns
         from .model.weights import load_model
 
         if self.model is None:
@@ -326,22 +326,36 @@ class NeurHalPairWorker:
         tgt = torch.from_numpy(query.load_color(size)).permute(2, 0, 1)[None].float().div(255).to(self.device)
         kps = torch.from_numpy(points.astype(np.float32))[None].to(self.device)
         with torch.no_grad(), autocast(resolve_precision(self.precision, self.device), self.device):
-            turns = 0
-            if self.rotation_search:
-                scores = quarter_turn_scores(self.model, src, tgt, depth, ref.intrinsics(size), query.intrinsics(size))
-                turns = upright_quarter_turns(scores)
-            log_maps = self.model(src, torch.rot90(tgt, turns, dims=(-2, -1)).contiguous(), kps, keypoint_chunk=512)[0]
-        # Maps of the turned query over its plane, turned back onto the query's own plane: the grid and
-        # its padding are symmetric, so a quarter turn maps cells onto cells exactly.
-        log_maps = torch.rot90(log_maps, -turns, dims=(-2, -1))
+            turns, trunk = 0, None
+            if self.rotation_search:  # the trunk runs once per image and turn; the head reuses its features
+                features = turn_features(self.model, src, tgt)
+                turns = upright_quarter_turns(quarter_turn_scores(self.model, src, tgt, depth, ref.intrinsics(size),
+                                                                  query.intrinsics(size), features))
+                trunk = (features.source, features.turned[turns])
+            turned = torch.rot90(tgt, turns, dims=(-2, -1)).contiguous()
+            index, log_p = self.model.top_cells(src, turned, kps, self.max_cells, keypoint_chunk=512, trunk=trunk)
         if turns:
             logger.debug("%s: query turned %d quarter turn(s) against %s", q, turns, r)
+            index = turned_back_cells(index, self.model.plane(turned.shape[-1:-3:-1]).size, turns)
         # keypoints back to reference pixels; K_C from query pixels through the network resize
         to_ref = np.linalg.inv(pixel_to_network(ref.image_size, size))
         keypoints = points @ to_ref[:2, :2].T + to_ref[:2, 2]
         d = depth[points[:, 1].astype(int), points[:, 0].astype(int)]
         K_C = plane.K_C @ pixel_to_network(query.image_size, size)
-        return encode_pair(keypoints, d, K_C, (-log_maps).cpu().numpy(), self.log_omega, self.max_cells)
+        return encode_top_cells(keypoints, d, K_C, index[0].cpu().numpy(), (-log_p[0]).cpu().numpy(), self.log_omega)
+
+
+def turned_back_cells(index, turned_plane_size: Size, turns: int):
+    """Flat cell indices into the plane of the query turned ``turns`` quarter turns (torch.rot90), of that
+    plane's (width, height), -> the same cells' indices in the query's own plane: the grid and its padding
+    are symmetric, so a quarter turn maps cells onto cells exactly."""
+    import torch
+
+    w, h = turned_plane_size
+    own = torch.rot90(torch.arange(w * h, device=index.device).view(h, w), -turns).flatten()  # own cell -> turned
+    back = torch.empty_like(own)
+    back[own] = torch.arange(len(own), device=index.device)
+    return back[index]
 
 
 def match_pairs_local(

@@ -60,6 +60,17 @@ def test_sparsify_keeps_only_cells_below_the_truncation():
     assert idx[0].tolist() == [23, 55] and vals[0][0] < vals[0][1]
 
 
+def test_cells_that_round_to_the_truncation_are_not_stored():
+    """A cell within half a quantisation step of ln|Omega| reads back as ln|Omega|, as a cell not stored does:
+    storing it would cost 5 bytes and change nothing NRE reads."""
+    log_omega = np.log(101.0)
+    step = log_omega / 255
+    nll = np.full((1, 10, 10), log_omega - 0.4 * step, np.float32)  # rounds to 255
+    nll[0, 1, 1], nll[0, 4, 4] = log_omega - 0.6 * step, 1.0  # rounds to 254; well below
+    idx, vals = sparsify(nll, log_omega, max_cells=100)
+    assert idx[0].tolist() == [44, 11] and vals[0].tolist() == [round(1.0 / step), 254]
+
+
 def test_second_writer_and_other_settings_are_refused(tmp_path):
     path = tmp_path / "m.h5"
     with MapsWriter(path, SETTINGS):

@@ -291,14 +291,15 @@ class NeurHal(nn.Module):
         return self.maps_and_visibility(source, target, keypoints, keypoint_chunk)[0]
 
     def maps_and_visibility(
-        self, source: torch.Tensor, target: torch.Tensor, keypoints: torch.Tensor, keypoint_chunk: int | None = None
+        self, source: torch.Tensor, target: torch.Tensor, keypoints: torch.Tensor, keypoint_chunk: int | None = None,
+        trunk: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The log maps of ``forward`` and, with ``visibility_gate`` or an ``evidence_calibration`` mixture, each
         keypoint's visibility logit (B, N), float32 (the gate is its sigmoid; training may supervise it with the
-        covisibility labels), else None."""
+        covisibility labels), else None. ``trunk``: both images' trunk features, if already computed."""
         B, _, Ht, Wt = target.shape
         plane = self.plane((Wt, Ht))
-        trunk_S, trunk_T = self.pair_trunk_features(source, target)
+        trunk_S, trunk_T = trunk if trunk is not None else self.pair_trunk_features(source, target)
         if self.config.head == "lighterglue":
             in_image, gate, hallucination = self.head(trunk_S, trunk_T, keypoints, source.shape[-2:], plane)
             return self.lighterglue_maps(in_image, gate, keypoints, plane, keypoint_chunk, hallucination)
@@ -370,6 +371,38 @@ class NeurHal(nn.Module):
         if self.config.evidence_calibration in EVIDENCE_MIXTURES:
             visibility = torch.cat(gates, 1)
         return torch.cat(maps, 1).view(B, -1, hp, wp), None if visibility is None else visibility[..., 0]
+
+    def top_cells(self, source: torch.Tensor, target: torch.Tensor, keypoints: torch.Tensor, count: int,
+                  keypoint_chunk: int | None = None, trunk: tuple[torch.Tensor, torch.Tensor] | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each keypoint's most likely cells of its ``forward`` log map, most likely first: flat indices into the
+        padded plane (B, N, k) int64 and their log-probabilities (B, N, k) float32, k = min(count, the cells
+        ranked). What match stores; ``trunk`` as in maps_and_visibility.
+
+        The shipped network's map is v * in-image map + (1 - v) * uniform: off the image it is flat at the
+        uniform part alone, below every cell of the image, so only the image's cells are ranked (a quarter of
+        the plane at gamma 0.5) and the dense plane is never made. A map's cells beyond the image's count sit
+        at that floor, which is within a rounding step of ln|Omega|: the store would not keep them."""
+        plane = self.plane(target.shape[-1:-3:-1])
+        lighterglue = self.config.head == "lighterglue" and self.config.extrapolation == "none"
+        if not lighterglue or self.head.offimage is not None:
+            maps = self.maps_and_visibility(source, target, keypoints, keypoint_chunk, trunk)[0].flatten(2)
+            top = maps.topk(min(count, maps.shape[-1]), dim=-1)
+            return top.indices, top.values
+        trunk_S, trunk_T = trunk if trunk is not None else self.pair_trunk_features(source, target)
+        in_image, gate, _ = self.head(trunk_S, trunk_T, keypoints, source.shape[-2:], plane)
+        log_uniform = self.mixture_log_uniform(plane, in_image.device)
+        k = min(count, in_image.shape[-1])
+        indices, values = [], []
+        for i in range(0, in_image.shape[1], keypoint_chunk or in_image.shape[1]):
+            g = gate[:, i : i + (keypoint_chunk or in_image.shape[1])]
+            mixed = torch.logaddexp(F.logsigmoid(g) + in_image[:, i : i + g.shape[1]], F.logsigmoid(-g) + log_uniform)
+            top = mixed.topk(k, dim=-1)
+            indices.append(top.indices)
+            values.append(top.values)
+        (w, _), (px, py), (wp, _) = plane.feature_size, plane.pad, plane.size
+        index = torch.cat(indices, 1)
+        return (index // w + py) * wp + index % w + px, torch.cat(values, 1)
 
     def in_image_maps_and_visibility(self, source: torch.Tensor, target: torch.Tensor, keypoints: torch.Tensor
                                      ) -> tuple[torch.Tensor, torch.Tensor, Hallucination | None]:

@@ -14,6 +14,8 @@ while a pose explains only the true ones.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 import torch
@@ -32,15 +34,37 @@ MIN_TURN_INLIERS = 30
 RANSAC_ITERATIONS = 300
 
 
+@dataclass
+class TurnFeatures:
+    """The trunk's features (1, C, h, w) of the source and of the target turned k = 0..3 quarter turns: the
+    search reads them, and the head reuses the source's and the chosen turn's."""
+
+    source: torch.Tensor
+    turned: list[torch.Tensor]
+
+
+def turn_features(model, source: torch.Tensor, target: torch.Tensor) -> TurnFeatures:
+    """The trunk over the source and the four turns of the target, in two batches of one shape each (at a
+    non-square size, the half turn keeps the shape and the quarter turns swap it)."""
+    turns = [torch.rot90(target, k, dims=(-2, -1)) for k in range(4)]
+    if source.shape == turns[0].shape:
+        s, t0, t2 = model.trunk_features(torch.cat([source, turns[0], turns[2]])).split(1)
+    else:
+        s, (t0, t2) = model.trunk_features(source), model.trunk_features(torch.cat([turns[0], turns[2]])).split(1)
+    t1, t3 = model.trunk_features(torch.cat([turns[1], turns[3]])).split(1)
+    return TurnFeatures(s, [t0, t1, t2, t3])
+
+
 def quarter_turn_scores(model, source: torch.Tensor, target: torch.Tensor, source_depth: np.ndarray,
-                        K_source: np.ndarray, K_target: np.ndarray) -> list[int]:
+                        K_source: np.ndarray, K_target: np.ndarray, features: TurnFeatures | None = None) -> list[int]:
     """For k = 0..3: how many confident mutual nearest neighbours between the source's 1/8 cells and the
     cells of the target turned k quarter turns counter-clockwise (torch.rot90) one pose of the target
     camera explains within one cell. ``source`` and ``target`` are (1, 3, H, W) RGB in [0, 1] at the
     network size, ``source_depth`` (Hs, Ws) the source's depth there (NaN or 0 where unknown), ``K_source`` and
-    ``K_target`` the intrinsics at that size."""
+    ``K_target`` the intrinsics at that size; ``features``: turn_features of the two, if already computed."""
     stride = model.config.stride
-    source_cells, source_xy = _unit_cells(model, source, stride)
+    features = features or turn_features(model, source, target)
+    source_cells, source_xy = _unit_cells(features.source, stride)
     d = source_depth[source_xy[:, 1].astype(int), source_xy[:, 0].astype(int)]
     known = np.isfinite(d) & (d > 0)
     if not known.any():  # nothing to lift to 3D: no turn can be told from another
@@ -53,7 +77,7 @@ def quarter_turn_scores(model, source: torch.Tensor, target: torch.Tensor, sourc
     target_xy = cell_centres(h, w, stride, "cpu")[0].numpy()
     scores = []
     for k in range(4):
-        turned_cells, _ = _unit_cells(model, torch.rot90(target, k, dims=(-2, -1)), stride)
+        turned_cells, _ = _unit_cells(features.turned[k], stride)
         # each turned cell's index in the untouched query's grid: the pose is solved in the query's own frame
         back = torch.rot90(untouched_index, k).flatten().numpy()
         cos = source_cells.T @ turned_cells
@@ -71,9 +95,10 @@ def upright_quarter_turns(scores: list[int]) -> int:
     return best if scores[best] > TURN_MARGIN * scores[0] and scores[best] >= MIN_TURN_INLIERS else 0
 
 
-def _unit_cells(model, image: torch.Tensor, stride: int) -> tuple[torch.Tensor, np.ndarray]:
-    """The trunk's unit feature per cell (C, cells), float32, and the cells' pixel centres (cells, 2)."""
-    features = model.trunk_features(image)[0].float()
+def _unit_cells(features: torch.Tensor, stride: int) -> tuple[torch.Tensor, np.ndarray]:
+    """The trunk's unit feature per cell (C, cells), float32, from its features (1, C, h, w), and the cells'
+    pixel centres (cells, 2)."""
+    features = features[0].float()
     return F.normalize(features.flatten(1), dim=0), cell_centres(*features.shape[-2:], stride, "cpu")[0].numpy()
 
 

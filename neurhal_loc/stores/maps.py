@@ -15,9 +15,9 @@ after a kill at any moment:
     /cells_nll   (M,)    their negative log-likelihood, uint8 in steps of ln|Omega| / 255
     attrs: format, version, plane_size (W, H), log_omega, max_cells, weights_id, model_config, gamma, network_size
 
-Each keypoint keeps only the cells whose NLL is below the truncation ln|Omega| (those are all the
-NRE estimator reads: truncated cells cost ln|Omega| anyway), at most ``max_cells`` of them, the
-most likely first. A pair is committed when its /pairs row is written, after its data: rows past
+Each keypoint keeps only the cells whose NLL is below the truncation ln|Omega| by at least half a
+quantisation step (those are all the NRE estimator reads: truncated cells cost ln|Omega| anyway), at
+most ``max_cells`` of them, the most likely first. A pair is committed when its /pairs row is written, after its data: rows past
 the last committed pair are a half-written pair and are overwritten on resume.
 """
 
@@ -88,24 +88,37 @@ class EncodedPair:
 
 def encode_pair(keypoints: np.ndarray, depth: np.ndarray, K_C: np.ndarray, nll: np.ndarray, log_omega: float,
                 max_cells: int) -> EncodedPair:
+    """From dense (N, H, W) NLL maps."""
     indices, values = sparsify(nll, log_omega, max_cells)
     return EncodedPair(keypoints.astype(np.float32), depth.astype(np.float32), np.asarray(K_C, np.float64), indices, values)
 
 
+def encode_top_cells(keypoints: np.ndarray, depth: np.ndarray, K_C: np.ndarray, index: np.ndarray, nll: np.ndarray,
+                     log_omega: float) -> EncodedPair:
+    """From each keypoint's most likely cells, already ranked: flat plane indices (N, k) and their NLL (N, k),
+    ascending along each row (NeurHal.top_cells)."""
+    indices, values = _kept_cells(index, nll, log_omega)
+    return EncodedPair(keypoints.astype(np.float32), depth.astype(np.float32), np.asarray(K_C, np.float64), indices, values)
+
+
 def sparsify(nll: np.ndarray, log_omega: float, max_cells: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Per keypoint of (N, H, W) NLL maps: the cells below ln|Omega|, at most ``max_cells``, most likely first,
-    with their NLL quantised to uint8."""
+    """Per keypoint of (N, H, W) NLL maps: the cells the store keeps (_kept_cells) among the ``max_cells`` most
+    likely, most likely first."""
     flat = nll.reshape(len(nll), -1)
     k = min(max_cells, flat.shape[1])
     top = np.argpartition(flat, k - 1, axis=1)[:, :k]
-    indices, values = [], []
-    for n in range(len(flat)):
-        cand = top[n][np.argsort(flat[n, top[n]], kind="stable")]
-        vals = flat[n, cand]
-        keep = vals < log_omega
-        indices.append(cand[keep].astype(np.uint32))
-        values.append(np.clip(np.rint(vals[keep] / log_omega * 255), 0, 255).astype(np.uint8))
-    return indices, values
+    top = np.take_along_axis(top, np.argsort(np.take_along_axis(flat, top, 1), axis=1, kind="stable"), 1)
+    return _kept_cells(top, np.take_along_axis(flat, top, 1), log_omega)
+
+
+def _kept_cells(index: np.ndarray, nll: np.ndarray, log_omega: float) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Rows of ranked cells (N, k), NLL ascending -> per keypoint the cells kept, their NLL quantised to uint8 in
+    steps of ln|Omega| / 255. A cell that rounds to 255 reads back as ln|Omega|, the truncation, where a cell not
+    stored reads too, and weighs nothing in NRE: it is not stored (off the image, the shipped maps' every cell)."""
+    quantised = np.clip(np.rint(nll / log_omega * 255), 0, 255).astype(np.uint8)
+    counts = (quantised < 255).sum(1)  # a prefix of each row: the quantisation is monotone
+    index = index.astype(np.uint32)
+    return [index[n, :c] for n, c in enumerate(counts)], [quantised[n, :c] for n, c in enumerate(counts)]
 
 
 def _create_layout(f: h5py.File, attrs: dict) -> None:
