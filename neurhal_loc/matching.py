@@ -17,15 +17,16 @@ import uuid
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from .covisibility import grid_keypoints
 from .data.dataset import Dataset, check_pair_names
+from .data.frame import Frame
 from .errors import DatasetError, StoreWriteError, UsageError
 from .execution import ExecutorOptions, execute
-from .geometry import Size, pixel_to_network
+from .geometry import Size, default_network_size, pixel_to_network
 from .matchers import LOCAL_MATCHERS, MatcherSpec
 from .matchers.worker import LocalMatchWorker, PairMatches
 from .model.precision import PRECISIONS, resolve_precision
@@ -33,6 +34,9 @@ from .naming import failures_path, features_path_for, names_to_pair, shard_files
 from .options import setting
 from .stores.atomic import write_text_atomic
 from .stores.maps import SETTINGS, EncodedPair, MapsReader, MapsWriter, encode_top_cells
+
+if TYPE_CHECKING:
+    from .model.rotation import TurnFeatures
 
 logger = logging.getLogger(__name__)
 
@@ -307,7 +311,6 @@ class NeurHalPairWorker:
         import torch
 
         from .model.precision import autocast
-        from .model.rotation import quarter_turn_scores, turn_features, upright_quarter_turns
         from .model.weights import load_model
 
         if self.model is None:
@@ -327,11 +330,10 @@ class NeurHalPairWorker:
         kps = torch.from_numpy(points.astype(np.float32))[None].to(self.device)
         with torch.no_grad(), autocast(resolve_precision(self.precision, self.device), self.device):
             turns, trunk = 0, None
-            if self.rotation_search:  # the trunk runs once per image and turn; the head reuses its features
-                features = turn_features(self.model, src, tgt)
-                turns = upright_quarter_turns(quarter_turn_scores(self.model, src, tgt, depth, ref.intrinsics(size),
-                                                                  query.intrinsics(size), features))
-                trunk = (features.source, features.turned[turns])
+            if self.rotation_search:
+                turns, features = self._upright_turns(ref, query, src, tgt, depth)
+                if features is not None:  # the search ran at this size: the head reuses its trunk features
+                    trunk = (features.source, features.turned[turns])
             turned = torch.rot90(tgt, turns, dims=(-2, -1)).contiguous()
             index, log_p = self.model.top_cells(src, turned, kps, self.max_cells, keypoint_chunk=512, trunk=trunk)
         if turns:
@@ -343,6 +345,24 @@ class NeurHalPairWorker:
         d = depth[points[:, 1].astype(int), points[:, 0].astype(int)]
         K_C = plane.K_C @ pixel_to_network(query.image_size, size)
         return encode_top_cells(keypoints, d, K_C, index[0].cpu().numpy(), (-log_p[0]).cpu().numpy(), self.log_omega)
+
+
+    def _upright_turns(self, ref: Frame, query: Frame, src, tgt, depth: np.ndarray) -> tuple[int, TurnFeatures | None]:
+        """The quarter turns that bring the query upright against ``ref`` (model/rotation.py), searched at most
+        SEARCH_HEIGHT high, and the trunk features of the search when it ran at the network size."""
+        import torch
+
+        from .model.rotation import SEARCH_HEIGHT, quarter_turn_scores, turn_features, upright_quarter_turns
+
+        size = self.size
+        if size[1] > SEARCH_HEIGHT:
+            size = default_network_size(ref.image_size, None, self.model.config.stride, SEARCH_HEIGHT)
+            src, tgt = (torch.from_numpy(frame.load_color(size)).permute(2, 0, 1)[None].float().div(255).to(self.device)
+                        for frame in (ref, query))
+            depth = ref.load_depth(size)
+        features = turn_features(self.model, src, tgt)
+        scores = quarter_turn_scores(self.model, src, tgt, depth, ref.intrinsics(size), query.intrinsics(size), features)
+        return upright_quarter_turns(scores), features if size == self.size else None
 
 
 def turned_back_cells(index, turned_plane_size: Size, turns: int):

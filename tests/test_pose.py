@@ -117,6 +117,24 @@ def test_gnc_converges_from_a_perturbed_pose(scene, PAIRS, tmp_path):
     assert rot < rot0 / 3 and trans < trans0 / 3, (rot, trans)
 
 
+@pytest.mark.parametrize("seed", [1, 2])
+def test_the_refinement_over_cell_windows_lands_where_the_refinement_over_every_cell_does(scene, PAIRS, tmp_path,
+                                                                                          monkeypatch, seed):
+    """The refinement reads only the cells near each projection (CellWindow); with a window that holds every
+    cell it is the plain refinement: the two poses agree (1e-4 degrees, the angle's own rounding; 1e-6 m), from a
+    start far enough off that windows are drawn again as the pose moves."""
+    from neurhal_loc.pose import nre
+
+    corr, truth = oracle_correspondences(scene, PAIRS[seed], tmp_path, seed=seed)
+    start = make_pose(qvec_to_rotmat([1.0, 0.03, -0.02, 0.015]), [0.12, -0.08, 0.1]) @ truth
+    windowed = NREEstimator().refine(corr, start)
+    monkeypatch.setattr(nre, "WINDOW_SIGMAS", 1e9)
+    everything = NREEstimator().refine(corr, start)
+    rot, trans = pose_errors(windowed, everything)
+    assert rot < 1e-4 and trans < 1e-6, (rot, trans)
+    assert pose_errors(windowed, truth)[0] < pose_errors(start, truth)[0] / 3
+
+
 def test_an_extra_start_is_refined_and_wins_when_p3p_has_nothing(scene, PAIRS, tmp_path):
     corr, truth = oracle_correspondences(scene, PAIRS[1], tmp_path, seed=3)
     start = make_pose(qvec_to_rotmat([1.0, 0.02, -0.015, 0.01]), [0.08, -0.05, 0.06]) @ truth

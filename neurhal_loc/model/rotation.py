@@ -32,6 +32,9 @@ CONFIDENT_COSINE = 0.8
 TURN_MARGIN = 1.5
 MIN_TURN_INLIERS = 30
 RANSAC_ITERATIONS = 300
+# The search runs on images of at most this height (the size its counts were set at): at 640x480 its cosines
+# over 4,800 cells cost 0.6 s a pair, more than the trunk and a third of the head; at 288 px, 0.07 s.
+SEARCH_HEIGHT = 288
 
 
 @dataclass

@@ -53,6 +53,11 @@ MAX_SCORED_MATCHES = 150
 # support"): on the re-checked HoloLens and TUM pairs, no wrong pose of 23 had more than 2 of them.
 CONFIDENT_PEAK_NATS = 1.0
 CONFIDENT_FIT_NATS = 2.0
+# The refinement reads the cells within WINDOW_SIGMAS sigmas (+ WINDOW_SLACK cells) of their keypoint's
+# projection (CellWindow): at 640x480, 3,800 keypoints keep 330,000-760,000 cells,
+# most of them far from where the pose puts their keypoint.
+WINDOW_SIGMAS = 6.0
+WINDOW_SLACK = 4.0
 
 
 @dataclass
@@ -104,10 +109,12 @@ def build_correspondences(pair_maps: Sequence, references: Sequence, K_query: np
         Kps.append(np.tile([Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2]], (len(pm.keypoints), 1)))
         maps.append(pm.dense_nll())
         W = pm.plane_size[0]
-        for n, (idx, nll) in enumerate(zip(pm.cells_index, pm.cells_nll)):
-            kp_ids.append(np.full(len(idx), offset + n))
-            xys.append(np.stack([idx % W, idx // W], 1).astype(np.float64))
-            ws.append(log_omega - nll.astype(np.float64))
+        counts = [len(i) for i in pm.cells_index]
+        if sum(counts):
+            index = np.concatenate(pm.cells_index).astype(np.int64)
+            kp_ids.append(offset + np.repeat(np.arange(len(counts)), counts))
+            xys.append(np.stack([index % W, index // W], 1).astype(np.float64))
+            ws.append(log_omega - np.concatenate(pm.cells_nll).astype(np.float64))
         offset += len(pm.keypoints)
     cat = lambda parts, shape: np.concatenate(parts) if parts else np.zeros(shape)  # noqa: E731
     return Correspondences(
@@ -280,22 +287,23 @@ class NREEstimator:
 
     # ------------------------------------------------------------------ refinement
 
-    def _smoothed_terms(self, c: Correspondences, R, t, sigma, match_form) -> tuple[float, tuple, tuple]:
-        """(cost, map terms, match terms) at one pose. Each terms is (Gaussian weight of each cell or
-        match at its keypoint's projection (0 behind the camera), cell or match minus projection): what
-        an IRLS step needs, so an accepted trial's terms serve the next step without a second pass."""
+    def _smoothed_terms(self, c: Correspondences, R, t, sigma, match_form, window: CellWindow) -> tuple[float, tuple, tuple]:
+        """(cost, map terms, match terms) at one pose, over the cells of ``window``. Each terms is (Gaussian
+        weight of each cell or match at its keypoint's projection (0 behind the camera), cell or match minus
+        projection): what an IRLS step needs, so an accepted trial's terms serve the next step without a second
+        pass."""
         cells, z = project_cells(R, t, c.points3d, c.Kp)
-        diff = c.cell_xy - cells[c.cell_kp]
+        diff = window.xy - cells[window.kp]
         d2 = diff[:, 0] ** 2 + diff[:, 1] ** 2  # not .sum(1): numpy's reduce over 2 columns is slow
         d2 *= -0.5 / sigma**2
         gauss = np.exp(d2, out=d2)
         gauss *= self._map_weight(c) / (2 * np.pi * sigma**2)
         front = z > 1e-4
         if not front.all():
-            behind = ~front[c.cell_kp]
+            behind = ~front[window.kp]
             gauss[behind] = 0.0
             diff[behind] = 0.0  # a point on the camera plane projects to inf: keep NaN out of the IRLS sums
-        cost = -float(gauss @ c.cell_w)
+        cost = -float(gauss @ window.w)
         match_terms = (np.zeros(0), np.zeros((0, 2)))
         if c.match_count:
             mass, variance = match_form
@@ -314,6 +322,7 @@ class NREEstimator:
         (``sigmas``, default the estimator's)."""
         R, t = pose[:3, :3].copy(), pose[:3, 3].copy()
         N = len(c.points3d)
+        boxes = CellBoxes(c)
         X, Kp = c.points3d, c.Kp
         if c.match_count:
             X, Kp = np.concatenate([X, c.matches.points3d]), np.concatenate([Kp, c.matches.Kp])
@@ -322,7 +331,8 @@ class NREEstimator:
             lam = LAMBDA_MIN
             # a match's reward is a bump of variance reward_var: smoothed by sigma, its variance adds
             match_form = (mass, sigma**2 + reward_var) if c.match_count else None
-            cost, (gauss, diff), (m_gauss, m_diff) = self._smoothed_terms(c, R, t, sigma, match_form)
+            window = CellWindow.around(boxes, c, R, t, sigma)
+            cost, (gauss, diff), (m_gauss, m_diff) = self._smoothed_terms(c, R, t, sigma, match_form, window)
             for _ in range(self.max_iters_per_sigma):
                 Xc = X @ R.T + t
                 z = Xc[:, 2]
@@ -340,9 +350,9 @@ class NREEstimator:
                 skew[:, 2, 0], skew[:, 2, 1] = -RX[:, 1], RX[:, 0]
                 Jx = np.concatenate([-skew, np.broadcast_to(np.eye(3), (len(X), 3, 3))], 2)
                 J = Ju @ Jx  # (N + K, 2, 6)
-                tq = gauss * c.cell_w / sigma**2  # zero behind the camera, as gauss
-                wsum = np.bincount(c.cell_kp, tq, minlength=N)
-                wdiff = np.stack([np.bincount(c.cell_kp, tq * diff[:, k], minlength=N) for k in range(2)], 1)
+                tq = gauss * window.w / sigma**2  # zero behind the camera, as gauss
+                wsum = np.bincount(window.kp, tq, minlength=N)
+                wdiff = np.stack([np.bincount(window.kp, tq * diff[:, k], minlength=N) for k in range(2)], 1)
                 if c.match_count:
                     tm = m_gauss / match_form[1]
                     wsum, wdiff = np.concatenate([wsum, tm]), np.concatenate([wdiff, tm[:, None] * m_diff])
@@ -354,12 +364,15 @@ class NREEstimator:
                 while lam <= LAMBDA_MAX:
                     delta = np.linalg.solve(H0 + lam * np.eye(6), g)
                     R_new, t_new = _rodrigues(delta[:3]) @ R, t + delta[3:]
-                    cost_new, terms_new, m_terms_new = self._smoothed_terms(c, R_new, t_new, sigma, match_form)
+                    trial_window = window  # exact while no projection went past its slack; else the trial's own
+                    if not window.covers(boxes, c, R_new, t_new):
+                        trial_window = CellWindow.around(boxes, c, R_new, t_new, sigma)
+                    cost_new, terms_new, m_terms_new = self._smoothed_terms(c, R_new, t_new, sigma, match_form, trial_window)
                     if cost_new < cost:
                         predicted = 0.5 * delta @ (lam * delta + g)
                         rho = (cost - cost_new) / max(predicted, 1e-30)
                         small = cost - cost_new < 1e-5 * max(1.0, abs(cost))
-                        R, t, cost = R_new, t_new, cost_new
+                        R, t, cost, window = R_new, t_new, cost_new, trial_window
                         (gauss, diff), (m_gauss, m_diff) = terms_new, m_terms_new
                         accepted = True
                         if rho <= ETA or small:
@@ -422,6 +435,75 @@ class NREEstimator:
         pose, score, start = best
         return NREResult(pose, score.cost, score.support, len(c.points3d), score.match_support, c.match_count, init_cost,
                          timings, start=start, confident_support=score.confident_support)
+
+
+class CellBoxes:
+    """Each keypoint's stored cells as one contiguous run of the Correspondences' cell arrays, and the box
+    (x0, y0, x1, y1) that holds them: what a CellWindow is drawn from without reading every cell."""
+
+    def __init__(self, c: Correspondences):
+        N = len(c.points3d)
+        order = np.argsort(c.cell_kp, kind="stable")  # already sorted as built: a no-op pass
+        self.kp, self.xy, self.w = c.cell_kp[order], c.cell_xy[order], c.cell_w[order]
+        self.start = np.searchsorted(self.kp, np.arange(N))
+        self.count = np.searchsorted(self.kp, np.arange(N), side="right") - self.start
+        self.box = np.full((N, 4), np.nan)
+        has = self.count > 0
+        if has.any():
+            first = self.start[has]
+            self.box[has, :2] = np.minimum.reduceat(self.xy, first)  # runs are contiguous: reduceat per keypoint
+            self.box[has, 2:] = np.maximum.reduceat(self.xy, first)
+
+    def near(self, cells: np.ndarray, reach: float) -> np.ndarray:
+        """(N,) bool: keypoints whose box comes within ``reach`` cells of their projection ``cells`` (N, 2)
+        (inf where behind the camera: never)."""
+        with np.errstate(invalid="ignore"):
+            dx = np.maximum(np.maximum(self.box[:, 0] - cells[:, 0], cells[:, 0] - self.box[:, 2]), 0.0)
+            dy = np.maximum(np.maximum(self.box[:, 1] - cells[:, 1], cells[:, 1] - self.box[:, 3]), 0.0)
+            return dx**2 + dy**2 <= reach**2
+
+
+@dataclass
+class CellWindow:
+    """The map cells the refinement reads: those within WINDOW_SIGMAS * sigma + WINDOW_SLACK cells of their
+    keypoint's projection when the window was drawn. A cell farther than WINDOW_SIGMAS * sigma from its
+    projection weighs at most e^-18 of its NRE in the smoothed cost, so at any pose whose projections lie
+    within WINDOW_SLACK cells of those the window was drawn around, the cost over the window is the whole
+    cost; a pose farther away gets a window of its own (refine)."""
+
+    kp: np.ndarray  # (m,) keypoint of each cell
+    xy: np.ndarray  # (m, 2) its position
+    w: np.ndarray  # (m,) ln|Omega| - NLL
+    anchor: np.ndarray  # (N, 2) the projections it was drawn around (inf behind the camera)
+    sigma: float
+
+    @classmethod
+    def around(cls, boxes: CellBoxes, c: Correspondences, R: np.ndarray, t: np.ndarray, sigma: float) -> "CellWindow":
+        cells = _projections(c, R, t)
+        reach = WINDOW_SIGMAS * sigma + WINDOW_SLACK
+        chosen = np.flatnonzero(boxes.near(cells, reach))  # keypoints none of whose cells is in reach: skipped whole
+        counts = boxes.count[chosen]
+        # the chosen keypoints' runs of cells, concatenated, then the cells in reach among them
+        index = np.repeat(boxes.start[chosen] - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
+        diff = boxes.xy[index] - cells[boxes.kp[index]]
+        index = index[diff[:, 0] ** 2 + diff[:, 1] ** 2 <= reach**2]
+        return cls(boxes.kp[index], boxes.xy[index], boxes.w[index], cells, sigma)
+
+    def covers(self, boxes: CellBoxes, c: Correspondences, R: np.ndarray, t: np.ndarray) -> bool:
+        """Whether the cost over the window is the whole cost at this pose: every keypoint that has cells within
+        WINDOW_SIGMAS * sigma of its projection here has moved at most WINDOW_SLACK cells since the window was
+        drawn (keypoints far from all their cells may fly off: they weigh nothing either way)."""
+        cells = _projections(c, R, t)
+        relevant = boxes.near(cells, WINDOW_SIGMAS * self.sigma)
+        with np.errstate(invalid="ignore"):
+            moved = np.abs(cells[relevant] - self.anchor[relevant]).max(1, initial=0.0)
+        return bool(np.all(moved <= WINDOW_SLACK))  # an anchor behind the camera (inf) never covers
+
+
+def _projections(c: Correspondences, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(N, 2) cells of the keypoints under the pose, inf behind the camera."""
+    cells, z = project_cells(R, t, c.points3d, c.Kp)
+    return np.where((z > 1e-4)[:, None], cells, np.inf)
 
 
 def _draw_triplets(rng: np.random.Generator, weights: np.ndarray, count: int) -> np.ndarray:
