@@ -40,13 +40,14 @@ DEFAULT_CYCLE_TOLERANCE = 0.01
 
 
 def grid_keypoints(
-    depth: np.ndarray, cell: int = DEFAULT_CELL, max_depth_step: float = DEFAULT_MAX_DEPTH_STEP
+    depth: np.ndarray, cell: int = DEFAULT_CELL, max_depth_step: float = DEFAULT_MAX_DEPTH_STEP, first: int | None = None
 ) -> np.ndarray:
-    """Keypoints (N, 2) at the centres of a regular grid of ``cell`` pixels, where depth is valid
-    and smooth (no neighbour differs by more than ``max_depth_step`` relatively)."""
+    """Keypoints (N, 2) on a regular grid of ``cell`` pixels, where depth is valid and smooth (no neighbour
+    differs by more than ``max_depth_step`` relatively): at the cells' centres, or from pixel ``first`` on."""
     h, w = depth.shape
-    xs = np.arange(cell // 2, w, cell)
-    ys = np.arange(cell // 2, h, cell)
+    first = cell // 2 if first is None else first
+    xs = np.arange(first, w, cell)
+    ys = np.arange(first, h, cell)
     gx, gy = np.meshgrid(xs, ys)
     d = depth[gy, gx]
     keep = np.isfinite(d)

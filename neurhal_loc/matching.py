@@ -322,7 +322,9 @@ class NeurHalPairWorker:
             raise DatasetError(ref.color_path, "reference has no depth or no pose")
         plane = self.model.plane(size)
         depth = ref.load_depth(size)
-        points = grid_keypoints(depth, self.grid_cell)
+        # on the network's own cells, every grid_cell / stride of them: a keypoint between two cells (16 px
+        # from 8) lands between two query cells too, and its map splits its peak over them
+        points = grid_keypoints(depth, self.grid_cell, first=self.model.config.stride // 2)
         if len(points) == 0:
             raise DatasetError(ref.depth_path, "reference has no valid depth at any keypoint")
         src = torch.from_numpy(ref.load_color(size)).permute(2, 0, 1)[None].float().div(255).to(self.device)

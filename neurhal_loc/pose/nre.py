@@ -191,6 +191,16 @@ def truncated_nre(nll: np.ndarray, kp: np.ndarray, cells: np.ndarray, z: np.ndar
     return np.where(ok, np.minimum(val, log_omega), log_omega)
 
 
+def _rotation_matrices(w: np.ndarray) -> np.ndarray:
+    """Rotation vectors (n, 3) -> matrices (n, 3, 3) (Rodrigues' formula, as cv2.Rodrigues, batched)."""
+    theta = np.linalg.norm(w, axis=1)
+    k = w / np.where(theta > 1e-12, theta, 1.0)[:, None]
+    Kx = np.zeros((len(w), 3, 3))
+    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    Kx[:, 1, 0], Kx[:, 2, 0], Kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    return np.eye(3) + np.sin(theta)[:, None, None] * Kx + (1 - np.cos(theta))[:, None, None] * (Kx @ Kx)
+
+
 def _rodrigues(w: np.ndarray) -> np.ndarray:
     theta = np.linalg.norm(w)
     if theta < 1e-12:
@@ -249,19 +259,21 @@ class NREEstimator:
         # P3P takes one camera matrix: map every candidate's cells to the first one's K' through their rays
         K = np.array([[Kp[0, 0], 0, Kp[0, 2]], [0, Kp[0, 1], Kp[0, 3]], [0, 0, 1]])
         img_all = (uv - Kp[:, 2:]) / Kp[:, :2] * Kp[0, :2] + Kp[0, 2:]
-        Rs, ts = [], []
+        rvecs, tvecs = [], []
         for s in np.concatenate(samples):
             try:
-                n_sol, rvecs, tvecs = cv2.solveP3P(X[s], img_all[s], K, None, cv2.SOLVEPNP_P3P)
+                n_sol, rv, tv = cv2.solveP3P(X[s], img_all[s], K, None, cv2.SOLVEPNP_P3P)
             except cv2.error:
                 continue
-            for rv, tv in zip(rvecs[:n_sol], tvecs[:n_sol]):
-                if np.all(np.isfinite(tv)) and np.abs(tv).max() < 1e6:  # degenerate samples give wild solutions
-                    Rs.append(cv2.Rodrigues(rv)[0])
-                    ts.append(tv.reshape(3))
-        if not Rs:
+            rvecs += rv[:n_sol]
+            tvecs += tv[:n_sol]
+        rvecs, tvecs = np.reshape(rvecs, (-1, 3)), np.reshape(tvecs, (-1, 3))
+        # degenerate samples give wild solutions
+        sane = np.isfinite(rvecs).all(1) & np.isfinite(tvecs).all(1) & (np.abs(tvecs).max(1, initial=0.0) < 1e6)
+        if not sane.any():
             return None, float("inf")
-        R, t = np.stack(Rs).astype(np.float32), np.stack(ts).astype(np.float32)  # float32: scoring is the hot loop
+        # float32: scoring is the hot loop
+        R, t = _rotation_matrices(rvecs[sane]).astype(np.float32), tvecs[sane].astype(np.float32)
         scored = c
         if c.match_count > MAX_SCORED_MATCHES:  # hypotheses are told apart by a sample; the final pose by all
             keep = np.sort(rng.choice(c.match_count, MAX_SCORED_MATCHES, replace=False))
