@@ -103,7 +103,7 @@ def test_match_stores_the_cells_of_the_dense_maps_turned_back(hololens_dir, monk
     worker = NeurHalPairWorker(dataset, dataset, None, SIZE, 16, 256, "cpu", log_omega, "fp32", rotation_search=True)
     worker.model = model
     reference, query = dataset.frames[60], dataset.frames[63]
-    points = torch.from_numpy(grid_keypoints(reference.load_depth(SIZE), 16).astype(np.float32))[None]
+    points = torch.from_numpy(grid_keypoints(reference.load_depth(SIZE), 16, first=4).astype(np.float32))[None]
     source, target = _image(reference, SIZE), _image(query, SIZE)
     for turns in (0, 1):
         monkeypatch.setattr(rotation, "upright_quarter_turns", lambda scores: turns)
