@@ -81,7 +81,8 @@ def main() -> None:
             c = build_correspondences([reader.read(q, r)], [ds[r]], query.K)
             at_truth, estimate = estimator.evaluate(c, truth), poses.get(q)
             cells, _ = project_cells(truth[:3, :3][None], truth[:3, 3][None], c.points3d, c.Kp)
-            flat = c.nll.reshape(len(c.nll), -1)
+            dense = c.dense_rows(np.arange(len(c.points3d)))
+            flat = dense.reshape(len(dense), -1)
             W = c.plane_size[0]
             argmax = np.stack([flat.argmin(1) % W, flat.argmin(1) // W], 1)
             near = np.linalg.norm(argmax - cells[0], axis=1) <= 1.5
@@ -102,7 +103,7 @@ def main() -> None:
             if args.oracle_visibility:
                 uv, z = project(transform_points(truth, c.points3d), query.K)
                 seen = (z > 0) & in_image(uv, query.image_size)
-                nll = c.nll.copy()
+                nll = dense.copy()
                 nll[~seen] = c.log_omega
                 oracle = estimator.estimate(correspondences_from_dense(c.points3d, c.Kp, nll, c.log_omega)).cam_from_world
                 counts["oracle right"] += right(oracle, truth)

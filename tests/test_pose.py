@@ -260,7 +260,7 @@ def test_confident_support_counts_the_peaked_maps_a_pose_lands_on(scene, PAIRS, 
     assert 0.85 * (inside & half).sum() <= at_truth.confident_support <= (inside & half).sum()
     off = make_pose(qvec_to_rotmat([1.0, 0.0, 0.044, 0.0]), [0.0, 0.0, 0.0]) @ truth  # 5 deg about y
     assert estimator.evaluate(dense, off).confident_support < 0.1 * at_truth.confident_support
-    assert estimator.evaluate(replace(dense, nll=flat, cell_w=np.full(len(dense.cell_w), 0.01)), truth).confident_support == 0
+    assert estimator.evaluate(correspondences_from_dense(corr.points3d, corr.Kp, flat, corr.log_omega), truth).confident_support == 0
 
 
 def test_confident_keypoint_threshold_from_the_checkpoint_reaches_localize(small_scene_dir, tiny_weights, tmp_path):

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import NamedTuple, Sequence
 
 import cv2
@@ -62,52 +63,101 @@ WINDOW_SLACK = 4.0
 
 @dataclass
 class Correspondences:
-    """Everything the estimator needs, flattened over the keypoints of all references of one query."""
+    """Everything the estimator needs, flattened over the keypoints of all references of one query. The maps are
+    kept as their stored cells only: at 640x480 a dense (N, H, W) copy is 290 MB a reference."""
 
     points3d: np.ndarray  # (N, 3) world
     Kp: np.ndarray  # (N, 4) fx, fy, cx, cy of K' = K_C K_query per keypoint (map cells)
-    nll: np.ndarray  # (N, H, W) truncated NLL maps
+    plane_size: tuple[int, int]  # (W, H) cells
     log_omega: float
-    cell_kp: np.ndarray  # (M,) keypoint of each non-truncated cell
+    cell_kp: np.ndarray  # (M,) keypoint of each non-truncated cell, ascending
     cell_xy: np.ndarray  # (M, 2) its position (x, y) in cells
     cell_w: np.ndarray  # (M,) ln|Omega| - NLL > 0
     matches: MatchTerms | None = None  # local-feature matches on the same plane, or none
 
     @property
-    def plane_size(self) -> tuple[int, int]:
-        return self.nll.shape[2], self.nll.shape[1]
-
-    @property
     def match_count(self) -> int:
         return 0 if self.matches is None else len(self.matches)
+
+    @cached_property
+    def _cell_keys(self) -> tuple[np.ndarray, np.ndarray]:
+        """(sorted keypoint * H * W + flat cell of every cell, its NLL in float32): what lookups search."""
+        W, H = self.plane_size
+        keys = self.cell_kp.astype(np.int64) * (W * H) + (self.cell_xy[:, 1] * W + self.cell_xy[:, 0]).astype(np.int64)
+        order = np.argsort(keys, kind="stable")
+        # the NLL back in float32, as the store's: exact, the float64 difference is far inside float32's rounding
+        return keys[order], (self.log_omega - self.cell_w[order]).astype(np.float32)
+
+    def nll_at(self, keypoints: np.ndarray, flat_cells: np.ndarray) -> np.ndarray:
+        """float32 NLL of keypoints' maps at flat plane cells (same shapes): ln|Omega| where no cell is stored."""
+        W, H = self.plane_size
+        keys, nll = self._cell_keys
+        query = keypoints.astype(np.int64) * (W * H) + flat_cells
+        if not len(keys):
+            return np.full(query.shape, self.log_omega, np.float32)
+        at = np.minimum(np.searchsorted(keys, query), len(keys) - 1)
+        return np.where(keys[at] == query, nll[at], np.float32(self.log_omega))
+
+    def dense_rows(self, keypoints: np.ndarray) -> np.ndarray:
+        """(n, H, W) float32 truncated NLL maps of ``keypoints`` (distinct): cells not stored read ln|Omega|."""
+        W, H = self.plane_size
+        out = np.full((len(keypoints), H * W), self.log_omega, np.float32)
+        row = np.full(len(self.points3d), -1)
+        row[keypoints] = np.arange(len(keypoints))
+        mine = row[self.cell_kp] >= 0
+        flat = (self.cell_xy[mine, 1] * W + self.cell_xy[mine, 0]).astype(np.int64)
+        out[row[self.cell_kp[mine]], flat] = (self.log_omega - self.cell_w[mine]).astype(np.float32)
+        return out.reshape(len(keypoints), H, W)
+
+    @cached_property
+    def peak_nll(self) -> np.ndarray:
+        """(N,) float32: each keypoint's lowest NLL (ln|Omega| without cells)."""
+        best = np.zeros(len(self.points3d))
+        np.maximum.at(best, self.cell_kp, self.cell_w)
+        return (self.log_omega - best).astype(np.float32)
+
+    def map_entropy(self, keypoints: np.ndarray) -> np.ndarray:
+        """(n,) entropy (nats) of each of ``keypoints``' truncated maps renormalised over the plane, from its stored
+        cells and the count of the others, which all read ln|Omega|: peaked maps have the least."""
+        W, H = self.plane_size
+        row = np.full(len(self.points3d), -1)
+        row[keypoints] = np.arange(len(keypoints))
+        mine = row[self.cell_kp] >= 0
+        kp = row[self.cell_kp[mine]]
+        # a = NLL - the map's lowest NLL >= 0, in float32 as the maps are; each cell's unnormalised probability e^-a
+        nll, lowest = (self.log_omega - self.cell_w[mine]).astype(np.float32), self.peak_nll[keypoints]
+        a_cells = (nll - lowest[kp]).astype(np.float64)
+        a_rest = (np.float32(self.log_omega) - lowest).astype(np.float64)  # the cells not stored read ln|Omega|
+        rest = W * H - np.bincount(kp, minlength=len(keypoints))
+        Z = np.bincount(kp, np.exp(-a_cells), minlength=len(keypoints)) + rest * np.exp(-a_rest)
+        mean_a = (np.bincount(kp, a_cells * np.exp(-a_cells), minlength=len(keypoints)) + rest * a_rest * np.exp(-a_rest)) / Z
+        return np.log(Z) + mean_a  # -sum p ln p with p = e^-a / Z
 
     @property
     def peaked(self) -> np.ndarray:
         """(N,) bool: the keypoints whose map peaks at CONFIDENT_PEAK_NATS or lower."""
-        n, h, w = self.nll.shape  # n may be 0 (matches alone): no -1 in the reshape
-        return self.nll.reshape(n, h * w).min(1, initial=self.log_omega) <= CONFIDENT_PEAK_NATS
+        return self.peak_nll <= CONFIDENT_PEAK_NATS
 
 
 def correspondences_from_dense(points3d: np.ndarray, Kp: np.ndarray, nll: np.ndarray, log_omega: float) -> Correspondences:
     """From in-memory dense NLL maps (N, H, W): every cell below ln|Omega| is kept."""
     nll = np.minimum(nll, log_omega).astype(np.float32)
     kp, y, x = np.nonzero(nll < log_omega)
-    return Correspondences(points3d, Kp, nll, log_omega, kp.astype(np.intp), np.stack([x, y], 1).astype(np.float64),
-                           (log_omega - nll[kp, y, x]).astype(np.float64))
+    return Correspondences(points3d, Kp, (nll.shape[2], nll.shape[1]), log_omega, kp.astype(np.intp),
+                           np.stack([x, y], 1).astype(np.float64), (log_omega - nll[kp, y, x]).astype(np.float64))
 
 
 def build_correspondences(pair_maps: Sequence, references: Sequence, K_query: np.ndarray,
                           matches: MatchTerms | None = None) -> Correspondences:
     """From PairMaps (stores.maps) and their reference Frames, for a query with intrinsics K_query;
     ``matches`` (on the same plane) join them."""
-    pts, Kps, maps, kp_ids, xys, ws = [], [], [], [], [], []
+    pts, Kps, kp_ids, xys, ws = [], [], [], [], []
     offset = 0
     log_omega = float(pair_maps[0].log_omega)
     for pm, ref in zip(pair_maps, references):
         pts.append(world_points(pm.keypoints, pm.depth, ref))
         Kp = pm.K_C @ K_query
         Kps.append(np.tile([Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2]], (len(pm.keypoints), 1)))
-        maps.append(pm.dense_nll())
         W = pm.plane_size[0]
         counts = [len(i) for i in pm.cells_index]
         if sum(counts):
@@ -120,7 +170,7 @@ def build_correspondences(pair_maps: Sequence, references: Sequence, K_query: np
     return Correspondences(
         points3d=np.concatenate(pts),
         Kp=np.concatenate(Kps),
-        nll=np.concatenate(maps),
+        plane_size=tuple(pair_maps[0].plane_size),
         log_omega=log_omega,
         cell_kp=cat(kp_ids, (0,)).astype(np.intp),
         cell_xy=cat(xys, (0, 2)),
@@ -131,8 +181,7 @@ def build_correspondences(pair_maps: Sequence, references: Sequence, K_query: np
 
 def matches_only_correspondences(matches: MatchTerms, plane_size: tuple[int, int], log_omega: float) -> Correspondences:
     """A problem of matches alone (a query with no maps), on a plane of ``plane_size`` cells."""
-    W, H = plane_size
-    return Correspondences(np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, H, W), np.float32), log_omega,
+    return Correspondences(np.zeros((0, 3)), np.zeros((0, 4)), tuple(plane_size), log_omega,
                            np.zeros(0, np.intp), np.zeros((0, 2)), np.zeros(0), matches)
 
 
@@ -169,9 +218,11 @@ def project_cells(R: np.ndarray, t: np.ndarray, X: np.ndarray, Kp: np.ndarray) -
     return np.stack([u, v], -1), z
 
 
-def truncated_nre(nll: np.ndarray, kp: np.ndarray, cells: np.ndarray, z: np.ndarray, log_omega: float) -> np.ndarray:
-    """Bilinear NLL of maps ``nll[kp]`` at ``cells`` (same leading shape as kp); ln|Omega| outside or behind."""
-    N, H, W = nll.shape
+def truncated_nre(read, kp: np.ndarray, cells: np.ndarray, z: np.ndarray, log_omega: float,
+                  plane_size: tuple[int, int]) -> np.ndarray:
+    """Bilinear NLL of keypoints ``kp``'s maps at ``cells`` (same leading shape as kp); ln|Omega| outside the plane
+    or behind the camera. ``read(kp, flat_cells)`` gives the maps' NLL at flat plane cells."""
+    W, H = plane_size
     x, y = cells[..., 0], cells[..., 1]
     with np.errstate(invalid="ignore"):
         ok = (z > 1e-4) & (x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)
@@ -180,15 +231,20 @@ def truncated_nre(nll: np.ndarray, kp: np.ndarray, cells: np.ndarray, z: np.ndar
     x0 = np.minimum(np.floor(x).astype(np.intp), W - 2)
     y0 = np.minimum(np.floor(y).astype(np.intp), H - 2)
     fx, fy = x - x0, y - y0
-    flat = nll.reshape(N, H * W)
     base = y0 * W + x0
     val = (
-        flat[kp, base] * (1 - fx) * (1 - fy)
-        + flat[kp, base + 1] * fx * (1 - fy)
-        + flat[kp, base + W] * (1 - fx) * fy
-        + flat[kp, base + W + 1] * fx * fy
+        read(kp, base) * (1 - fx) * (1 - fy)
+        + read(kp, base + 1) * fx * (1 - fy)
+        + read(kp, base + W) * (1 - fx) * fy
+        + read(kp, base + W + 1) * fx * fy
     )
     return np.where(ok, np.minimum(val, log_omega), log_omega)
+
+
+def dense_reader(nll: np.ndarray):
+    """truncated_nre's ``read`` over dense maps (n, H, W)."""
+    flat = nll.reshape(len(nll), -1)
+    return lambda kp, cells: flat[kp, cells]
 
 
 def _rotation_matrices(w: np.ndarray) -> np.ndarray:
@@ -224,27 +280,26 @@ class NREEstimator:
 
     # ------------------------------------------------------------------ initialisation
 
-    def _top_keypoints(self, c: Correspondences) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(indices, sampling weights, argmax cells) of the most peaked maps; empty below 4 keypoints."""
+    def _top_keypoints(self, c: Correspondences) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(indices, sampling weights, argmax cells, dense maps (n, H, W)) of the most peaked maps; empty below 4
+        keypoints. The hypotheses are scored on these maps alone: dense, their reads are the fastest."""
         N = len(c.points3d)
         if N < 4:
-            return np.zeros(0, np.intp), np.zeros(0), np.zeros((0, 2))
-        flat = c.nll.reshape(N, -1)
+            return np.zeros(0, np.intp), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 1, 1), np.float32)
         n_top = max(4, int(round(N * self.top_fraction)))
-        top = np.argsort(flat.min(1), kind="stable")[: min(n_top, N)]
-        # negative entropy of each (renormalised) map: peaked maps are drawn more often
-        p = np.exp(-(flat[top] - flat[top].min(1, keepdims=True)).astype(np.float64))
-        p /= p.sum(1, keepdims=True)
-        entropy = -(p * np.log(np.maximum(p, 1e-30))).sum(1)
-        weights = entropy.max() - entropy + 1e-6
+        top = np.argsort(c.peak_nll, kind="stable")[: min(n_top, N)]
+        rows = c.dense_rows(top)
+        flat = rows.reshape(len(top), -1)
+        weights = c.map_entropy(top)
+        weights = weights.max() - weights + 1e-6
         W = c.plane_size[0]
-        arg = flat[top].argmin(1)
-        return top, weights / weights.sum(), np.stack([arg % W, arg // W], 1).astype(np.float64)
+        arg = flat.argmin(1)
+        return top, weights / weights.sum(), np.stack([arg % W, arg // W], 1).astype(np.float64), rows
 
     def initialise(self, c: Correspondences) -> tuple[np.ndarray | None, float]:
         """P3P-MSAC over the maps' top keypoints and the matches: (cam_from_world, cost over both) or (None, inf)."""
         rng = np.random.default_rng(self.seed)
-        top, top_weights, top_uv = self._top_keypoints(c)
+        top, top_weights, top_uv, top_maps = self._top_keypoints(c)
         K_matches = c.match_count if c.match_count >= 4 else 0
         if len(top) + K_matches == 0:
             return None, float("inf")
@@ -281,16 +336,17 @@ class NREEstimator:
             scored = replace(c, matches=replace(m, points3d=m.points3d[keep], Kp=m.Kp[keep], xy=m.xy[keep]))
         costs = np.empty(len(R))
         for i in range(0, len(R), 2048):  # score in chunks: (C, n_top) reads
-            costs[i : i + 2048] = self._costs(scored, R[i : i + 2048], t[i : i + 2048], top)
+            costs[i : i + 2048] = self._costs(scored, R[i : i + 2048], t[i : i + 2048], top, top_maps)
         best = int(np.argmin(costs))
         return make_pose(R[best].astype(np.float64), t[best].astype(np.float64)), float(costs[best])
 
-    def _costs(self, c: Correspondences, R: np.ndarray, t: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
-        """Truncated NRE of poses (C, 3, 3), (C, 3) summed over the maps of ``keypoints`` and all matches."""
+    def _costs(self, c: Correspondences, R: np.ndarray, t: np.ndarray, keypoints: np.ndarray, maps: np.ndarray) -> np.ndarray:
+        """Truncated NRE of poses (C, 3, 3), (C, 3) summed over ``keypoints`` (their dense ``maps``) and all matches."""
         cost = np.zeros(len(R))
         if len(keypoints):
             cells, z = project_cells(R, t, c.points3d[keypoints].astype(R.dtype), c.Kp[keypoints].astype(R.dtype))
-            cost += self._map_weight(c) * truncated_nre(c.nll, np.broadcast_to(keypoints, z.shape), cells, z, c.log_omega).sum(1)
+            rows = np.broadcast_to(np.arange(len(keypoints)), z.shape)
+            cost += self._map_weight(c) * truncated_nre(dense_reader(maps), rows, cells, z, c.log_omega, c.plane_size).sum(1)
         if c.match_count:
             m = c.matches
             cells, z = project_cells(R, t, m.points3d.astype(R.dtype), m.Kp.astype(R.dtype))
@@ -403,7 +459,7 @@ class NREEstimator:
         """The truncated NRE at ``pose`` summed over maps (scaled by the map weight) and matches, and its support."""
         R, t = pose[:3, :3], pose[:3, 3]
         cells, z = project_cells(R, t, c.points3d, c.Kp)
-        nre = truncated_nre(c.nll, np.arange(len(c.points3d)), cells, z, c.log_omega)
+        nre = truncated_nre(c.nll_at, np.arange(len(c.points3d)), cells, z, c.log_omega, c.plane_size)
         map_cost, support = self._map_weight(c) * float(nre.sum()), int((nre <= c.log_omega - SUPPORT_NATS).sum())
         confident = int((c.peaked & (nre <= CONFIDENT_FIT_NATS)).sum())
         match_cost, match_support = 0.0, 0
