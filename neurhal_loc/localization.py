@@ -44,6 +44,9 @@ DEFAULT_MIN_SUPPORT_FRACTION = 0.3
 # NRE: a pose needs this many confident keypoints (pose/nre.py CONFIDENT_PEAK_NATS). Off
 # (0) unless the weights carry a calibrated value: the count depends on how peaked a network's maps are.
 DEFAULT_MIN_CONFIDENT_SUPPORT = 0
+# NRE: a pose needs this share of the peaked keypoints to agree with it (pose/nre.py SHARE_FIT_NATS). Off (0)
+# unless the weights carry a calibrated value.
+DEFAULT_MIN_CONFIDENT_SHARE = 0.0
 ARGMAX_THRESHOLD_CELLS = 1.5  # LO-RANSAC on NeurHal's argmax: threshold in map cells
 # LO-RANSAC on NeurHal's argmax (every keypoint gives a correspondence, most of them wrong when the
 # maps are diffuse): a pose needs this share of inliers. With the shipped weights 0.2 kept all 79
@@ -52,7 +55,8 @@ ARGMAX_THRESHOLD_CELLS = 1.5  # LO-RANSAC on NeurHal's argmax: threshold in map 
 # matcher already drops unmatched keypoints.
 DEFAULT_ARGMAX_MIN_INLIER_RATIO = 0.2
 # The thresholds above belong to the weights: a checkpoint may carry its own calibrated values (its
-# "localize_defaults": min_support_fraction, min_confident_support, argmax_min_inlier_ratio); match copies them into maps.h5,
+# "localize_defaults": min_support_fraction, min_confident_support, min_confident_share, argmax_min_inlier_ratio);
+# match copies them into maps.h5,
 # and localize uses them unless the user gives a value (with_calibrated_thresholds).
 # auto: the matches' LO-RANSAC pose is confident with at least this many inliers and this share of
 # them; else NRE over maps and matches decides. Measured with the shipped weights and XFeat + LighterGlue
@@ -65,7 +69,8 @@ DEFAULT_AUTO_MIN_INLIER_RATIO = 0.2
 # NRE over maps and matches. A pose passes the support test when its supporting keypoints, as a share
 # of the maps' requirement (above), plus its supporting matches, as a share of this count, reach one:
 # each kind of evidence in units of its own threshold, so many maps do not raise the bar for matches. With a
-# confident-keypoint count (min_confident_support), the maps' share is the smaller of their two shares.
+# confident-keypoint count or share (min_confident_support, min_confident_share), the maps' share is the smallest
+# of their shares of each test.
 DEFAULT_MIN_MATCH_SUPPORT = 30
 # The maps' NLL beside the matches': with the stage 9 maps and XFeat's matches (no thresholds), 0.03 and 0.1
 # tie on the HoloLens validation half (90.1 / 89.0% at (1.5 m, 20 deg) / (0.25 m, 5 deg); 0.3: 91.2 / 86.8),
@@ -97,6 +102,10 @@ class LocalizeOptions:
         None, "NRE: fewer confident keypoints at the pose (maps peaked at 0.37 or more that the pose lands on) is a "
         "failure; with --matches it is the maps' share of the support test (0 keeps every pose; default: the value "
         f"calibrated on the weights, else {DEFAULT_MIN_CONFIDENT_SUPPORT}).", low=0)
+    min_confident_share: float | None = setting(
+        None, "NRE: a smaller share of the peaked keypoints (maps peaked at 0.37 or more) that the pose lands on within "
+        "3 nats is a failure; with --matches it is the maps' share of the support test (0 keeps every pose; default: "
+        f"the value calibrated on the weights, else {DEFAULT_MIN_CONFIDENT_SHARE:g}).", low=0.0, high=1.0)
     ransac_max_error_px: float | None = setting(
         None, f"LO-RANSAC max error (px); default {DEFAULT_MAX_ERROR_PX:g} px on --matches, {ARGMAX_THRESHOLD_CELLS} map "
         "cells on NeurHal's argmax.", flag="--ransac-threshold", low=0.0, low_open=True)
@@ -259,10 +268,14 @@ def with_calibrated_thresholds(options: LocalizeOptions, calibrated: dict) -> Lo
     confident = options.min_confident_support
     if confident is None:
         confident = int(calibrated.get("min_confident_support", DEFAULT_MIN_CONFIDENT_SUPPORT))
+    share = options.min_confident_share
+    if share is None:
+        share = float(calibrated.get("min_confident_share", DEFAULT_MIN_CONFIDENT_SHARE))
     ratio = options.ransac_min_inlier_ratio
     if ratio is None and options.matches is None:  # local-feature matches have no inlier-share default
         ratio = float(calibrated.get("argmax_min_inlier_ratio", DEFAULT_ARGMAX_MIN_INLIER_RATIO))
-    return replace(options, min_support_fraction=support, min_confident_support=confident, ransac_min_inlier_ratio=ratio)
+    return replace(options, min_support_fraction=support, min_confident_support=confident, min_confident_share=share,
+                   ransac_min_inlier_ratio=ratio)
 
 
 class QueryLocalizer:
@@ -389,21 +402,27 @@ def _localize_nre(query, pair_maps: list[PairMaps], frames: list, matched: Match
     if result.cam_from_world is None:
         return None, {**details, "status": "failed", "reason": result.status}
     needed = max(options.min_support, int(np.ceil(options.min_support_fraction * result.keypoints)))
-    confident = options.min_confident_support or 0
+    confident, share = options.min_confident_support or 0, options.min_confident_share or 0.0
     if not result.matches:
         if result.support < needed:
             return _rejected(details, f"low support ({result.support} < {needed} keypoints)", result.cam_from_world)
         if result.confident_support < confident:
             return _rejected(details, f"few confident keypoints ({result.confident_support} < {confident})",
                              result.cam_from_world)
+        if result.confident_share < share:
+            return _rejected(details, f"few peaked keypoints agree ({result.peaked_agreeing} of {result.peaked}, "
+                             f"{result.confident_share:.2f} < {share:g})", result.cam_from_world)
         return result.cam_from_world, {**details, "status": "ok"}
     maps_share = (result.support / needed if needed else 1.0) if result.keypoints else 0.0
-    if confident and result.keypoints:  # the maps' share is that of their weaker test
+    if confident and result.keypoints:  # the maps' share is that of their weakest test
         maps_share = min(maps_share, result.confident_support / confident)
+    if share and result.keypoints:
+        maps_share = min(maps_share, result.confident_share / share)
     evidence = maps_share + result.match_support / options.min_match_support
     if evidence >= 1.0:
         return result.cam_from_world, {**details, "status": "ok"}
     confident_part = f", {result.confident_support} of {confident} confident keypoints" if confident else ""
+    confident_part += f", a peaked share of {result.confident_share:.2f} of {share:g}" if share else ""
     reason = (f"low support ({result.support} of {needed} keypoints{confident_part} and {result.match_support} of "
               f"{options.min_match_support} matches add up to {evidence:.2f} < 1)")
     if options.estimator == "auto" and ransac is not None and ransac.cam_from_world is not None:
@@ -440,6 +459,7 @@ def _confident_matches_pose(ransac, corr, estimator: NREEstimator, options, deta
 
 def _nre_details(details: dict, result) -> None:
     details.update(cost=result.cost, support=result.support, confident_support=result.confident_support,
+                   peaked=result.peaked, confident_share=round(result.confident_share, 4),
                    keypoints=result.keypoints, start=result.start,
                    support_fraction=round(result.support / max(result.keypoints, 1), 4),
                    timings={k: round(v, 4) for k, v in result.timings.items()})

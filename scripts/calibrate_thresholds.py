@@ -8,13 +8,14 @@ match copies into maps.h5 and localize uses unless the user gives a value.
 
     python scripts/calibrate_thresholds.py DATASET --nre RESULTS.txt --argmax RESULTS.txt \
         --weights IN.pt --output OUT.pt [--keep 0.95] [--right 0.25,5] [--pairs CHECKED_PAIRS] [--network-height H] \
-        [--nre-test confident|share]
+        [--nre-test confident-share|confident|share]
 
-NRE's test is one of two: ``confident`` (default) calibrates the count of confident keypoints at the pose
-(localize --min-confident-support) and stores a support share of 0; ``share`` calibrates the share of
-supporting keypoints (--min-support-fraction), which fails low-overlap queries whose few visible keypoints
-are all a right pose has. The NRE records must come from a localize run that keeps every pose (both
-thresholds 0) and records confident_support.
+NRE's test is one of three, the others stored as 0 (off): ``confident-share`` (default) calibrates the share of
+the peaked keypoints that agree with the pose (localize --min-confident-share), which holds across network sizes;
+``confident`` the count of confident keypoints at the pose (--min-confident-support), which grows with the
+keypoints and the plane; ``share`` the share of supporting keypoints (--min-support-fraction), which fails
+low-overlap queries whose few visible keypoints are all a right pose has. The NRE records must come from a
+localize run that keeps every pose (every threshold 0) and records the statistic.
 
 With ``--network-height`` (the height the results were matched at), that height becomes the weights'
 default network height: match and model validate run them at it unless given --resize.
@@ -34,6 +35,12 @@ from neurhal_loc.geometry import make_pose, pose_errors, qvec_to_rotmat
 from neurhal_loc.stores.pairs import read_pairs
 from neurhal_loc.naming import records_path
 from neurhal_loc.stores.results import read_results
+
+
+# --nre-test: the record's statistic and the localize option it calibrates
+NRE_TESTS = {"confident-share": ("confident_share", "min_confident_share"),
+             "confident": ("confident_support", "min_confident_support"),
+             "share": ("support_fraction", "min_support_fraction")}
 
 
 def scored(dataset, results: Path, key: str, right: tuple[float, float], queries: set[str] | None) -> list[tuple[float, bool]]:
@@ -76,7 +83,7 @@ def main() -> None:
     parser.add_argument("--keep", type=float, default=0.95)
     parser.add_argument("--right", default="0.25,5", help="metres,degrees of a right pose")
     parser.add_argument("--pairs", type=Path, default=None, help="only the queries of these pairs (e.g. those check-poses passed)")
-    parser.add_argument("--nre-test", choices=("confident", "share"), default="confident",
+    parser.add_argument("--nre-test", choices=tuple(NRE_TESTS), default="confident-share",
                         help="which NRE statistic is calibrated (the other is switched off)")
     parser.add_argument("--network-height", type=int, default=None,
                         help="the network height the results were matched at (match --resize): stored as the weights' "
@@ -85,12 +92,12 @@ def main() -> None:
     queries = {q for q, _ in read_pairs(args.pairs)} if args.pairs else None
     right = tuple(float(v) for v in args.right.split(","))
     ds = load_dataset(args.dataset)
-    key = "confident_support" if args.nre_test == "confident" else "support_fraction"
+    key, option = NRE_TESTS[args.nre_test]
     nre_threshold, support_counts = choose(scored(ds, args.nre, key, right, queries), args.keep)
     ratio, ratio_counts = choose(scored(ds, args.argmax, "inlier_ratio", right, queries), args.keep)
     ckpt = torch.load(args.weights, map_location="cpu", weights_only=True)
-    nre_defaults = ({"min_confident_support": int(nre_threshold), "min_support_fraction": 0.0} if args.nre_test == "confident"
-                    else {"min_support_fraction": round(nre_threshold, 3), "min_confident_support": 0})
+    nre_defaults = {"min_confident_support": 0, "min_confident_share": 0.0, "min_support_fraction": 0.0}
+    nre_defaults[option] = int(nre_threshold) if option == "min_confident_support" else round(nre_threshold, 3)
     ckpt["localize_defaults"] = {**nre_defaults, "argmax_min_inlier_ratio": round(ratio, 3),
                                  "calibration": {"dataset": str(args.dataset), "pairs": str(args.pairs), "keep": args.keep, "right": list(right),
                                                  "nre_test": args.nre_test, "nre": support_counts, "argmax": ratio_counts,

@@ -30,24 +30,25 @@ def test_shipped_weights_on_real_frames_never_trained_on(hololens_dir):
     than the trunk's own nearest neighbour (LighterGlue's layers over the same XFeat features)."""
     model, meta = load_model()
     assert meta["model_config"]["head"] == "lighterglue"
-    # calibrated thresholds travel with the weights: NRE's confident-keypoint count, its support share off
-    assert meta["localize_defaults"]["min_confident_support"] > 0 and meta["localize_defaults"]["min_support_fraction"] == 0
-    # and the network height they were calibrated at, which match uses by default: 432x288 for the walk's 540x360
-    assert meta["localize_defaults"]["calibration"]["network_height"] == meta["network_height"] == 288
+    # calibrated thresholds travel with the weights: NRE's confident share, its count and support share off
+    defaults = meta["localize_defaults"]
+    assert defaults["min_confident_share"] > 0 and defaults["min_confident_support"] == defaults["min_support_fraction"] == 0
+    # and the network height they were calibrated at, which match uses by default, never above an image's own:
+    # the walk's 540x360 frames at their own height
+    assert defaults["calibration"]["network_height"] == meta["network_height"] == 480
     size = weights_network_size(meta, load_dataset(hololens_dir).frames[0].image_size)
-    assert size == (432, 288)
+    assert size == (544, 360)
     figures = validate_on_dataset(model, load_dataset(hololens_dir), size, pairs=16, overlap=(0.02, 0.7), seed=2,
                                   precision="fp32", time_range=(0.5, 1.0), max_frame_gap=15)
     identified, outpainted = figures["tasks"]["identified"], figures["tasks"]["outpainted"]
-    # 5.19 against 8.96 here (model validate, 40 pairs at 0.02-0.7: 3.97)
+    # 4.27 against 9.40 here at 544x360 (5.19 against 8.96 at 432x288)
     assert identified["nre_mean"] < identified["uniform_nre"] - 3.0
-    # weak: 8.93 against 8.96 here; the network's maps do not outpaint (model card, "Stage 7")
+    # weak: 9.38 against 9.40 here; the network's maps do not outpaint (model card, "Stage 7")
     assert outpainted["nre_mean"] <= outpainted["uniform_nre"]
     # the same maps outpainted by each pair's own motion (model/outpainting.py, a fit on 11 of the 16 pairs):
-    # 6.79 against 8.96, argmax median 58 px against a random prediction's 462 px
+    # 6.97 against 9.40, argmax median 47 px against a random prediction's 461 px
     by_motion = figures["outpainted_maps"]["tasks"]["outpainted"]
     assert by_motion["nre_mean"] < outpainted["uniform_nre"] - 1.0
     assert by_motion["argmax_px_median"] < by_motion["random_px_mean"] / 3
-    # 0.433 against 0.317 here (40 pairs: 0.679 against 0.523); at 288x192 only 0.334 against 0.311, too close
-    # for this margin
+    # 0.604 against 0.286 here (0.433 against 0.317 at 432x288; at 288x192 only 0.334 against 0.311)
     assert identified["within_cell_share"] >= figures["nearest_neighbour"]["identified"]["within_cell_share"] + 0.05

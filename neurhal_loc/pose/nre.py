@@ -54,6 +54,11 @@ MAX_SCORED_MATCHES = 150
 # support"): on the re-checked HoloLens and TUM pairs, no wrong pose of 23 had more than 2 of them.
 CONFIDENT_PEAK_NATS = 1.0
 CONFIDENT_FIT_NATS = 2.0
+# The confident share of a pose: of the peaked keypoints (CONFIDENT_PEAK_NATS), the share whose NRE at the pose
+# is at most SHARE_FIT_NATS. A count of confident keypoints grows with the keypoints and the plane (at 640x480,
+# 0 for a fifth of the right TUM poses); a share does not. 3 nats, not 2: chosen on the HoloLens validation half
+# at 544x360, where the share at 3 kept 81 of 83 right poses and failed all 7 wrong ones (model card).
+SHARE_FIT_NATS = 3.0
 # The refinement reads the cells within WINDOW_SIGMAS sigmas (+ WINDOW_SLACK cells) of their keypoint's
 # projection (CellWindow): at 640x480, 3,800 keypoints keep 330,000-760,000 cells,
 # most of them far from where the pose puts their keypoint.
@@ -191,6 +196,8 @@ class PoseScore(NamedTuple):
     match_support: int  # the same count over the matches
     match_cost: float  # the matches' share of the cost
     confident_support: int  # peaked keypoints whose NRE is at most CONFIDENT_FIT_NATS (CONFIDENT_PEAK_NATS)
+    peaked: int  # keypoints whose map peaks at CONFIDENT_PEAK_NATS or lower
+    peaked_agreeing: int  # of those, the ones whose NRE is at most SHARE_FIT_NATS
 
 
 @dataclass
@@ -206,6 +213,13 @@ class NREResult:
     status: str = "ok"
     start: str = "p3p"  # which start the returned pose was refined from: "p3p", "given", "extra", or "extra-unrefined"
     confident_support: int = 0  # peaked keypoints (CONFIDENT_PEAK_NATS) whose NRE at the pose is at most CONFIDENT_FIT_NATS
+    peaked: int = 0  # keypoints whose map peaks at CONFIDENT_PEAK_NATS or lower
+    peaked_agreeing: int = 0  # of those, the ones whose NRE at the pose is at most SHARE_FIT_NATS
+
+    @property
+    def confident_share(self) -> float:
+        """The share of the peaked keypoints that agree with the pose (0 without peaked keypoints)."""
+        return self.peaked_agreeing / self.peaked if self.peaked else 0.0
 
 
 def project_cells(R: np.ndarray, t: np.ndarray, X: np.ndarray, Kp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -461,13 +475,15 @@ class NREEstimator:
         cells, z = project_cells(R, t, c.points3d, c.Kp)
         nre = truncated_nre(c.nll_at, np.arange(len(c.points3d)), cells, z, c.log_omega, c.plane_size)
         map_cost, support = self._map_weight(c) * float(nre.sum()), int((nre <= c.log_omega - SUPPORT_NATS).sum())
-        confident = int((c.peaked & (nre <= CONFIDENT_FIT_NATS)).sum())
+        peaked = c.peaked
+        confident = int((peaked & (nre <= CONFIDENT_FIT_NATS)).sum())
+        agreeing = int((peaked & (nre <= SHARE_FIT_NATS)).sum())
         match_cost, match_support = 0.0, 0
         if c.match_count:
             m_cells, m_z = project_cells(R, t, c.matches.points3d, c.matches.Kp)
             m_nre = match_nll(m_cells, m_z, c.matches, c.log_omega)
             match_cost, match_support = float(m_nre.sum()), int((m_nre <= c.log_omega - SUPPORT_NATS).sum())
-        return PoseScore(map_cost + match_cost, support, match_support, match_cost, confident)
+        return PoseScore(map_cost + match_cost, support, match_support, match_cost, confident, int(peaked.sum()), agreeing)
 
     def estimate(self, c: Correspondences, initial_pose: np.ndarray | None = None,
                  extra_starts: Sequence[np.ndarray] = ()) -> NREResult:
@@ -502,7 +518,8 @@ class NREEstimator:
         timings["total_s"] = time.perf_counter() - t0
         pose, score, start = best
         return NREResult(pose, score.cost, score.support, len(c.points3d), score.match_support, c.match_count, init_cost,
-                         timings, start=start, confident_support=score.confident_support)
+                         timings, start=start, confident_support=score.confident_support, peaked=score.peaked,
+                         peaked_agreeing=score.peaked_agreeing)
 
 
 class CellBoxes:
