@@ -47,6 +47,11 @@ SUPPORT_NATS = 3.0
 # beside 1,200 maps it took the fused estimator from 1.8x to 1.2x the time of the maps alone
 # (benchmarks/bench_fused.py).
 MAX_SCORED_MATCHES = 150
+# P3P-MSAC screens its hypotheses on the SCREEN_KEYPOINTS most peaked maps and scores the SCREEN_FINALISTS best of
+# them on all its top keypoints: at 640x480 the top fifth is 740 keypoints, and scoring 15,000 hypotheses on all
+# of them took 0.8 s of the initialisation's 1.1 s.
+SCREEN_KEYPOINTS = 150
+SCREEN_FINALISTS = 200
 # A confident keypoint of a pose: its map peaks at this NLL or lower (a peak of probability e^-1 = 0.37 or
 # more) and its NRE at the pose is at most CONFIDENT_FIT_NATS (the pose lands on that peak). Support as a
 # share of all keypoints fails low-overlap queries, whose few visible keypoints are all a right pose has;
@@ -348,9 +353,16 @@ class NREEstimator:
             keep = np.sort(rng.choice(c.match_count, MAX_SCORED_MATCHES, replace=False))
             m = c.matches
             scored = replace(c, matches=replace(m, points3d=m.points3d[keep], Kp=m.Kp[keep], xy=m.xy[keep]))
+        # Every hypothesis is scored on the most peaked of the top keypoints first, then the best of them on all:
+        # the winner of the full score is among a screen's best (model card, "Speed"), at a fraction of the reads.
+        few = min(len(top), SCREEN_KEYPOINTS)
         costs = np.empty(len(R))
-        for i in range(0, len(R), 2048):  # score in chunks: (C, n_top) reads
-            costs[i : i + 2048] = self._costs(scored, R[i : i + 2048], t[i : i + 2048], top, top_maps)
+        for i in range(0, len(R), 2048):  # score in chunks: (C, n) reads
+            costs[i : i + 2048] = self._costs(scored, R[i : i + 2048], t[i : i + 2048], top[:few], top_maps[:few])
+        if few < len(top):
+            finalists = np.argsort(costs, kind="stable")[:SCREEN_FINALISTS]
+            costs = np.full(len(R), np.inf)
+            costs[finalists] = self._costs(scored, R[finalists], t[finalists], top, top_maps)
         best = int(np.argmin(costs))
         return make_pose(R[best].astype(np.float64), t[best].astype(np.float64)), float(costs[best])
 
