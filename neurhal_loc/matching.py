@@ -327,8 +327,7 @@ class NeurHalPairWorker:
         points = grid_keypoints(depth, self.grid_cell, first=self.model.config.stride // 2)
         if len(points) == 0:
             raise DatasetError(ref.depth_path, "reference has no valid depth at any keypoint")
-        src = torch.from_numpy(ref.load_color(size)).permute(2, 0, 1)[None].float().div(255).to(self.device)
-        tgt = torch.from_numpy(query.load_color(size)).permute(2, 0, 1)[None].float().div(255).to(self.device)
+        src, tgt = image_tensor(ref, size, self.device), image_tensor(query, size, self.device)
         kps = torch.from_numpy(points.astype(np.float32))[None].to(self.device)
         with torch.no_grad(), autocast(resolve_precision(self.precision, self.device), self.device):
             turns, trunk = 0, None
@@ -348,23 +347,26 @@ class NeurHalPairWorker:
         K_C = plane.K_C @ pixel_to_network(query.image_size, size)
         return encode_top_cells(keypoints, d, K_C, index[0].cpu().numpy(), (-log_p[0]).cpu().numpy(), self.log_omega)
 
-
     def _upright_turns(self, ref: Frame, query: Frame, src, tgt, depth: np.ndarray) -> tuple[int, TurnFeatures | None]:
         """The quarter turns that bring the query upright against ``ref`` (model/rotation.py), searched at most
         SEARCH_HEIGHT high, and the trunk features of the search when it ran at the network size."""
-        import torch
-
         from .model.rotation import SEARCH_HEIGHT, quarter_turn_scores, turn_features, upright_quarter_turns
 
         size = self.size
         if size[1] > SEARCH_HEIGHT:
             size = default_network_size(ref.image_size, None, self.model.config.stride, SEARCH_HEIGHT)
-            src, tgt = (torch.from_numpy(frame.load_color(size)).permute(2, 0, 1)[None].float().div(255).to(self.device)
-                        for frame in (ref, query))
+            src, tgt = image_tensor(ref, size, self.device), image_tensor(query, size, self.device)
             depth = ref.load_depth(size)
         features = turn_features(self.model, src, tgt)
         scores = quarter_turn_scores(self.model, src, tgt, depth, ref.intrinsics(size), query.intrinsics(size), features)
         return upright_quarter_turns(scores), features if size == self.size else None
+
+
+def image_tensor(frame: Frame, size: Size, device: str):
+    """A frame's colour at ``size`` as the network takes it: (1, 3, H, W) float in [0, 1] on ``device``."""
+    import torch
+
+    return torch.from_numpy(frame.load_color(size)).permute(2, 0, 1)[None].float().div(255).to(device)
 
 
 def turned_back_cells(index, turned_plane_size: Size, turns: int):

@@ -19,8 +19,9 @@ import torch
 
 from neurhal_loc.data import load_dataset
 from neurhal_loc.matchers import MatcherSpec
-from neurhal_loc.model.rotation import quarter_turn_scores, upright_quarter_turns
-from neurhal_loc.model.weights import load_model, weights_network_size
+from neurhal_loc.geometry import default_network_size
+from neurhal_loc.model.rotation import SEARCH_HEIGHT, quarter_turn_scores, upright_quarter_turns
+from neurhal_loc.model.weights import load_model
 from neurhal_loc.naming import features_path_for
 from neurhal_loc.stores.matches import FeatureMatchWriter
 from neurhal_loc.stores.pairs import read_pairs
@@ -47,14 +48,14 @@ def main() -> None:
     pairs = read_pairs(args.pairs)
     if len({q for q, _ in pairs}) != len(pairs):
         raise SystemExit(f"{args.pairs}: a query appears in more than one pair")
-    model, meta = load_model(None, "cpu")
+    model, _ = load_model(None, "cpu")
     matcher = MatcherSpec(args.method).build()
     writer = FeatureMatchWriter(features_path_for(args.output), args.output, settings={"resize": "native", "turned": True})
     turns_chosen = Counter()
     torch.set_grad_enabled(False)
     for q, r in pairs:
         query, ref = ds[q], ds[r]
-        size = weights_network_size(meta, ref.image_size)
+        size = default_network_size(ref.image_size, None, model.config.stride, SEARCH_HEIGHT)  # as match searches
         image = lambda frame: torch.from_numpy(frame.load_color(size)).permute(2, 0, 1)[None].float().div(255)
         scores = quarter_turn_scores(model, image(ref), image(query), ref.load_depth(size), ref.intrinsics(size),
                                      query.intrinsics(size))

@@ -392,11 +392,11 @@ class NeurHal(nn.Module):
         trunk_S, trunk_T = trunk if trunk is not None else self.pair_trunk_features(source, target)
         in_image, gate, _ = self.head(trunk_S, trunk_T, keypoints, source.shape[-2:], plane)
         log_uniform = self.mixture_log_uniform(plane, in_image.device)
-        k = min(count, in_image.shape[-1])
+        k, chunk = min(count, in_image.shape[-1]), keypoint_chunk or in_image.shape[1]
         indices, values = [], []
-        for i in range(0, in_image.shape[1], keypoint_chunk or in_image.shape[1]):
-            g = gate[:, i : i + (keypoint_chunk or in_image.shape[1])]
-            mixed = torch.logaddexp(F.logsigmoid(g) + in_image[:, i : i + g.shape[1]], F.logsigmoid(-g) + log_uniform)
+        for i in range(0, in_image.shape[1], chunk):
+            g = gate[:, i : i + chunk]
+            mixed = torch.logaddexp(F.logsigmoid(g) + in_image[:, i : i + chunk], F.logsigmoid(-g) + log_uniform)
             top = mixed.topk(k, dim=-1)
             indices.append(top.indices)
             values.append(top.values)

@@ -62,7 +62,7 @@ CONFIDENT_FIT_NATS = 2.0
 # The confident share of a pose: of the peaked keypoints (CONFIDENT_PEAK_NATS), the share whose NRE at the pose
 # is at most SHARE_FIT_NATS. A count of confident keypoints grows with the keypoints and the plane (at 640x480,
 # 0 for a fifth of the right TUM poses); a share does not. 3 nats, not 2: chosen on the HoloLens validation half
-# at 544x360, where the share at 3 kept 81 of 83 right poses and failed all 7 wrong ones (model card).
+# at 544x360, where the share at 3 kept 81 of 83 right poses and failed all 8 wrong ones (model card).
 SHARE_FIT_NATS = 3.0
 # The refinement reads the cells within WINDOW_SIGMAS sigmas (+ WINDOW_SLACK cells) of their keypoint's
 # projection (CellWindow): at 640x480, 3,800 keypoints keep 330,000-760,000 cells,
@@ -354,7 +354,8 @@ class NREEstimator:
             m = c.matches
             scored = replace(c, matches=replace(m, points3d=m.points3d[keep], Kp=m.Kp[keep], xy=m.xy[keep]))
         # Every hypothesis is scored on the most peaked of the top keypoints first, then the best of them on all:
-        # the winner of the full score is among a screen's best (model card, "Speed"), at a fraction of the reads.
+        # the full score's winner is nearly always among the screen's best (of 91 HoloLens and 156 TUM queries at
+        # their own size, one pose each moved, neither from right to wrong), at a fifth of the reads.
         few = min(len(top), SCREEN_KEYPOINTS)
         costs = np.empty(len(R))
         for i in range(0, len(R), 2048):  # score in chunks: (C, n) reads

@@ -17,8 +17,8 @@ after a kill at any moment:
 
 Each keypoint keeps only the cells whose NLL is below the truncation ln|Omega| by at least half a
 quantisation step (those are all the NRE estimator reads: truncated cells cost ln|Omega| anyway), at
-most ``max_cells`` of them, the most likely first. A pair is committed when its /pairs row is written, after its data: rows past
-the last committed pair are a half-written pair and are overwritten on resume.
+most ``max_cells`` of them, the most likely first. A pair is committed when its /pairs row is written,
+after its data: rows past the last committed pair are a half-written pair and are overwritten on resume.
 """
 
 from __future__ import annotations
