@@ -17,7 +17,7 @@ from .data.dataset import Dataset
 from .errors import DatasetError
 from .geometry import pose_errors
 from .stores.pairs import group_by_query
-from .naming import overlap_path, records_path
+from .naming import overlap_path, records_path, settings_path
 from .covisibility import DEFAULT_BINS, frame_overlaps
 from .stores.pairs import read_overlaps
 from .stores.atomic import write_text_atomic
@@ -30,6 +30,13 @@ THRESHOLDS = ((1.5, 20.0), (1.0, 15.0), (0.5, 10.0), (0.25, 5.0), (0.10, 2.0))
 MIN_OVERLAP = 0.02
 CURVE_X = tuple(np.round(np.arange(0.05, 0.801, 0.05), 2))
 WORST_RANGE = (0.02, 0.05)
+# The worst-quarter table needs this many pairs in a quarter: on 2-4 pairs it says nothing (every recall 0 or 100%).
+MIN_WORST_PAIRS = 5
+# A results file's settings that the report's header names, by estimator (the thresholds that decide its poses).
+_NRE_SETTINGS = ("min_support", "min_support_fraction", "min_confident_support", "min_confident_share")
+_RANSAC_SETTINGS = ("ransac_min_inliers", "ransac_min_inlier_ratio")
+REPORTED_SETTINGS = {"nre": _NRE_SETTINGS + ("map_weight",), "lo-ransac": _RANSAC_SETTINGS,
+                     "auto": _NRE_SETTINGS + ("map_weight", "auto_min_inliers", "auto_min_inlier_ratio"), "identity": ()}
 
 
 def threshold_name(t: tuple[float, float]) -> str:
@@ -136,11 +143,35 @@ def compute_metrics(rows: list[QueryRow], bins=DEFAULT_BINS) -> dict:
             entry[name] = {"recall_all": float(100 * ok.mean()) if len(ok) else None, "curve": curve, "bins": per_bin}
         rot = np.array([r.rot_err_deg for r in mrows])
         trans = np.array([r.trans_err_m for r in mrows])
-        entry["median_rot_err_deg"] = float(np.median(rot)) if len(rot) else None  # failures count as infinite
-        entry["median_trans_err_m"] = float(np.median(trans)) if len(trans) else None
+        # failures count as infinite; a median that lands on one is None (more than half the queries failed)
+        entry["median_rot_err_deg"] = _finite_or_none(np.median(rot)) if len(rot) else None
+        entry["median_trans_err_m"] = _finite_or_none(np.median(trans)) if len(trans) else None
         out["methods"][m] = entry
     out["worst_25"] = worst_quarter(rows, methods)
     return out
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
+
+
+def results_sources(dataset: Dataset, pairs_path: Path, results: dict[str, Path], maps: Path | None) -> dict:
+    """What made the report: the dataset, the pairs, and per method its results file and, from the file's settings
+    (written by localize beside it), the estimator, the weights of its maps and the thresholds it ran with."""
+    methods = {}
+    for name, path in results.items():
+        entry: dict = {"results": str(path)}
+        settings = settings_path(path)
+        if settings.is_file():
+            try:
+                recorded = json.loads(settings.read_text())
+            except (OSError, ValueError):
+                recorded = {}
+            told = ("estimator", "maps_weights_id") + REPORTED_SETTINGS.get(recorded.get("estimator"), ())
+            entry.update({k: recorded[k] for k in told if recorded.get(k) is not None})
+        methods[name] = entry
+    return {"dataset": str(dataset.root), "pairs": str(pairs_path), "maps": None if maps is None else str(maps),
+            "methods": methods}
 
 
 def worst_quarter(rows: list[QueryRow], methods: list[str], overlap_range=WORST_RANGE, t=THRESHOLDS[0]) -> dict:
@@ -196,15 +227,30 @@ def plot_curves(metrics: dict, out_dir: Path) -> list[Path]:
     return paths
 
 
+def _report_header(source: dict | None) -> list[str]:
+    if not source:
+        return []
+    lines = [f"Dataset `{source['dataset']}`, pairs `{source['pairs']}`"
+             + (f", maps `{source['maps']}`." if source.get("maps") else "."), ""]
+    for name, entry in source["methods"].items():
+        told = ", ".join(f"{k} {v}" for k, v in entry.items() if k != "results")
+        lines.append(f"- {name}: `{entry['results']}`" + (f" ({told})" if told else ""))
+    return lines + [""]
+
+
+def _number(value: float | None, digits: int) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
 def write_report(metrics: dict, plots: list[Path], out_dir: Path) -> Path:
-    lines = ["# Localization report", ""]
+    lines = ["# Localization report", ""] + _report_header(metrics.get("source"))
     lines += ["| method | queries | localized | " + " | ".join(f"{t[0]:g} m, {t[1]:g} deg" for t in THRESHOLDS)
               + " | median R (deg) | median t (m) |",
               "|---|---|---|" + "---|" * len(THRESHOLDS) + "---|---|"]
     for m, e in metrics["methods"].items():
         recalls = " | ".join(f"{e[threshold_name(t)]['recall_all']:.1f}%" for t in THRESHOLDS)
-        lines.append(f"| {m} | {e['queries']} | {e['localized']} | {recalls} | {e['median_rot_err_deg']:.2f} | "
-                     f"{e['median_trans_err_m']:.3f} |")
+        lines.append(f"| {m} | {e['queries']} | {e['localized']} | {recalls} | {_number(e['median_rot_err_deg'], 2)} | "
+                     f"{_number(e['median_trans_err_m'], 3)} |")
     name = threshold_name(THRESHOLDS[0])
     lines += ["", f"Recall at {THRESHOLDS[0][0]:g} m, {THRESHOLDS[0][1]:g} deg by overlap bin:", ""]
     bins = metrics["bins"]
@@ -214,7 +260,10 @@ def write_report(metrics: dict, plots: list[Path], out_dir: Path) -> Path:
         cells = [("-" if b["recall"] is None else f"{b['recall']:.0f}% ({b['pairs']})") for b in e[name]["bins"]]
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     wq = metrics["worst_25"]
-    if wq["subsets"]:
+    if wq["subsets"] and wq["pairs"] // 4 < MIN_WORST_PAIRS:
+        lines += ["", f"Worst 25% of each method's pairs with overlap {wq['overlap_range'][0]:.2f}-"
+                  f"{wq['overlap_range'][1]:.2f}: not shown, {wq['pairs']} pairs there (a quarter needs {MIN_WORST_PAIRS})."]
+    elif wq["subsets"]:
         methods = list(wq["subsets"])
         lines += ["", f"Worst 25% of each method's pairs with overlap {wq['overlap_range'][0]:.2f}-{wq['overlap_range'][1]:.2f} "
                   f"({wq['pairs']} pairs): recall of every method on that subset", "",
@@ -225,7 +274,7 @@ def write_report(metrics: dict, plots: list[Path], out_dir: Path) -> Path:
     if hal and hal["tasks"]:
         lines += ["", f"Correspondence maps on {hal['pairs']} pairs (the paper's Fig. 3): NRE at the true correspondent "
                   "and argmax error, per task", "",
-                  "| task | keypoints | NRE mean | NRE median | uniform ln|Omega| | argmax error mean / median (px) | random (px) |",
+                  "| task | keypoints | NRE mean | NRE median | uniform ln\\|Omega\\| | argmax error mean / median (px) | random (px) |",
                   "|---|---|---|---|---|---|---|"]
         outpainted = hal.get("outpainted_maps", {})
         for tasks, suffix in ((hal["tasks"], ""), (outpainted.get("tasks", {}), ", outpainted maps")):
@@ -406,6 +455,7 @@ def run_evaluation(dataset: Dataset, pairs: list[tuple[str, str]], pairs_path: P
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = evaluate_methods(dataset, pairs, Path(pairs_path), results)
     metrics = compute_metrics(rows)
+    metrics["source"] = results_sources(dataset, Path(pairs_path), results, maps)
     if maps is not None:
         metrics["hallucination"] = hallucination_metrics(dataset, pairs, Path(maps))
     if matches:

@@ -52,7 +52,7 @@ def test_recalls_and_errors_are_exact(small_scene_dir, tmp_path):
     assert curve[0.05] == pytest.approx(100.0) and curve[0.2] == pytest.approx(100.0)
     assert curve[0.4] == pytest.approx(200 / 3) and curve[0.8] == pytest.approx(50.0)
     assert a["median_rot_err_deg"] == pytest.approx(19.0)  # median of 1, 8, 30, inf
-    assert np.isinf(b["median_rot_err_deg"])
+    assert b["median_rot_err_deg"] is None  # 3 of its 4 queries failed: no finite median
     rows = (out / "per_query.csv").read_text().splitlines()
     assert len(rows) == 1 + 8
     assert rows[1].split(",")[3] == "1.0000" and rows[1].split(",")[4] == "0.0500"
@@ -61,8 +61,38 @@ def test_recalls_and_errors_are_exact(small_scene_dir, tmp_path):
     assert len(list(out.glob("recall_*.png"))) == 5
     report = (out / "report.md").read_text()
     assert "| A | 4 | 3 |" in report and "| B | 4 | 1 |" in report
+    assert "| 19.00 |" in report and "| - | - |" in report and "inf" not in report  # B's medians: none
+    # the header says what made the report: the dataset, the pairs, each method's results file
+    assert str(small_scene_dir) in report and str(pairs_file) in report and f"- A: `{tmp_path / 'a.txt'}`" in report
     wq = metrics["worst_25"]
     assert wq["pairs"] == 1 and wq["subsets"]["B"]["A"] == pytest.approx(100.0)
+    assert "not shown, 1 pairs there" in report  # a quarter of 1 pair says nothing
+
+
+def test_the_report_names_each_methods_estimator_weights_and_thresholds(small_scene_dir, tiny_weights, tmp_path):
+    """localize's settings file beside each results file: the report's header names the estimator, the weights id
+    of the maps and the thresholds that decided the poses; the maps table's ln|Omega| does not break its row."""
+    from neurhal_loc.localization import LocalizeOptions, localize
+    from neurhal_loc.matching import match_pairs
+    from neurhal_loc.pairs import overlap_bin_pairs
+
+    ds = load_dataset(small_scene_dir)
+    pairs, overlaps = overlap_bin_pairs(ds.frames, ds.frames, 3, (0.2, 0.5, 0.8), seed=0)
+    pairs_file = write_pairs(tmp_path / "pairs.txt", pairs, overlaps)
+    maps = tmp_path / "maps.h5"
+    match_pairs(ds, ds, pairs, maps, tiny_weights, rotation_search=False)
+    localize(ds, ds, pairs, tmp_path / "nre.txt", LocalizeOptions("nre", p3p_iterations=200, maps=maps,
+                                                                   min_confident_share=0.25))
+    res = CliRunner().invoke(main, ["evaluate", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file),
+                                    "--results", f"NRE={tmp_path / 'nre.txt'}", "--maps", str(maps),
+                                    "--output-dir", str(tmp_path / "report")])
+    assert res.exit_code == 0, res.output
+    report = (tmp_path / "report" / "report.md").read_text()
+    header = next(line for line in report.splitlines() if line.startswith("- NRE:"))
+    assert "estimator nre" in header and "min_confident_share 0.25" in header and "maps_weights_id " in header
+    assert "ransac_min_inlier_ratio" not in header  # LO-RANSAC's thresholds do not decide NRE's poses
+    maps_header = next(line for line in report.splitlines() if line.startswith("| task |"))
+    assert maps_header.count("|") - maps_header.count("\\|") == 8  # 7 columns: the escaped pipes are text
 
 
 def test_malformed_results_line_is_named(tmp_path):
