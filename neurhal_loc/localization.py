@@ -153,13 +153,27 @@ class LocalizeSummary:
     priors: int = 0  # failed queries given their reference's pose (fallback), also counted in failed
     skipped: int = 0
     seconds: float = 0.0
+    paths: Counter = field(default_factory=Counter)  # auto: queries per path ("matches", "nre")
 
     def lines(self, output: Path) -> list[str]:
-        """The run in a few lines: counts and the five commonest failure reasons."""
+        """The run in a few lines: counts, auto's paths and the five commonest kinds of failure, each with one
+        example (reasons that differ only in their numbers are one kind)."""
         priors = f" ({self.priors} given their reference's pose)" if self.priors else ""
         out = [f"{self.localized} queries localized, {len(self.failed)} failed{priors}, {self.skipped} already in {output} "
                f"({self.seconds:.1f} s)"]
-        return out + [f"  failed {n}x: {reason}" for reason, n in Counter(self.failed.values()).most_common(5)]
+        if self.paths:
+            out.append(f"  auto: {self.paths['matches']} took the matches' LO-RANSAC pose, {self.paths['nre']} NRE over "
+                       "the maps and the matches")
+        kinds = Counter(failure_kind(reason) for reason in self.failed.values())
+        example = {failure_kind(reason): reason for reason in reversed(list(self.failed.values()))}
+        return out + [f"  failed {n}x: {kind}" + (f" (e.g. {example[kind]})" if example[kind] != kind else "")
+                      for kind, n in kinds.most_common(5)]
+
+
+def failure_kind(reason: str) -> str:
+    """A failure reason without its numbers: the text before its first parenthesis ("low support (9 < 12
+    keypoints)" -> "low support")."""
+    return reason.split(" (", 1)[0]
 
 
 def localize(
@@ -253,6 +267,8 @@ def _localize_all(references, queries, groups, writer: ResultsWriter, maps, opti
             summary.failed[q] = record.get("reason", "failed")
         else:
             summary.localized += 1
+        if record.get("path"):
+            summary.paths[record["path"]] += 1
         finished += 1
         if progress:
             progress(finished, len(groups))
@@ -421,10 +437,12 @@ def _localize_nre(query, pair_maps: list[PairMaps], frames: list, matched: Match
     evidence = maps_share + result.match_support / options.min_match_support
     if evidence >= 1.0:
         return result.cam_from_world, {**details, "status": "ok"}
-    confident_part = f", {result.confident_support} of {confident} confident keypoints" if confident else ""
-    confident_part += f", a peaked share of {result.confident_share:.2f} of {share:g}" if share else ""
-    reason = (f"low support ({result.support} of {needed} keypoints{confident_part} and {result.match_support} of "
-              f"{options.min_match_support} matches add up to {evidence:.2f} < 1)")
+    tests = [f"{result.support} supporting keypoints of {needed} needed"]
+    tests += [f"{result.confident_support} confident of {confident}"] if confident else []
+    tests += [f"a peaked share of {result.confident_share:.2f} of {share:g}"] if share else []
+    reason = (f"low support (maps {maps_share:.2f} of their threshold: {', '.join(tests)}; matches "
+              f"{result.match_support / options.min_match_support:.2f}: {result.match_support} supporting of "
+              f"{options.min_match_support}; {evidence:.2f} in all, 1 needed)")
     if options.estimator == "auto" and ransac is not None and ransac.cam_from_world is not None:
         # the matches' pose passed LO-RANSAC's own test (its minimum inliers): auto never gives less than the matcher
         details.update(path="matches", path_reason=f"{details['path_reason']}; NRE over both: {reason}; LO-RANSAC's "

@@ -153,7 +153,23 @@ def test_fused_support_counts_the_maps_confident_keypoints_when_asked(scene, pai
     assert right(kept.get(q), scene[q].cam_from_world), kept_records[q]
     strict, records = localize_one_scene(scene, [pair], tmp_path / "confident.txt", maps, replace(base, min_confident_support=5))
     assert q not in strict and records[q]["confident_support"] == 0
-    assert "0 of 5 confident keypoints" in records[q]["reason"] and len(records[q]["rejected_pose"]) == 7
+    assert "0 confident of 5" in records[q]["reason"] and len(records[q]["rejected_pose"]) == 7
+    assert records[q]["reason"].startswith("low support (maps 0.00 of their threshold")
+
+
+def test_the_summary_groups_failures_that_differ_in_numbers_and_counts_autos_paths(tmp_path):
+    """One line per kind of failure with an example, not one per number; auto's two paths counted."""
+    from collections import Counter
+
+    from neurhal_loc.localization import LocalizeSummary
+
+    summary = LocalizeSummary(localized=5, failed={"a": "low support (9 < 12 keypoints)", "b": "low support (3 < 12 keypoints)",
+                                                   "c": "no maps for the pair", "d": "low support (0 < 12 keypoints)"},
+                              paths=Counter(matches=4, nre=1))
+    lines = summary.lines(tmp_path / "r.txt")
+    assert lines[1] == "  auto: 4 took the matches' LO-RANSAC pose, 1 NRE over the maps and the matches"
+    assert lines[2].startswith("  failed 3x: low support (e.g. low support (") and lines[3] == "  failed 1x: no maps for the pair"
+    assert len(lines) == 4
 
 
 def test_matches_without_reference_depth(scene, pair, tmp_path, small_scene_dir):
