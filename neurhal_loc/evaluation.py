@@ -123,7 +123,8 @@ def _correct(rows: list[QueryRow], t) -> np.ndarray:
 
 def compute_metrics(rows: list[QueryRow], bins=DEFAULT_BINS) -> dict:
     methods = list(dict.fromkeys(r.method for r in rows))
-    out: dict = {"thresholds": [list(t) for t in THRESHOLDS], "curve_x": list(CURVE_X), "bins": list(bins), "methods": {}}
+    out: dict = {"thresholds": [list(t) for t in THRESHOLDS], "curve_x": list(CURVE_X), "bins": list(bins), "methods": {},
+                 "max_overlap": max((r.overlap for r in rows), default=None)}
     for m in methods:
         mrows = [r for r in rows if r.method == m]
         ov = np.array([r.overlap for r in mrows])
@@ -206,19 +207,25 @@ def plot_curves(metrics: dict, out_dir: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     paths = []
-    x = metrics["curve_x"]
+    x = np.array(metrics["curve_x"])
+    # the curve stops where the pairs stop: past the largest overlap it is flat and says nothing
+    top = metrics.get("max_overlap")
+    shown = x <= (x[x >= top].min() if top is not None and (x >= top).any() else x.max())
+    styles = list(zip(("o", "s", "^", "D", "v", "P", "X", "*"), ("-", "--", "-.", ":") * 2))
     for t in THRESHOLDS:
         name = threshold_name(t)
-        fig, ax = plt.subplots(figsize=(5, 3.6))
-        for m, entry in metrics["methods"].items():
-            y = [np.nan if v is None else v for v in entry[name]["curve"]]
-            ax.plot(x, y, marker="o", ms=3, label=m)
+        fig, ax = plt.subplots(figsize=(5.5, 4.2))
+        for i, (m, entry) in enumerate(metrics["methods"].items()):
+            y = np.array([np.nan if v is None else v for v in entry[name]["curve"]])
+            marker, line = styles[i % len(styles)]
+            # methods whose curves coincide stay visible: each its own marker and line style, hollow markers
+            ax.plot(x[shown], y[shown], marker=marker, linestyle=line, ms=5, mfc="none", label=m)
         ax.set_xlabel("maximum visual overlap x (pairs with overlap 2%..x)")
         ax.set_ylabel("correct poses (%)")
         ax.set_title(f"t < {t[0]:g} m, R < {t[1]:g} deg")
-        ax.set_ylim(0, 100)
+        ax.set_ylim(0, 102)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.18), ncol=3, frameon=False)  # below the axes
         fig.tight_layout()
         path = out_dir / f"recall_{name}.png"
         fig.savefig(path, dpi=110)

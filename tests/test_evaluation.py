@@ -56,6 +56,7 @@ def test_recalls_and_errors_are_exact(small_scene_dir, tmp_path):
     rows = (out / "per_query.csv").read_text().splitlines()
     assert len(rows) == 1 + 8
     assert rows[1].split(",")[3] == "1.0000" and rows[1].split(",")[4] == "0.0500"
+    assert metrics["max_overlap"] == pytest.approx(0.65)  # the plots' curves stop at the first x past it, 0.65
     for png in out.glob("recall_*.png"):
         assert png.stat().st_size > 5000
     assert len(list(out.glob("recall_*.png"))) == 5
