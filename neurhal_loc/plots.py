@@ -1,6 +1,6 @@
-"""The paper's qualitative figure for a pair: source image with keypoints; target image inside its
-padded correspondence plane (dashed border) with a keypoint's negative-log map overlaid, and the
-ground-truth correspondent when the query has a pose."""
+"""The paper's qualitative figure for a pair: the reference image with keypoints; the query image (dashed border)
+with a keypoint's correspondence map overlaid as probability, over as much of the padded plane as its argmax and
+its ground-truth correspondent (when the query has a pose) need, with a colour bar."""
 
 from __future__ import annotations
 
@@ -16,10 +16,18 @@ COLORS = ("#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4")
 
 
 def default_keypoints(pm: PairMaps, count: int = 3) -> list[int]:
-    """The most peaked keypoints (lowest best NLL), spread over the list."""
+    """Peaked keypoints spread over the reference image: among the quarter most peaked (lowest best NLL), the most
+    peaked first, then each time the one farthest from those already chosen."""
     best = np.array([nll.min() if len(nll) else np.inf for nll in pm.cells_nll])
-    order = np.argsort(best)
-    return [int(i) for i in order[: max(count * 8, count)][:: 8][:count]] or [0]
+    candidates = np.argsort(best, kind="stable")[: max(count, int(np.isfinite(best).sum()) // 4)]
+    if not len(candidates):
+        return [0]
+    chosen = [int(candidates[0])]
+    xy = pm.keypoints[candidates].astype(np.float64)
+    while len(chosen) < min(count, len(candidates)):
+        gap = np.min(np.linalg.norm(xy[:, None] - pm.keypoints[chosen][None].astype(np.float64), axis=2), axis=1)
+        chosen.append(int(candidates[int(np.argmax(gap))]))
+    return chosen
 
 
 def pair_figure(pm: PairMaps, reference, query, path: str | Path, keypoints: Sequence[int] | None = None) -> Path:
@@ -27,6 +35,7 @@ def pair_figure(pm: PairMaps, reference, query, path: str | Path, keypoints: Seq
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.colors import PowerNorm
     from matplotlib.patches import Rectangle
 
     keypoints = list(keypoints) if keypoints else default_keypoints(pm)
@@ -43,26 +52,38 @@ def pair_figure(pm: PairMaps, reference, query, path: str | Path, keypoints: Seq
                      query.K, relative_pose(query.cam_from_world, reference.cam_from_world))
         truth = np.where((z > 0)[:, None], uv, np.nan)
 
-    fig, axes = plt.subplots(1, 1 + len(keypoints), figsize=(4 * (1 + len(keypoints)), 3.4))
+    fig, axes = plt.subplots(1, 1 + len(keypoints), figsize=(4.4 * (1 + len(keypoints)), 3.8))
     axes[0].imshow(src)
-    axes[0].set_title(f"source {reference.name}", fontsize=8)
+    axes[0].set_title(f"reference {reference.name}", fontsize=8)
     for k, color in zip(keypoints, COLORS):
         axes[0].plot(*pm.keypoints[k], "o", color=color, ms=7, mec="white")
+    h, w = tgt.shape[:2]
     for ax, k, color in zip(axes[1:], keypoints, COLORS):
-        ax.set_facecolor("#202020")
-        ax.imshow(tgt, extent=(-0.5, tgt.shape[1] - 0.5, tgt.shape[0] - 0.5, -0.5))
-        ax.imshow(dense[k], extent=(x0, x1, y1, y0), cmap="magma_r", alpha=0.6, vmin=0, vmax=pm.log_omega)
-        ax.add_patch(Rectangle((-0.5, -0.5), tgt.shape[1], tgt.shape[0], fill=False, ls="--", ec="white", lw=1.2))
-        ax.set_xlim(x0, x1)
-        ax.set_ylim(y1, y0)
+        probability = np.exp(-dense[k].astype(np.float64))
+        probability[dense[k] >= pm.log_omega] = 0.0  # cells not stored: below the truncation
         best = pm.cells_index[k][0] if len(pm.cells_index[k]) else None
+        marks = [K_C_inv @ [best % W, best // W, 1]] if best is not None else []
+        if truth is not None and np.isfinite(truth[keypoints.index(k)]).all():
+            marks.append(np.r_[truth[keypoints.index(k)], 1.0])
+        # the image and a margin, widened to the marks off it, within the plane
+        left, top = min([-0.15 * w] + [m[0] - 0.05 * w for m in marks]), min([-0.15 * h] + [m[1] - 0.05 * h for m in marks])
+        right, bottom = max([1.15 * w] + [m[0] + 0.05 * w for m in marks]), max([1.15 * h] + [m[1] + 0.05 * h for m in marks])
+        ax.set_facecolor("#303030")
+        ax.imshow(tgt, extent=(-0.5, w - 0.5, h - 0.5, -0.5))
+        # a power scale: a sharp map is one bright cell among faint ones that a linear scale hides
+        shown = ax.imshow(np.ma.masked_equal(probability, 0.0), extent=(x0, x1, y1, y0), cmap="inferno", alpha=0.8,
+                          norm=PowerNorm(0.4, vmin=0.0, vmax=max(probability.max(), 1e-12)))
+        ax.add_patch(Rectangle((-0.5, -0.5), w, h, fill=False, ls="--", ec="white", lw=1.2))
+        ax.set_xlim(max(x0, left), min(x1, right))
+        ax.set_ylim(min(y1, bottom), max(y0, top))
         if best is not None:
-            px = K_C_inv @ [best % W, best // W, 1]
-            ax.plot(px[0], px[1], "x", color=color, ms=9, mew=2, label="argmax")
+            ax.plot(marks[0][0], marks[0][1], "x", color=color, ms=9, mew=2, label="argmax")
         if truth is not None and np.isfinite(truth[keypoints.index(k)]).all():
             ax.plot(*truth[keypoints.index(k)], "o", mfc="none", mec="cyan", ms=10, mew=2, label="ground truth")
-        ax.set_title(f"target {query.name}: -log map of keypoint {k}", fontsize=8)
-        ax.legend(fontsize=6, loc="lower right")
+        ax.set_title(f"query {query.name}: map of keypoint {k}", fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6, loc="lower right")
+        fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02).set_label("probability of a cell", fontsize=7)
     for ax in axes:
         ax.set_xticks([])
         ax.set_yticks([])

@@ -165,3 +165,19 @@ def test_local_matcher_correspondences_per_task_are_exact(small_scene_dir, tmp_p
     assert identified["error_px_median"] == pytest.approx(5.0, abs=1e-4)
     assert identified["right_share"] == pytest.approx(2 / 3)  # within 8 px: 0 and 5 px, not 20
     assert m["tasks"]["outpainted"]["keypoints"] == 0 and m["tasks"]["outpainted"]["matched_share"] is None
+
+
+def test_the_figures_default_keypoints_are_peaked_and_spread_over_the_reference():
+    """Three of the most peaked keypoints, not three neighbours: the farthest from each other among the quarter
+    most peaked."""
+    from neurhal_loc.plots import default_keypoints
+    from neurhal_loc.stores.maps import PairMaps
+
+    keypoints = np.array([[x, y] for y in range(0, 100, 10) for x in range(0, 100, 10)], np.float32)  # 100 on a grid
+    best = np.linspace(0.1, 5.0, 100)  # keypoint i's best NLL: the first ones most peaked
+    pm = PairMaps("k", "q", "r", keypoints, np.ones(100, np.float32), np.eye(3), (16, 12), 5.3,
+                  [np.array([0], np.uint32)] * 100, [np.array([b], np.float32) for b in best])
+    chosen = default_keypoints(pm)
+    assert chosen[0] == 0 and len(set(chosen)) == 3 and all(i < 25 for i in chosen)  # among the quarter most peaked
+    spread = min(np.linalg.norm(keypoints[a] - keypoints[b]) for a in chosen for b in chosen if a != b)
+    assert spread >= 20  # rows 0-2 of the grid hold the 25 most peaked: the picks sit at their ends, not side by side
