@@ -12,6 +12,7 @@ from .data import load_dataset
 from .data.synthetic import SceneConfig, render_scene
 from .localization import LocalizeOptions, localize
 from .matching import match_pairs, match_pairs_local
+from .model.precision import resolve_precision
 from .naming import features_path_for
 from .matchers import MatcherSpec
 from .pairs import overlap_bin_pairs, overlap_frame_step
@@ -64,16 +65,19 @@ def compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None = None
 
     out = Path(out)
     pairs = read_pairs(pairs_path)
-    say(f"match: NeurHal maps for {len(pairs)} pairs")
     maps = out / "maps.h5"
-    match_pairs(ds, ds, pairs, maps, weights)
+    precision = resolve_precision("auto", "cpu")
+    note = " (native on this CPU: the figures may differ from the README's float32 ones by a query or two)" \
+        if precision == "bf16" else ""
+    say(f"match: NeurHal maps for {len(pairs)} pairs, on cpu in {precision}{note}")
+    say(_done(match_pairs(ds, ds, pairs, maps, weights), "pairs"))
     runs = [("NeurHal+NRE", LocalizeOptions("nre", p3p_iterations, maps=maps)),
             ("NeurHal+LO-RANSAC", LocalizeOptions("lo-ransac", maps=maps))]
     matcher_files = {}
     for name in matchers:
-        say(f"match: {name}")
+        say(f"match: {MATCHER_NAMES[name]} for {len(pairs)} pairs")
         matches = out / f"matches-{name}.h5"
-        match_pairs_local(ds, ds, pairs, matches, _local_matcher(name))
+        say(_done(match_pairs_local(ds, ds, pairs, matches, _local_matcher(name)), "pairs"))
         runs.append((f"{MATCHER_NAMES[name]}+LO-RANSAC", LocalizeOptions("lo-ransac", matches=matches)))
         matcher_files[MATCHER_NAMES[name]] = (matches, features_path_for(matches))
     if matchers:  # the fused estimators beside their parts, on XFeat (whose noise the match maps use) if given
@@ -86,7 +90,8 @@ def compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None = None
     for name, options in runs:
         say(f"localize: {name}")
         path = out / f"results-{name.lower().replace('+', '-').replace(' ', '-')}.txt"
-        localize(ds, ds, pairs, path, options)
+        summary = localize(ds, ds, pairs, path, options)
+        say(_done(summary, "queries") + (f", {summary.localized} posed" if summary.localized + len(summary.failed) else ""))
         results[name] = path
     say("evaluate")
     metrics = run_evaluation(ds, pairs, pairs_path, results, out / "report", maps=maps, matches=matcher_files)
@@ -94,6 +99,17 @@ def compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None = None
         q, r = reader.pairs[0]
         figure = pair_figure(reader.read(q, r), ds[r], ds[q], out / "report" / "qualitative.png")
     return {"metrics": metrics, "report": out / "report" / "report.md", "figure": figure, "results": results}
+
+
+def _done(summary, unit: str) -> str:
+    """A stage's progress line: how many it did, in how long, at what rate, and how many were done before."""
+    done = getattr(summary, "done", None)
+    if done is None:  # localize counts what it posed and what failed
+        done = summary.localized + len(summary.failed)
+    before = f"; {summary.skipped} done before" if summary.skipped else ""
+    if not done:
+        return f"  nothing to do{before}"
+    return f"  {done} {unit} in {summary.seconds:.1f} s ({done / max(summary.seconds, 1e-9):.2f} a second){before}"
 
 
 def _local_matcher(name: str):

@@ -19,6 +19,9 @@ def test_demo_small(tmp_path, tiny_weights):
     report = (out / "report" / "report.md").read_text()
     assert all(name in report for name in metrics["methods"])
     assert (out / "report" / "qualitative.png").stat().st_size > 10_000
+    # every stage says what it did and at what rate, the NeurHal one on which device and precision
+    assert "> match: NeurHal maps for 5 pairs, on cpu in " in result.output
+    assert result.output.count("5 pairs in ") == 2 and result.output.count("5 queries in ") == 6
     assert metrics["hallucination"]["pairs"] == 5 and "identified" in metrics["hallucination"]["tasks"]
     sift = metrics["matcher_correspondences"]["SIFT"]["tasks"]  # the local matcher on the same pairs
     assert sift["identified"]["matched"] > 0 and sift["identified"]["right_share"] > 0.5, sift
@@ -31,3 +34,4 @@ def test_demo_small(tmp_path, tiny_weights):
                                       "--size", "160x120", "--pair-count", "5"])
     assert again.exit_code == 0, again.output
     assert json.loads((out / "report" / "metrics.json").read_text()) == metrics
+    assert again.output.count("nothing to do; 5 done before") == 8  # 2 match stages, 6 localize runs
