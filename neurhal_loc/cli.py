@@ -299,9 +299,10 @@ for _name, _sources, _doc in (
 @stage_options(LocalizeOptions, ExecutorOptions)
 def localize_command(output, **params) -> None:
     """Estimate each query's pose; resumes an interrupted run."""
-    from .localization import localize
+    from .localization import check_options, localize
 
     options, executor = build(LocalizeOptions, params), build(ExecutorOptions, params)  # usage errors before any data is read
+    check_options(options)  # and before the progress bar
     pairs_path = params["pairs_path"]
     references, queries, pair_list = inputs = _load_inputs(params)
     bar, update = progress_bar(console, f"localize ({options.estimator})", None)

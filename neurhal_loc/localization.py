@@ -176,6 +176,22 @@ def failure_kind(reason: str) -> str:
     return reason.split(" (", 1)[0]
 
 
+def check_options(options: LocalizeOptions) -> None:
+    """Options that do not go together are a UsageError, before any data is read."""
+    if options.estimator not in ESTIMATORS:
+        raise UsageError(f"unknown estimator {options.estimator!r}; known: {', '.join(ESTIMATORS)}")
+    if options.fallback not in FALLBACKS:
+        raise UsageError(f"unknown fallback {options.fallback!r}; known: {', '.join(FALLBACKS)}")
+    if options.matches is not None and options.estimator == "identity":
+        raise UsageError("the identity estimator uses no matches (--matches)")
+    if options.matches is not None and options.maps is not None and options.estimator == "lo-ransac":
+        raise UsageError("lo-ransac takes --maps or --matches, not both: NRE and auto use both")
+    if options.estimator != "identity" and options.maps is None and options.matches is None:
+        raise UsageError(f"estimator {options.estimator} needs --maps or --matches (or both)")
+    if options.estimator == "auto" and options.matches is None:
+        raise UsageError("estimator auto needs --matches (with --maps, or alone)")
+
+
 def localize(
     references: Dataset,
     queries: Dataset,
@@ -188,18 +204,7 @@ def localize(
     """The localize stage: a pose per query of ``pairs`` from ``options.maps`` and/or ``options.matches``
     into the results file ``output`` (+ one JSON record per query); resumable, one writer."""
     maps = options.maps
-    if options.estimator not in ESTIMATORS:
-        raise UsageError(f"unknown estimator {options.estimator!r}; known: {', '.join(ESTIMATORS)}")
-    if options.fallback not in FALLBACKS:
-        raise UsageError(f"unknown fallback {options.fallback!r}; known: {', '.join(FALLBACKS)}")
-    if options.matches is not None and options.estimator == "identity":
-        raise UsageError("the identity estimator uses no matches (--matches)")
-    if options.matches is not None and maps is not None and options.estimator == "lo-ransac":
-        raise UsageError("lo-ransac takes --maps or --matches, not both: NRE and auto use both")
-    if options.estimator != "identity" and maps is None and options.matches is None:
-        raise UsageError(f"estimator {options.estimator} needs --maps or --matches (or both)")
-    if options.estimator == "auto" and options.matches is None:
-        raise UsageError("estimator auto needs --matches (with --maps, or alone)")
+    check_options(options)
     if options.matches is not None:
         from .naming import features_path_for
         from .stores.matches import check_match_store

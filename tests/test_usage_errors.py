@@ -71,6 +71,7 @@ def test_options_that_do_not_go_together_are_usage_errors(small_scene_dir, tmp_p
                                        "--estimator", "identity", "--matches", str(tmp_path / "m.h5"),
                                        "--output", str(tmp_path / "r.txt")])
     assert result.exit_code == 2 and "identity estimator uses no matches" in result.output
+    assert "localize (identity)" not in result.output  # no empty progress bar before the error
     result = CliRunner().invoke(main, ["match", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file),
                                        "--address", "auto", "--output", str(tmp_path / "m.h5")])
     assert result.exit_code == 2 and "--address needs --executor ray" in result.output
