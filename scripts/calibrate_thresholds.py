@@ -97,8 +97,9 @@ def main() -> None:
     ratio, ratio_counts = choose(scored(ds, args.argmax, "inlier_ratio", right, queries), args.keep)
     ckpt = torch.load(args.weights, map_location="cpu", weights_only=True)
     nre_defaults = {"min_confident_support": 0, "min_confident_share": 0.0, "min_support_fraction": 0.0}
-    nre_defaults[option] = int(nre_threshold) if option == "min_confident_support" else round(nre_threshold, 3)
-    ckpt["localize_defaults"] = {**nre_defaults, "argmax_min_inlier_ratio": round(ratio, 3),
+    # shares floored to 3 decimals: rounded up, the value could pass over the very pose that set it
+    nre_defaults[option] = int(nre_threshold) if option == "min_confident_support" else float(np.floor(nre_threshold * 1000) / 1000)
+    ckpt["localize_defaults"] = {**nre_defaults, "argmax_min_inlier_ratio": float(np.floor(ratio * 1000) / 1000),
                                  "calibration": {"dataset": str(args.dataset), "pairs": str(args.pairs), "keep": args.keep, "right": list(right),
                                                  "nre_test": args.nre_test, "nre": support_counts, "argmax": ratio_counts,
                                                  "network_height": args.network_height}}

@@ -33,7 +33,7 @@ TURN_MARGIN = 1.5
 MIN_TURN_INLIERS = 30
 RANSAC_ITERATIONS = 300
 # The search runs on images of at most this height (the size its counts were set at): at 640x480 its cosines
-# over 4,800 cells cost 0.6 s a pair, more than the trunk and a third of the head; at 288 px, 0.07 s.
+# over 4,800 cells took 0.6-0.7 s a pair (profiled beside another job), more than the trunk; at 288 px, 0.07 s.
 SEARCH_HEIGHT = 288
 
 

@@ -61,8 +61,8 @@ CONFIDENT_PEAK_NATS = 1.0
 CONFIDENT_FIT_NATS = 2.0
 # The confident share of a pose: of the peaked keypoints (CONFIDENT_PEAK_NATS), the share whose NRE at the pose
 # is at most SHARE_FIT_NATS. A count of confident keypoints grows with the keypoints and the plane (at 640x480,
-# 0 for a fifth of the right TUM poses); a share does not. 3 nats, not 2: chosen on the HoloLens validation half
-# at 544x360, where the share at 3 kept 81 of 83 right poses and failed all 8 wrong ones (model card).
+# 0 for 10 of 140 right TUM poses); a share does not. 3 nats, not 2: chosen on the HoloLens validation half
+# at 544x360, where the share at 3 kept 82 of 83 right poses and failed all 8 wrong ones (model card).
 SHARE_FIT_NATS = 3.0
 # The refinement reads the cells within WINDOW_SIGMAS sigmas (+ WINDOW_SLACK cells) of their keypoint's
 # projection (CellWindow): at 640x480, 3,800 keypoints keep 330,000-760,000 cells,
@@ -108,15 +108,21 @@ class Correspondences:
         at = np.minimum(np.searchsorted(keys, query), len(keys) - 1)
         return np.where(keys[at] == query, nll[at], np.float32(self.log_omega))
 
+    def _cells_of(self, keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The stored cells of ``keypoints`` (distinct): a mask over all cells, and each such cell's row in
+        ``keypoints``."""
+        row = np.full(len(self.points3d), -1)
+        row[keypoints] = np.arange(len(keypoints))
+        mine = row[self.cell_kp] >= 0
+        return mine, row[self.cell_kp[mine]]
+
     def dense_rows(self, keypoints: np.ndarray) -> np.ndarray:
         """(n, H, W) float32 truncated NLL maps of ``keypoints`` (distinct): cells not stored read ln|Omega|."""
         W, H = self.plane_size
         out = np.full((len(keypoints), H * W), self.log_omega, np.float32)
-        row = np.full(len(self.points3d), -1)
-        row[keypoints] = np.arange(len(keypoints))
-        mine = row[self.cell_kp] >= 0
+        mine, rows = self._cells_of(keypoints)
         flat = (self.cell_xy[mine, 1] * W + self.cell_xy[mine, 0]).astype(np.int64)
-        out[row[self.cell_kp[mine]], flat] = (self.log_omega - self.cell_w[mine]).astype(np.float32)
+        out[rows, flat] = (self.log_omega - self.cell_w[mine]).astype(np.float32)
         return out.reshape(len(keypoints), H, W)
 
     @cached_property
@@ -130,10 +136,7 @@ class Correspondences:
         """(n,) entropy (nats) of each of ``keypoints``' truncated maps renormalised over the plane, from its stored
         cells and the count of the others, which all read ln|Omega|: peaked maps have the least."""
         W, H = self.plane_size
-        row = np.full(len(self.points3d), -1)
-        row[keypoints] = np.arange(len(keypoints))
-        mine = row[self.cell_kp] >= 0
-        kp = row[self.cell_kp[mine]]
+        mine, kp = self._cells_of(keypoints)
         # a = NLL - the map's lowest NLL >= 0, in float32 as the maps are; each cell's unnormalised probability e^-a
         nll, lowest = (self.log_omega - self.cell_w[mine]).astype(np.float32), self.peak_nll[keypoints]
         a_cells = (nll - lowest[kp]).astype(np.float64)
@@ -355,7 +358,7 @@ class NREEstimator:
             scored = replace(c, matches=replace(m, points3d=m.points3d[keep], Kp=m.Kp[keep], xy=m.xy[keep]))
         # Every hypothesis is scored on the most peaked of the top keypoints first, then the best of them on all:
         # the full score's winner is nearly always among the screen's best (of 91 HoloLens and 156 TUM queries at
-        # their own size, one pose each moved, neither from right to wrong), at a fifth of the reads.
+        # their own size, one pose each moved, neither from right to wrong), with 150 of the ~740 top keypoints' reads.
         few = min(len(top), SCREEN_KEYPOINTS)
         costs = np.empty(len(R))
         for i in range(0, len(R), 2048):  # score in chunks: (C, n) reads
