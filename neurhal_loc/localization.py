@@ -77,6 +77,9 @@ DEFAULT_MIN_MATCH_SUPPORT = 30
 # and on TUM 0.1 gives 92.8 / 89.2% against 0.03's 88.5 / 85.6 (0.3: 94.2 / 89.9): sharper maps than the
 # stage 6 ones that chose 0.03 (docs/fused-estimator.md) carry more weight.
 DEFAULT_MAP_WEIGHT = 0.1
+# NRE: the weight of keypoints whose maps are not peaked (pose/nre.py NREEstimator.hallucination_weight). 1 (all
+# alike) unless the weights carry a calibrated value: with maps at the uniform floor off the image it changes nothing.
+DEFAULT_HALLUCINATION_WEIGHT = 1.0
 # A query without maps (matches alone under NRE) gets the plane NeurHal would give it: cells of
 # 8 query pixels, padded by half the image on each side.
 MATCHES_ONLY_STRIDE, MATCHES_ONLY_GAMMA = 8, 0.5
@@ -127,6 +130,10 @@ class LocalizeOptions:
     match_outlier_share: float = DEFAULT_MATCH_OUTLIER_SHARE  # and its uniform floor
     map_weight: float = setting(DEFAULT_MAP_WEIGHT, "NRE with --matches: the maps' NLL is scaled by this beside the "
                                 "matches'.", low=0.0)
+    hallucination_weight: float | None = setting(
+        None, "NRE: the NLL of keypoints whose map is not peaked (below 0.37: hidden or out of view, placed by "
+        "hallucination) is scaled by this (1 weighs every keypoint alike; default: the value calibrated on the weights, "
+        f"else {DEFAULT_HALLUCINATION_WEIGHT:g}).", low=0.0, high=1.0)
     min_match_support: int = setting(DEFAULT_MIN_MATCH_SUPPORT, "NRE with --matches: this many supporting matches pass "
                                      "the support test alone (with fewer, supporting keypoints make up the rest).", low=1)
     auto_min_inliers: int = setting(DEFAULT_AUTO_MIN_INLIERS, "auto: the matches' LO-RANSAC pose is confident with this "
@@ -295,8 +302,11 @@ def with_calibrated_thresholds(options: LocalizeOptions, calibrated: dict) -> Lo
     ratio = options.ransac_min_inlier_ratio
     if ratio is None and options.matches is None:  # local-feature matches have no inlier-share default
         ratio = float(calibrated.get("argmax_min_inlier_ratio", DEFAULT_ARGMAX_MIN_INLIER_RATIO))
+    hallucination = options.hallucination_weight
+    if hallucination is None:
+        hallucination = float(calibrated.get("hallucination_weight", DEFAULT_HALLUCINATION_WEIGHT))
     return replace(options, min_support_fraction=support, min_confident_support=confident, min_confident_share=share,
-                   ransac_min_inlier_ratio=ratio)
+                   ransac_min_inlier_ratio=ratio, hallucination_weight=hallucination)
 
 
 class QueryLocalizer:
@@ -307,7 +317,9 @@ class QueryLocalizer:
         self.references, self.queries, self.maps, self.options = references, queries, maps, options
         self.reader = None
         self.estimator = NREEstimator(options.p3p_iterations, options.top_fraction, seed=options.seed,
-                                      map_weight=options.map_weight)
+                                      map_weight=options.map_weight,
+                                      hallucination_weight=DEFAULT_HALLUCINATION_WEIGHT if options.hallucination_weight is None
+                                      else options.hallucination_weight)
 
     def factory(self) -> "QueryLocalizer":
         return self

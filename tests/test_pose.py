@@ -279,3 +279,29 @@ def test_confident_keypoint_threshold_from_the_checkpoint_reaches_localize(small
                                   and len(r["rejected_pose"]) == 7 for r in strict_records), strict_records
     kept = records("kept", LocalizeOptions("nre", 200, min_support=0, min_confident_support=0))
     assert all(r["status"] == "ok" and r["confident_support"] >= 0 for r in kept), kept
+
+
+def test_hallucination_weight_keeps_broad_maps_of_a_wrong_motion_from_outvoting_sharp_ones(scene, PAIRS, tmp_path):
+    """One keypoint in eight has a sharp map at its true cell; the rest (as the hidden keypoints of a low-overlap
+    pair) broad maps, each mildly wrong the same way (their pair's hallucination errs as one). At full weight the
+    broad maps carry NRE's pose toward their motion; with hallucination_weight 0.1 the sharp maps decide."""
+    from neurhal_loc.pose.nre import correspondences_from_dense, project_cells
+
+    corr, truth = oracle_correspondences(scene, PAIRS[1], tmp_path, seed=5)
+    wrong = make_pose(qvec_to_rotmat([1.0, 0.0, 0.06, 0.0]), [0.25, 0.0, 0.0]) @ truth  # ~7 deg and 0.25 m off
+    plane = MapPlane.for_image(NETWORK, 8, 0.5)
+    sharp_at, z = project_cells(truth[:3, :3], truth[:3, 3], corr.points3d, corr.Kp)
+    broad_at, _ = project_cells(wrong[:3, :3], wrong[:3, 3], corr.points3d, corr.Kp)
+    rng = np.random.default_rng(0)
+    sharp = oracle_nll(np.where((z > 0)[:, None], sharp_at, np.nan), plane, rng, outliers=0.0, noise=0.0, sigma=0.4)
+    broad = oracle_nll(broad_at, plane, rng, outliers=0.0, noise=0.0, sigma=5.0)
+    is_sharp = np.arange(len(sharp)) % 8 == 0
+    dense = correspondences_from_dense(corr.points3d, corr.Kp, np.where(is_sharp[:, None, None], sharp, broad),
+                                       corr.log_omega)
+    assert dense.peaked.sum() <= is_sharp.sum() and dense.peaked.sum() > 0.8 * is_sharp.sum()
+    full = NREEstimator(iterations=1000).estimate(dense)
+    weighted = NREEstimator(iterations=1000, hallucination_weight=0.1).estimate(dense)
+    full_rot, full_trans = pose_errors(full.cam_from_world, truth)
+    rot, trans = pose_errors(weighted.cam_from_world, truth)
+    assert rot < 1.0 and trans < 0.05, (rot, trans)
+    assert full_rot > 2 * rot + 1.0 or full_trans > 2 * trans + 0.05, (full_rot, full_trans, rot, trans)

@@ -290,15 +290,26 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
 
 class NREEstimator:
     def __init__(self, iterations: int = 5000, top_fraction: float = 0.2, sigmas: Sequence[float] = SIGMAS,
-                 max_iters_per_sigma: int = 30, seed: int = 0, map_weight: float = 1.0):
+                 max_iters_per_sigma: int = 30, seed: int = 0, map_weight: float = 1.0, hallucination_weight: float = 1.0):
         self.iterations, self.top_fraction, self.sigmas = iterations, top_fraction, tuple(sigmas)
         self.max_iters_per_sigma, self.seed = max_iters_per_sigma, seed
         # With matches beside them, the maps' NLL is scaled by this: a network's errors are correlated
         # across the keypoints of one pair, so summed as if independent they outvote the matches.
         self.map_weight = map_weight
+        # The NLL of keypoints whose map is not peaked (Correspondences.peaked: hidden or out of view, placed by
+        # hallucination) is scaled by this: at 2-10% overlap they outnumber the visible keypoints ten to one, and
+        # the errors of one pair's hallucinated maps are correlated, so at full weight their broad maps outvote
+        # the few sharp ones.
+        self.hallucination_weight = hallucination_weight
 
     def _map_weight(self, c: Correspondences) -> float:
         return self.map_weight if c.match_count else 1.0
+
+    def _keypoint_weights(self, c: Correspondences) -> float | np.ndarray:
+        """Each keypoint's weight on its NLL (N,), or one float when all are alike (the common, faster case)."""
+        if self.hallucination_weight == 1.0:
+            return self._map_weight(c)
+        return self._map_weight(c) * np.where(c.peaked, 1.0, self.hallucination_weight)
 
     # ------------------------------------------------------------------ initialisation
 
@@ -376,7 +387,9 @@ class NREEstimator:
         if len(keypoints):
             cells, z = project_cells(R, t, c.points3d[keypoints].astype(R.dtype), c.Kp[keypoints].astype(R.dtype))
             rows = np.broadcast_to(np.arange(len(keypoints)), z.shape)
-            cost += self._map_weight(c) * truncated_nre(dense_reader(maps), rows, cells, z, c.log_omega, c.plane_size).sum(1)
+            nre = truncated_nre(dense_reader(maps), rows, cells, z, c.log_omega, c.plane_size)
+            weights = self._keypoint_weights(c)
+            cost += weights * nre.sum(1) if np.isscalar(weights) else nre @ weights[keypoints].astype(R.dtype)
         if c.match_count:
             m = c.matches
             cells, z = project_cells(R, t, m.points3d.astype(R.dtype), m.Kp.astype(R.dtype))
@@ -385,17 +398,18 @@ class NREEstimator:
 
     # ------------------------------------------------------------------ refinement
 
-    def _smoothed_terms(self, c: Correspondences, R, t, sigma, match_form, window: CellWindow) -> tuple[float, tuple, tuple]:
+    def _smoothed_terms(self, c: Correspondences, R, t, sigma, match_form, window: CellWindow,
+                        keypoint_weights: float | np.ndarray) -> tuple[float, tuple, tuple]:
         """(cost, map terms, match terms) at one pose, over the cells of ``window``. Each terms is (Gaussian
         weight of each cell or match at its keypoint's projection (0 behind the camera), cell or match minus
         projection): what an IRLS step needs, so an accepted trial's terms serve the next step without a second
-        pass."""
+        pass. ``keypoint_weights``: _keypoint_weights(c)."""
         cells, z = project_cells(R, t, c.points3d, c.Kp)
         diff = window.xy - cells[window.kp]
         d2 = diff[:, 0] ** 2 + diff[:, 1] ** 2  # not .sum(1): numpy's reduce over 2 columns is slow
         d2 *= -0.5 / sigma**2
         gauss = np.exp(d2, out=d2)
-        gauss *= self._map_weight(c) / (2 * np.pi * sigma**2)
+        gauss *= (keypoint_weights if np.isscalar(keypoint_weights) else keypoint_weights[window.kp]) / (2 * np.pi * sigma**2)
         front = z > 1e-4
         if not front.all():
             behind = ~front[window.kp]
@@ -421,6 +435,7 @@ class NREEstimator:
         R, t = pose[:3, :3].copy(), pose[:3, 3].copy()
         N = len(c.points3d)
         boxes = CellBoxes(c)
+        keypoint_weights = self._keypoint_weights(c)
         X, Kp = c.points3d, c.Kp
         if c.match_count:
             X, Kp = np.concatenate([X, c.matches.points3d]), np.concatenate([Kp, c.matches.Kp])
@@ -430,7 +445,7 @@ class NREEstimator:
             # a match's reward is a bump of variance reward_var: smoothed by sigma, its variance adds
             match_form = (mass, sigma**2 + reward_var) if c.match_count else None
             window = CellWindow.around(boxes, c, R, t, sigma)
-            cost, (gauss, diff), (m_gauss, m_diff) = self._smoothed_terms(c, R, t, sigma, match_form, window)
+            cost, (gauss, diff), (m_gauss, m_diff) = self._smoothed_terms(c, R, t, sigma, match_form, window, keypoint_weights)
             for _ in range(self.max_iters_per_sigma):
                 Xc = X @ R.T + t
                 z = Xc[:, 2]
@@ -465,7 +480,8 @@ class NREEstimator:
                     trial_window = window  # exact while no projection went past its slack; else the trial's own
                     if not window.covers(boxes, c, R_new, t_new):
                         trial_window = CellWindow.around(boxes, c, R_new, t_new, sigma)
-                    cost_new, terms_new, m_terms_new = self._smoothed_terms(c, R_new, t_new, sigma, match_form, trial_window)
+                    cost_new, terms_new, m_terms_new = self._smoothed_terms(c, R_new, t_new, sigma, match_form, trial_window,
+                                                                               keypoint_weights)
                     if cost_new < cost:
                         predicted = 0.5 * delta @ (lam * delta + g)
                         rho = (cost - cost_new) / max(predicted, 1e-30)
@@ -490,7 +506,9 @@ class NREEstimator:
         R, t = pose[:3, :3], pose[:3, 3]
         cells, z = project_cells(R, t, c.points3d, c.Kp)
         nre = truncated_nre(c.nll_at, np.arange(len(c.points3d)), cells, z, c.log_omega, c.plane_size)
-        map_cost, support = self._map_weight(c) * float(nre.sum()), int((nre <= c.log_omega - SUPPORT_NATS).sum())
+        weights = self._keypoint_weights(c)
+        map_cost = weights * float(nre.sum()) if np.isscalar(weights) else float(nre @ weights)
+        support = int((nre <= c.log_omega - SUPPORT_NATS).sum())
         peaked = c.peaked
         confident = int((peaked & (nre <= CONFIDENT_FIT_NATS)).sum())
         agreeing = int((peaked & (nre <= SHARE_FIT_NATS)).sum())

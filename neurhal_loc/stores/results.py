@@ -19,7 +19,7 @@ from .lock import OutputLock
 
 # Settings added in a later version, with the value that gives the earlier behaviour: a settings file
 # written before one existed was made with that value, and resumes with it.
-LATER_SETTINGS = {"min_confident_support": 0, "min_confident_share": 0.0}
+LATER_SETTINGS = {"min_confident_support": 0, "min_confident_share": 0.0, "hallucination_weight": 1.0}
 
 logger = logging.getLogger(__name__)
 
