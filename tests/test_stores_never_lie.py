@@ -87,6 +87,38 @@ def _hold_lock(output):
     return proc
 
 
+def test_a_finished_run_leaves_no_lock_file_and_a_writer_that_opened_the_removed_one_locks_the_new(
+        small_scene_dir, pairs_file, tmp_path, monkeypatch):
+    from neurhal_loc.stores import lock as lock_module
+
+    out = tmp_path / "sift.h5"
+    r = CliRunner().invoke(main, ["match", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file), "--output",
+                                  str(out), "--method", "sift"])
+    assert r.exit_code == 0, r.output
+    assert out.is_file() and sorted(p.name for p in tmp_path.iterdir() if p.name.endswith(".lock")) == []
+    # the race a removed lock file opens: a writer opens the file, its holder ends (removing it) before the
+    # writer locks it; the writer must not hold a lock on the removed file while a third locks the new one
+    first = lock_module.OutputLock(out)
+    opened = lock_module.open_nofollow
+    calls = []
+
+    def open_then_holder_ends(path, flags, what):
+        fd = opened(path, flags, what)
+        if not calls:
+            first.release()  # between this writer's open and its lock
+        calls.append(path)
+        return fd
+
+    monkeypatch.setattr(lock_module, "open_nofollow", open_then_holder_ends)
+    second = lock_module.OutputLock(out)
+    monkeypatch.setattr(lock_module, "open_nofollow", opened)
+    assert len(calls) == 2 and second.path.is_file()
+    with pytest.raises(DatasetError, match="being written by another process"):
+        lock_module.OutputLock(out)  # the file at the path is the one the second writer holds
+    second.release()
+    assert not second.path.exists()
+
+
 @pytest.mark.parametrize("stage", ["match", "localize"])
 def test_a_second_writer_is_refused_naming_the_other_process(stage, small_scene_dir, pairs_file, tmp_path):
     out = tmp_path / ("sift.h5" if stage == "match" else "results.txt")

@@ -1,7 +1,8 @@
 """One writer per output: an exclusive advisory lock in a file beside it (OUTPUT.lock), which the kernel
 drops when its holder dies, so a killed run never leaves a stale lock. The lock file is opened as every
 file beside an output is (newfile.open_nofollow): a symbolic link planted there is refused, never followed
-and its target overwritten."""
+and its target overwritten. A run that ends removes its lock file, while it still holds the lock; a writer
+that opened the file just before is then holding a lock on a removed file, sees that, and opens the new one."""
 
 from __future__ import annotations
 
@@ -22,18 +23,13 @@ class OutputLock:
     def __init__(self, output: str | Path):
         self.output = Path(output)
         self.path = lock_path(output)
-        try:
-            # not cleared first as a temporary file is: a second writer must find the holder's lock file
-            self.fd = open_nofollow(self.path, os.O_RDWR | os.O_CREAT, "a lock file")
-        except OSError as exc:
-            raise DatasetError(self.path, f"cannot be created ({exc.strerror}): is the folder writable?") from None
-        try:
-            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(self.fd, 64, 0).decode(errors="replace").strip() or "unknown"
-            os.close(self.fd)
-            raise DatasetError(self.output, f"is being written by another process (pid {holder}); wait for it or use "
-                               "another --output") from None
+        for _ in range(100):  # another writer can remove the file between our open and our lock at most a few times
+            self.fd = self._lock_file()
+            if self._still_at_path():
+                break
+            os.close(self.fd)  # its holder removed it as it ended: lock the file now at the path
+        else:
+            raise DatasetError(self.path, "was removed and made again 100 times while it was being locked")
         try:
             os.ftruncate(self.fd, 0)
             os.pwrite(self.fd, str(os.getpid()).encode(), 0)  # for the message of a second writer
@@ -42,8 +38,37 @@ class OutputLock:
                 self.release()
                 raise DatasetError(self.path, f"cannot be written ({exc.strerror})") from None
 
+    def _lock_file(self) -> int:
+        """The lock file opened (made if need be) and locked: its descriptor."""
+        try:
+            # not cleared first as a temporary file is: a second writer must find the holder's lock file
+            fd = open_nofollow(self.path, os.O_RDWR | os.O_CREAT, "a lock file")
+        except OSError as exc:
+            raise DatasetError(self.path, f"cannot be created ({exc.strerror}): is the folder writable?") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise DatasetError(self.output, f"is being written by another process (pid {holder}); wait for it or use "
+                               "another --output") from None
+        return fd
+
+    def _still_at_path(self) -> bool:
+        """Whether the locked file is the one at the lock's path (not one its last holder removed)."""
+        try:
+            at_path = os.stat(self.path, follow_symlinks=False)
+        except FileNotFoundError:
+            return False
+        mine = os.fstat(self.fd)
+        return (at_path.st_dev, at_path.st_ino) == (mine.st_dev, mine.st_ino)
+
     def release(self) -> None:
         if self.fd is not None:
+            try:
+                os.unlink(self.path)  # while locked: whoever locks the old file after this sees it gone
+            except OSError:
+                pass  # a read-only or vanished folder: the lock file stays, as harmless as before
             fcntl.flock(self.fd, fcntl.LOCK_UN)
             os.close(self.fd)
             self.fd = None
