@@ -221,7 +221,7 @@ def localize(
     calibrated, maps_weights = {}, None
     if maps is not None:
         with MapsReader(maps) as reader:  # a missing or foreign store is one clear error before any work
-            calibrated = reader.attrs.get("localize_defaults") or {}
+            calibrated = check_calibrated_thresholds(reader.attrs.get("localize_defaults") or {}, maps)
             maps_weights = reader.attrs.get("weights_id")
     options = with_calibrated_thresholds(options, calibrated)
     groups = group_by_query(pairs)
@@ -286,6 +286,28 @@ def _localize_all(references, queries, groups, writer: ResultsWriter, maps, opti
             progress(finished, len(groups))
     summary.seconds = time.perf_counter() - started
     return summary
+
+
+# What a checkpoint's localize_defaults may hold: each value's type and range, the same as its option's.
+CALIBRATED_RANGES = {"min_support_fraction": (float, 0.0, 1.0), "min_confident_support": (int, 0, None),
+                     "min_confident_share": (float, 0.0, 1.0), "argmax_min_inlier_ratio": (float, 0.0, 1.0),
+                     "hallucination_weight": (float, 0.0, 1.0)}
+
+
+def check_calibrated_thresholds(calibrated: object, where: str | Path) -> dict:
+    """``calibrated`` (a checkpoint's or maps.h5's localize_defaults) if every value is a number in its option's range;
+    else a DatasetError naming ``where``. Keys of a later version are kept and unread."""
+    if not isinstance(calibrated, dict):
+        raise DatasetError(where, f"localize_defaults must be a table of thresholds; got {type(calibrated).__name__}")
+    for key, value in calibrated.items():
+        if key not in CALIBRATED_RANGES:
+            continue
+        kind, low, high = CALIBRATED_RANGES[key]
+        number = isinstance(value, (int, float)) and not isinstance(value, bool) and bool(np.isfinite(value))
+        if not number or (kind is int and value != int(value)) or value < low or (high is not None and value > high):
+            wanted = f"{'an integer' if kind is int else 'a number'} from {low:g}" + (f" to {high:g}" if high is not None else " up")
+            raise DatasetError(where, f"localize_defaults {key} is {value!r}; it must be {wanted}")
+    return calibrated
 
 
 def with_calibrated_thresholds(options: LocalizeOptions, calibrated: dict) -> LocalizeOptions:

@@ -3,6 +3,7 @@ LO-RANSAC recover the pose, GNC converges from a perturbed start, and wrong maps
 confident wrong pose."""
 
 import json
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 
 from neurhal_loc.covisibility import grid_keypoints
 from neurhal_loc.data import load_dataset
+from neurhal_loc.errors import DatasetError
 from neurhal_loc.geometry import make_pose, pose_errors, qvec_to_rotmat, relative_pose, warp
 from neurhal_loc.localization import LocalizeOptions, localize
 from neurhal_loc.geometry import pixel_to_network
@@ -17,7 +19,7 @@ from neurhal_loc.model.plane import MapPlane
 from neurhal_loc.pose.nre import NREEstimator, build_correspondences
 from neurhal_loc.pose.ransac import estimate_pose
 from neurhal_loc.stores.maps import MapsReader, MapsWriter
-from neurhal_loc.naming import records_path
+from neurhal_loc.naming import records_path, settings_path
 from neurhal_loc.stores.results import read_results
 
 NETWORK = (320, 240)  # maps as if the network saw the 160x120 images at 320x240: 4 px per cell
@@ -222,7 +224,7 @@ def test_thresholds_calibrated_in_the_checkpoint_reach_localize(small_scene_dir,
     user gives still wins."""
     from neurhal_loc.stores.maps import MapsReader
 
-    defaults = {"min_support_fraction": 1.01, "argmax_min_inlier_ratio": 1.01}  # nothing can pass
+    defaults = {"min_support_fraction": 1.0, "argmax_min_inlier_ratio": 1.0}  # nothing here passes
     ds, pairs, maps = maps_with_localize_defaults(small_scene_dir, tiny_weights, tmp_path, defaults, queries=3)
     with MapsReader(maps) as reader:
         assert reader.attrs["localize_defaults"] == defaults
@@ -234,8 +236,35 @@ def test_thresholds_calibrated_in_the_checkpoint_reach_localize(small_scene_dir,
 
     calibrated = reasons("nre", LocalizeOptions("nre", 200, min_support=0))
     assert calibrated and all(r.startswith("low support") for r in calibrated), calibrated
-    assert all(r.startswith("low inlier share") and "< 1.01" in r for r in reasons("argmax", LocalizeOptions("lo-ransac"))), "argmax"
+    reasons("argmax", LocalizeOptions("lo-ransac"))  # its tiny maps' argmax are all inliers: the setting says it
+    assert json.loads(settings_path(tmp_path / "argmax.txt").read_text())["ransac_min_inlier_ratio"] == 1.0
     assert not any(r.startswith("low support") for r in reasons("given", LocalizeOptions("nre", 200, min_support=0, min_support_fraction=0.0)))
+
+
+@pytest.mark.parametrize("defaults, shown", [({"min_confident_share": 5.0}, "min_confident_share is 5.0; it must be a number from 0 to 1"),
+                                             ({"min_confident_support": "7"}, "min_confident_support is '7'; it must be an integer"),
+                                             ({"hallucination_weight": float("nan")}, "hallucination_weight is nan"),
+                                             ([0.5], "must be a table of thresholds")])
+def test_thresholds_in_a_checkpoint_out_of_their_range_are_refused_naming_it(small_scene_dir, tiny_weights, tmp_path,
+                                                                            defaults, shown):
+    """A checkpoint's calibrated thresholds obey its options' rules: match refuses the file (one line naming it),
+    and localize refuses maps.h5 carrying such values (written before the check)."""
+    import h5py
+    import torch
+
+    from neurhal_loc.model.weights import load_model
+
+    ckpt = torch.load(tiny_weights, weights_only=False)
+    ckpt["localize_defaults"] = defaults
+    bad = tmp_path / "bad.pt"
+    torch.save(ckpt, bad)
+    with pytest.raises(DatasetError, match=re.escape(f"{bad}: localize_defaults ") + ".*" + re.escape(shown.split("; ")[-1])):
+        load_model(bad)
+    ds, pairs, maps = maps_with_localize_defaults(small_scene_dir, tiny_weights, tmp_path, {}, queries=1)
+    with h5py.File(maps, "r+") as f:  # as a store written before the check
+        f.attrs["localize_defaults"] = json.dumps(defaults)
+    with pytest.raises(DatasetError, match=re.escape(str(maps))):
+        localize(ds, ds, pairs, tmp_path / "r.txt", LocalizeOptions("nre", 200, maps=maps))
 
 
 def test_confident_support_counts_the_peaked_maps_a_pose_lands_on(scene, PAIRS, tmp_path):

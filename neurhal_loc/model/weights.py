@@ -10,6 +10,7 @@ import torch
 
 from ..errors import DatasetError, UsageError
 from ..geometry import Size, default_network_size
+from ..localization import check_calibrated_thresholds
 from .neurhal import NeurHal, NeurHalConfig
 
 SHIPPED = Path(__file__).resolve().parents[1] / "weights" / "neurhal-cpu.pt"
@@ -52,7 +53,7 @@ def load_model(path: str | Path | None = None, device: str | torch.device = "cpu
         # (scripts/calibrate_thresholds.py --network-height); None: the training height
         "network_height": ckpt.get("network_height"),
         # localize thresholds calibrated on these weights (scripts/calibrate_thresholds.py); {} if never
-        "localize_defaults": dict(ckpt.get("localize_defaults") or {}),
+        "localize_defaults": dict(check_calibrated_thresholds(ckpt.get("localize_defaults") or {}, path)),
     }
     return model.to(device).eval(), meta
 
