@@ -18,7 +18,8 @@ from rich.logging import RichHandler
 from rich.markup import escape
 
 from . import __version__
-from .click_options import INTRINSICS, SIZE, SIZE_OR_NONE, build, input_options, named_paths, output_dir, output_file, stage_options
+from .click_options import (EXECUTION, INPUT_NAMES, INTRINSICS, SIZE, SIZE_OR_NONE, HelpSection, build, input_options, named_paths,
+                            output_dir, output_file, sectioned_help, stage_options)
 from .data import load_dataset
 from .data.dataset import unknown_pair_names
 from .data.layouts import READERS
@@ -231,7 +232,15 @@ for _kind, _options, _doc in (
     pairs_command(_kind, _options, _doc)
 
 
-@main.command("match")
+MATCH_HELP = sectioned_help(
+    HelpSection("Inputs and output", INPUT_NAMES + ("method", "network_size", "device")),
+    HelpSection("NeurHal", ("weights", "resize", "rotation_search"), ("NeurHal",)),
+    HelpSection("Local matchers", prefixes=("Local matchers",)),
+    EXECUTION,
+)
+
+
+@main.command("match", cls=MATCH_HELP)
 @input_options
 @output_file("maps.h5 (NeurHal) or matches.h5 (a local matcher); resumed if it exists.", required=True)
 @stage_options(MatchOptions, ExecutorOptions)
@@ -293,7 +302,18 @@ for _name, _sources, _doc in (
     import_command(_name, _sources, _doc)
 
 
-@main.command("localize")
+LOCALIZE_HELP = sectioned_help(
+    HelpSection("Inputs and output", INPUT_NAMES + ("maps", "matches", "features")),
+    HelpSection("Estimator", ("estimator", "seed", "fallback")),
+    HelpSection("NRE", prefixes=("NRE:",)),  # not the next section's: their help starts "NRE with"
+    HelpSection("NRE with --matches", prefixes=("NRE with --matches",)),
+    HelpSection("LO-RANSAC", prefixes=("LO-RANSAC",)),
+    HelpSection("auto", prefixes=("auto:",)),
+    EXECUTION,
+)
+
+
+@main.command("localize", cls=LOCALIZE_HELP)
 @input_options
 @output_file("results.txt (records in results.txt.jsonl).", required=True)
 @stage_options(LocalizeOptions, ExecutorOptions)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import os
 from dataclasses import fields
 from pathlib import Path
-from typing import get_args, get_type_hints
+from typing import NamedTuple, get_args, get_type_hints
 
 import click
 
@@ -220,3 +220,44 @@ def named_paths(ctx, param, items: tuple[str, ...]) -> dict[str, Path]:
         name, path = item.split("=", 1)
         named[name] = Path(path)
     return named
+
+
+class HelpSection(NamedTuple):
+    """One section of a command's --help: the options it names (their parameter names), then those whose help
+    starts with one of its prefixes."""
+
+    title: str
+    names: tuple[str, ...] = ()
+    prefixes: tuple[str, ...] = ()
+
+
+INPUT_NAMES = ("dataset_root", "references_root", "queries_root", "query_intrinsics", "pairs_path", "output")
+EXECUTION = HelpSection("Execution", ("kind", "workers", "address", "max_attempts"))
+
+
+def sectioned_help(*sections: HelpSection) -> type[click.Command]:
+    """A click.Command class whose --help lists the options in ``sections``: each option in the first section that
+    takes it, the rest under "Other options" (a long flat list hides which options belong to which estimator)."""
+
+    class SectionedCommand(click.Command):
+        def format_options(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+            rows: dict[str, list] = {section.title: [] for section in sections}
+            rows["Other options"] = []
+            for param in self.get_params(ctx):
+                record = param.get_help_record(ctx)
+                if record is not None:
+                    rows[_section_of(param, sections)].append(record)
+            for title, records in rows.items():
+                if records:
+                    with formatter.section(title):
+                        formatter.write_dl(records)
+
+    return SectionedCommand
+
+
+def _section_of(param: click.Parameter, sections: tuple[HelpSection, ...]) -> str:
+    help_text = getattr(param, "help", None) or ""
+    for section in sections:
+        if param.name in section.names or any(help_text.startswith(prefix) for prefix in section.prefixes):
+            return section.title
+    return "Other options"

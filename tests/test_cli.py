@@ -89,3 +89,22 @@ def test_choices_of_names_take_any_case(small_scene_dir, tmp_path):
     assert result.exit_code == 0, result.output
     assert "1 queries localized" in result.output
     assert json.loads(records_path(out).read_text())["estimator"] == "identity"  # stored as the name it is
+
+
+def test_localize_and_match_help_list_their_options_by_estimator_and_matcher():
+    """Each option once, under the section of the estimator or matcher it belongs to, sections in a run's order."""
+    expected = {"localize": {"Inputs and output": "--maps", "Estimator": "--estimator", "NRE": "--min-confident-share",
+                             "NRE with --matches": "--map-weight", "LO-RANSAC": "--min-inlier-ratio",
+                             "auto": "--auto-min-inliers", "Execution": "--workers"},
+                "match": {"Inputs and output": "--method", "NeurHal": "--grid-cell", "Local matchers": "--max-keypoints",
+                          "Execution": "--executor"}}
+    for command, sections in expected.items():
+        result = CliRunner().invoke(main, [command, "--help"])
+        assert result.exit_code == 0, result.output
+        blocks = {block.split(":\n", 1)[0]: block for block in result.output.split("\n\n") if ":\n  -" in block}
+        assert list(blocks)[: len(sections)] == list(sections), list(blocks)
+        for title, option in sections.items():
+            assert f"\n  {option} " in blocks[title], (command, title, blocks[title])
+        flags = [opt for param in main.commands[command].params for opt in param.opts if opt.startswith("--")]
+        shown = [line.split()[0].split("/")[0] for line in result.output.splitlines() if line.startswith("  --")]
+        assert sorted(shown) == sorted(set(f for f in flags if not f.startswith("--no-"))), command
