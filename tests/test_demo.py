@@ -5,6 +5,7 @@ import json
 from click.testing import CliRunner
 
 from neurhal_loc.cli import main
+from tests.markdown_tables import table_problems
 
 
 def test_demo_small(tmp_path, tiny_weights):
@@ -18,6 +19,7 @@ def test_demo_small(tmp_path, tiny_weights):
     assert all(m["queries"] == 5 for m in metrics["methods"].values())
     report = (out / "report" / "report.md").read_text()
     assert all(name in report for name in metrics["methods"])
+    assert table_problems(report) == []
     assert (out / "report" / "qualitative.png").stat().st_size > 10_000
     # every stage says what it did and at what rate, the NeurHal one on which device and precision
     assert "> match: NeurHal maps for 5 pairs, on cpu in " in result.output

@@ -13,6 +13,7 @@ from neurhal_loc.errors import DatasetError
 from neurhal_loc.geometry import make_pose
 from neurhal_loc.stores.pairs import write_pairs
 from neurhal_loc.stores.results import format_pose_line, read_results
+from tests.markdown_tables import table_problems
 
 
 def rotated(pose, deg, shift_m):
@@ -61,6 +62,7 @@ def test_recalls_and_errors_are_exact(small_scene_dir, tmp_path):
         assert png.stat().st_size > 5000
     assert len(list(out.glob("recall_*.png"))) == 5
     report = (out / "report.md").read_text()
+    assert table_problems(report) == []
     assert "| A | 4 | 3 |" in report and "| B | 4 | 1 |" in report
     assert "| 19.00 |" in report and "| - | - |" in report and "inf" not in report  # B's medians: none
     # the header says what made the report: the dataset, the pairs, each method's results file
@@ -92,6 +94,7 @@ def test_the_report_names_each_methods_estimator_weights_and_thresholds(small_sc
     header = next(line for line in report.splitlines() if line.startswith("- NRE:"))
     assert "estimator nre" in header and "min_confident_share 0.25" in header and "maps_weights_id " in header
     assert "ransac_min_inlier_ratio" not in header  # LO-RANSAC's thresholds do not decide NRE's poses
+    assert table_problems(report) == []  # every table renders, with its header's cells in each row
     maps_header = next(line for line in report.splitlines() if line.startswith("| task |"))
     assert maps_header.count("|") - maps_header.count("\\|") == 8  # 7 columns: the escaped pipes are text
 
