@@ -243,6 +243,26 @@ def test_a_truncated_jpeg_is_refused_not_decoded_grey(tmp_path):
         read_color(cut)
 
 
+def test_a_jpeg_with_an_exif_orientation_is_read_as_stored_at_its_header_size_with_a_warning(tmp_path, caplog):
+    """A camera's JPEG tagged "turn 90 degrees" (orientation 6): decoded as stored, so its pixels, the size the
+    header gives (which the intrinsics and the keypoints use) and the network's input agree; a warning says so."""
+    from PIL import Image
+
+    from neurhal_loc.data.io import read_color, read_image_size
+
+    pixels = np.zeros((120, 160, 3), np.uint8)
+    pixels[:, :80] = (255, 0, 0)  # red on the left half as stored
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    path = tmp_path / "phone.jpg"
+    Image.fromarray(pixels).save(path, exif=exif, quality=95)
+    with caplog.at_level("WARNING"):
+        image = read_color(path)
+    assert read_image_size(path) == (160, 120) and image.shape == (120, 160, 3)
+    assert image[60, 20, 0] > 200 and image[60, 140, 0] < 60  # not turned: red still on the left
+    assert "phone.jpg: EXIF orientation 6 is not applied" in caplog.text
+
+
 def test_pairs_file_with_a_byte_order_mark_and_self_pairs(small_scene_dir, tmp_path, caplog):
     from neurhal_loc.stores.pairs import read_pairs
 

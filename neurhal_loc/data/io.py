@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import warnings
 from pathlib import Path
 
@@ -11,6 +12,8 @@ from PIL import Image
 
 from ..errors import DatasetError
 from ..geometry import Size
+
+logger = logging.getLogger(__name__)
 
 # Depth values that mean "no measurement" in uint16 depth PNGs (Kinect-style sensors use both).
 INVALID_DEPTH_VALUES = (0, 65535)
@@ -37,16 +40,41 @@ def read_color(path: Path, size: Size | None = None) -> np.ndarray:
     require_file(path, "image file")
     data = path.read_bytes()
     with warnings.catch_warnings():
-        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        # As stored, never turned by an EXIF orientation: the header's size (read_image_size) and the intrinsics
+        # describe the stored raster; a decoder that turns it gives the network a squashed image.
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if image is None:
         raise DatasetError(path, "unreadable image (corrupt, truncated or not an image)")
     if data[:2] == b"\xff\xd8" and not _jpeg_is_whole(data):
         # libjpeg decodes a truncated JPEG with grey rows and only a warning on stderr
         raise DatasetError(path, "truncated JPEG (its data ends before the end-of-image marker)")
+    if data[:2] == b"\xff\xd8":
+        _warn_of_orientation(path, data)
     image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
     if size is not None and (image.shape[1], image.shape[0]) != tuple(size):
         image = cv2.resize(image, tuple(size), interpolation=cv2.INTER_AREA)
     return image
+
+
+_WARNED_ORIENTATION: set[Path] = set()
+EXIF_ORIENTATION = 0x0112  # 1: as stored; 2-8: mirrored and/or turned
+
+
+def _warn_of_orientation(path: Path, data: bytes) -> None:
+    """A warning, once per file, that a JPEG's EXIF orientation is not applied."""
+    import io
+
+    if path in _WARNED_ORIENTATION:
+        return
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            orientation = im.getexif().get(EXIF_ORIENTATION, 1)
+    except Exception:  # an unreadable EXIF block: nothing to say about it
+        return
+    if orientation not in (1, None):
+        _WARNED_ORIENTATION.add(path)
+        logger.warning("%s: EXIF orientation %s is not applied: the image is read as stored (%dx%d), and its "
+                       "intrinsics must be those of the stored image", path, orientation, *im.size)
 
 
 def _jpeg_is_whole(data: bytes) -> bool:
