@@ -218,6 +218,8 @@ def named_paths(ctx, param, items: tuple[str, ...]) -> dict[str, Path]:
         if "=" not in item:
             raise click.BadParameter(f"expected NAME={param.metavar.split('=')[1]}, got {item!r}")
         name, path = item.split("=", 1)
+        if name in named:  # the first would be dropped without a word
+            raise click.BadParameter(f"the name {name!r} is given twice ({named[name]} and {path}): one name per file")
         named[name] = Path(path)
     return named
 

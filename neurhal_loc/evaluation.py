@@ -80,6 +80,10 @@ def evaluate_methods(dataset: Dataset, pairs: list[tuple[str, str]], pairs_path:
         if not poses:  # scored 0 on every query: say so, an empty file is more often a mistake than a result
             logger.warning("%s: results file holds no pose: method %s is scored 0 on all %d queries", path, method,
                            len(groups))
+        elif not any(q in groups for q in poses):  # another dataset's or another pairs file's results
+            example = next(iter(poses))
+            raise DatasetError(path, f"none of its {len(poses)} poses is for a query of {pairs_path} (it has "
+                               f"{example}; the pairs have {next(iter(groups))}): results of other pairs or another dataset?")
         priors = prior_queries(path)
         runs = [(method, {q: p for q, p in poses.items() if q not in priors})]
         if priors:  # fallback poses never count silently: the method without them, and beside it with them
@@ -246,6 +250,11 @@ def _report_header(source: dict | None) -> list[str]:
     return lines + [""]
 
 
+def _md(name: str) -> str:
+    """A method's name in a table cell: its pipes escaped (a name is the user's, "a|b" would split the row)."""
+    return name.replace("|", "\\|")
+
+
 def _number(value: float | None, digits: int) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
@@ -257,7 +266,7 @@ def write_report(metrics: dict, plots: list[Path], out_dir: Path) -> Path:
               "|---|---|---|" + "---|" * len(THRESHOLDS) + "---|---|"]
     for m, e in metrics["methods"].items():
         recalls = " | ".join(f"{e[threshold_name(t)]['recall_all']:.1f}%" for t in THRESHOLDS)
-        lines.append(f"| {m} | {e['queries']} | {e['localized']} | {recalls} | {_number(e['median_rot_err_deg'], 2)} | "
+        lines.append(f"| {_md(m)} | {e['queries']} | {e['localized']} | {recalls} | {_number(e['median_rot_err_deg'], 2)} | "
                      f"{_number(e['median_trans_err_m'], 3)} |")
     name = threshold_name(THRESHOLDS[0])
     lines += ["", f"Recall at {THRESHOLDS[0][0]:g} m, {THRESHOLDS[0][1]:g} deg by overlap bin:", ""]
@@ -266,7 +275,7 @@ def write_report(metrics: dict, plots: list[Path], out_dir: Path) -> Path:
               "|---|" + "---|" * (len(bins) - 1)]
     for m, e in metrics["methods"].items():
         cells = [("-" if b["recall"] is None else f"{b['recall']:.0f}% ({b['pairs']})") for b in e[name]["bins"]]
-        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+        lines.append(f"| {_md(m)} | " + " | ".join(cells) + " |")
     wq = metrics["worst_25"]
     if wq["subsets"] and wq["pairs"] // 4 < MIN_WORST_PAIRS:
         lines += ["", f"Worst 25% of each method's pairs with overlap {wq['overlap_range'][0]:.2f}-"
@@ -275,9 +284,9 @@ def write_report(metrics: dict, plots: list[Path], out_dir: Path) -> Path:
         methods = list(wq["subsets"])
         lines += ["", f"Worst 25% of each method's pairs with overlap {wq['overlap_range'][0]:.2f}-{wq['overlap_range'][1]:.2f} "
                   f"({wq['pairs']} pairs): recall of every method on that subset", "",
-                  "| worst of \\ recall of | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+                  "| worst of \\ recall of | " + " | ".join(map(_md, methods)) + " |", "|---|" + "---|" * len(methods)]
         for m in methods:
-            lines.append(f"| {m} | " + " | ".join(f"{wq['subsets'][m][o]:.0f}%" for o in methods) + " |")
+            lines.append(f"| {_md(m)} | " + " | ".join(f"{wq['subsets'][m][o]:.0f}%" for o in methods) + " |")
     hal = metrics.get("hallucination")
     if hal and hal["tasks"]:
         lines += ["", f"Correspondence maps on {hal['pairs']} pairs (the paper's Fig. 3): NRE at the true correspondent "
@@ -310,7 +319,7 @@ def write_report(metrics: dict, plots: list[Path], out_dir: Path) -> Path:
                     share = "-" if t["matched_share"] is None else f"{100 * t['matched_share']:.1f}%"
                     med = "-" if t["error_px_median"] is None else f"{t['error_px_median']:.1f}"
                     ok = "-" if t["right_share"] is None else f"{100 * t['right_share']:.0f}%"
-                    lines.append(f"| {name} | {task} | {t['keypoints']} | {share} | {med} | {ok} |")
+                    lines.append(f"| {_md(name)} | {task} | {t['keypoints']} | {share} | {med} | {ok} |")
     lines += [""] + [f"![{p.stem}]({p.name})" for p in plots]
     path = out_dir / "report.md"
     return write_text_atomic(path, "\n".join(lines) + "\n")
@@ -336,6 +345,10 @@ def hallucination_metrics(dataset: Dataset, pairs: list[tuple[str, str]], maps: 
     with MapsReader(maps) as reader:
         plane = store_plane(reader.attrs)
         stride = plane.stride
+        missing = sum((q, r) not in reader for q, r in pairs)
+        if missing:  # the figures are over fewer pairs than the poses': say so
+            logger.warning("%s holds the maps of %d of the %d pairs: the map metrics are over those", maps,
+                           len(pairs) - missing, len(pairs))
         for q, r in pairs:
             if (q, r) not in reader or q not in dataset or not dataset[q].has_depth:
                 continue
@@ -366,7 +379,7 @@ def hallucination_metrics(dataset: Dataset, pairs: list[tuple[str, str]], maps: 
             outpainted_stats.add(outpainted[None], *truth)
             used += 1
             fitted += H is not None
-    return {"pairs": used, "tasks": stats.summary() if stats else {},
+    return {"pairs": used, "pairs_without_maps": missing, "tasks": stats.summary() if stats else {},
             "outpainted_maps": {"fitted_pairs": fitted, "tasks": outpainted_stats.summary() if outpainted_stats else {}}}
 
 

@@ -184,3 +184,39 @@ def test_the_figures_default_keypoints_are_peaked_and_spread_over_the_reference(
     assert chosen[0] == 0 and len(set(chosen)) == 3 and all(i < 25 for i in chosen)  # among the quarter most peaked
     spread = min(np.linalg.norm(keypoints[a] - keypoints[b]) for a in chosen for b in chosen if a != b)
     assert spread >= 20  # rows 0-2 of the grid hold the 25 most peaked: the picks sit at their ends, not side by side
+
+
+def test_evaluate_drops_no_input_without_a_word(small_scene_dir, tiny_weights, tmp_path):
+    """Issue 32 item 21: a query posed twice, one name for two files and another pairs file's results are
+    refused naming the file; maps for part of the pairs are a warning; a method name with | keeps its row."""
+    from neurhal_loc.matching import match_pairs
+
+    ds = load_dataset(small_scene_dir)
+    q = [f.name for f in ds.frames[:4]]
+    pairs = list(zip(q, [f.name for f in ds.frames[10:14]]))
+    pairs_file = write_pairs(tmp_path / "pairs.txt", pairs, [0.1, 0.2, 0.3, 0.4])
+    lines = [format_pose_line(name, ds[name].cam_from_world) for name in q]
+
+    def run(*args):
+        return CliRunner().invoke(main, ["evaluate", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file),
+                                         *args, "--output-dir", str(tmp_path / "report")])
+
+    twice = tmp_path / "twice.txt"
+    twice.write_text("\n".join(lines + [lines[1]]) + "\n")
+    r = run("--results", f"A={twice}")
+    assert r.exit_code == 2 and f"{twice}: line 5 gives query {q[1]} a second pose (the first is on line 2)" in " ".join(r.output.split()), r.output
+    good = tmp_path / "good.txt"
+    good.write_text("\n".join(lines) + "\n")
+    r = run("--results", f"A={good}", "--results", f"A={twice}")
+    assert r.exit_code == 2 and "the name 'A' is given twice" in r.output, r.output
+    other = tmp_path / "other.txt"
+    other.write_text(format_pose_line("seq-02/frame-000001.color.png", ds[q[0]].cam_from_world) + "\n")
+    r = run("--results", f"A={other}")
+    assert r.exit_code == 2 and "none of its 1 poses is for a query of" in " ".join(r.output.split()), r.output
+    maps = tmp_path / "maps.h5"
+    match_pairs(ds, ds, pairs[:2], maps, tiny_weights, rotation_search=False)
+    r = run("--results", f"a|b={good}", "--maps", str(maps))
+    assert r.exit_code == 0, r.output
+    assert "maps.h5 holds the maps of 2 of the 4 pairs" in " ".join(r.output.split()), r.output  # the log wraps
+    report = (tmp_path / "report" / "report.md").read_text()
+    assert "| a\\|b | 4 | 4 |" in report and table_problems(report) == []

@@ -54,7 +54,7 @@ def read_results(path: str | Path) -> dict[str, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise DatasetError(path, "missing results file")
-    poses = {}
+    poses, first_line = {}, {}
     for lineno, line in enumerate(_results_text(path).splitlines(), 1):
         parts = line.split()
         if not parts or parts[0].startswith("#"):
@@ -68,6 +68,10 @@ def read_results(path: str | Path) -> dict[str, np.ndarray]:
                 raise ValueError
         except ValueError:
             raise DatasetError(path, f"line {lineno} is not 'name qw qx qy qz tx ty tz': {line!r}") from None
+        if parts[0] in first_line:  # which pose is meant? localize never writes a query twice
+            raise DatasetError(path, f"line {lineno} gives query {parts[0]} a second pose (the first is on line "
+                               f"{first_line[parts[0]]})")
+        first_line[parts[0]] = lineno
         poses[parts[0]] = make_pose(qvec_to_rotmat(q), t)
     return poses
 
