@@ -250,6 +250,14 @@ def _report_header(source: dict | None) -> list[str]:
     return lines + [""]
 
 
+def _previous_methods(metrics_path: Path) -> set[str]:
+    """The methods of the report a folder already holds (none if it holds none, or one that cannot be read)."""
+    try:
+        return set(json.loads(metrics_path.read_text()).get("methods", {}))
+    except (OSError, ValueError, AttributeError):
+        return set()
+
+
 def _md(name: str) -> str:
     """A method's name in a table cell: its pipes escaped (a name is the user's, "a|b" would split the row)."""
     return name.replace("|", "\\|")
@@ -472,8 +480,22 @@ def run_evaluation(dataset: Dataset, pairs: list[tuple[str, str]], pairs_path: P
                    maps: Path | None = None, matches: dict[str, tuple[Path, Path]] | None = None) -> dict:
     """``matches``: method name -> (matches.h5, features.h5) of local matchers, for their per-task
     correspondence metrics beside NeurHal's maps."""
+    from .stores.lock import OutputLock
+
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    lock = OutputLock(out_dir / "report")  # one evaluate per folder: two would interleave their files
+    try:
+        return _evaluate_into(dataset, pairs, Path(pairs_path), results, out_dir, maps, matches)
+    finally:
+        lock.release()
+
+
+def _evaluate_into(dataset, pairs, pairs_path: Path, results, out_dir: Path, maps, matches) -> dict:
+    previous = _previous_methods(out_dir / "metrics.json")
+    if previous and not previous <= set(results):  # a rerun with more methods replaces its report without a word
+        logger.warning("%s held the report of %s; it is replaced by this one's (%s)", out_dir, ", ".join(sorted(previous)),
+                       ", ".join(results))
     rows = evaluate_methods(dataset, pairs, Path(pairs_path), results)
     metrics = compute_metrics(rows)
     metrics["source"] = results_sources(dataset, Path(pairs_path), results, maps)

@@ -220,3 +220,33 @@ def test_evaluate_drops_no_input_without_a_word(small_scene_dir, tiny_weights, t
     assert "maps.h5 holds the maps of 2 of the 4 pairs" in " ".join(r.output.split()), r.output  # the log wraps
     report = (tmp_path / "report" / "report.md").read_text()
     assert "| a\\|b | 4 | 4 |" in report and table_problems(report) == []
+
+
+def test_a_second_evaluate_into_one_folder_is_refused_while_the_first_runs_and_told_when_it_replaces(
+        small_scene_dir, tmp_path):
+    """Issue 32 item 9: one evaluate per report folder at a time; a later run with other methods says whose report
+    it replaces."""
+    from neurhal_loc.stores.lock import OutputLock
+
+    ds = load_dataset(small_scene_dir)
+    q = [f.name for f in ds.frames[:3]]
+    pairs_file = write_pairs(tmp_path / "pairs.txt", list(zip(q, [f.name for f in ds.frames[10:13]])), [0.1, 0.2, 0.3])
+    results = tmp_path / "r.txt"
+    results.write_text("\n".join(format_pose_line(name, ds[name].cam_from_world) for name in q) + "\n")
+    out = tmp_path / "report"
+
+    def run(name):
+        return CliRunner().invoke(main, ["evaluate", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file),
+                                         "--results", f"{name}={results}", "--output-dir", str(out)])
+
+    assert run("A").exit_code == 0
+    holder = OutputLock(out / "report")  # as a first evaluate still writing
+    try:
+        r = run("B")
+        assert r.exit_code == 2 and "being written by another process" in r.output, r.output
+    finally:
+        holder.release()
+    r = run("B")
+    assert r.exit_code == 0 and "held the report of A; it is replaced by this one's (B)" in " ".join(r.output.split()), r.output
+    assert set(json.loads((out / "metrics.json").read_text())["methods"]) == {"B"}
+    assert not list(out.glob("*.lock"))
