@@ -5,8 +5,11 @@ Relative dataset paths are resolved against the config file's folder.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from types import UnionType
+from typing import Union, get_args, get_origin, get_type_hints
 
 from ..errors import DatasetError
 from ..model.backbone import TRUNKS
@@ -96,12 +99,62 @@ class TrainConfig:
         return asdict(self)
 
 
-def _build(cls, values: dict, where: Path):
+# Values that must be above 0, or at least 0 (the rest of the numbers: any finite value of their type).
+POSITIVE = {"lr", "batch_size", "epochs", "steps_per_epoch", "keypoints_per_pair", "grid_cell", "validation_pairs",
+            "checkpoint_every_steps", "halve_every_epochs", "patience_epochs", "grad_clip", "nn_scale_lr_factor",
+            "image_size", "frames", "dim", "heads", "stride", "max_minutes", "max_frame_gap"}
+AT_LEAST_0 = {"weight_decay", "warmup_epochs", "weight", "scenes", "nre_loss", "visibility_loss", "assignment_loss",
+              "gamma", "cross_layers", "outpaint_layers"}
+
+
+def _build(cls, values: object, where: Path, section: str = ""):
+    """``cls`` from a config table, each value of its field's type and range; else a DatasetError naming the key."""
+    if not isinstance(values, dict):
+        raise DatasetError(where, f"{section or cls.__name__} must be a table of keys, got {values!r}")
     known = {f.name for f in fields(cls)}
     unknown = set(values) - known
     if unknown:
         raise DatasetError(where, f"unknown {cls.__name__} keys: {', '.join(sorted(unknown))}")
+    hints = get_type_hints(cls)
+    for key, value in values.items():
+        problem = _value_problem(key, value, hints[key])
+        if problem:
+            raise DatasetError(where, f"{section + '.' if section else ''}{key} {problem}, got {value!r}")
     return cls(**values)
+
+
+def _value_problem(key: str, value: object, hint: object) -> str | None:
+    """What is wrong with a config value for a field typed ``hint`` (int, float, str, bool, a tuple of those,
+    X | None), or None. Tables and lists of tables are checked where they are built."""
+    options = [a for a in get_args(hint) if a is not type(None)] if get_origin(hint) in (Union, UnionType) else [hint]
+    if value is None and len(options) < len(get_args(hint)):
+        return None
+    kind = options[0]
+    if get_origin(kind) is tuple:
+        items = get_args(kind)
+        if not isinstance(value, (list, tuple)) or (Ellipsis not in items and len(value) != len(items)):
+            return "must be a list of numbers" if Ellipsis in items else f"must be a list of {len(items)} numbers"
+        problems = [_scalar_problem(key, v, items[0]) for v in value]
+        return next((p for p in problems if p), None)
+    if kind in (int, float, str, bool):
+        return _scalar_problem(key, value, kind)
+    return None
+
+
+def _scalar_problem(key: str, value: object, kind: type) -> str | None:
+    if kind is bool:
+        return None if isinstance(value, bool) else "must be true or false"
+    if kind is str:
+        return None if isinstance(value, str) else "must be a string"
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or (kind is int and not isinstance(value, int)):
+        return "must be an integer" if kind is int else "must be a number"
+    if not math.isfinite(value):
+        return "must be a finite number"
+    if key in POSITIVE and value <= 0:
+        return "must be above 0"
+    if key in AT_LEAST_0 and value < 0:
+        return "must be at least 0"
+    return None
 
 
 def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainConfig:
@@ -109,7 +162,7 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
     base = base or where.parent
 
     def spec(d: dict) -> DatasetSpec:
-        s = _build(DatasetSpec, dict(d), where)
+        s = _build(DatasetSpec, d, where, "a [[data.train]] or [[data.validation]] entry")
         s.overlap = tuple(s.overlap)
         s.time_range = tuple(s.time_range)
         if not (0.0 <= s.time_range[0] < s.time_range[1] <= 1.0):
@@ -123,23 +176,39 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
             raise DatasetError(where, f"dataset kind must be 'folder' or 'synthetic', got {s.kind!r}")
         if not 0.0 <= s.crop <= 1.0:
             raise DatasetError(where, f"crop is a share of pairs, between 0 and 1; got {s.crop!r} for {s.path}")
+        if not 0.0 <= s.overlap[0] < s.overlap[1] <= 1.0:
+            raise DatasetError(where, f"overlap is a range of shares, 0 <= low < high <= 1; got {s.overlap!r} for {s.path}")
+        if s.kind == "synthetic" and s.scenes < 1:
+            raise DatasetError(where, f"a synthetic dataset renders at least 1 scene; got scenes = {s.scenes!r} for {s.path}")
         return s
 
-    data = dict(doc.pop("data", {}))
-    train = [spec(d) for d in data.pop("train", [])]
-    validation = [spec(d) for d in data.pop("validation", [])]
-    data_cfg = _build(DataConfig, data, where)
+    data = doc.pop("data", {})
+    if not isinstance(data, dict):
+        raise DatasetError(where, f"data must be a table of keys ([data]), got {data!r}")
+    data = dict(data)
+    entries = {key: data.pop(key, []) for key in ("train", "validation")}
+    for key, value in entries.items():
+        if not isinstance(value, list):
+            raise DatasetError(where, f"data.{key} must be a list of tables ([[data.{key}]] entries), got {value!r}")
+    train = [spec(d) for d in entries["train"]]
+    validation = [spec(d) for d in entries["validation"]]
+    data_cfg = _build(DataConfig, data, where, "data")
     data_cfg.image_size = tuple(data_cfg.image_size)
     data_cfg.train, data_cfg.validation = train, validation
     if not train:
         raise DatasetError(where, "no training dataset ([[data.train]] entries)")
-    model = _build(NeurHalConfig, dict(doc.pop("model", {})), where)
+    model = _build(NeurHalConfig, doc.pop("model", {}), where, "model")
     model = NeurHalConfig.from_dict(model.to_dict())
     if model.trunk not in TRUNKS:
         raise DatasetError(where, f"model trunk must be one of {', '.join(TRUNKS)}, got {model.trunk!r}")
     if model.problem():
         raise DatasetError(where, f"model: {model.problem()}")
-    optim = _build(OptimConfig, doc.pop("optim", {}), where)
+    if model.head == "attention" and model.dim % model.heads:
+        raise DatasetError(where, f"model.dim ({model.dim}) must be a multiple of model.heads ({model.heads})")
+    if any(side % model.stride for side in data_cfg.image_size):
+        raise DatasetError(where, f"data.image_size {list(data_cfg.image_size)} must be multiples of model.stride "
+                                  f"({model.stride})")
+    optim = _build(OptimConfig, doc.pop("optim", {}), where, "optim")
     cfg = _build(TrainConfig, doc, where)
     if optim.visibility_loss and not model.has_visibility:
         raise DatasetError(where, "optim.visibility_loss needs model.visibility_gate = true, an evidence_calibration "
@@ -155,12 +224,31 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
                                   f"got {optim.visibility_target!r}")
     if optim.train_added_only and not cfg.init_from:
         raise DatasetError(where, "optim.train_added_only needs init_from (the checkpoint whose weights stay fixed)")
+    if problem := _device_problem(cfg.device):
+        raise DatasetError(where, f"device {cfg.device!r}: {problem}")
     if cfg.precision not in PRECISIONS:
         raise DatasetError(where, f"precision must be one of {', '.join(PRECISIONS)}, got {cfg.precision!r}")
     if cfg.init_from and not Path(cfg.init_from).is_absolute():
         cfg.init_from = str((base / cfg.init_from).resolve())
     cfg.model, cfg.data, cfg.optim = model, data_cfg, optim
     return cfg
+
+
+def _device_problem(name: str) -> str | None:
+    """What keeps ``name`` ("auto", "cpu", "cuda", "cuda:N") from being a device of this machine, or None."""
+    import torch
+
+    if name == "auto":
+        return None
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        return "not a device (auto, cpu, cuda or cuda:N)"
+    if device.type not in ("cpu", "cuda"):
+        return "only cpu and cuda devices are supported"
+    if device.type == "cuda" and not torch.cuda.is_available():
+        return "this machine has no CUDA device; use auto or cpu"
+    return None
 
 
 def load_config(path: str | Path) -> TrainConfig:
