@@ -24,7 +24,7 @@ from .model.plane import MapPlane
 from .options import setting
 from .pose.correspondences import MatchedPoints, argmax_correspondences, matched_points
 from .pose.match_terms import DEFAULT_MATCH_OUTLIER_SHARE, DEFAULT_MATCH_SIGMA_PX, MatchTerms
-from .pose.nre import NREEstimator, build_correspondences, matches_only_correspondences
+from .pose.nre import DEFAULT_HALLUCINATION_WEIGHT, DEFAULT_MAP_WEIGHT, NREEstimator, build_correspondences, matches_only_correspondences
 from .pose.ransac import DEFAULT_MAX_ERROR_PX, DEFAULT_MIN_INLIERS, estimate_pose
 from .stores.maps import MapsReader, PairMaps
 from .stores.pairs import group_by_query
@@ -72,14 +72,6 @@ DEFAULT_AUTO_MIN_INLIER_RATIO = 0.2
 # confident-keypoint count or share (min_confident_support, min_confident_share), the maps' share is the smallest
 # of their shares of each test.
 DEFAULT_MIN_MATCH_SUPPORT = 30
-# The maps' NLL beside the matches': with the stage 9 maps and XFeat's matches (no thresholds), 0.03 and 0.1
-# tie on the HoloLens validation half (90.1 / 89.0% at (1.5 m, 20 deg) / (0.25 m, 5 deg); 0.3: 91.2 / 86.8),
-# and on TUM 0.1 gives 92.8 / 89.2% against 0.03's 88.5 / 85.6 (0.3: 94.2 / 89.9): sharper maps than the
-# stage 6 ones that chose 0.03 (docs/fused-estimator.md) carry more weight.
-DEFAULT_MAP_WEIGHT = 0.1
-# NRE: the weight of keypoints whose maps are not peaked (pose/nre.py NREEstimator.hallucination_weight). 1 (all
-# alike) unless the weights carry a calibrated value: with maps at the uniform floor off the image it changes nothing.
-DEFAULT_HALLUCINATION_WEIGHT = 1.0
 # A query without maps (matches alone under NRE) gets the plane NeurHal would give it: cells of
 # 8 query pixels, padded by half the image on each side.
 MATCHES_ONLY_STRIDE, MATCHES_ONLY_GAMMA = 8, 0.5

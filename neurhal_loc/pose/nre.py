@@ -64,6 +64,14 @@ CONFIDENT_FIT_NATS = 2.0
 # 0 for 10 of 140 right TUM poses); a share does not. 3 nats, not 2: chosen on the HoloLens validation half
 # at 544x360, where the share at 3 kept 82 of 83 right poses and failed all 8 wrong ones (model card).
 SHARE_FIT_NATS = 3.0
+# The maps' NLL beside the matches': with the stage 9 maps and XFeat's matches (no thresholds), 0.03 and 0.1
+# tie on the HoloLens validation half (90.1 / 89.0% at (1.5 m, 20 deg) / (0.25 m, 5 deg); 0.3: 91.2 / 86.8),
+# and on TUM 0.1 gives 92.8 / 89.2% against 0.03's 88.5 / 85.6 (0.3: 94.2 / 89.9): sharper maps than the
+# stage 6 ones that chose 0.03 (docs/fused-estimator.md) carry more weight.
+DEFAULT_MAP_WEIGHT = 0.1
+# The weight of keypoints whose maps are not peaked (NREEstimator.hallucination_weight). 1 (all alike) unless the
+# weights carry a calibrated value (localize_defaults): with maps at the uniform floor off the image it changes little.
+DEFAULT_HALLUCINATION_WEIGHT = 1.0
 # The refinement reads the cells within WINDOW_SIGMAS sigmas (+ WINDOW_SLACK cells) of their keypoint's
 # projection (CellWindow): at 640x480, 3,800 keypoints keep 330,000-760,000 cells,
 # most of them far from where the pose puts their keypoint.
@@ -290,7 +298,8 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
 
 class NREEstimator:
     def __init__(self, iterations: int = 5000, top_fraction: float = 0.2, sigmas: Sequence[float] = SIGMAS,
-                 max_iters_per_sigma: int = 30, seed: int = 0, map_weight: float = 1.0, hallucination_weight: float = 1.0):
+                 max_iters_per_sigma: int = 30, seed: int = 0, map_weight: float = DEFAULT_MAP_WEIGHT,
+                 hallucination_weight: float = DEFAULT_HALLUCINATION_WEIGHT):
         self.iterations, self.top_fraction, self.sigmas = iterations, top_fraction, tuple(sigmas)
         self.max_iters_per_sigma, self.seed = max_iters_per_sigma, seed
         # With matches beside them, the maps' NLL is scaled by this: a network's errors are correlated
