@@ -8,7 +8,7 @@ match copies into maps.h5 and localize uses unless the user gives a value.
 
     python scripts/calibrate_thresholds.py DATASET --nre RESULTS.txt --argmax RESULTS.txt \
         --weights IN.pt --output OUT.pt [--keep 0.95] [--right 0.25,5] [--pairs CHECKED_PAIRS] [--network-height H] \
-        [--nre-test confident-share|confident|share]
+        [--nre-test confident-share|confident|share] [--hallucination-weight W]
 
 NRE's test is one of three, the others stored as 0 (off): ``confident-share`` (default) calibrates the share of
 the peaked keypoints that agree with the pose (localize --min-confident-share), which holds across network sizes;
@@ -85,6 +85,9 @@ def main() -> None:
     parser.add_argument("--pairs", type=Path, default=None, help="only the queries of these pairs (e.g. those check-poses passed)")
     parser.add_argument("--nre-test", choices=tuple(NRE_TESTS), default="confident-share",
                         help="which NRE statistic is calibrated (the other is switched off)")
+    parser.add_argument("--hallucination-weight", type=float, default=1.0,
+                        help="the weight the NRE records were made with (localize --hallucination-weight): stored with the "
+                             "test, which holds at that weight")
     parser.add_argument("--network-height", type=int, default=None,
                         help="the network height the results were matched at (match --resize): stored as the weights' "
                              "default, since the thresholds hold at that size")
@@ -99,7 +102,8 @@ def main() -> None:
     nre_defaults = {"min_confident_support": 0, "min_confident_share": 0.0, "min_support_fraction": 0.0}
     # shares floored to 3 decimals: rounded up, the value could pass over the very pose that set it
     nre_defaults[option] = int(nre_threshold) if option == "min_confident_support" else float(np.floor(nre_threshold * 1000) / 1000)
-    ckpt["localize_defaults"] = {**nre_defaults, "argmax_min_inlier_ratio": float(np.floor(ratio * 1000) / 1000),
+    ckpt["localize_defaults"] = {**nre_defaults, "hallucination_weight": args.hallucination_weight,
+                                 "argmax_min_inlier_ratio": float(np.floor(ratio * 1000) / 1000),
                                  "calibration": {"dataset": str(args.dataset), "pairs": str(args.pairs), "keep": args.keep, "right": list(right),
                                                  "nre_test": args.nre_test, "nre": support_counts, "argmax": ratio_counts,
                                                  "network_height": args.network_height}}

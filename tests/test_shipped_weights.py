@@ -33,6 +33,8 @@ def test_shipped_weights_on_real_frames_never_trained_on(hololens_dir):
     # calibrated thresholds travel with the weights: NRE's confident share, its count and support share off
     defaults = meta["localize_defaults"]
     assert defaults["min_confident_share"] > 0 and defaults["min_confident_support"] == defaults["min_support_fraction"] == 0
+    # and the weight of the unpeaked maps' NLL the share was calibrated with (pose/nre.py hallucination_weight)
+    assert 0 < defaults["hallucination_weight"] < 1
     # and the network height they were calibrated at, which match uses by default, never above an image's own:
     # the walk's 540x360 frames at their own height
     assert defaults["calibration"]["network_height"] == meta["network_height"] == 480
