@@ -306,9 +306,9 @@ class NREEstimator:
         # across the keypoints of one pair, so summed as if independent they outvote the matches.
         self.map_weight = map_weight
         # The NLL of keypoints whose map is not peaked (Correspondences.peaked: hidden or out of view, placed by
-        # hallucination) is scaled by this: at 2-10% overlap they outnumber the visible keypoints ten to one, and
-        # the errors of one pair's hallucinated maps are correlated, so at full weight their broad maps outvote
-        # the few sharp ones.
+        # hallucination) is scaled by this: at 2-10% overlap over 99% of the keypoints (median, TUM and HoloLens),
+        # and the errors of one pair's maps are correlated, so at full weight their broad maps outvote the few
+        # sharp ones (model card, "The hallucination weight").
         self.hallucination_weight = hallucination_weight
 
     def _map_weight(self, c: Correspondences) -> float:
