@@ -493,7 +493,7 @@ def run_evaluation(dataset: Dataset, pairs: list[tuple[str, str]], pairs_path: P
 
 def _evaluate_into(dataset, pairs, pairs_path: Path, results, out_dir: Path, maps, matches) -> dict:
     previous = _previous_methods(out_dir / "metrics.json")
-    if previous and not previous <= set(results):  # a rerun with more methods replaces its report without a word
+    if previous and not previous <= set(results):  # a rerun that drops methods of the report it replaces says so
         logger.warning("%s held the report of %s; it is replaced by this one's (%s)", out_dir, ", ".join(sorted(previous)),
                        ", ".join(results))
     rows = evaluate_methods(dataset, pairs, Path(pairs_path), results)

@@ -24,7 +24,8 @@ from .model.plane import MapPlane
 from .options import setting
 from .pose.correspondences import MatchedPoints, argmax_correspondences, matched_points
 from .pose.match_terms import DEFAULT_MATCH_OUTLIER_SHARE, DEFAULT_MATCH_SIGMA_PX, MatchTerms
-from .pose.nre import DEFAULT_HALLUCINATION_WEIGHT, DEFAULT_MAP_WEIGHT, NREEstimator, build_correspondences, matches_only_correspondences
+from .pose.nre import (DEFAULT_HALLUCINATION_WEIGHT, DEFAULT_MAP_WEIGHT, NREEstimator, build_correspondences,
+                       matches_only_correspondences)
 from .pose.ransac import DEFAULT_MAX_ERROR_PX, DEFAULT_MIN_INLIERS, estimate_pose
 from .stores.maps import MapsReader, PairMaps
 from .stores.pairs import group_by_query

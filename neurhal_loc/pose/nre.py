@@ -69,8 +69,8 @@ SHARE_FIT_NATS = 3.0
 # and on TUM 0.1 gives 92.8 / 89.2% against 0.03's 88.5 / 85.6 (0.3: 94.2 / 89.9): sharper maps than the
 # stage 6 ones that chose 0.03 (docs/fused-estimator.md) carry more weight.
 DEFAULT_MAP_WEIGHT = 0.1
-# The weight of keypoints whose maps are not peaked (NREEstimator.hallucination_weight). 1 (all alike) unless the
-# weights carry a calibrated value (localize_defaults): with maps at the uniform floor off the image it changes little.
+# The weight of keypoints whose maps are not peaked (NREEstimator.hallucination_weight): 1 (all alike) unless the
+# weights carry a calibrated value (localize_defaults), as the shipped file does (0.1).
 DEFAULT_HALLUCINATION_WEIGHT = 1.0
 # The refinement reads the cells within WINDOW_SIGMAS sigmas (+ WINDOW_SLACK cells) of their keypoint's
 # projection (CellWindow): at 640x480, 3,800 keypoints keep 330,000-760,000 cells,
