@@ -62,6 +62,20 @@ class NumbersType(click.ParamType):
 SIZE, SIZE_OR_NONE, INTRINSICS = SizeType(), SizeType(allow_none=True), NumbersType(4)
 
 
+class PointingChoice(click.Choice):
+    """A case-insensitive choice whose refusal of a value another command takes says where it goes."""
+
+    def __init__(self, choices, elsewhere: dict[str, str]):
+        super().__init__(choices, case_sensitive=False)
+        self.elsewhere = elsewhere
+
+    def convert(self, value, param, ctx):
+        hint = self.elsewhere.get(str(value).lower())
+        if hint is not None and str(value).lower() not in self.choices:
+            self.fail(f"{value!r} is not one of {', '.join(map(repr, self.choices))}: {hint}", param, ctx)
+        return super().convert(value, param, ctx)
+
+
 def _check_device(ctx, param, value: str) -> str:
     """A torch device this machine has, or a usage error naming the ones it has."""
     import torch
@@ -120,7 +134,7 @@ def _click_option(cls: type, f) -> click.Option:
         else:
             kwargs.update(is_flag=True, show_default=False)
     elif spec.choices:
-        kwargs["type"] = click.Choice(spec.choices, case_sensitive=False)  # names: NRE is nre
+        kwargs["type"] = PointingChoice(spec.choices, dict(spec.elsewhere))  # names: NRE is nre
     elif kind == "path":
         kwargs["type"] = click.Path(path_type=Path)
     elif kind == "size":

@@ -43,6 +43,9 @@ logger = logging.getLogger(__name__)
 
 
 METHODS = ("neurhal", *LOCAL_MATCHERS)
+# Matchers whose outputs come in through `import`, not `match` (no wheel here ships their weights)
+IMPORTED_METHODS = {name: f"{name}'s outputs come in with `neurhal-loc import {command}`" for name, command in
+                    (("superglue", "superglue"), ("superpoint", "superglue"), ("loftr", "loftr"), ("hloc", "hloc"))}
 
 
 @dataclass(frozen=True)
@@ -50,7 +53,7 @@ class MatchOptions:
     """Every setting of the match stage, each default written once (the CLI builds its options from these)."""
 
     method: str = setting("neurhal", "neurhal: maps.h5; a local matcher: hloc-layout matches.h5 (+ features.h5).",
-                          choices=METHODS)
+                          choices=METHODS, elsewhere=IMPORTED_METHODS)
     weights: Path | None = setting(None, "NeurHal checkpoint (default: the shipped weights).", kind="path")
     network_size: Size | None = setting(None, "Network input size (default: the weights' network height, else their "
                                         "training height, at the images' aspect; local matchers: the images' own).",

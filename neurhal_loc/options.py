@@ -27,13 +27,16 @@ class CliSpec:
     # "device" (checked against this machine); else the field's type (bool, int, float, str)
     kind: str | None = None
     negatable: bool = True  # a bool field: --x/--no-x (else a plain --x flag)
+    # choices: what to say when a user names one of these values instead (a value another command takes)
+    elsewhere: tuple[tuple[str, str], ...] = ()
 
 
 def setting(default: Any, help: str, *, flag: str | None = None, choices: Sequence[str] | None = None,
             low: float | None = None, high: float | None = None, low_open: bool = False, metavar: str | None = None,
-            kind: str | None = None, negatable: bool = True) -> Any:
+            kind: str | None = None, negatable: bool = True, elsewhere: dict[str, str] | None = None) -> Any:
     """A dataclass field with ``default`` that the command line offers as an option described by the rest."""
-    spec = CliSpec(help, flag, tuple(choices) if choices is not None else None, low, high, low_open, metavar, kind, negatable)
+    spec = CliSpec(help, flag, tuple(choices) if choices is not None else None, low, high, low_open, metavar, kind, negatable,
+                   tuple((elsewhere or {}).items()))
     return field(default=default, metadata={CLI: spec})
 
 

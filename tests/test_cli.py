@@ -108,3 +108,12 @@ def test_localize_and_match_help_list_their_options_by_estimator_and_matcher():
         flags = [opt for param in main.commands[command].params for opt in param.opts if opt.startswith("--")]
         shown = [line.split()[0].split("/")[0] for line in result.output.splitlines() if line.startswith("  --")]
         assert sorted(shown) == sorted(set(f for f in flags if not f.startswith("--no-"))), command
+
+
+def test_a_matcher_that_comes_in_by_import_is_pointed_to_its_import_command(tmp_path):
+    result = CliRunner().invoke(main, ["match", "--dataset", str(tmp_path), "--pairs", str(tmp_path / "p.txt"),
+                                       "--output", str(tmp_path / "m.h5"), "--method", "SuperGlue"])
+    assert result.exit_code == 2 and "come in with `neurhal-loc import superglue`" in " ".join(result.output.split())
+    result = CliRunner().invoke(main, ["match", "--dataset", str(tmp_path), "--pairs", str(tmp_path / "p.txt"),
+                                       "--output", str(tmp_path / "m.h5"), "--method", "loftr"])
+    assert "neurhal-loc import loftr" in " ".join(result.output.split())
