@@ -101,6 +101,13 @@ class StageOption(click.Option):
         super().__init__(*args, **kwargs)
         self.field_of = field_of
 
+    def get_help_extra(self, ctx: click.Context):
+        """Click's help extras, a default shown as typed (0.02,0.1) rather than in parentheses."""
+        extra = super().get_help_extra(ctx)
+        if isinstance(self.show_default, str) and extra.get("default") == f"({self.show_default})":
+            extra["default"] = self.show_default
+        return extra
+
 
 def _shown(default) -> str | bool:
     """A default as it is typed on the command line (320x240, 0.02,0.5), or whether to show it."""

@@ -117,3 +117,8 @@ def test_a_matcher_that_comes_in_by_import_is_pointed_to_its_import_command(tmp_
     result = CliRunner().invoke(main, ["match", "--dataset", str(tmp_path), "--pairs", str(tmp_path / "p.txt"),
                                        "--output", str(tmp_path / "m.h5"), "--method", "loftr"])
     assert "neurhal-loc import loftr" in " ".join(result.output.split())
+
+
+def test_defaults_print_as_they_are_typed():
+    result = CliRunner().invoke(main, ["pairs", "overlap", "--help"])
+    assert "[default: 0.02,0.1,0.2,0.3,0.4,0.5,0.6,0.7,0.8]" in "".join(result.output.split()).replace("default:", "default: "), result.output
