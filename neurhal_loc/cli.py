@@ -234,7 +234,7 @@ for _kind, _options, _doc in (
 
 MATCH_HELP = sectioned_help(
     HelpSection("Inputs and output", INPUT_NAMES + ("method", "network_size", "device")),
-    HelpSection("NeurHal", ("weights", "resize", "rotation_search"), ("NeurHal",)),
+    HelpSection("NeurHal", ("weights", "rotation_search"), ("NeurHal",)),
     HelpSection("Local matchers", prefixes=("Local matchers",)),
     EXECUTION,
 )

@@ -78,18 +78,10 @@ class PointingChoice(click.Choice):
 
 def _check_device(ctx, param, value: str) -> str:
     """A torch device this machine has, or a usage error naming the ones it has."""
-    import torch
+    from .model.precision import device_problem
 
-    try:
-        device = torch.device(value)
-    except RuntimeError:
-        raise click.BadParameter(f"{value!r} is not a device (cpu, cuda or cuda:N)") from None
-    if device.type not in ("cpu", "cuda"):
-        raise click.BadParameter(f"{value!r}: only cpu and cuda devices are supported")
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise click.BadParameter(f"{value!r}: this machine has no CUDA device; use cpu")
-    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
-        raise click.BadParameter(f"{value!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    if problem := device_problem(value):
+        raise click.BadParameter(problem)
     return value
 
 

@@ -42,7 +42,7 @@ BAD = [
     ("data.train.0.overlap", [0.5, 0.2], "overlap is a range of shares, 0 <= low < high <= 1"),
     ("data.train.0.scenes", 0, "renders at least 1 scene"),
     ("model.dim", 63, "model.dim (63) must be a multiple of model.heads (4)"),
-    ("device", "banana", "device 'banana': not a device"),
+    ("device", "banana", "device 'banana' is not a device"),
     ("data", 5, "data must be a table of keys"),
     ("model", [1, 2], "model must be a table of keys"),
     ("optim.epochs", 2.5, "optim.epochs must be an integer"),

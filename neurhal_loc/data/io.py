@@ -56,7 +56,7 @@ def read_color(path: Path, size: Size | None = None) -> np.ndarray:
     return image
 
 
-_WARNED_ORIENTATION: set[Path] = set()
+_CHECKED_ORIENTATION: set[Path] = set()  # files whose EXIF was read: each header parsed once per process
 EXIF_ORIENTATION = 0x0112  # 1: as stored; 2-8: mirrored and/or turned
 
 
@@ -64,15 +64,15 @@ def _warn_of_orientation(path: Path, data: bytes) -> None:
     """A warning, once per file, that a JPEG's EXIF orientation is not applied."""
     import io
 
-    if path in _WARNED_ORIENTATION:
+    if path in _CHECKED_ORIENTATION:
         return
+    _CHECKED_ORIENTATION.add(path)
     try:
         with Image.open(io.BytesIO(data)) as im:
             orientation = im.getexif().get(EXIF_ORIENTATION, 1)
     except Exception:  # an unreadable EXIF block: nothing to say about it
         return
     if orientation not in (1, None):
-        _WARNED_ORIENTATION.add(path)
         logger.warning("%s: EXIF orientation %s is not applied: the image is read as stored (%dx%d), and its "
                        "intrinsics must be those of the stored image", path, orientation, *im.size)
 

@@ -17,6 +17,24 @@ if TYPE_CHECKING:
 
 # torch is imported inside the functions: the CLI imports PRECISIONS for its options, and starts fast.
 PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def device_problem(name: str) -> str | None:
+    """What keeps ``name`` ("cpu", "cuda", "cuda:N") from being a device of this machine, as "NAME is not ..." or
+    "NAME: ...", or None. The one check of --device and of a training config's device."""
+    import torch
+
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        return f"{name!r} is not a device (cpu, cuda or cuda:N)"
+    if device.type not in ("cpu", "cuda"):
+        return f"{name!r}: only cpu and cuda devices are supported"
+    if device.type == "cuda" and not torch.cuda.is_available():
+        return f"{name!r}: this machine has no CUDA device; use cpu"
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        return f"{name!r}: this machine has {torch.cuda.device_count()} CUDA device(s)"
+    return None
 BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of native bfloat16 arithmetic
 
 

@@ -15,7 +15,7 @@ from ..errors import DatasetError
 from ..model.backbone import TRUNKS
 from ..model.loss import VISIBILITY_TARGETS
 from ..model.neurhal import EVIDENCE_MIXTURES, NeurHalConfig
-from ..model.precision import PRECISIONS
+from ..model.precision import PRECISIONS, device_problem
 
 
 @dataclass
@@ -224,31 +224,14 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
                                   f"got {optim.visibility_target!r}")
     if optim.train_added_only and not cfg.init_from:
         raise DatasetError(where, "optim.train_added_only needs init_from (the checkpoint whose weights stay fixed)")
-    if problem := _device_problem(cfg.device):
-        raise DatasetError(where, f"device {cfg.device!r}: {problem}")
+    if cfg.device != "auto" and (problem := device_problem(cfg.device)):
+        raise DatasetError(where, f"device {problem}")
     if cfg.precision not in PRECISIONS:
         raise DatasetError(where, f"precision must be one of {', '.join(PRECISIONS)}, got {cfg.precision!r}")
     if cfg.init_from and not Path(cfg.init_from).is_absolute():
         cfg.init_from = str((base / cfg.init_from).resolve())
     cfg.model, cfg.data, cfg.optim = model, data_cfg, optim
     return cfg
-
-
-def _device_problem(name: str) -> str | None:
-    """What keeps ``name`` ("auto", "cpu", "cuda", "cuda:N") from being a device of this machine, or None."""
-    import torch
-
-    if name == "auto":
-        return None
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        return "not a device (auto, cpu, cuda or cuda:N)"
-    if device.type not in ("cpu", "cuda"):
-        return "only cpu and cuda devices are supported"
-    if device.type == "cuda" and not torch.cuda.is_available():
-        return "this machine has no CUDA device; use auto or cpu"
-    return None
 
 
 def load_config(path: str | Path) -> TrainConfig:
