@@ -466,13 +466,14 @@ def evaluate(dataset: Dataset, pairs_path: str | Path, results: dict[str, Path],
     """The evaluate stage: every method's ``results`` on the pairs of ``pairs_path``, side by side, into
     the report folder ``output_dir`` (report.md, metrics.json, plots); returns the metrics."""
     from .naming import features_path_for
+    from .stores.matches import open_hdf5
     from .stores.pairs import read_pairs
 
     matchers = {name: (Path(path), features_path_for(path)) for name, path in options.matches.items()}
     for name, files in matchers.items():
         for needed in files:
-            if not needed.is_file():
-                raise DatasetError(needed, f"missing (the matches of {name})")
+            with open_hdf5(needed, f"the matches of {name}"):  # missing, unreadable or not HDF5: one line, before any work
+                pass
     return run_evaluation(dataset, read_pairs(pairs_path), Path(pairs_path), results, Path(output_dir), options.maps, matchers)
 
 

@@ -281,3 +281,24 @@ def test_match_failed_pairs_of_bad_input_are_not_told_to_rerun(nested_scene, tin
     assert "1 pairs matched" in text and "1 failed" in text and not _error_lines(r.output)
     assert "reference frame-000003.color.png is not in the dataset (did you mean images/frame-000003.color.png?)" in text
     assert "(bad input: fix it, then rerun)" in text and "rerun the command to retry" not in text
+
+
+def test_matches_of_another_features_file_fail_their_queries_naming_both_files(small_scene_dir, tmp_path):
+    import json
+
+    names = [f.name for f in load_dataset(small_scene_dir).frames]
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text(f"{names[0]} {names[3]}\n{names[1]} {names[4]}\n")
+    for name, budget in (("big", "2048"), ("small", "16")):
+        r = CliRunner().invoke(main, ["match", "--method", "sift", "--dataset", str(small_scene_dir), "--pairs", str(pairs),
+                                      "--output", str(tmp_path / f"{name}.h5"), "--max-keypoints", budget])
+        assert r.exit_code == 0, r.output
+    out = tmp_path / "r.txt"
+    r = CliRunner().invoke(main, ["localize", "--dataset", str(small_scene_dir), "--pairs", str(pairs), "--estimator",
+                                  "lo-ransac", "--matches", str(tmp_path / "big.h5"), "--features",
+                                  str(tmp_path / "small-features.h5"), "--output", str(out)])
+    records = [json.loads(line) for line in (tmp_path / "r.txt.jsonl").read_text().splitlines()]
+    assert r.exit_code == 1 and len(records) == 2, r.output  # nothing posed
+    for record in records:  # final and told: not "a rerun tries it again" for ever
+        assert record["status"] == "failed" and not record.get("retry"), record
+        assert "small-features.h5 does not hold" in record["reason"] and "another features file" in record["reason"]

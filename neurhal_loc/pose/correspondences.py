@@ -12,7 +12,7 @@ from typing import Sequence
 import numpy as np
 
 from ..data.frame import Frame
-from ..errors import DatasetError
+from ..errors import MissingInputError
 from ..geometry import invert_pose, lift, transform_points
 from ..stores.matches import read_matches
 
@@ -72,12 +72,13 @@ class MatchedPoints:
 
 def matched_points(matches: Path, features: Path, q: str, refs: Sequence[str], ref_frames: Sequence[Frame]) -> MatchedPoints:
     """Query ``q``'s matches with each reference in the store ``matches`` (+ ``features``), lifted with the
-    references' depth; a reference without a match list is left out of ``references``."""
+    references' depth; a reference without a match list is left out of ``references``. Matches that do not fit
+    their features raise (a DatasetError naming both files): the query fails with that reason, not "later"."""
     pts2d, pts3d, used, without_depth = [np.zeros((0, 2))], [np.zeros((0, 3))], [], 0
     for r, ref in zip(refs, ref_frames):
         try:
             kq, kr, _ = read_matches(matches, features, q, r)
-        except DatasetError as err:
+        except MissingInputError as err:
             logger.debug("%s", err)
             continue
         used.append(r)

@@ -16,7 +16,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from ..errors import DatasetError, StoreWriteError
+from ..errors import DatasetError, MissingInputError, StoreWriteError
 from ..naming import names_to_pair, names_to_pair_old
 from .lock import OutputLock
 from .newfile import clear, create_new, keep_if_ours
@@ -32,9 +32,10 @@ def _group(f: h5py.File, name: str) -> h5py.Group:
 
 class FeatureMatchWriter:
     """Writes features and matches of a matching run; ``close(complete=True)`` publishes both files.
-    One writer per matches.h5 and per features.h5 (a lock beside each). ``settings`` (matcher, keypoint budget, resize) are
-    stored on the features file: a run that would extend files made with other settings is refused,
-    since its matches would index another keypoint list."""
+    One writer per matches.h5 and per features.h5 (a lock beside each). ``settings`` say what writes the features
+    (a matcher's: matcher, keypoint budget, resize; an import's: importer and the one matches file that indexes
+    them) and are stored on the features file: a run that would extend, or an import that would replace, features
+    made with other settings is refused, since some matches would then index another keypoint list."""
 
     def __init__(self, features: str | Path, matches: str | Path, fresh: bool = False, settings: dict | None = None):
         """``fresh``: build the pair of files anew (a finished one is replaced only by ``close(complete=True)``);
@@ -47,6 +48,10 @@ class FeatureMatchWriter:
             for path in self.paths.values():  # both files: before any .partial is touched
                 path.parent.mkdir(parents=True, exist_ok=True)
                 self._locks.append(OutputLock(path))
+            for kind, path in self.paths.items():
+                refuse_non_hdf5_output(path, kind)
+            if settings is not None:  # on the finished file, before any .partial is made of it
+                (check_replaceable if fresh else check_extendable)(self.paths["features"], settings)
             if fresh or not self._open_partials(fresh):
                 # a partial file that a kill left unreadable: both start again from the finished store, or
                 # the readable one would list pairs whose keypoints are gone
@@ -89,16 +94,12 @@ class FeatureMatchWriter:
                                   "same command to resume") from None
 
     def _check_settings(self, settings: dict) -> None:
-        attrs = self.files["features"].attrs
-        stored = {k: attrs[k] for k in settings if k in attrs}
-        for key, value in settings.items():
-            if key in stored and str(stored[key]) != str(value):
-                raise DatasetError(self.paths["features"], f"was made with {key} {stored[key]}, this run has {value}: "
-                                   "its matches would index another keypoint list; use another --output")
-        if not stored and len(self.files["features"]):  # files from before settings were recorded
-            return
-        for key, value in settings.items():
-            attrs[key] = str(value)
+        """Refuse extending features (a resumed .partial) made with other settings; record this run's."""
+        f = self.files["features"]
+        _refuse_other_settings(self.paths["features"], f, settings)
+        if len(f) and not recorded_settings(f):
+            return  # a matcher's file from before settings were recorded: extended as before
+        f.attrs.update({k: str(v) for k, v in settings.items()})  # a new file's, or keys a ready matcher's run left out
 
     def has_features(self, name: str) -> bool:
         return name in self.files["features"] and "keypoints" in self.files["features"][name]
@@ -159,6 +160,123 @@ class FeatureMatchWriter:
             self._locks = []
 
 
+# What a features file records of what wrote it (its root attributes); other attributes are not ours to judge.
+SETTING_KEYS = ("importer", "matches", "matcher", "max_keypoints", "resize", "turned")
+UNRECORDED_IMPORT = "unrecorded"  # the importer of a file from before imports recorded theirs
+
+
+def import_settings(importer: str, matches: str | Path) -> dict[str, str]:
+    """An import's settings: its keypoints are built for one matches file, so that file is its identity (resolved:
+    two stores of one name in two folders are two owners)."""
+    return {"importer": importer, "matches": str(Path(matches).resolve())}
+
+
+def recorded_settings(f: h5py.File) -> dict[str, str]:
+    """The settings recorded on an open features file; a file from before imports recorded theirs whose features
+    have no descriptors (only imports write none) is named an import of unknown matches."""
+    stored = {k: str(f.attrs[k]) for k in SETTING_KEYS if k in f.attrs}
+    if not stored and _descriptor_rows(f) == 0:
+        stored = {"importer": UNRECORDED_IMPORT}
+    return stored
+
+
+def _descriptor_rows(f: h5py.File) -> int | None:
+    """The descriptor size (D of D x N) of the first image holding descriptors (None: no image has any)."""
+
+    def rows(key: str, obj) -> int | None:
+        if key.endswith("descriptors") and isinstance(obj, h5py.Dataset) and obj.ndim == 2:
+            return obj.shape[0]
+        return None  # go on: h5py stops at the first value that is not None
+
+    return f.visititems(rows)
+
+
+def describe_settings(settings: dict) -> str:
+    """Settings as a message names them: "import hloc for the matches in M", "matcher sift, max_keypoints 2048, ..."."""
+    if settings.get("importer") == UNRECORDED_IMPORT:
+        return "an import of an earlier neurhal-loc (which matches index its features is not recorded)"
+    if "importer" in settings:
+        return f"import {settings['importer']} for the matches in {settings.get('matches')}"
+    ordered = sorted(settings, key=lambda k: SETTING_KEYS.index(k) if k in SETTING_KEYS else len(SETTING_KEYS))
+    return ", ".join(f"{k} {settings[k]}" for k in ordered)
+
+
+def _settings_difference(stored: dict[str, str], settings: dict) -> str | None:
+    """How a run's settings differ from a file's (None: the same): a differing value names the key, a file of an
+    import or of a matcher the other kind wrote names both whole."""
+    if ("importer" in stored) != ("importer" in settings):
+        return f"{describe_settings(stored)}, this run has {describe_settings(settings)}"
+    for key, value in settings.items():  # only the run's keys: a run given a ready matcher records resize alone
+        if key in stored and stored[key] != str(value):
+            return f"{key} {stored[key]}, this run has {value}"
+    return None
+
+
+def check_extendable(features: Path, settings: dict) -> None:
+    """A run extends a features file only if what wrote it had the run's settings (an unrecorded matcher's file: as
+    before settings were recorded)."""
+    if features.exists():
+        with h5py.File(features, "r") as f:
+            _refuse_other_settings(features, f, settings)
+
+
+def _refuse_other_settings(path: Path, f: h5py.File, settings: dict) -> None:
+    stored = recorded_settings(f)
+    problem = _settings_difference(stored, settings) if stored else None
+    if problem:
+        raise DatasetError(path, f"was made with {problem}: its matches would index another keypoint list; use another "
+                           "--output or --features")
+
+
+def check_replaceable(features: Path, settings: dict) -> None:
+    """An import replaces a features file whole: refused unless the only matches that index it are the ones the import
+    replaces too (recorded as its ``matches``), or it holds no features."""
+    if not features.exists():
+        return
+    with h5py.File(features, "r") as f:
+        stored = recorded_settings(f)
+        if not len(f) or stored.get("matches") == settings.get("matches"):
+            return
+    owner = describe_settings(stored) if stored else "a matcher or another tool (descriptors, no settings recorded)"
+    raise DatasetError(features, f"holds features written by {owner}, which other matches index; this run "
+                       f"({describe_settings(settings)}) would replace them: use another --features (or remove the file "
+                       "if no matches use it)")
+
+
+def refuse_non_hdf5_output(path: Path, kind: str) -> None:
+    """An existing output that is not HDF5 (notes, another tool's file) is never extended or replaced."""
+    if not path.exists():
+        return
+    flag = "--features" if kind == "features" else "--output"
+    with open_hdf5(path, f"the {kind} file to write", f"neurhal-loc never replaces it: use another {flag}"):
+        pass
+
+
+def open_hdf5(path: str | Path, what: str, advice: str = "") -> h5py.File:
+    """``path`` opened read-only as HDF5, else one DatasetError naming it: missing, a folder, unreadable (its
+    permissions), or not an HDF5 file (text, another format)."""
+    path = Path(path)
+    tail = f"; {advice}" if advice else ""
+    check_readable(path, what, tail)  # the OS's reason first: h5py says 'file signature not found' for an unreadable file
+    try:
+        return h5py.File(path, "r")
+    except OSError:
+        raise DatasetError(path, f"is not an HDF5 file ({what}){tail}") from None
+
+
+def check_readable(path: Path, what: str, tail: str = "") -> None:
+    """One DatasetError naming ``path`` if it is missing, a folder or unreadable (its permissions)."""
+    try:
+        with open(path, "rb"):
+            pass
+    except FileNotFoundError:
+        raise DatasetError(path, f"missing ({what})") from None
+    except IsADirectoryError:
+        raise DatasetError(path, f"is a folder, not {what}{tail}") from None
+    except PermissionError as exc:
+        raise DatasetError(path, f"cannot be read ({exc.strerror}): {what}{tail}") from None
+
+
 def read_keypoints(features: str | Path, name: str) -> np.ndarray:
     with h5py.File(features, "r") as f:
         if name not in f:
@@ -170,17 +288,19 @@ def find_pair(matches: h5py.File, q: str, r: str) -> tuple[str, bool] | None:
     """(key, reversed) of a pair in a matches file, trying both orders and hloc's old key form."""
     for key, rev in [(names_to_pair(q, r), False), (names_to_pair(r, q), True),
                      (names_to_pair_old(q, r), False), (names_to_pair_old(r, q), True)]:
-        if key in matches and "matches0" in matches[key]:
+        if isinstance(matches.get(key), h5py.Group) and "matches0" in matches[key]:  # a dataset there is no pair
             return key, rev
     return None
 
 
 def read_matches(matches_path: str | Path, features_path: str | Path, q: str, r: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(query keypoints (M, 2), reference keypoints (M, 2), scores (M,)) of a pair's matches, in either order."""
+    """(query keypoints (M, 2), reference keypoints (M, 2), scores (M,)) of a pair's matches, in either order.
+    A pair not in the store is a MissingInputError; matches that index keypoints the features lack (the features
+    file of another run) a DatasetError: bad input, final."""
     with h5py.File(matches_path, "r") as m:
         found = find_pair(m, q, r)
         if found is None:
-            raise DatasetError(matches_path, f"has no matches for pair {q} {r}")
+            raise MissingInputError(matches_path, f"has no matches for pair {q} {r}")  # not yet: a match run may add them
         key, rev = found
         matches0 = m[key]["matches0"][()].astype(np.int64)
         scores = m[key]["matching_scores0"][()].astype(np.float32) if "matching_scores0" in m[key] else np.ones(len(matches0))
@@ -188,7 +308,10 @@ def read_matches(matches_path: str | Path, features_path: str | Path, q: str, r:
     k0, k1 = read_keypoints(features_path, first), read_keypoints(features_path, second)
     valid = np.nonzero(matches0 > -1)[0]
     if len(matches0) > len(k0) or (len(valid) and matches0[valid].max() >= len(k1)):
-        raise DatasetError(matches_path, f"pair {key} indexes keypoints that {first} or {second} do not have in {features_path}")
+        top = int(matches0[valid].max()) if len(valid) else -1
+        raise DatasetError(matches_path, f"pair {key} indexes keypoints that {features_path} does not hold ({first}: "
+                           f"{len(matches0)} matches for {len(k0)} keypoints; {second}: index {top} of {len(k1)}): "
+                           "matches of another features file?")
     a, b, s = k0[valid], k1[matches0[valid]], scores[valid]
     return (b, a, s) if rev else (a, b, s)
 
@@ -198,8 +321,5 @@ def check_match_store(matches_path: str | Path, features_path: str | Path) -> No
     for path, what in ((Path(matches_path), "matches file"), (Path(features_path), "features file of the matches")):
         if not path.is_file():
             raise DatasetError(path, f"missing {what}")
-        try:
-            with h5py.File(path, "r"):
-                pass
-        except OSError as exc:
-            raise DatasetError(path, f"is not a readable HDF5 {what} ({exc})") from None
+        with open_hdf5(path, f"a {what}"):  # unreadable or not HDF5: one line too
+            pass
