@@ -9,10 +9,14 @@ other's outputs without importing each other. A stage's output OUTPUT has its co
                         OUTPUT.failed.jsonl      the pairs a match run could not do, and why
     MAPS.h5          -> MAPS.h5.shards/*.h5      per-worker stores of a sharded match run
     (query, ref)     -> "query/ref" ('/' in names as '-')   hloc's pair key inside matches and maps stores
+
+An image name is UTF-8 text without whitespace or control characters (name_problem): a pairs file is
+"query reference" per line, and stores and messages hold text.
 """
 
 from __future__ import annotations
 
+import unicodedata
 from pathlib import Path
 
 
@@ -62,3 +66,24 @@ def names_to_pair(query: str, reference: str) -> str:
 def names_to_pair_old(a: str, b: str) -> str:
     """hloc's former pair key, still found in older files."""
     return f"{a.replace('/', '-')}_{b.replace('/', '-')}"
+
+
+def name_problem(name: str) -> str | None:
+    """Why ``name`` cannot name an image in pairs files and stores, or None. A file name of bytes that are
+    not UTF-8 reaches Python as a str with lone surrogates (surrogateescape)."""
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        return "is not valid UTF-8"
+    if any(c.isspace() for c in name):  # str.split's whitespace: what cuts a 'query reference' line
+        return "holds whitespace, which cuts a 'query reference' line of a pairs file"
+    if any(unicodedata.category(c) == "Cc" for c in name):
+        return "holds a control character"
+    return None
+
+
+def printable(text: str) -> str:
+    """``text`` for a one-line message: bytes that are not UTF-8 as \\xNN, other unprintable characters (a
+    newline, a tab) escaped as Python writes them."""
+    text = text.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in text)

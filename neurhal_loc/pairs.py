@@ -60,9 +60,11 @@ class OverlapPairsOptions:
 
 def read_name_list(path: Path) -> list[str]:
     """The first word of each line of a name list (blank lines and # comments skipped)."""
+    from .data.io import read_text
+
     if not Path(path).is_file():
         raise DatasetError(path, "missing name list")
-    return [line.split()[0] for line in Path(path).read_text().splitlines() if line.strip() and not line.startswith("#")]
+    return [line.split()[0] for line in read_text(Path(path)).splitlines() if line.strip() and not line.startswith("#")]
 
 
 def select_frames(references: Dataset, queries: Dataset, selection: Selection = Selection()) -> tuple[list[Frame], list[Frame]]:
@@ -215,10 +217,14 @@ def make_pairs(kind: str, references: Dataset, queries: Dataset | None, output: 
     """The pairs stage: write the pairs file ``output`` of ``kind`` (PAIR_KINDS) between the selected frames
     of ``queries`` (None: the references' own frames) and ``references``; ``options`` is the kind's options
     (PosePairsOptions, RetrievalOptions, OverlapPairsOptions; default values when None)."""
-    from .stores.pairs import write_pairs
+    from .data.dataset import require_distinct_names
+    from .stores.pairs import check_pairs_output, write_pairs
 
     if kind not in PAIR_KINDS:
         raise UsageError(f"pairs kind must be one of {', '.join(PAIR_KINDS)}, got {kind!r}")
+    check_pairs_output(output)  # before any work: an existing file of another kind is never replaced
+    if queries is not None:
+        require_distinct_names(references, queries)
     query_frames, reference_frames = select_frames(references, queries or references, selection)
     summary = PairsSummary(kind, 0, len(query_frames), len(reference_frames))
     overlaps = None

@@ -31,7 +31,7 @@ from .geometry import relative_pose, warp
 from .matchers import LOCAL_MATCHERS
 from .options import setting
 from .stores.pairs import Pair
-from .stores.atomic import write_text_atomic
+from .stores.atomic import TextKind, check_replaceable, columns_problem, write_text_atomic
 
 logger = logging.getLogger(__name__)
 
@@ -191,6 +191,10 @@ def check_poses(references: Dataset, queries: Dataset, pairs: Iterable[Pair], ou
                 options: PoseCheckOptions = PoseCheckOptions()) -> PoseCheckSummary:
     """The check-poses stage: every pair checked and the report written to ``output`` (write_checks); a
     pair whose frames cannot be read is logged and skipped."""
+    from .data.dataset import require_distinct_names
+
+    check_replaceable(Path(output), REPORT_FILE)  # before any matching: a file of another kind is never replaced
+    require_distinct_names(references, queries)
     checker = PoseChecker(queries, references, options)
     summary = PoseCheckSummary([])
     for pair in pairs:
@@ -209,10 +213,18 @@ HEADER = "# query reference matches agreeing share coherent verdict matcher\n"
 def write_checks(path: Path, checks: Sequence[PairCheck]) -> Path:
     """One line per pair; written beside and renamed, so a kill never leaves half a report."""
     return write_text_atomic(path, HEADER + "".join(f"{c.query} {c.reference} {c.matches} {c.agreeing} {c.share:.3f} "
-                                                   f"{c.coherent:.3f} {c.verdict} {c.matcher}\n" for c in checks))
+                                                   f"{c.coherent:.3f} {c.verdict} {c.matcher}\n" for c in checks), REPORT_FILE)
 
 
 REPORT_VERDICT_COLUMN = {6: 5, 8: 6}  # report columns -> the verdict's: before the coherence column, and since
+
+
+def _is_report_line(parts: list[str]) -> bool:
+    verdict = REPORT_VERDICT_COLUMN.get(len(parts))
+    return verdict is not None and parts[verdict] in (CONSISTENT, INCONSISTENT, UNTESTABLE)
+
+
+REPORT_FILE = TextKind("a check-poses report", lambda text: columns_problem(text, _is_report_line, "a check-poses line"))
 
 
 def read_flagged(path: str | Path) -> set[Pair]:

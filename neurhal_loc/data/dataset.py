@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
@@ -119,3 +120,27 @@ def unknown_pair_names(references: Dataset, queries: Dataset, pairs: list[tuple[
         except DatasetError as err:
             errors.append(err)
     return errors
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def require_distinct_names(references: Dataset, queries: Dataset) -> None:
+    """Where a separate query dataset meets the references, before any work: pairs files, maps and matches know an
+    image by its name alone, so two different images with one name (two sequences of one 7-Scenes scene both hold
+    frame-000003.color.png) are refused naming both files. One image in both (a query list of reference
+    images, or one folder given twice) stays one image."""
+    if queries is references:
+        return
+    clashes = [n for n in queries.names if n in references and not _same_file(queries[n].color_path, references[n].color_path)]
+    if not clashes:
+        return
+    name = clashes[0]
+    more = f" (and {len(clashes) - 1} more names like it)" if len(clashes) > 1 else ""
+    raise DatasetError(queries[name].color_path, f"query and reference {references[name].color_path} are two images with "
+                       f"one name {name}{more}, which pairs, maps and matches would take for one image: rename the images "
+                       "of one side, or move them into a folder of their root (their names then start with it)")

@@ -9,6 +9,7 @@ import numpy as np
 
 from ..errors import DatasetError
 from ..geometry import Size, intrinsics_matrix, nearest_rotation, rigidity_problem, scale_intrinsics
+from ..naming import name_problem, printable
 from . import io
 
 
@@ -104,18 +105,16 @@ def make_frame(
 ) -> Frame:
     """A Frame whose metadata is checked: files exist, headers read, depth size agrees with colour.
 
-    The name is the colour path relative to ``root`` with '/' separators.
+    The name is the colour path relative to ``root`` with '/' separators; one that pairs files and stores
+    cannot hold (naming.name_problem) skips the frame before any decoder sees its path.
     """
+    name = frame_name(root, color_path)
     size = io.read_image_size(color_path)
     if depth_path is not None:
         depth_size = io.read_image_size(io.require_file(depth_path, "depth file"))
         problem = io.depth_size_problem(size, depth_size)
         if problem:
             raise DatasetError(depth_path, problem)
-    try:
-        name = color_path.relative_to(root).as_posix()
-    except ValueError:
-        name = color_path.as_posix()
     return Frame(
         name=name,
         color_path=color_path,
@@ -126,3 +125,16 @@ def make_frame(
         depth_scale=depth_scale,
         depth_K=depth_K,
     )
+
+
+def frame_name(root: Path, color_path: Path) -> str:
+    """The image name of ``color_path`` under ``root``, or a DatasetError (its path printable) if no pairs file or
+    store can hold it: bytes that are not UTF-8 (OpenCV crashed on them), whitespace, control characters."""
+    try:
+        name = color_path.relative_to(root).as_posix()
+    except ValueError:
+        name = color_path.as_posix()
+    problem = name_problem(name)
+    if problem:
+        raise DatasetError(Path(printable(str(color_path))), f"image name {problem}: rename the file")
+    return name

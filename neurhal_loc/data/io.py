@@ -25,6 +25,13 @@ def require_file(path: Path, what: str) -> Path:
     return path
 
 
+def read_text(path: Path) -> str:
+    """A list file's text (rgb.txt, a manifest, a query or name list): UTF-8, an editor's byte-order mark dropped,
+    bytes that are not UTF-8 kept as surrogates, so that a name holding them skips its own frame with the reason
+    (frame.frame_name) instead of a UnicodeDecodeError for the whole file."""
+    return path.read_bytes().decode("utf-8-sig", "surrogateescape")
+
+
 def read_image_size(path: Path) -> Size:
     """(width, height) from the file header, without decoding the pixels."""
     require_file(path, "image file")
@@ -35,6 +42,12 @@ def read_image_size(path: Path) -> Size:
         raise DatasetError(path, f"unreadable image ({type(exc).__name__}: {exc})") from None
 
 
+def _decode(data: bytes, flags: int) -> np.ndarray | None:
+    """An image decoded from its bytes (None if it is not one): OpenCV is never given a path, since one of bytes
+    that are not UTF-8 crashed it (issue 32), and an empty buffer is an assertion error there, not None."""
+    return cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
+
+
 def read_color(path: Path, size: Size | None = None) -> np.ndarray:
     """RGB uint8 image (H, W, 3), resized (area interpolation) to ``size`` if given."""
     require_file(path, "image file")
@@ -42,7 +55,7 @@ def read_color(path: Path, size: Size | None = None) -> np.ndarray:
     with warnings.catch_warnings():
         # As stored, never turned by an EXIF orientation: the header's size (read_image_size) and the intrinsics
         # describe the stored raster; a decoder that turns it gives the network a squashed image.
-        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+        image = _decode(data, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if image is None:
         raise DatasetError(path, "unreadable image (corrupt, truncated or not an image)")
     if data[:2] == b"\xff\xd8" and not _jpeg_is_whole(data):
@@ -99,7 +112,7 @@ def read_depth(path: Path, depth_scale: float, size: Size | None = None) -> np.n
     (TIFF/EXR) are taken as metres already.
     """
     require_file(path, "depth file")
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    raw = _decode(path.read_bytes(), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise DatasetError(path, "unreadable depth image (corrupt, truncated or not an image)")
     if raw.ndim != 2:

@@ -161,7 +161,7 @@ def _read_tum_list(path: Path, min_columns: int) -> list[tuple[float, list[str]]
     """Lines 'timestamp value...' of a TUM list file, comments skipped."""
     io.require_file(path, "TUM list file")
     rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(io.read_text(path).splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -300,7 +300,7 @@ def read_manifest(root: Path, intrinsics=None) -> Dataset:
 
 def _manifest_json_items(path: Path) -> list[tuple[int, dict]]:
     try:
-        doc = json.loads(path.read_text())
+        doc = json.loads(io.read_text(path))
     except json.JSONDecodeError as exc:
         raise DatasetError(path, f"invalid JSON ({exc})") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("frames"), list):
@@ -317,7 +317,7 @@ def _manifest_json_items(path: Path) -> list[tuple[int, dict]]:
 def _manifest_text_items(path: Path) -> list[tuple[int, dict]]:
     """color depth|- fx fy cx cy depth_scale [qw qx qy qz tx ty tz] (cam_from_world, COLMAP order)."""
     items = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(io.read_text(path).splitlines(), 1):
         parts = line.split()
         if not parts or parts[0].startswith("#"):
             continue

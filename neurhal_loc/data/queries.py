@@ -14,7 +14,7 @@ import numpy as np
 from ..errors import DatasetError
 from ..geometry import intrinsics_matrix
 from . import io
-from .dataset import Dataset, collect_frames
+from .dataset import Dataset, collect_frames, require_distinct_names
 from .frame import checked_intrinsics, make_frame
 
 # params layout per COLMAP model: (number of params, index of the distortion params)
@@ -47,7 +47,7 @@ def read_query_list(path: Path) -> dict[str, tuple[np.ndarray, tuple[int, int]]]
     """name -> (K, (width, height)) from an hloc-style query list with intrinsics."""
     io.require_file(path, "query intrinsics list")
     cameras = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(io.read_text(path).splitlines(), 1):
         parts = line.split()
         if not parts or parts[0].startswith("#"):
             continue
@@ -110,4 +110,5 @@ def load_references_and_queries(dataset: Path | None, references: Path | None, q
         raise UsageError("give --dataset, or both --references and --queries")
     reference_set = load_dataset(references, layout, intrinsics)
     query_set = load_queries(queries, query_intrinsics) if query_intrinsics else load_dataset(queries, layout, intrinsics)
+    require_distinct_names(reference_set, query_set)
     return reference_set, query_set

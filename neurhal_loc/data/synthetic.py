@@ -13,6 +13,7 @@ Everything is deterministic from the seed.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -21,6 +22,7 @@ import cv2
 import numpy as np
 
 from ..covisibility import Label
+from ..errors import DatasetError, StoreWriteError
 from ..geometry import Size, in_image, intrinsics_matrix, invert_pose, make_pose, project, transform_points
 from ..options import setting
 
@@ -237,17 +239,21 @@ class SyntheticScene:
         return f"{len(self.poses)} frames ({len(self.boxes)} occluders, room {' x '.join(f'{v:.1f}' for v in self.room)} m)"
 
     def write(self, out_dir: str | Path) -> Path:
-        """Render every frame into ``out_dir`` in the 7-Scenes layout, plus scene.json (geometry)."""
+        """Render every frame into ``out_dir`` in the 7-Scenes layout, plus scene.json (geometry, written last: a
+        scene without it is incomplete). A file that cannot be written is a StoreWriteError naming it."""
         out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        np.savetxt(out_dir / "camera-intrinsics.txt", self.K, fmt="%.10f")
-        for i, pose in enumerate(self.poses):
-            stem = out_dir / f"frame-{i:06d}"
-            cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(self.render_color(pose), cv2.COLOR_RGB2BGR))
-            depth_mm = np.clip(np.rint(self.render_depth(pose) * 1000.0), 0, 65534).astype(np.uint16)
-            cv2.imwrite(f"{stem}.depth.png", depth_mm)
-            np.savetxt(f"{stem}.pose.txt", invert_pose(pose), fmt="%.12f")
-        (out_dir / SCENE_FILE).write_text(json.dumps(self.geometry_json(), indent=1))
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            np.savetxt(out_dir / "camera-intrinsics.txt", self.K, fmt="%.10f")
+            for i, pose in enumerate(self.poses):
+                stem = out_dir / f"frame-{i:06d}"
+                _write_png(Path(f"{stem}.color.png"), cv2.cvtColor(self.render_color(pose), cv2.COLOR_RGB2BGR))
+                depth_mm = np.clip(np.rint(self.render_depth(pose) * 1000.0), 0, 65534).astype(np.uint16)
+                _write_png(Path(f"{stem}.depth.png"), depth_mm)
+                np.savetxt(f"{stem}.pose.txt", invert_pose(pose), fmt="%.12f")
+            (out_dir / SCENE_FILE).write_text(json.dumps(self.geometry_json(), indent=1))
+        except OSError as exc:  # a read-only folder, a full disk, a file where the folder goes
+            raise StoreWriteError(Path(exc.filename or out_dir), f"cannot be written ({exc.strerror or exc})") from None
         return out_dir
 
     def geometry_json(self) -> dict:
@@ -276,6 +282,37 @@ class SyntheticScene:
             seed=doc["seed"],
             config=doc["config"],
         )
+
+
+def _write_png(path: Path, image: np.ndarray) -> None:
+    """Encoded here and written by Python: cv2.imwrite returns False on a failed write, where this raises OSError."""
+    ok, data = cv2.imencode(".png", image)
+    if not ok:
+        raise OSError(f"OpenCV could not encode {path.name}")
+    path.write_bytes(data.tobytes())
+
+
+def new_scene_folder(out_dir: str | Path) -> Path:
+    """The folder ``dataset synth`` renders into, made if missing, before any rendering. A folder that holds anything
+    is refused (a scene written over another leaves the other's frames beside its own), as are a file in the way
+    and a folder this user cannot write: one line each, not a traceback."""
+    out_dir = Path(out_dir)
+    blocker = next((p for p in (out_dir, *out_dir.parents) if p.exists() and not p.is_dir()), None)
+    if blocker is not None:
+        where = "" if blocker == out_dir else f", so no folder {out_dir} can be made under it"
+        raise DatasetError(blocker, f"is a file{where}; dataset synth writes a scene into a new or empty folder")
+    try:
+        entries = sorted(e.name for e in out_dir.iterdir()) if out_dir.is_dir() else []
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DatasetError(out_dir, f"cannot be made or read ({exc.strerror or exc})") from None
+    if entries:
+        raise DatasetError(out_dir, f"is not empty (it holds {entries[0]}{', ...' if len(entries) > 1 else ''}): dataset "
+                           "synth writes a scene into a new or empty folder, so that no frame of another scene is left "
+                           "beside its own; give another folder or remove this one")
+    if not os.access(out_dir, os.W_OK | os.X_OK):
+        raise DatasetError(out_dir, "is not writable by this user")
+    return out_dir
 
 
 def render_scene(out_dir: str | Path, seed: int = 0, config: SceneConfig | None = None) -> Path:

@@ -10,6 +10,7 @@ import numpy as np
 
 from ..data.dataset import Dataset
 from ..geometry import Size
+from ..stores.atomic import TextKind
 from .precision import PRECISIONS
 from ..options import setting
 
@@ -39,14 +40,36 @@ class ValidateOptions:
             raise UsageError(f"the time range is START,END shares of the sequence, 0 <= START < END <= 1; got {self.time_range}")
 
 
+VALIDATION_KEYS = ("weights", "precision", "datasets")  # what validate_checkpoint writes
+
+
+def _validation_problem(text: str) -> str | None:
+    """Why ``text`` is not a model validate output (None: it is one)."""
+    import json
+
+    try:
+        doc = json.loads(text)
+    except ValueError:
+        return "not JSON"
+    if not isinstance(doc, dict) or not all(k in doc for k in VALIDATION_KEYS):
+        return f"JSON without the keys {', '.join(VALIDATION_KEYS)}"
+    return None
+
+
+VALIDATION_FILE = TextKind("a model validate output", _validation_problem)
+
+
 def validate_checkpoint(weights: Path | None, datasets: dict[str, Dataset], options: ValidateOptions = ValidateOptions(),
                         output: Path | None = None) -> dict:
     """``model validate``: the figures of checkpoint ``weights`` (default: the shipped ones) on each dataset,
     at ``options.network_size`` or the weights' default height at the dataset's aspect; also written to ``output``
     as JSON when given."""
+    from ..stores.atomic import check_replaceable, write_text_atomic
     from .precision import resolve_precision
     from .weights import load_model, weights_network_size
 
+    if output is not None:  # before any work: a file of another kind is never replaced
+        check_replaceable(output, VALIDATION_FILE)
     net, meta = load_model(weights)
     precision = resolve_precision(options.precision, "cpu")
     results = {"weights": meta, "precision": precision, "datasets": {}}
@@ -58,9 +81,7 @@ def validate_checkpoint(weights: Path | None, datasets: dict[str, Dataset], opti
     if output is not None:
         import json
 
-        from ..stores.atomic import write_text_atomic
-
-        write_text_atomic(output, json.dumps(results, indent=1))
+        write_text_atomic(output, json.dumps(results, indent=1), VALIDATION_FILE)
     return results
 
 

@@ -9,27 +9,68 @@ from pathlib import Path
 from typing import Sequence
 
 from ..errors import DatasetError
-from ..naming import overlap_path
-from .atomic import write_text_atomic
+from ..naming import name_problem, names_to_pair, overlap_path, printable
+from .atomic import TextKind, check_replaceable, columns_problem, write_text_atomic
 
 logger = logging.getLogger(__name__)
 
 Pair = tuple[str, str]
 
 
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+PAIRS_FILE = TextKind("a pairs file", lambda text: columns_problem(text, lambda parts: len(parts) == 2, "'query reference'"))
+OVERLAPS_FILE = TextKind("an overlap file", lambda text: columns_problem(
+    text, lambda parts: len(parts) == 3 and _is_float(parts[2]), "'query reference overlap'"))
+
+
+def check_pairs_output(path: str | Path) -> None:
+    """Before any work: ``path`` (and its PAIRS.overlap) may be written only over files of their kind."""
+    check_replaceable(path, PAIRS_FILE)
+    check_replaceable(overlap_path(path), OVERLAPS_FILE)
+
+
 def write_pairs(path: str | Path, pairs: Sequence[Pair], overlaps: Sequence[float] | None = None) -> Path:
     path = Path(path)
+    check_pairs_output(path)  # before the earlier overlaps are removed
+    check_names(path, pairs)
+    check_pair_keys(path, list(enumerate(pairs, 1)), "pairs")
     path.parent.mkdir(parents=True, exist_ok=True)
-    for q, r in pairs:
-        if " " in q or " " in r:
-            raise DatasetError(path, f"image names with spaces cannot go in a pairs file: {q!r} {r!r}")
     # The overlaps of an earlier file go first: a failure between the two writes leaves pairs without
     # overlaps (evaluate then computes them), never beside another file's.
     overlap_path(path).unlink(missing_ok=True)
-    write_text_atomic(path, "".join(f"{q} {r}\n" for q, r in pairs))
+    write_text_atomic(path, "".join(f"{q} {r}\n" for q, r in pairs), PAIRS_FILE)
     if overlaps is not None:
-        write_text_atomic(overlap_path(path), "".join(f"{q} {r} {o:.4f}\n" for (q, r), o in zip(pairs, overlaps)))
+        write_text_atomic(overlap_path(path), "".join(f"{q} {r} {o:.4f}\n" for (q, r), o in zip(pairs, overlaps)),
+                          OVERLAPS_FILE)
     return path
+
+
+def check_names(path: Path, pairs: Sequence[Pair]) -> None:
+    """The last line of defence (readers skip such frames): a name that would cut or garble its line is refused."""
+    for q, r in pairs:
+        for name in (q, r):
+            problem = name_problem(name)
+            if problem:
+                raise DatasetError(path, f"image name '{printable(name)}' {problem}: not written")
+
+
+def check_pair_keys(path: Path, numbered: Sequence[tuple[int, Pair]], what: str = "lines") -> None:
+    """Two different pairs with one store key (hloc's: '/' in names written '-') would share one entry of maps.h5
+    and matches.h5, each pair's matches stored under the other: refused, naming both ``what`` ("lines") and the key."""
+    first: dict[str, tuple[int, Pair]] = {}
+    for number, pair in numbered:
+        key = names_to_pair(*pair)
+        seen_number, seen = first.setdefault(key, (number, pair))
+        if seen != pair:
+            raise DatasetError(path, f"{what} {seen_number} ({' '.join(seen)}) and {number} ({' '.join(pair)}) are two "
+                               f"pairs with one store key {key} ('/' in names is '-' in keys): rename one of the images")
 
 
 def read_pairs(path: str | Path) -> list[Pair]:
@@ -37,7 +78,8 @@ def read_pairs(path: str | Path) -> list[Pair]:
     path = Path(path)
     if not path.is_file():
         raise DatasetError(path, "missing pairs file")
-    pairs, same = [], []
+    numbered: list[tuple[int, Pair]] = []
+    same: list[int] = []
     try:
         text = path.read_text(encoding="utf-8-sig")  # an editor's byte-order mark is not part of the first name
     except UnicodeDecodeError as exc:
@@ -51,7 +93,9 @@ def read_pairs(path: str | Path) -> list[Pair]:
         if parts[0] == parts[1]:  # its ground truth would be its own pose: a 100% score that means nothing
             same.append(lineno)
             continue
-        pairs.append((parts[0], parts[1]))
+        numbered.append((lineno, (parts[0], parts[1])))
+    check_pair_keys(path, numbered)
+    pairs = [pair for _, pair in numbered]
     if same:
         logger.warning("%s: skipped %d pair(s) whose reference is the query itself (line %s)", path, len(same),
                        ", ".join(map(str, same[:10])) + (" ..." if len(same) > 10 else ""))
