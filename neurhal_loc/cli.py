@@ -27,7 +27,7 @@ from .data.queries import load_references_and_queries
 from .data.synthetic import SynthOptions
 from .demo import DemoConfig
 from .errors import DatasetError, UsageError
-from .execution import ExecutorOptions
+from .execution import ExecutorOptions, executor_session
 from .importers import SUPERGLUE_RESIZE
 from .localization import LocalizeOptions
 from .matching import MatchOptions
@@ -168,10 +168,11 @@ def dataset_info(root: Path, max_frames, overlap_size, as_json) -> None:
 @click.argument("out_dir", type=click.Path(path_type=Path))
 @stage_options(SynthOptions)
 def dataset_synth(out_dir: Path, **params) -> None:
-    """Render a synthetic RGB-D room (7-Scenes layout) into OUT_DIR."""
-    from .data.synthetic import SyntheticScene
+    """Render a synthetic RGB-D room (7-Scenes layout) into OUT_DIR, a new or empty folder."""
+    from .data.synthetic import SyntheticScene, new_scene_folder
 
     options, start = build(SynthOptions, params), time.perf_counter()
+    out_dir = new_scene_folder(out_dir)  # before any rendering: one line for a folder that holds files, or none at all
     with console.status(f"rendering {options.frames} frames at {options.size[0]}x{options.size[1]}"):
         scene = SyntheticScene.generate(options.seed, options.scene_config())
         say(f"wrote {scene.describe()} to {scene.write(out_dir)} in {time.perf_counter() - start:.1f} s")
@@ -256,7 +257,7 @@ def match_command(output, **params) -> None:
         say(f"NeurHal on {options.device} in {resolve_precision(options.precision, options.device)} (--precision {options.precision})")
     bar, update = progress_bar(console, "match", len(pair_list))
     started = time.perf_counter()
-    with bar:
+    with executor_session(executor), bar:
         summary = match(references, queries, pair_list, output, options, executor, lambda done, total: update(
             done, total, f"{done / max(time.perf_counter() - started, 1e-9):.2f} pairs/s"))
     say_lines(summary.lines(output))
@@ -326,7 +327,7 @@ def localize_command(output, **params) -> None:
     pairs_path = params["pairs_path"]
     references, queries, pair_list = inputs = _load_inputs(params)
     bar, update = progress_bar(console, f"localize ({options.estimator})", None)
-    with bar:
+    with executor_session(executor), bar:
         summary = localize(references, queries, pair_list, output, options, executor, update)
     say_lines(summary.lines(output))
     exit_if_nothing_succeeded("queries", summary.localized + summary.skipped, summary.failed, inputs, pairs_path)
@@ -394,7 +395,19 @@ def maps_show(maps_path, query, reference, dataset_root, queries_root, keypoints
     refs, qds = _load_datasets(dataset_root, queries_root)
     with MapsReader(maps_path) as reader:
         pm = reader.read(query, reference)
-    say(f"wrote {pair_figure(pm, refs[reference], qds[query], output, [int(k) for k in keypoints.split(',')] if keypoints else None)}")
+    chosen = _keypoint_indices(keypoints, len(pm.keypoints), maps_path, (query, reference)) if keypoints else None
+    say(f"wrote {pair_figure(pm, refs[reference], qds[query], output, chosen)}")
+
+
+def _keypoint_indices(text: str, count: int, maps_path: Path, pair: tuple[str, str]) -> list[int]:
+    """--keypoints as indices into the pair's keypoints; anything else is one line saying how many there are."""
+    parts = [part.strip() for part in text.split(",")]
+    bad = next((part for part in parts if not (part.isascii() and part.isdigit()) or int(part) >= count), None)
+    if bad is not None:
+        valid = f"0 to {count - 1}" if count else "none"
+        raise DatasetError(maps_path, f"pair {pair[0]} {pair[1]} has {count} keypoints (indices {valid}): "
+                           f"--keypoints {bad!r} is not one of them")
+    return [int(part) for part in parts]
 
 
 @maps_group.command("merge")
@@ -415,15 +428,19 @@ def train_command(config_path: Path, output: Path, resume: bool) -> None:
     """Train NeurHal with the NRE loss (from random initialisation, or the config's init_from)."""
     from .model.precision import resolve_precision
     from .train.config import load_config
-    from .train.loop import resolve_device, train
+    from .train.loop import TrainingStopped, resolve_device, train
 
     config = load_config(config_path)
     device = resolve_device(config.device)
     say(f"training on {device} in {resolve_precision(config.precision, device)} (precision {config.precision!r})")
     bar, update = progress_bar(console, "train", config.optim.epochs * config.optim.steps_per_epoch)
-    with bar:
-        best = train(config, output, resume=resume, progress=lambda row: update(row["step"] + 1, info=(
-            f"epoch {row['epoch']:.2f}  loss {row['loss']:.3f}  lr {row['lr']:.2e}  {1 / max(row['seconds'], 1e-9):.2f} steps/s")))
+    try:
+        with bar:
+            best = train(config, output, resume=resume, progress=lambda row: update(row["step"] + 1, info=(
+                f"epoch {row['epoch']:.2f}  loss {row['loss']:.3f}  lr {row['lr']:.2e}  {1 / max(row['seconds'], 1e-9):.2f} steps/s")))
+    except TrainingStopped as stopped:  # checkpointed, not finished: a scheduler must be able to tell
+        say(f"training {stopped}")
+        sys.exit(128 + stopped.signum)
     say(f"best checkpoint: {best}")
 
 
@@ -441,6 +458,8 @@ def model_params(dim: int | None, cross_layers: int | None) -> None:
     from .tables import parameter_table
 
     config = NeurHalConfig(**{k: v for k, v in (("dim", dim), ("cross_layers", cross_layers)) if v is not None})
+    if config.dim % config.heads:  # the attention splits its width over the heads
+        raise click.BadParameter(f"{config.dim} is not a multiple of the {config.heads} attention heads", param_hint="--dim")
     console.print(parameter_table(parameter_counts(NeurHal(config)), f"NeurHal parameters (dim {config.dim}, k = {config.cross_layers})"))
 
 

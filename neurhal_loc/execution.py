@@ -14,9 +14,11 @@ of the output store, so the store stays crash-safe whatever the executor.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import pickle
+import socket
 import time
 import traceback
 from collections import deque
@@ -35,6 +37,7 @@ PING_INTERVAL_S = 0.5  # how often a failed worker is asked whether Ray has rest
 WORKER_GONE_AFTER_S = 300.0  # with every worker failing this long, the batch stops
 STOP_TIMEOUT_S = 30.0  # for the workers to close their stores at the end of a batch
 INLINE_FACTORY_BYTES = 50_000  # below Ray's limit for arguments it carries inside a task (100 KiB)
+ADDRESS_TIMEOUT_S = 5.0  # an --address where nothing answers this long is refused, not waited on for ever
 
 
 @dataclass
@@ -143,24 +146,65 @@ class _WorkerActor:
             close()
 
 
+@contextlib.contextmanager
+def executor_session(options: ExecutorOptions | None) -> Iterator[None]:
+    """Start the executor's runtime (Ray) before a stage opens its output store and stop it after: a runtime
+    that cannot start (nothing at --address, a HOME Ray cannot write) is then one usage line with nothing
+    created, not a traceback after the store was made."""
+    started = options is not None and options.kind == "ray" and start_ray(options)
+    try:
+        yield
+    finally:
+        if started:
+            import ray
+
+            ray.shutdown()
+
+
 def start_ray(options: ExecutorOptions) -> bool:
-    """Connect to ``options.address`` or start a local runtime with ``options.workers`` CPUs; True if
-    this call started it (and so must stop it)."""
+    """Connect to ``options.address`` or start a local runtime with ``options.workers`` CPUs (at most this
+    machine's); True if this call started it (and so must stop it)."""
     try:
         import ray
     except ImportError:
         raise UsageError("--executor ray needs Ray: pip install 'neurhal-loc[distributed]'") from None
+    if options.address:
+        _check_address(options.address)
     if ray.is_initialized():
         return False
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no network calls from a localization batch
     # Ray announces on every start that its (secure) default token authentication is on: noise here
     logging.getLogger("ray._private.authentication.authentication_token_setup").setLevel(logging.ERROR)
-    if options.address:
-        ray.init(address=options.address, logging_level=logging.WARNING, log_to_driver=False)
-    else:
-        ray.init(num_cpus=options.workers, include_dashboard=False, logging_level=logging.WARNING,
-                 log_to_driver=False)
+    try:
+        if options.address:
+            ray.init(address=options.address, logging_level=logging.WARNING, log_to_driver=False)
+        else:
+            ray.init(num_cpus=min(options.workers, os.cpu_count() or 1), include_dashboard=False,
+                     logging_level=logging.WARNING, log_to_driver=False)
+    except (OSError, ConnectionError, RuntimeError) as exc:  # PermissionError on its files, no cluster at 'auto'
+        raise UsageError(f"Ray could not start ({_unexpected(exc)})") from None
     return True
+
+
+def _check_address(address: str) -> None:
+    """A HOST:PORT where nothing listens is a usage error now; Ray itself would retry it for ever."""
+    host, _, port = address.rpartition(":")
+    if address == "auto" or not host or not port.isdigit():
+        return  # 'auto' and other forms are Ray's to resolve
+    try:
+        socket.create_connection((host, int(port)), timeout=ADDRESS_TIMEOUT_S).close()
+    except OSError as exc:
+        raise UsageError(f"--address {address}: no Ray cluster answers there ({exc.strerror or exc})") from None
+
+
+def worker_count(options: ExecutorOptions, items: int, cpus: int) -> int:
+    """Ray workers to start: --workers, but no more than the items (a worker loads a model for nothing) nor
+    the CPUs the runtime has (the others would never be scheduled, each holding its memory)."""
+    count = max(1, min(options.workers, items, cpus))
+    if count < options.workers:
+        log = logger.warning if cpus < min(options.workers, items) else logger.info  # fewer items is no surprise
+        log("starting %d Ray worker(s), not %d: %d item(s), %d CPU(s)", count, options.workers, items, cpus)
+    return count
 
 
 def _run_ray(factory, items: list, options: ExecutorOptions) -> Iterator[Outcome]:
@@ -173,7 +217,8 @@ def _run_ray(factory, items: list, options: ExecutorOptions) -> Iterator[Outcome
         # max_restarts=-1: Ray brings a dead worker back (rebuilding it from the factory); its lost
         # calls fail with RayActorError and the driver resubmits them.
         actor_class = ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=0)(_WorkerActor)
-        actors = [actor_class.remote(_constructor_argument(factory, ray)) for _ in range(options.workers)]
+        count = worker_count(options, len(items), int(ray.cluster_resources().get("CPU", 1)))
+        actors = [actor_class.remote(_constructor_argument(factory, ray)) for _ in range(count)]
         yield from _schedule(actors, items, options.max_attempts, ray, RayActorError, RayError)
     finally:
         _stop_workers(actors, ray, RayError)

@@ -222,6 +222,7 @@ def match_pairs(
         raise UsageError(f"network size {size[0]}x{size[1]} (--resize) is not a multiple of the network stride "
                            f"{stride}: use {down} or {up}")
     plane = model.plane(size)
+    _check_memory(first_ref, size, grid_cell, stride, plane, device, executor)
     settings = {
         "weights_id": meta["weights_id"],
         "model_config": meta["model_config"],
@@ -245,6 +246,22 @@ def match_pairs(
     with MapsWriter(output, settings) as store:
         return run_pairs(pairs, lambda q, r: (q, r) in store, worker.factory, store.write_encoded, Path(output), executor,
                          progress)
+
+
+def _check_memory(ref: Frame, size: Size, grid_cell: int, stride: int, plane, device: str,
+                  executor: ExecutorOptions | None) -> None:
+    """Refuse, before any work, a network size whose maps cannot fit: counted on the first pair's reference
+    (its keypoints where depth is valid), one pair per worker on this machine."""
+    from .resources import check_pair_memory
+
+    try:
+        keypoints = len(grid_keypoints(ref.load_depth(size), grid_cell, first=stride // 2))
+    except DatasetError:
+        return  # a bad reference is that pair's failure, reported when it runs
+    local_ray = executor is not None and executor.kind == "ray" and not executor.address
+    workers = min(executor.workers, os.cpu_count() or 1) if local_ray else 1
+    width, height = plane.feature_size
+    check_pair_memory(keypoints, width * height, workers, device, f"{size[0]}x{size[1]} (--resize)")
 
 
 def _match_sharded(pairs, worker: "NeurHalPairWorker", output: Path, settings: dict, executor: ExecutorOptions | None,

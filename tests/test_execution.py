@@ -215,3 +215,35 @@ def test_local_feature_matches_on_ray_equal_local(ray_runtime, scene_pairs, tmp_
         b = read_matches(tmp_path / "ray.h5", tmp_path / "ray-features.h5", q, r)
         for x, y in zip(a, b):
             np.testing.assert_allclose(x, y, atol=1e-3)  # features.h5 complete: every image written once
+
+
+def test_ray_starts_no_more_workers_than_items_or_cpus(ray_runtime, caplog):
+    from neurhal_loc.execution import worker_count
+
+    assert worker_count(ExecutorOptions("ray", 6), items=6, cpus=2) == 2
+    assert worker_count(ExecutorOptions("ray", 6), items=3, cpus=16) == 3
+    assert "2 CPU(s)" in caplog.text  # the CPU cap is said; the runtime here has 2
+    # asked for 6 on the 2-CPU runtime: 3 items run on at most 2 worker processes
+    outcomes = list(execute(SlowWorker().factory, [1, 2, 3], ExecutorOptions("ray", 6)))
+    assert all(o.ok for o in outcomes) and len({o.value for o in outcomes}) <= 2
+
+
+def test_a_ray_address_where_nothing_listens_is_one_line_before_any_store(small_scene_dir, tmp_path):
+    import socket
+
+    from click.testing import CliRunner
+
+    from neurhal_loc.cli import main
+
+    with socket.socket() as s:  # a port nothing listens on: bound, then closed
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    pairs = tmp_path / "pairs.txt"
+    names = [f.name for f in load_dataset(small_scene_dir).frames]
+    pairs.write_text(f"{names[0]} {names[1]}\n")
+    out = tmp_path / "r.txt"
+    started = time.monotonic()
+    r = CliRunner().invoke(main, ["localize", "--dataset", str(small_scene_dir), "--pairs", str(pairs), "--output",
+                                  str(out), "--estimator", "identity", "--executor", "ray", "--address", f"127.0.0.1:{port}"])
+    assert r.exit_code == 2 and f"--address 127.0.0.1:{port}: no Ray cluster answers there" in r.output, r.output
+    assert time.monotonic() - started < 30 and not out.exists() and not records_path(out).exists()

@@ -4,6 +4,7 @@ skipped for a missing input is tried again, and a damaged partial file never cos
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -280,7 +281,10 @@ def test_pairs_file_with_a_byte_order_mark_and_self_pairs(small_scene_dir, tmp_p
     ("--grid-cell", "0", "0 is not in the range x>=1"),
     ("--max-cells", "0", "0 is not in the range x>=1"),
     ("--device", "banana", "'banana' is not a device"),
+    ("--device", "cpu:3", "'cpu:3': there is one CPU device, 'cpu'"),
     ("--resize", "300x200", "not a multiple of the network stride 8: use 296x200 or 304x200"),
+    # about 15 TiB for its maps (a million keypoints x a million cells): refused, not tried and killed
+    ("--resize", "8000x8000", "GiB available: use a smaller --resize or a larger --grid-cell"),
 ])
 def test_bad_match_options_are_one_line_before_any_work(option, value, message, small_scene_dir, pairs_file, tmp_path,
                                                         tiny_weights):
@@ -443,3 +447,10 @@ def test_extending_a_finished_match_store_on_a_full_disk_is_one_line(small_disk,
     (small_disk / "filler").unlink()
     r = CliRunner().invoke(main, [*base, "--pairs", str(pairs_file)])
     assert r.exit_code == 0 and "2 already" in r.output, r.output
+
+
+def test_sigterm_ends_a_process_that_loaded_pycolmap_quietly():
+    # pycolmap's import puts glog's failure handler on SIGTERM: a scheduler ending a batch got a stack dump
+    code = "import os, signal, time; import neurhal_loc.pose.ransac; os.kill(os.getpid(), signal.SIGTERM); time.sleep(5)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == -signal.SIGTERM and "stack trace" not in done.stderr and "Aborted" not in done.stderr, done.stderr

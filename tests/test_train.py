@@ -175,6 +175,18 @@ def test_missing_or_foreign_weights_are_clear_errors(tmp_path):
         load_model(junk)
 
 
+def test_weights_holding_nan_are_refused_naming_the_tensor(tiny_weights, tmp_path):
+    from neurhal_loc.model.weights import load_model
+
+    ckpt = torch.load(tiny_weights, weights_only=False)
+    name = next(k for k, t in ckpt["model"].items() if t.is_floating_point())
+    ckpt["model"][name] = torch.full_like(ckpt["model"][name], float("nan"))  # as a diverged run saves them
+    torch.save(ckpt, tmp_path / "diverged.pt")
+    with pytest.raises(DatasetError, match=f"diverged.pt: its weights hold NaN or infinite values \\({name}\\)"):
+        load_model(tmp_path / "diverged.pt")
+    load_model(tiny_weights)  # finite weights load as before
+
+
 def test_training_in_bfloat16_and_a_bad_precision(small_scene_dir, tmp_path):
     config = tiny_config(small_scene_dir)
     config.precision = "bf16"
@@ -470,3 +482,34 @@ def test_the_outpainting_branch_fine_tunes_alone_from_the_shipped_weights(small_
         assert cfg.model.outpaint_layers and cfg.model.gamma == gamma and cfg.optim.train_added_only
         assert Path(cfg.init_from).name == "neurhal-stage9.pt"
         _check_real_frame_split(cfg)
+
+
+def test_a_run_stopped_by_a_signal_checkpoints_and_exits_as_stopped_not_finished(small_scene_dir, tmp_path, monkeypatch):
+    import os
+    import signal
+
+    from click.testing import CliRunner
+
+    from neurhal_loc.cli import main
+    from neurhal_loc.train.loop import TrainingStopped
+
+    def sigterm_at_step_1(row):
+        if row["step"] == 1:
+            os.kill(os.getpid(), signal.SIGTERM)  # as a scheduler ending the job
+
+    with pytest.raises(TrainingStopped, match="stopped by SIGTERM at step 2; resume with --resume") as stopped:
+        train(tiny_config(small_scene_dir), tmp_path / "run", progress=sigterm_at_step_1)
+    assert stopped.value.signum == signal.SIGTERM
+    assert torch.load(tmp_path / "run" / LAST, weights_only=False)["state"]["step"] == 2  # checkpointed where it stopped
+    # the command: exit 128 + 15, as a shell reports a job ended by SIGTERM (exit 0 read as finished); the
+    # loop's stop is the one just shown, stood in for so that the command's exit code is all this part runs
+    import neurhal_loc.train.loop as loop
+
+    def stopped_train(*args, **kwargs):
+        raise TrainingStopped(signal.SIGTERM, 2)
+
+    monkeypatch.setattr(loop, "train", stopped_train)
+    config = tmp_path / "c.toml"
+    config.write_text(f'[data]\n[[data.train]]\npath = "{small_scene_dir}"\n')
+    r = CliRunner().invoke(main, ["train", "--config", str(config), "--output", str(tmp_path / "cli")])
+    assert r.exit_code == 143 and "stopped by SIGTERM at step 2" in r.output, r.output

@@ -75,3 +75,11 @@ def test_options_that_do_not_go_together_are_usage_errors(small_scene_dir, tmp_p
     result = CliRunner().invoke(main, ["match", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file),
                                        "--address", "auto", "--output", str(tmp_path / "m.h5")])
     assert result.exit_code == 2 and "--address needs --executor ray" in result.output
+
+
+def test_model_params_with_a_width_the_heads_cannot_split_is_a_usage_error():
+    result = CliRunner().invoke(main, ["model", "params", "--dim", "3"])
+    assert result.exit_code == 2 and "3 is not a multiple of the 4 attention heads" in result.output, result.output
+    assert "Traceback" not in result.output
+    result = CliRunner().invoke(main, ["model", "params", "--dim", "64"])
+    assert result.exit_code == 0 and "Total" in result.output

@@ -30,6 +30,8 @@ def device_problem(name: str) -> str | None:
         return f"{name!r} is not a device (cpu, cuda or cuda:N)"
     if device.type not in ("cpu", "cuda"):
         return f"{name!r}: only cpu and cuda devices are supported"
+    if device.type == "cpu" and device.index not in (None, 0):  # torch has one CPU device; cpu:3 fails deep in loading
+        return f"{name!r}: there is one CPU device, 'cpu' (torch spreads its threads over the cores)"
     if device.type == "cuda" and not torch.cuda.is_available():
         return f"{name!r}: this machine has no CUDA device; use cpu"
     if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():

@@ -43,6 +43,9 @@ def load_model(path: str | Path | None = None, device: str | torch.device = "cpu
                            "which are never loaded (they could run code)") from None
     except Exception as exc:  # a truncated or foreign file
         raise DatasetError(path, f"not a NeurHal checkpoint ({type(exc).__name__}: {str(exc)[:200]})") from None
+    bad = next((name for name, t in ckpt["model"].items() if t.is_floating_point() and not torch.isfinite(t).all()), None)
+    if bad is not None:  # a diverged run's file: every map would be NaN and store no cell, silently
+        raise DatasetError(path, f"its weights hold NaN or infinite values ({bad}): a diverged training run?")
     meta = {
         "weights": str(path),
         "weights_id": weights_identity(path),

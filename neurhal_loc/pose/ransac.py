@@ -6,13 +6,29 @@ pycolmap returns a pose even for pure noise (None only below 3 points), so fewer
 
 from __future__ import annotations
 
+import signal
+import threading
 import time
 from dataclasses import dataclass
 
 import numpy as np
-import pycolmap
 
 from ..geometry import make_pose
+
+
+def _import_pycolmap():
+    """pycolmap, without the glog handler its import puts on SIGTERM: a batch ended by a scheduler printed a
+    35-line stack dump as if it had crashed (issue 32). The handler that was there before is put back."""
+    main_thread = threading.current_thread() is threading.main_thread()  # signal.signal works there only
+    before = signal.getsignal(signal.SIGTERM) if main_thread else None
+    import pycolmap
+
+    if main_thread:
+        signal.signal(signal.SIGTERM, before if before is not None else signal.SIG_DFL)
+    return pycolmap
+
+
+pycolmap = _import_pycolmap()
 
 DEFAULT_MAX_ERROR_PX = 12.0  # pycolmap's default; see the closing notes of the localize issue for measurements
 DEFAULT_MIN_INLIERS = 12

@@ -155,11 +155,21 @@ def validate(model: NeurHal, samples, device, batch_size: int, precision: str = 
 # The loop
 
 
+class TrainingStopped(Exception):
+    """Training stopped on a signal after checkpointing: resumable, and not a finished run (the CLI exits
+    128 + the signal's number, as a shell does, so that a scheduler can tell the two apart)."""
+
+    def __init__(self, signum: int, step: int):
+        self.signum, self.step = signum, step
+        super().__init__(f"stopped by {signal.Signals(signum).name} at step {step}; resume with --resume")
+
+
 class _StopFlag:
     """SIGTERM/SIGINT ask the loop to checkpoint and stop at the end of the current step."""
 
     def __init__(self):
         self.stop = False
+        self.signum: int | None = None
         self._old = {}
 
     def __enter__(self):
@@ -167,8 +177,8 @@ class _StopFlag:
             self._old[sig] = signal.signal(sig, self._handle)
         return self
 
-    def _handle(self, *_):
-        self.stop = True
+    def _handle(self, signum, _frame):
+        self.stop, self.signum = True, signum
 
     def __exit__(self, *exc):
         for sig, handler in self._old.items():
@@ -376,4 +386,6 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
         save_checkpoint(output / LAST, model, optimizer, state, config)
     if not (output / BEST).exists():
         save_checkpoint(output / BEST, model, None, state, config)
+    if flag.signum is not None:
+        raise TrainingStopped(flag.signum, state["step"])
     return output / BEST
