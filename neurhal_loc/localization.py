@@ -9,6 +9,7 @@ files' only writer."""
 from __future__ import annotations
 
 import logging
+import re
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field, replace
@@ -166,14 +167,30 @@ class LocalizeSummary:
                        "the maps and the matches")
         kinds = Counter(failure_kind(reason) for reason in self.failed.values())
         example = {failure_kind(reason): reason for reason in reversed(list(self.failed.values()))}
-        return out + [f"  failed {n}x: {kind}" + (f" (e.g. {example[kind]})" if example[kind] != kind else "")
+        return out + [f"  failed {n}x: {kind}{failure_example(kind, example[kind], self.failed.values())}"
                       for kind, n in kinds.most_common(5)]
 
 
+def failure_example(kind: str, reason: str, reasons) -> str:
+    """What a summary line adds to a failure kind: the range of the number the kind stands N for, and one reason's
+    detail, the kind said once ("low support (e.g. 9 < 12 keypoints)", "only N inliers (N 4-11; e.g. only 6
+    inliers (< 12))")."""
+    if reason == kind:
+        return ""
+    if NUMBER.search(kind) is None and "N" in kind.split():
+        numbers = [float(NUMBER.search(r.split(" (", 1)[0]).group()) for r in reasons if failure_kind(r) == kind]
+        return f" (N {min(numbers):g}-{max(numbers):g}; e.g. {reason})"
+    rest = reason[len(kind):].strip()
+    return f" (e.g. {rest[1:-1] if rest.startswith('(') and rest.endswith(')') and rest.count('(') == 1 else reason})"
+
+
+NUMBER = re.compile(r"\d+(?:\.\d+)?")
+
+
 def failure_kind(reason: str) -> str:
-    """A failure reason without its numbers: the text before its first parenthesis ("low support (9 < 12
-    keypoints)" -> "low support")."""
-    return reason.split(" (", 1)[0]
+    """A failure reason without its numbers: the text before its first parenthesis, a number left there as N
+    ("low support (9 < 12 keypoints)" -> "low support"; "only 6 inliers (< 12)" -> "only N inliers")."""
+    return NUMBER.sub("N", reason.split(" (", 1)[0])
 
 
 def check_options(options: LocalizeOptions) -> None:

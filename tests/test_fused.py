@@ -164,12 +164,14 @@ def test_the_summary_groups_failures_that_differ_in_numbers_and_counts_autos_pat
     from neurhal_loc.localization import LocalizeSummary
 
     summary = LocalizeSummary(localized=5, failed={"a": "low support (9 < 12 keypoints)", "b": "low support (3 < 12 keypoints)",
-                                                   "c": "no maps for the pair", "d": "low support (0 < 12 keypoints)"},
+                                                   "c": "no maps for the pair", "d": "low support (0 < 12 keypoints)",
+                                                   "e": "only 6 inliers (< 12)", "f": "only 11 inliers (< 12)"},
                               paths=Counter(matches=4, nre=1))
     lines = summary.lines(tmp_path / "r.txt")
     assert lines[1] == "  auto: 4 took the matches' LO-RANSAC pose, 1 NRE over the maps and the matches"
-    assert lines[2].startswith("  failed 3x: low support (e.g. low support (") and lines[3] == "  failed 1x: no maps for the pair"
-    assert len(lines) == 4
+    assert lines[2] == "  failed 3x: low support (e.g. 9 < 12 keypoints)"  # the kind said once
+    assert lines[3] == "  failed 2x: only N inliers (N 6-11; e.g. only 6 inliers (< 12))"  # a number in the kind: its range
+    assert lines[4] == "  failed 1x: no maps for the pair" and len(lines) == 5
 
 
 def test_matches_without_reference_depth(scene, pair, tmp_path, small_scene_dir):
