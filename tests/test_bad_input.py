@@ -302,3 +302,19 @@ def test_matches_of_another_features_file_fail_their_queries_naming_both_files(s
     for record in records:  # final and told: not "a rerun tries it again" for ever
         assert record["status"] == "failed" and not record.get("retry"), record
         assert "small-features.h5 does not hold" in record["reason"] and "another features file" in record["reason"]
+
+
+def test_a_frame_of_another_size_than_its_datasets_one_intrinsics_is_skipped(scene_copy):
+    import cv2
+
+    before = load_dataset(scene_copy)
+    odd = before.frames[3]
+    w, h = odd.image_size
+    for path in (odd.color_path, odd.depth_path):  # the frame at half size, its colour and depth together
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(path), cv2.resize(image, (w // 2, h // 2), interpolation=cv2.INTER_NEAREST))
+    ds = load_dataset(scene_copy)
+    assert odd.name not in ds and len(ds) == len(before) - 1  # not matched or posed with another size's K
+    problem = only_problem(ds, odd.color_path.name)
+    assert f"is {w // 2}x{h // 2} where the other frames are {w}x{h}" in problem.problem
+    assert "camera-intrinsics.txt" in problem.problem

@@ -103,6 +103,20 @@ def collect_frames(items: list, build: Callable[[object], Frame]) -> tuple[list[
     return frames, problems
 
 
+def frames_of_one_size(frames: list[Frame], problems: list[DatasetError], camera: str) -> list[Frame]:
+    """The frames that share one intrinsics matrix (``camera`` names its source), at their commonest size: a frame
+    of another size would be matched and posed with a K that is not its own, so it is skipped as a problem."""
+    sizes = Counter(f.image_size for f in frames)
+    if len(sizes) <= 1:
+        return frames
+    (w, h), _ = sizes.most_common(1)[0]
+    for f in frames:
+        if f.image_size != (w, h):
+            problems.append(DatasetError(f.color_path, f"is {f.image_size[0]}x{f.image_size[1]} where the other frames are "
+                                         f"{w}x{h}: their one intrinsics ({camera}) cannot be its own too"))
+    return [f for f in frames if f.image_size == (w, h)]
+
+
 def check_pair_names(references: Dataset, queries: Dataset, query: str, reference: str) -> None:
     """A DatasetError naming the dataset (and the near name meant) unless both images of the pair are in theirs."""
     if query not in queries:  # the query first, as localize checks them

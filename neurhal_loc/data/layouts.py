@@ -19,7 +19,7 @@ import numpy as np
 from ..errors import DatasetError
 from ..geometry import intrinsics_matrix, invert_pose, make_pose, qvec_to_rotmat
 from . import io
-from .dataset import Dataset, collect_frames
+from .dataset import Dataset, collect_frames, frames_of_one_size
 from .frame import checked_intrinsics, checked_pose, make_frame
 
 # TUM RGB-D's default calibration of the colour camera (OpenCV pixel-centre convention).
@@ -103,6 +103,11 @@ def read_sevenscenes(root: Path, intrinsics=None) -> Dataset:
         return frame
 
     frames, problems = collect_frames(colors, build)
+    by_folder: dict[Path, list] = {}
+    for f in frames:
+        by_folder.setdefault(f.color_path.parent, []).append(f)
+    frames = [f for folder, group in by_folder.items()
+              for f in frames_of_one_size(group, problems, cameras[folder].description.split(";")[0])]
     camera = "; ".join(dict.fromkeys(cameras[f.color_path.parent].description for f in frames))
     return Dataset(root, "7scenes", frames, problems, camera)
 
@@ -150,6 +155,7 @@ def read_scannet(root: Path, intrinsics=None) -> Dataset:
         )
 
     frames, problems = collect_frames(colors, build)
+    frames = frames_of_one_size(frames, problems, "--intrinsics" if intrinsics is not None else str(K_path))
     return Dataset(root, "scannet", frames, problems)
 
 
@@ -217,6 +223,7 @@ def read_tum(root: Path, intrinsics=None) -> Dataset:
         )
 
     frames, problems = collect_frames(rgb, build)
+    frames = frames_of_one_size(frames, problems, "--intrinsics" if intrinsics is not None else "TUM's default intrinsics")
     return Dataset(root, "tum", frames, problems)
 
 
@@ -250,6 +257,7 @@ def read_dvmvs(root: Path, intrinsics=None) -> Dataset:
         return make_frame(root, color, K, depth_path=root / "depth" / color.name, cam_from_world=pose, depth_scale=MM)
 
     frames, problems = collect_frames(list(zip(colors, enumerate(lines, 1))), build)
+    frames = frames_of_one_size(frames, problems, "--intrinsics" if intrinsics is not None else str(K_path))
     return Dataset(root, "dvmvs", frames, problems)
 
 
