@@ -183,6 +183,18 @@ def overlap_bin_pairs(
 
 PAIR_KINDS = ("exhaustive", "poses", "retrieval", "overlap")
 OVERLAP_WARN_PAIRS = 1_000_000  # scoring more than this many takes minutes: say how to thin them
+# NeurHal match's seconds a pair on 2 CPU cores at 640x480 with the shipped weights (benchmarks/bench_match.py,
+# TUM frames: 1.74 s float32, bfloat16 the same), and how it grows with the frame's pixels (0.36 s at 384x288,
+# 0.66 s at 480x360: about pixels^1.5); match runs frames at their own size up to 640x480.
+MATCH_SECONDS_AT_640 = 1.74
+MATCH_PIXEL_EXPONENT = 1.5
+SHOW_ESTIMATE_ABOVE_S = 120.0
+
+
+def match_minutes(pairs: int, frame_size: tuple[int, int]) -> float:
+    """About how many minutes NeurHal ``match`` takes for ``pairs`` pairs of ``frame_size`` frames on 2 CPU cores."""
+    pixels = min(frame_size[0] * frame_size[1], 640 * 480)
+    return pairs * MATCH_SECONDS_AT_640 * (pixels / (640 * 480)) ** MATCH_PIXEL_EXPONENT / 60
 
 
 @dataclass
@@ -196,20 +208,30 @@ class PairsSummary:
     excluded: int = 0  # overlap: pairs never sampled (--exclude, --max-frame-gap)
     wanted: int | None = None  # overlap: the total asked for
     bin_counts: list[int] | None = None  # overlap: pairs written per bin
+    frame_size: tuple[int, int] | None = None  # the queries' (width, height), for match's time estimate
 
     def lines(self, output: Path) -> list[str]:
         from .naming import overlap_path
 
         if self.kind != "overlap":
             per = f" ({self.queries} queries x {self.references} references)" if self.kind == "exhaustive" else f" for {self.queries} queries"
-            return [f"wrote {self.pairs} pairs{per} to {output}"]
-        out = [f"wrote {self.pairs} pairs to {output} (their overlaps to {overlap_path(output)})"]
+            return [f"wrote {self.pairs} pairs{per} to {output}", *self.estimate()]
+        out = [f"wrote {self.pairs} pairs to {output} (their overlaps to {overlap_path(output)})", *self.estimate()]
         if self.excluded:
             out.insert(0, f"excluded {self.excluded} pairs (flagged by --exclude, or beyond --max-frame-gap)")
         if self.pairs < self.wanted:
             out.append(f"warning: only {self.pairs} of {self.wanted} pairs: the dataset has too few queries with pairs in "
                        "these bins (each query is used once)")
         return out
+
+
+    def estimate(self) -> list[str]:
+        """A line saying what NeurHal match will cost for these pairs, when that is more than a couple of minutes."""
+        if self.frame_size is None or match_minutes(self.pairs, self.frame_size) * 60 < SHOW_ESTIMATE_ABOVE_S:
+            return []
+        hint = " (pass a smaller --total)" if self.kind == "overlap" else ""
+        return [f"NeurHal match takes about {match_minutes(self.pairs, self.frame_size):.0f} min for these on 2 CPU cores "
+                f"at {self.frame_size[0]}x{self.frame_size[1]}, about {MATCH_SECONDS_AT_640:g} s a 640x480 pair{hint}"]
 
 
 def make_pairs(kind: str, references: Dataset, queries: Dataset | None, output: str | Path,
@@ -226,7 +248,8 @@ def make_pairs(kind: str, references: Dataset, queries: Dataset | None, output: 
     if queries is not None:
         require_distinct_names(references, queries)
     query_frames, reference_frames = select_frames(references, queries or references, selection)
-    summary = PairsSummary(kind, 0, len(query_frames), len(reference_frames))
+    summary = PairsSummary(kind, 0, len(query_frames), len(reference_frames),
+                           frame_size=query_frames[0].image_size if query_frames else None)
     overlaps = None
     if kind == "exhaustive":
         result = exhaustive_pairs([q.name for q in query_frames], [r.name for r in reference_frames])

@@ -139,3 +139,14 @@ def test_cli_overlap_warns_before_a_long_scoring_and_suggests_a_frame_step(small
     assert result.exit_code == 0, result.output
     text = " ".join(result.output.split())
     assert "scoring 24 x 24 pairs takes a while" in text and "--frame-step 5 would score 25" in text
+
+
+def test_pairs_say_what_neurhal_match_will_cost_when_it_is_long(tmp_path):
+    from neurhal_loc.pairs import PairsSummary
+
+    lines = PairsSummary("overlap", 2500, 187, 187, wanted=2500, frame_size=(640, 480)).lines(tmp_path / "p.txt")
+    assert lines[1] == ("NeurHal match takes about 72 min for these on 2 CPU cores at 640x480, about 1.74 s a 640x480 "
+                        "pair (pass a smaller --total)")
+    assert len(PairsSummary("overlap", 40, 40, 40, wanted=40, frame_size=(640, 480)).lines(tmp_path / "p.txt")) == 1
+    smaller = PairsSummary("exhaustive", 2500, 50, 50, frame_size=(320, 240)).lines(tmp_path / "p.txt")
+    assert "about 9 min" in smaller[1] and "--total" not in smaller[1]  # a quarter of the pixels: about an eighth of the time
