@@ -114,10 +114,34 @@ def parameter_table(counts: dict[str, int], title: str) -> Table:
 
 
 def progress_bar(console, label: str, total: int | None):
-    """(a rich progress bar, update(done, total=, info=)) for a stage's progress callback."""
+    """(a rich progress bar, update(done, total=, info=)) for a stage's progress callback. The bar starts at its
+    first update: a stage refused before any work (a usage error) prints its one line, no empty bar before it."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    bar = Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-                   TimeElapsedColumn(), TimeRemainingColumn(), console=console)
-    task = bar.add_task(label, total=total, info="")
+    bar = _StartedOnUpdate(Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(),
+                                    TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+                                    console=console))
+    task = bar.progress.add_task(label, total=total, info="")
     return bar, lambda done, total=total, info="": bar.update(task, completed=done, total=total, info=info)
+
+
+class _StartedOnUpdate:
+    """A rich Progress used as a context manager whose display starts with its first update, not on entry."""
+
+    def __init__(self, progress):
+        self.progress, self.inside, self.started = progress, False, False
+
+    def __enter__(self):
+        self.inside = True
+        return self
+
+    def update(self, task, **fields) -> None:
+        if self.inside and not self.started:
+            self.progress.start()
+            self.started = True
+        self.progress.update(task, **fields)
+
+    def __exit__(self, *exc) -> None:
+        self.inside = False
+        if self.started:
+            self.progress.stop()

@@ -122,3 +122,25 @@ def test_a_matcher_that_comes_in_by_import_is_pointed_to_its_import_command(tmp_
 def test_defaults_print_as_they_are_typed():
     result = CliRunner().invoke(main, ["pairs", "overlap", "--help"])
     assert "[default: 0.02,0.1,0.2,0.3,0.4,0.5,0.6,0.7,0.8]" in "".join(result.output.split()).replace("default:", "default: "), result.output
+
+
+def test_a_progress_bar_shows_from_its_first_update_so_a_refused_stage_prints_none():
+    import io
+
+    from rich.console import Console
+
+    from neurhal_loc.tables import progress_bar
+
+    out = io.StringIO()
+    bar, update = progress_bar(Console(file=out, force_terminal=True, width=100), "match", 3)
+    try:
+        with bar:
+            raise RuntimeError("a usage error before the first pair")
+    except RuntimeError:
+        pass
+    assert out.getvalue() == ""  # a terminal shows the error line alone, no empty "match 0/3" above it
+    bar, update = progress_bar(Console(file=out, force_terminal=True, width=100), "match", 3)
+    with bar:
+        update(0)
+        update(3, info="2.00 pairs/s")
+    assert "3/3" in out.getvalue() and "2.00 pairs/s" in out.getvalue()
