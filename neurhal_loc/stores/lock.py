@@ -72,3 +72,29 @@ class OutputLock:
             fcntl.flock(self.fd, fcntl.LOCK_UN)
             os.close(self.fd)
             self.fd = None
+
+
+def writer_is_live(output: str | Path) -> bool:
+    """Whether a writer holds OUTPUT's lock now, tested without taking it (a reader holding it even for a moment
+    could make a writer starting then fail): the lock file is there and names a running process. A writer that
+    ends removes its lock file and a killed one leaves the pid of a process gone. A lock file without a pid
+    (a writer that has just made it, or one on a full disk) counts as live."""
+    try:
+        fd = os.open(lock_path(output), os.O_RDONLY | os.O_NOFOLLOW)
+    except OSError:
+        return False  # no lock file, or a planted link that no writer can lock
+    try:
+        holder = os.pread(fd, 64, 0).decode(errors="replace").strip()
+    finally:
+        os.close(fd)
+    return not holder.isdigit() or _running(int(holder))
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # another user's process
+    return True

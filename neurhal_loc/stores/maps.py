@@ -24,7 +24,9 @@ after its data: rows past the last committed pair are a half-written pair and ar
 from __future__ import annotations
 
 import json
+import logging
 import os
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,9 +35,11 @@ import numpy as np
 
 from ..errors import DatasetError, StoreWriteError
 from ..naming import names_to_pair, shard_files, shards_dir
-from .lock import OutputLock
+from .lock import OutputLock, writer_is_live
 from .newfile import create_new_hdf5
 from .space import ensure_room
+
+logger = logging.getLogger(__name__)
 
 FORMAT = "neurhal-loc maps"
 VERSION = 1
@@ -144,15 +148,72 @@ def _read_attrs(f: h5py.File, path: Path) -> dict:
     return {k: json.loads(v) for k, v in f.attrs.items() if k not in ("format", "version")}
 
 
-def _open_committed(path: Path) -> h5py.File:
-    """Open for reading, also a file whose writer was killed (SWMR read ignores its open-for-write flag)."""
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+READ_ADVICE = "match again into another --output"
+RESUME_ADVICE = "move it away or pass another --output"
+SHARD_ADVICE = "move it out of the shards folder: the next match run redoes its pairs"
+
+
+@dataclass(frozen=True)
+class Superblock:
+    """What an HDF5 v2/v3 superblock says, read before HDF5 opens the file."""
+
+    flags: int  # file consistency flags: set while a writer has the file open, and left set by a killed one
+    end: int  # end-of-file address: the file's size at its last flush
+    whole: bool = True  # False: cut inside the superblock, so ``end`` is only the superblock's own size
+
+
+def read_superblock(path: Path) -> Superblock | None:
+    """The v2/v3 superblock at the file's start, where the maps writer puts it; None for another version or no
+    HDF5 signature there (HDF5 then judges the file). Layout: signature (8 bytes), version, size of offsets,
+    size of lengths, flags, then base, extension and end-of-file addresses."""
+    with open(path, "rb") as fh:
+        head = fh.read(12)
+        if len(head) < 12 or head[:8] != HDF5_SIGNATURE or head[8] not in (2, 3) or head[9] not in (4, 8):
+            return None
+        width = head[9]
+        addresses = fh.read(3 * width)
+    if len(addresses) < 3 * width:  # cut inside the superblock itself: at least the superblock is missing
+        return Superblock(head[11], 12 + 4 * width + 4, whole=False)
+    base, _, eof = struct.unpack("<3" + ("Q" if width == 8 else "I"), addresses)
+    return Superblock(head[11], base + eof)
+
+
+def _check_size(path: Path, verb: str, advice: str) -> Superblock | None:
+    """Refuse a file shorter than its superblock says, in one line. Only for a file no writer is extending:
+    a live SWMR writer's file may be mid-extension."""
     try:
-        return h5py.File(path, "r")
-    except OSError:
-        try:
-            return h5py.File(path, "r", libver="latest", swmr=True)
-        except OSError as exc:
-            raise DatasetError(path, f"cannot be opened as HDF5 ({exc})") from None
+        size = path.stat().st_size
+        block = read_superblock(path)
+    except OSError as exc:
+        raise DatasetError(path, f"cannot be {verb} ({exc.strerror})") from None
+    if block is not None and size < block.end:
+        of = f"of {block.end}" if block.whole else f"of at least {block.end}"
+        raise DatasetError(path, f"is damaged and cannot be {verb} (truncated: {size} bytes {of}); {advice}")
+    return block
+
+
+def _open_h5(path: Path, swmr: bool, advice: str) -> h5py.File:
+    try:
+        return h5py.File(path, "r", libver="latest", swmr=True) if swmr else h5py.File(path, "r")
+    except OSError as exc:
+        raise DatasetError(path, f"cannot be opened as HDF5 ({exc}); {advice}") from None
+
+
+def _open_at_rest(path: Path, advice: str = READ_ADVICE) -> h5py.File:
+    """Open a file no writer is writing. Its size is checked first, and SWMR is used only for a killed writer's
+    file (HDF5's open-for-write flag left set, which only an SWMR read ignores): an SWMR read of a damaged file
+    retries for ever, where a plain open reports it at once."""
+    block = _check_size(path, "read", advice)
+    return _open_h5(path, block is not None and block.flags != 0, advice)
+
+
+def _open_committed(path: Path, at_rest: bool = False, advice: str = READ_ADVICE) -> h5py.File:
+    """Open for reading what is committed: in SWMR mode while a writer is live, else as ``_open_at_rest``.
+    ``at_rest``: the caller holds the file's lock, so no writer is live whatever the lock file says."""
+    if not at_rest and writer_is_live(path):
+        return _open_h5(path, True, advice)
+    return _open_at_rest(path, advice)
 
 
 def _committed_sizes(f: h5py.File) -> tuple[int, int, int]:
@@ -173,17 +234,35 @@ def _recover(path: Path) -> None:
     """Rewrite a store whose writer died: committed pairs into a fresh file (never through a link planted
     where it goes), swapped in atomically."""
     tmp = Path(str(path) + ".recover")
-    with _open_committed(path) as src:
+    with _open_at_rest(path, RESUME_ADVICE) as src:  # our caller holds the lock
         attrs = _read_attrs(src, path)
         n, k, c = _committed_sizes(src)
-        with create_new_hdf5(tmp, libver="latest") as dst:
-            _create_layout(dst, attrs)
-            for name, size in [("pairs", n), ("K_C", n), ("keypoints", k), ("depth", k), ("cell_start", k),
-                               ("cell_count", k), ("cells_index", c), ("cells_nll", c)]:
-                dst[name].resize(size, axis=0)
-                if size:
-                    dst[name][:] = src[name][:size]
+        dst = create_new_hdf5(tmp, libver="latest")
+        try:
+            with dst:
+                _copy_committed(src, dst, attrs, (n, k, c))
+        except BaseException:
+            tmp.unlink(missing_ok=True)  # a damaged source: no half copy left beside it
+            raise
     os.replace(tmp, path)
+
+
+def _copy_committed(src: h5py.File, dst: h5py.File, attrs: dict, sizes: tuple[int, int, int]) -> None:
+    n, k, c = sizes
+    _create_layout(dst, attrs)
+    for name, size in [("pairs", n), ("K_C", n), ("keypoints", k), ("depth", k), ("cell_start", k),
+                       ("cell_count", k), ("cells_index", c), ("cells_nll", c)]:
+        dst[name].resize(size, axis=0)
+        if size:
+            dst[name][:] = src[name][:size]
+
+
+def _drop_half_written(f: h5py.File) -> None:
+    """Rows past the last committed pair are a pair whose writer died mid-way: they are overwritten."""
+    n, k, c = _committed_sizes(f)
+    for name, size in [("K_C", n), ("keypoints", k), ("depth", k), ("cell_start", k), ("cell_count", k),
+                       ("cells_index", c), ("cells_nll", c)]:
+        f[name].resize(size, axis=0)
 
 
 class MapsWriter:
@@ -201,23 +280,7 @@ class MapsWriter:
 
     def _open(self, settings: dict) -> None:
         if self.path.exists():
-            try:
-                f = h5py.File(self.path, "a", libver="latest")
-            except OSError:
-                _recover(self.path)  # the previous writer died: its lock is gone but HDF5's flag stays
-                f = h5py.File(self.path, "a", libver="latest")
-            attrs = _read_attrs(f, self.path)
-            made_with = {k: attrs.get(k, LATER_SETTINGS.get(k)) for k in SETTINGS}
-            unknown = {k for k in LATER_SETTINGS if k not in attrs and LATER_SETTINGS[k] is None}
-            diff = [k for k in SETTINGS if k not in unknown and made_with[k] != settings.get(k)]
-            if diff:
-                f.close()
-                detail = "; ".join(f"{k}: file {made_with[k]!r}, now {settings.get(k)!r}" for k in diff)
-                raise DatasetError(self.path, f"was written with other settings ({detail}); use another --output or the same settings")
-            n, k, c = _committed_sizes(f)
-            for name, size in [("K_C", n), ("keypoints", k), ("depth", k), ("cell_start", k), ("cell_count", k),
-                               ("cells_index", c), ("cells_nll", c)]:
-                f[name].resize(size, axis=0)  # drop a half-written pair
+            f = self._resume(settings)
         else:
             f = h5py.File(self.path, "w", libver="latest")
             _create_layout(f, settings)
@@ -225,6 +288,43 @@ class MapsWriter:
         self.keys = {row.decode() for row in f["pairs"]["key"][:]} if f["pairs"].shape[0] else set()
         f.swmr_mode = True
         self.f = f
+
+    def _resume(self, settings: dict) -> h5py.File:
+        """The existing store opened to append to, its settings checked and a half-written pair dropped; a
+        damaged store is one line (we hold the lock: no writer is extending it, so its size must be whole)."""
+        block = _check_size(self.path, "resumed", RESUME_ADVICE)
+        try:
+            f = self._open_for_append(block)
+        except OSError as exc:
+            raise DatasetError(self.path, f"is damaged and cannot be resumed ({exc}); {RESUME_ADVICE}") from None
+        try:
+            self._check_settings(f, settings)
+            _drop_half_written(f)
+            return f
+        except OSError as exc:
+            f.close()
+            raise DatasetError(self.path, f"is damaged and cannot be resumed ({exc}); {RESUME_ADVICE}") from None
+        except BaseException:
+            f.close()
+            raise
+
+    def _open_for_append(self, block: Superblock | None) -> h5py.File:
+        try:
+            return h5py.File(self.path, "a", libver="latest")
+        except OSError:
+            if block is None or not block.flags:
+                raise  # not a killed writer's file: damaged
+            _recover(self.path)  # the previous writer died: its lock is gone but HDF5's flag stays
+            return h5py.File(self.path, "a", libver="latest")
+
+    def _check_settings(self, f: h5py.File, settings: dict) -> None:
+        attrs = _read_attrs(f, self.path)
+        made_with = {k: attrs.get(k, LATER_SETTINGS.get(k)) for k in SETTINGS}
+        unknown = {k for k in LATER_SETTINGS if k not in attrs and LATER_SETTINGS[k] is None}
+        diff = [k for k in SETTINGS if k not in unknown and made_with[k] != settings.get(k)]
+        if diff:
+            detail = "; ".join(f"{k}: file {made_with[k]!r}, now {settings.get(k)!r}" for k in diff)
+            raise DatasetError(self.path, f"was written with other settings ({detail}); use another --output or the same settings")
 
     def __contains__(self, pair: tuple[str, str]) -> bool:
         return names_to_pair(*pair) in self.keys
@@ -288,37 +388,79 @@ class MapsWriter:
         self.close()
 
 
+_warned: set[str] = set()
+
+
+def _warn_once(message: str) -> None:
+    """A warning once per process: localize opens the store in each worker."""
+    if message not in _warned:
+        _warned.add(message)
+        logger.warning("%s", message)
+
+
+def _read_index(path: Path, at_rest: bool, advice: str) -> tuple[h5py.File, dict, np.ndarray]:
+    """A store file opened, with its attributes and committed /pairs rows; a damaged file is one DatasetError."""
+    f = _open_committed(path, at_rest, advice)
+    try:
+        attrs = _read_attrs(f, path)
+        n, _, _ = _committed_sizes(f)
+        return f, attrs, f["pairs"][:n]
+    except (OSError, KeyError) as exc:  # damaged after it was written (KeyError: a dataset is gone)
+        f.close()
+        raise DatasetError(path, f"is damaged and cannot be read ({exc}); {advice}") from None
+    except BaseException:
+        f.close()
+        raise
+
+
 class MapsReader:
     """Reads pairs from a maps store without loading the file; works on a store whose writer was
     killed. A store's shards (``MAPS.shards/*.h5``, from ``match --sharded``) are read with it as one
-    store; a pair found in several files is read from the first."""
+    store; a pair found in several files is read from the first, and a damaged shard is left out with a
+    warning naming it. A file is read in SWMR mode only while its writer is live: otherwise its size is
+    checked against its superblock first, so that a truncated file is one line at once (an SWMR read of
+    it retries for ever)."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, shards_locked: bool = False, warn: bool = True):
+        """``shards_locked``: the caller holds the shards' locks, so no writer of theirs is live. ``warn``: log
+        each damaged shard left out (else the caller reads ``damaged``)."""
         self.path = Path(path)
-        paths = ([self.path] if self.path.is_file() else []) + shard_files(self.path)
-        if not paths:
+        main = [self.path] if self.path.is_file() else []
+        shards = shard_files(self.path)
+        if not main and not shards:
             raise DatasetError(self.path, "missing maps store")
         self.files, self._rows, self.index = [], [], {}
+        self.damaged: list[DatasetError] = []  # shards left out, each with what is wrong with it
         try:
-            for p in paths:
-                f = _open_committed(p)
-                self.files.append(f)
-                attrs = _read_attrs(f, p)
-                if len(self.files) == 1:
-                    self.attrs = attrs
-                elif any(attrs.get(k) != self.attrs.get(k) for k in SETTINGS):
-                    raise DatasetError(p, f"was written with other settings than {paths[0]}")
-                n, _, _ = _committed_sizes(f)
-                rows = f["pairs"][:n]
-                for i, r in enumerate(rows):
-                    self.index.setdefault(r["key"].decode(), (len(self.files) - 1, i))
-                self._rows.append(rows)
-        except OSError as exc:  # truncated or damaged after it was written
-            self.close()
-            raise DatasetError(p, f"is damaged and cannot be read ({exc}); match again into another --output") from None
+            for p in main:
+                self._add(*_read_index(p, False, READ_ADVICE))
+            for p in shards:
+                self._add_shard(p, shards_locked)
+            if not self.files:
+                raise self.damaged[0]
         except BaseException:
             self.close()
             raise
+        for err in self.damaged if warn else []:
+            _warn_once(f"{err} (its pairs are left out)")
+
+    def _add_shard(self, path: Path, at_rest: bool) -> None:
+        try:
+            index = _read_index(path, at_rest, SHARD_ADVICE)
+        except DatasetError as err:
+            self.damaged.append(err)  # one damaged shard costs its own pairs, not the whole store
+            return
+        self._add(*index)  # a shard of other settings is still refused: it must not be mixed in
+
+    def _add(self, f: h5py.File, attrs: dict, rows: np.ndarray) -> None:
+        self.files.append(f)  # first, so that close() closes it
+        if len(self.files) == 1:
+            self.attrs = attrs
+        elif any(attrs.get(k) != self.attrs.get(k) for k in SETTINGS):
+            raise DatasetError(f.filename, f"was written with other settings than {self.files[0].filename}")
+        for i, r in enumerate(rows):
+            self.index.setdefault(r["key"].decode(), (len(self.files) - 1, i))
+        self._rows.append(rows)
 
     def __len__(self) -> int:
         return len(self.index)
@@ -385,18 +527,27 @@ class MapsReader:
         self.close()
 
 
+def _refuse_damaged_shards(reader: MapsReader) -> None:
+    """Merging removes the shards: while one is damaged nothing is merged, so that no pair is lost unseen."""
+    if reader.damaged:
+        err = reader.damaged[0]
+        raise DatasetError(err.path, f"{err.problem}; nothing was merged (no shard is removed while one is damaged)")
+
+
 def merge_shards(path: str | Path) -> tuple[int, int]:
     """Copy a store's shards into the store file itself, then remove them; (pairs copied, shard files
     removed). Resumable: a killed merge leaves the shards in place and the rerun goes on."""
     path = Path(path)
     shards = shard_files(path)
     if not shards:
-        return 0, 0
+        with MapsReader(path):  # a missing or damaged store is one line, not "0 pairs copied"
+            return 0, 0
     locks = []
     try:
         for shard in shards:  # a shard that a match run is still writing is refused, not merged
             locks.append(OutputLock(shard))
-        with MapsReader(path) as reader:
+        with MapsReader(path, shards_locked=True, warn=False) as reader:
+            _refuse_damaged_shards(reader)
             settings = dict(reader.attrs)
             with MapsWriter(path, settings) as writer:
                 copied = 0
