@@ -115,6 +115,9 @@ class NeurhalGroup(click.Group):
         except (DatasetError, UsageError) as err:
             error_line(str(err))
             sys.exit(2)
+        except PermissionError as err:  # a results, pairs or settings file this user may not read or write
+            error_line(f"{err.filename}: {err.strerror}" if err.filename else str(err))
+            sys.exit(2)
 
 
 @click.group(cls=NeurhalGroup, context_settings={"help_option_names": ["-h", "--help"]},

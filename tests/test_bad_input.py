@@ -318,3 +318,45 @@ def test_a_frame_of_another_size_than_its_datasets_one_intrinsics_is_skipped(sce
     problem = only_problem(ds, odd.color_path.name)
     assert f"is {w // 2}x{h // 2} where the other frames are {w}x{h}" in problem.problem
     assert "camera-intrinsics.txt" in problem.problem
+
+
+def _as_a_user() -> list[str]:
+    """A command prefix that runs without root's power to read any file: nothing for a user; setpriv dropping the
+    read-override capabilities for root (skipped where neither holds)."""
+    import os
+
+    if os.geteuid() != 0:
+        return []
+    if shutil.which("setpriv") is None:
+        pytest.skip("root reads unreadable files and setpriv is absent: run as a user to test this")
+    caps = "-dac_override,-dac_read_search"
+    return ["setpriv", f"--bounding-set={caps}", f"--inh-caps={caps}"]
+
+
+def test_unreadable_intrinsics_poses_and_results_are_one_line_naming_them(scene_copy, tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    command = [*_as_a_user(), str(Path(sys.executable).parent / "neurhal-loc")]
+    intrinsics, pose = scene_copy / "camera-intrinsics.txt", scene_copy / "frame-000003.pose.txt"
+    intrinsics.chmod(0)
+    done = subprocess.run([*command, "dataset", "info", str(scene_copy)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and f"{intrinsics}: cannot be read (Permission denied)" in done.stderr + done.stdout
+    assert "Traceback" not in done.stderr
+    intrinsics.chmod(0o644)
+    pose.chmod(0)  # one frame's pose: that frame skipped with the reason, the others read
+    done = subprocess.run([*command, "dataset", "info", str(scene_copy), "--json"], capture_output=True, text=True, timeout=120)
+    problems = json.loads(done.stdout)["problems"]  # [reason, count, example files]
+    assert done.returncode == 0 and problems == [["cannot be read (Permission denied)", 1, [str(pose)]]], problems
+    pose.chmod(0o644)
+    names = [f.name for f in load_dataset(scene_copy).frames]
+    pairs, results = tmp_path / "pairs.txt", tmp_path / "r.txt"
+    pairs.write_text(f"{names[0]} {names[1]}\n")
+    results.write_text(f"{names[0]} 1 0 0 0 0 0 0\n")
+    results.chmod(0)
+    done = subprocess.run([*command, "evaluate", "--dataset", str(scene_copy), "--pairs", str(pairs), "--results",
+                           f"x={results}", "--output-dir", str(tmp_path / "report")], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and f"{results}: Permission denied" in done.stderr + done.stdout, done.stderr[-2000:]
+    assert "Traceback" not in done.stderr

@@ -25,11 +25,19 @@ def require_file(path: Path, what: str) -> Path:
     return path
 
 
+def read_bytes(path: Path) -> bytes:
+    """A file's bytes, or a DatasetError naming it when it cannot be read (no permission, an I/O error)."""
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise DatasetError(path, f"cannot be read ({exc.strerror or exc})") from None
+
+
 def read_text(path: Path) -> str:
     """A list file's text (rgb.txt, a manifest, a query or name list): UTF-8, an editor's byte-order mark dropped,
     bytes that are not UTF-8 kept as surrogates, so that a name holding them skips its own frame with the reason
     (frame.frame_name) instead of a UnicodeDecodeError for the whole file."""
-    return path.read_bytes().decode("utf-8-sig", "surrogateescape")
+    return read_bytes(path).decode("utf-8-sig", "surrogateescape")
 
 
 def read_image_size(path: Path) -> Size:
@@ -51,7 +59,7 @@ def _decode(data: bytes, flags: int) -> np.ndarray | None:
 def read_color(path: Path, size: Size | None = None) -> np.ndarray:
     """RGB uint8 image (H, W, 3), resized (area interpolation) to ``size`` if given."""
     require_file(path, "image file")
-    data = path.read_bytes()
+    data = read_bytes(path)
     with warnings.catch_warnings():
         # As stored, never turned by an EXIF orientation: the header's size (read_image_size) and the intrinsics
         # describe the stored raster; a decoder that turns it gives the network a squashed image.
@@ -112,7 +120,7 @@ def read_depth(path: Path, depth_scale: float, size: Size | None = None) -> np.n
     (TIFF/EXR) are taken as metres already.
     """
     require_file(path, "depth file")
-    raw = _decode(path.read_bytes(), cv2.IMREAD_UNCHANGED)
+    raw = _decode(read_bytes(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise DatasetError(path, "unreadable depth image (corrupt, truncated or not an image)")
     if raw.ndim != 2:
@@ -153,9 +161,9 @@ def register_depth(depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, 
 
 def read_matrix(path: Path, shape: tuple[int, int], what: str) -> np.ndarray:
     """A whitespace-separated matrix file; a flat file of the right length is reshaped."""
-    require_file(path, what)
+    text = read_text(require_file(path, what))
     try:
-        values = np.loadtxt(path, dtype=np.float64, ndmin=1).reshape(-1)
+        values = np.loadtxt(text.splitlines(), dtype=np.float64, ndmin=1).reshape(-1)
     except ValueError as exc:
         raise DatasetError(path, f"{what} is not a whitespace-separated matrix ({exc})") from None
     if values.size != shape[0] * shape[1]:

@@ -240,7 +240,7 @@ def read_dvmvs(root: Path, intrinsics=None) -> Dataset:
     K_path = root / "K.txt"
     K = _override_or(intrinsics, K_path, lambda: io.read_matrix(K_path, (3, 3), "intrinsics file"))
     poses_path = io.require_file(root / "poses.txt", "poses file")
-    lines = [line for line in poses_path.read_text().splitlines() if line.strip()]
+    lines = [line for line in io.read_text(poses_path).splitlines() if line.strip()]
     if len(lines) != len(colors):
         raise DatasetError(poses_path, f"has {len(lines)} poses for {len(colors)} images in images/ (one line per image expected)")
 
