@@ -10,6 +10,8 @@ from neurhal_loc.cli import main
 from neurhal_loc.data import load_dataset, load_queries
 from neurhal_loc.errors import DatasetError
 
+from .privileges import as_a_user
+
 
 @pytest.fixture
 def scene_copy(small_scene_dir, tmp_path):
@@ -320,26 +322,13 @@ def test_a_frame_of_another_size_than_its_datasets_one_intrinsics_is_skipped(sce
     assert "camera-intrinsics.txt" in problem.problem
 
 
-def _as_a_user() -> list[str]:
-    """A command prefix that runs without root's power to read any file: nothing for a user; setpriv dropping the
-    read-override capabilities for root (skipped where neither holds)."""
-    import os
-
-    if os.geteuid() != 0:
-        return []
-    if shutil.which("setpriv") is None:
-        pytest.skip("root reads unreadable files and setpriv is absent: run as a user to test this")
-    caps = "-dac_override,-dac_read_search"
-    return ["setpriv", f"--bounding-set={caps}", f"--inh-caps={caps}"]
-
-
 def test_unreadable_intrinsics_poses_and_results_are_one_line_naming_them(scene_copy, tmp_path):
     import json
     import subprocess
     import sys
     from pathlib import Path
 
-    command = [*_as_a_user(), str(Path(sys.executable).parent / "neurhal-loc")]
+    command = [*as_a_user(), str(Path(sys.executable).parent / "neurhal-loc")]
     intrinsics, pose = scene_copy / "camera-intrinsics.txt", scene_copy / "frame-000003.pose.txt"
     intrinsics.chmod(0)
     done = subprocess.run([*command, "dataset", "info", str(scene_copy)], capture_output=True, text=True, timeout=120)

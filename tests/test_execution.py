@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -247,3 +248,18 @@ def test_a_ray_address_where_nothing_listens_is_one_line_before_any_store(small_
                                   str(out), "--estimator", "identity", "--executor", "ray", "--address", f"127.0.0.1:{port}"])
     assert r.exit_code == 2 and f"--address 127.0.0.1:{port}: no Ray cluster answers there" in r.output, r.output
     assert time.monotonic() - started < 30 and not out.exists() and not records_path(out).exists()
+
+
+def test_ray_that_cannot_start_is_one_line_before_any_store(small_scene_dir, tmp_path):
+    from .privileges import as_a_user
+
+    home = tmp_path / "home"
+    home.mkdir(mode=0o555)  # Ray writes its token under HOME/.ray
+    names = [f.name for f in load_dataset(small_scene_dir).frames]
+    pairs, out = tmp_path / "pairs.txt", tmp_path / "r.txt"
+    pairs.write_text(f"{names[0]} {names[1]}\n")
+    done = subprocess.run([*as_a_user(), str(Path(sys.executable).parent / "neurhal-loc"), "localize", "--dataset",
+                           str(small_scene_dir), "--pairs", str(pairs), "--estimator", "identity", "--executor", "ray",
+                           "--output", str(out)], capture_output=True, text=True, timeout=300, env={**os.environ, "HOME": str(home)})
+    assert done.returncode == 2 and "Ray could not start" in done.stdout + done.stderr, done.stdout + done.stderr
+    assert "Traceback" not in done.stderr and not out.exists() and not records_path(out).exists()
