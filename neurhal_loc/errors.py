@@ -18,6 +18,11 @@ class DatasetError(ValueError):
         self.problem = problem
         super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)
 
+    def __reduce__(self):
+        # rebuilt from both fields: a dataset's skipped-frame problems travel to Ray workers inside it, and the
+        # default (the message alone) cannot be passed back to __init__
+        return type(self), (self.path, self.problem)
+
 
 class StoreWriteError(DatasetError):
     """An output store could not be written (disk full, I/O error): the batch stops, what was

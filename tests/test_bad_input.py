@@ -349,3 +349,17 @@ def test_unreadable_intrinsics_poses_and_results_are_one_line_naming_them(scene_
                            f"x={results}", "--output-dir", str(tmp_path / "report")], capture_output=True, text=True, timeout=300)
     assert done.returncode == 2 and f"{results}: Permission denied" in done.stderr + done.stdout, done.stderr[-2000:]
     assert "Traceback" not in done.stderr
+
+
+def test_errors_survive_pickling_as_a_dataset_that_holds_them_goes_to_ray_workers(scene_copy):
+    import pickle
+
+    from neurhal_loc.errors import MissingInputError, StoreWriteError
+
+    for error in (DatasetError(scene_copy / "a.png", "unreadable"), StoreWriteError(None, "disk full"),
+                  MissingInputError(scene_copy, "no maps yet")):
+        copy = pickle.loads(pickle.dumps(error))
+        assert type(copy) is type(error) and str(copy) == str(error) and copy.path == error.path
+    (scene_copy / "frame-000002.depth.png").unlink()  # a skipped frame: a problem the dataset carries
+    ds = load_dataset(scene_copy)
+    assert ds.problems and [str(p) for p in pickle.loads(pickle.dumps(ds)).problems] == [str(p) for p in ds.problems]
