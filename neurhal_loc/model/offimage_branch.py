@@ -47,8 +47,9 @@ class Hallucination:
     def log_maps(self, start: int, stop: int) -> torch.Tensor:
         """Log-probabilities over the plane (B, stop - start, cells) of keypoints start..stop, float32."""
         codes = self.keypoint_codes[:, start:stop]
-        logits = self.in_image_logit[:, start:stop].expand(-1, -1, self.inside.numel()).clone()
-        logits[..., ~self.inside] = codes @ self.offimage_codes.transpose(1, 2)
+        logits = self.in_image_logit[:, start:stop].float().expand(-1, -1, self.inside.numel()).clone()
+        with torch.autocast(codes.device.type, enabled=False):  # under bfloat16 autocast the product would be bf16
+            logits[..., ~self.inside] = codes.float() @ self.offimage_codes.float().transpose(1, 2)
         return logits.log_softmax(-1)
 
 
