@@ -3,7 +3,6 @@ naming the file, the pair or image and the problem, before anything is written; 
 replaced or extended by a run with other settings than the ones that wrote it."""
 
 import os
-import re
 
 import h5py
 import numpy as np
@@ -33,10 +32,9 @@ def invoke(args: list) -> Result:
 
 
 def refused(args: list, *needles: str) -> str:
-    """The command exits 2 with one line, 'error: ...', holding every needle; no traceback. (`match` opens its
-    progress bar before the stage opens its output: that bar's line is not part of the error.)"""
+    """The command exits 2 with one line, 'error: ...', holding every needle; no traceback, no progress bar."""
     res = invoke(args)
-    lines = [line for line in res.output.splitlines() if line.strip() and not re.match(r"match\s+\d+/\d+", line)]
+    lines = [line for line in res.output.splitlines() if line.strip()]
     assert res.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error:"), res.output
     for needle in needles:
         assert str(needle) in lines[0], (needle, lines[0])
@@ -352,3 +350,22 @@ def test_features_of_the_same_matcher_settings_are_reused_others_refused(scene, 
     before = shared.read_bytes()
     refused(sift(tmp_path / "c.h5", "--max-keypoints", "300"), shared, "max_keypoints 2048, this run has 300")
     assert shared.read_bytes() == before and not list(tmp_path.glob("*.partial"))
+
+
+def test_an_import_rerun_after_its_folder_moved_or_from_an_earlier_version_replaces_its_own_features(scene, tmp_path):
+    import shutil
+
+    import h5py
+
+    first = tmp_path / "first"
+    first.mkdir()
+    feats, matches = write_hloc(first, scene)
+    assert invoke(import_hloc_args(scene, feats, matches, first / "m.h5")).exit_code == 0
+    moved = tmp_path / "moved"
+    shutil.move(first, moved)  # the recorded owner (first/m.h5) is gone: nothing else can index these features
+    feats, matches = moved / feats.name, moved / matches.name
+    assert invoke(import_hloc_args(scene, feats, matches, moved / "m.h5")).exit_code == 0
+    with h5py.File(moved / "m-features.h5", "a") as f:  # as an import of an earlier version left it: no owner
+        for key in list(f.attrs):
+            del f.attrs[key]
+    assert invoke(import_hloc_args(scene, feats, matches, moved / "m.h5")).exit_code == 0  # its own default file

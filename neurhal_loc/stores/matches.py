@@ -17,7 +17,7 @@ import h5py
 import numpy as np
 
 from ..errors import DatasetError, MissingInputError, StoreWriteError
-from ..naming import names_to_pair, names_to_pair_old
+from ..naming import features_path_for, names_to_pair, names_to_pair_old
 from .lock import OutputLock
 from .newfile import clear, create_new, keep_if_ours
 from .space import CONTIGUOUS_MARGIN_BYTES, ensure_room
@@ -51,7 +51,7 @@ class FeatureMatchWriter:
             for kind, path in self.paths.items():
                 refuse_non_hdf5_output(path, kind)
             if settings is not None:  # on the finished file, before any .partial is made of it
-                (check_replaceable if fresh else check_extendable)(self.paths["features"], settings)
+                (check_features_replaceable if fresh else check_extendable)(self.paths["features"], settings)
             if fresh or not self._open_partials(fresh):
                 # a partial file that a kill left unreadable: both start again from the finished store, or
                 # the readable one would list pairs whose keypoints are gone
@@ -228,14 +228,20 @@ def _refuse_other_settings(path: Path, f: h5py.File, settings: dict) -> None:
                            "--output or --features")
 
 
-def check_replaceable(features: Path, settings: dict) -> None:
-    """An import replaces a features file whole: refused unless the only matches that index it are the ones the import
-    replaces too (recorded as its ``matches``), or it holds no features."""
+def check_features_replaceable(features: Path, settings: dict) -> None:
+    """An import replaces a features file whole: refused unless no other matches can index it. It may when it holds
+    no features, when the matches recorded as its owner are the ones the import replaces too, or are gone (a moved
+    folder, a removed store), or when it is the import's own default features file and records no owner (an import
+    of an earlier neurhal-loc)."""
     if not features.exists():
         return
     with h5py.File(features, "r") as f:
         stored = recorded_settings(f)
-        if not len(f) or stored.get("matches") == settings.get("matches"):
+        owner = stored.get("matches")
+        if not len(f) or owner == settings.get("matches") or (owner is not None and not Path(owner).exists()):
+            return
+        own_default = "matches" in settings and features.resolve() == features_path_for(settings["matches"]).resolve()
+        if own_default and stored.get("importer") == UNRECORDED_IMPORT:
             return
     owner = describe_settings(stored) if stored else "a matcher or another tool (descriptors, no settings recorded)"
     raise DatasetError(features, f"holds features written by {owner}, which other matches index; this run "
