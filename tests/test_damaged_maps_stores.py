@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -143,7 +144,7 @@ def test_a_damaged_store_file_is_one_line_when_its_lock_is_held_by_this_process(
     path.write_bytes(b"not hdf5 at all")
     holder = OutputLock(path)
     try:
-        with pytest.raises(DatasetError, match="m.h5: cannot be opened as HDF5"):
+        with pytest.raises(DatasetError, match="m.h5: is not an HDF5 maps store"):
             MapsReader(path)
     finally:
         holder.release()
@@ -156,7 +157,7 @@ def test_merge_of_a_store_that_does_not_exist_is_one_line(tmp_path):
     not_a_store.write_text("hello")
     r = CliRunner().invoke(main, ["maps", "merge", str(not_a_store)])
     assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
-    assert "text.h5: cannot be opened as HDF5" in r.output
+    assert "text.h5: is not an HDF5 maps store" in r.output
 
 
 @pytest.fixture
@@ -218,3 +219,18 @@ def test_maps_show_with_a_keypoint_the_pair_lacks_is_one_line(keypoints, bad, ma
     assert r.exit_code == 2 and len(lines) == 1, r.output
     assert f"pair {query} {reference} has {count} keypoints (indices 0 to {count - 1})" in lines[0]
     assert f"--keypoints {bad} is not one of them" in lines[0] and not (tmp_path / "p.png").exists()
+
+
+def test_resuming_a_store_another_process_reads_says_so_not_damaged(matched, tmp_path):
+    """A finished store held open by a reader (HDF5's file lock): nothing is wrong with it, so it is not called
+    damaged, and a user is not told to move finished work away."""
+    store = tmp_path / "maps.h5"
+    store.write_bytes(matched["store"].read_bytes())
+    with h5py.File(store, "r"):  # as a localize or maps show reading it
+        done = run_cli(reading_commands(matched, store, tmp_path)["match"])
+    assert_one_error_line(done, f"{store}: is open in another process", "rerun once it ends")
+    assert "damaged" not in done.stdout
+    store.write_text("my notes\n")  # not a store at all: never replaced
+    done = run_cli(reading_commands(matched, store, tmp_path)["match"])
+    assert_one_error_line(done, f"{store}: is not an HDF5 maps store")
+    assert store.read_text() == "my notes\n"

@@ -197,7 +197,22 @@ def _open_h5(path: Path, swmr: bool, advice: str) -> h5py.File:
     try:
         return h5py.File(path, "r", libver="latest", swmr=True) if swmr else h5py.File(path, "r")
     except OSError as exc:
-        raise DatasetError(path, f"cannot be opened as HDF5 ({exc}); {advice}") from None
+        raise DatasetError(path, open_problem(path, exc, "opened as HDF5", advice)) from None
+
+
+def open_problem(path: Path, exc: OSError, verb: str, advice: str) -> str:
+    """Why HDF5 could not open ``path``, in a user's words: another process holds it (HDF5's file lock: nothing is
+    wrong with it), it is not HDF5 at all, or it is damaged."""
+    if "unable to lock file" in str(exc):
+        return "is open in another process (a localize, evaluate or maps show reading it, or a match writing it): rerun once it ends"
+    try:
+        with open(path, "rb") as fh:
+            foreign = fh.read(len(HDF5_SIGNATURE)) != HDF5_SIGNATURE
+    except OSError:
+        foreign = False
+    if foreign:
+        return "is not an HDF5 maps store" + ("; neurhal-loc never replaces it: use another --output" if verb == "resumed" else "")
+    return f"is damaged and cannot be {verb} ({exc}); {advice}"
 
 
 def _open_at_rest(path: Path, advice: str = READ_ADVICE) -> h5py.File:
@@ -296,7 +311,7 @@ class MapsWriter:
         try:
             f = self._open_for_append(block)
         except OSError as exc:
-            raise DatasetError(self.path, f"is damaged and cannot be resumed ({exc}); {RESUME_ADVICE}") from None
+            raise DatasetError(self.path, open_problem(self.path, exc, "resumed", RESUME_ADVICE)) from None
         try:
             self._check_settings(f, settings)
             _drop_half_written(f)
