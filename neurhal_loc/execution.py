@@ -179,29 +179,41 @@ def start_ray(options: ExecutorOptions) -> bool:
         if options.address:
             ray.init(address=options.address, logging_level=logging.WARNING, log_to_driver=False)
         else:
-            ray.init(num_cpus=min(options.workers, os.cpu_count() or 1), include_dashboard=False,
+            ray.init(num_cpus=local_worker_count(options), include_dashboard=False,
                      logging_level=logging.WARNING, log_to_driver=False)
-    except (OSError, ConnectionError, RuntimeError) as exc:  # PermissionError on its files, no cluster at 'auto'
+    except (OSError, ConnectionError, RuntimeError, ValueError) as exc:  # its files, no cluster at 'auto', a bad address
         raise UsageError(f"Ray could not start ({_unexpected(exc)})") from None
     return True
 
 
 def _check_address(address: str) -> None:
-    """A HOST:PORT where nothing listens is a usage error now; Ray itself would retry it for ever."""
+    """A HOST:PORT where nothing listens is a usage error now; Ray itself would retry it for ever. 'auto', a Ray
+    Client address (ray://...) and other forms are Ray's to resolve."""
     host, _, port = address.rpartition(":")
-    if address == "auto" or not host or not port.isdigit():
-        return  # 'auto' and other forms are Ray's to resolve
+    host = host.strip("[]")  # an IPv6 address: [::1]:6379
+    if address == "auto" or "://" in address or not host or not port.isdigit():
+        return
     try:
         socket.create_connection((host, int(port)), timeout=ADDRESS_TIMEOUT_S).close()
     except OSError as exc:
         raise UsageError(f"--address {address}: no Ray cluster answers there ({exc.strerror or exc})") from None
 
 
-def worker_count(options: ExecutorOptions, items: int, cpus: int) -> int:
+def local_worker_count(options: ExecutorOptions, items: int | None = None) -> int:
+    """Workers that run on this machine at once: 1 in this process, Ray's on a local runtime (at most its CPUs and
+    the items), 0 on a cluster given by --address (its memory and CPUs are not this machine's)."""
+    if options.kind != "ray":
+        return 1
+    if options.address:
+        return 0
+    return worker_count(options, items if items is not None else options.workers, os.cpu_count() or 1, quiet=True)
+
+
+def worker_count(options: ExecutorOptions, items: int, cpus: int, quiet: bool = False) -> int:
     """Ray workers to start: --workers, but no more than the items (a worker loads a model for nothing) nor
     the CPUs the runtime has (the others would never be scheduled, each holding its memory)."""
     count = max(1, min(options.workers, items, cpus))
-    if count < options.workers:
+    if count < options.workers and not quiet:
         log = logger.warning if cpus < min(options.workers, items) else logger.info  # fewer items is no surprise
         log("starting %d Ray worker(s), not %d: %d item(s), %d CPU(s)", count, options.workers, items, cpus)
     return count

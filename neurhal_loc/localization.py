@@ -14,7 +14,7 @@ import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterable
 
 import numpy as np
 
@@ -171,15 +171,16 @@ class LocalizeSummary:
                       for kind, n in kinds.most_common(5)]
 
 
-def failure_example(kind: str, reason: str, reasons) -> str:
-    """What a summary line adds to a failure kind: the range of the number the kind stands N for, and one reason's
-    detail, the kind said once ("low support (e.g. 9 < 12 keypoints)", "only N inliers (N 4-11; e.g. only 6
-    inliers (< 12))")."""
+def failure_example(kind: str, reason: str, reasons: Iterable[str]) -> str:
+    """What a summary line adds to a failure kind: one reason's detail, the kind said once ("low support (e.g. 9 <
+    12 keypoints)"), and where the kind stands N for one number, that number's range ("only N inliers (N 4-11; e.g.
+    only 6 inliers (< 12))")."""
     if reason == kind:
         return ""
-    if NUMBER.search(kind) is None and "N" in kind.split():
+    if kind.split().count("N") == 1:
         numbers = [float(NUMBER.search(r.split(" (", 1)[0]).group()) for r in reasons if failure_kind(r) == kind]
-        return f" (N {min(numbers):g}-{max(numbers):g}; e.g. {reason})"
+        low, high = min(numbers), max(numbers)
+        return f" (N {low:g}{f'-{high:g}' if high > low else ''}; e.g. {reason})"
     rest = reason[len(kind):].strip()
     return f" (e.g. {rest[1:-1] if rest.startswith('(') and rest.endswith(')') and rest.count('(') == 1 else reason})"
 

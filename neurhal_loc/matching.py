@@ -25,7 +25,7 @@ from .covisibility import grid_keypoints
 from .data.dataset import Dataset, check_pair_names
 from .data.frame import Frame
 from .errors import DatasetError, StoreWriteError, UsageError
-from .execution import ExecutorOptions, execute
+from .execution import ExecutorOptions, execute, local_worker_count
 from .geometry import Size, default_network_size, pixel_to_network
 from .matchers import LOCAL_MATCHERS, MatcherSpec
 from .matchers.worker import LocalMatchWorker, PairMatches
@@ -222,7 +222,7 @@ def match_pairs(
         raise UsageError(f"network size {size[0]}x{size[1]} (--resize) is not a multiple of the network stride "
                            f"{stride}: use {down} or {up}")
     plane = model.plane(size)
-    _check_memory(first_ref, size, grid_cell, stride, plane, device, executor)
+    _check_memory(first_ref, size, grid_cell, stride, plane, device, executor, len(pairs))
     settings = {
         "weights_id": meta["weights_id"],
         "model_config": meta["model_config"],
@@ -249,7 +249,7 @@ def match_pairs(
 
 
 def _check_memory(ref: Frame, size: Size, grid_cell: int, stride: int, plane, device: str,
-                  executor: ExecutorOptions | None) -> None:
+                  executor: ExecutorOptions | None, pairs: int) -> None:
     """Refuse, before any work, a network size whose maps cannot fit: counted on the first pair's reference
     (its keypoints where depth is valid), one pair per worker on this machine."""
     from .resources import check_pair_memory
@@ -258,8 +258,9 @@ def _check_memory(ref: Frame, size: Size, grid_cell: int, stride: int, plane, de
         keypoints = len(grid_keypoints(ref.load_depth(size), grid_cell, first=stride // 2))
     except DatasetError:
         return  # a bad reference is that pair's failure, reported when it runs
-    local_ray = executor is not None and executor.kind == "ray" and not executor.address
-    workers = min(executor.workers, os.cpu_count() or 1) if local_ray else 1
+    workers = local_worker_count(executor or ExecutorOptions(), pairs)
+    if not workers:
+        return  # the pairs run on a cluster, whose memory is not this machine's
     width, height = plane.feature_size
     check_pair_memory(keypoints, width * height, workers, device, f"{size[0]}x{size[1]} (--resize)")
 

@@ -185,16 +185,21 @@ PAIR_KINDS = ("exhaustive", "poses", "retrieval", "overlap")
 OVERLAP_WARN_PAIRS = 1_000_000  # scoring more than this many takes minutes: say how to thin them
 # NeurHal match's seconds a pair on 2 CPU cores at 640x480 with the shipped weights (benchmarks/bench_match.py,
 # TUM frames: 1.74 s float32, bfloat16 the same), and how it grows with the frame's pixels (0.36 s at 384x288,
-# 0.66 s at 480x360: about pixels^1.5); match runs frames at their own size up to 640x480.
+# 0.66 s at 480x360: about pixels^1.5).
 MATCH_SECONDS_AT_640 = 1.74
 MATCH_PIXEL_EXPONENT = 1.5
 SHOW_ESTIMATE_ABOVE_S = 120.0
 
 
+MATCH_NETWORK_HEIGHT = 480  # the shipped weights' network height: frames taller run at it, at their aspect
+
+
 def match_minutes(pairs: int, frame_size: tuple[int, int]) -> float:
     """About how many minutes NeurHal ``match`` takes for ``pairs`` pairs of ``frame_size`` frames on 2 CPU cores."""
-    pixels = min(frame_size[0] * frame_size[1], 640 * 480)
-    return pairs * MATCH_SECONDS_AT_640 * (pixels / (640 * 480)) ** MATCH_PIXEL_EXPONENT / 60
+    from .geometry import default_network_size
+
+    w, h = default_network_size(frame_size, None, 8, MATCH_NETWORK_HEIGHT)
+    return pairs * MATCH_SECONDS_AT_640 * (w * h / (640 * 480)) ** MATCH_PIXEL_EXPONENT / 60
 
 
 @dataclass

@@ -318,8 +318,8 @@ def test_a_frame_of_another_size_than_its_datasets_one_intrinsics_is_skipped(sce
     ds = load_dataset(scene_copy)
     assert odd.name not in ds and len(ds) == len(before) - 1  # not matched or posed with another size's K
     problem = only_problem(ds, odd.color_path.name)
-    assert f"is {w // 2}x{h // 2} where the other frames are {w}x{h}" in problem.problem
-    assert "camera-intrinsics.txt" in problem.problem
+    assert problem.problem == (f"is {w // 2}x{h // 2}, but its intrinsics ({scene_copy / 'camera-intrinsics.txt'}) are "
+                               f"shared with frames of {w}x{h}: skipped (its K would be wrong)")
 
 
 def test_unreadable_intrinsics_poses_and_results_are_one_line_naming_them(scene_copy, tmp_path):
@@ -363,3 +363,23 @@ def test_errors_survive_pickling_as_a_dataset_that_holds_them_goes_to_ray_worker
     (scene_copy / "frame-000002.depth.png").unlink()  # a skipped frame: a problem the dataset carries
     ds = load_dataset(scene_copy)
     assert ds.problems and [str(p) for p in pickle.loads(pickle.dumps(ds)).problems] == [str(p) for p in ds.problems]
+
+
+def test_sequences_sharing_one_intrinsics_file_above_them_must_share_its_size(scene_copy):
+    import cv2
+
+    before = load_dataset(scene_copy)
+    second = scene_copy / "seq-02"  # below the root's camera-intrinsics.txt, as 7-Scenes-like trees hold them
+    second.mkdir()
+    moved = before.frames[:3]
+    for frame in moved:
+        for path in (frame.color_path, frame.depth_path):
+            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            w, h = image.shape[1], image.shape[0]
+            cv2.imwrite(str(second / path.name), cv2.resize(image, (w // 2, h // 2), interpolation=cv2.INTER_NEAREST))
+            path.unlink()
+        frame.color_path.with_name(frame.color_path.name.replace(".color.png", ".pose.txt")).rename(
+            second / frame.color_path.name.replace(".color.png", ".pose.txt"))
+    ds = load_dataset(scene_copy)
+    assert len(ds) == len(before) - 3 and not any(name.startswith("seq-02/") for name in ds.names)
+    assert sum("are shared with frames of" in p.problem for p in ds.problems) == 3

@@ -112,8 +112,8 @@ def frames_of_one_size(frames: list[Frame], problems: list[DatasetError], camera
     (w, h), _ = sizes.most_common(1)[0]
     for f in frames:
         if f.image_size != (w, h):
-            problems.append(DatasetError(f.color_path, f"is {f.image_size[0]}x{f.image_size[1]} where the other frames are "
-                                         f"{w}x{h}: their one intrinsics ({camera}) cannot be its own too"))
+            problems.append(DatasetError(f.color_path, f"is {f.image_size[0]}x{f.image_size[1]}, but its intrinsics ({camera}) "
+                                         f"are shared with frames of {w}x{h}: skipped (its K would be wrong)"))
     return [f for f in frames if f.image_size == (w, h)]
 
 

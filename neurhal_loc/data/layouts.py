@@ -59,6 +59,7 @@ class _Camera:
     K: np.ndarray
     depth_K: np.ndarray | None  # the depth camera, whose maps are registered to the colour one on load
     description: str
+    source: str  # where K comes from: frames of one source share it, so they must share one size
 
 
 def _find_upwards(folder: Path, root: Path, filename: str) -> Path | None:
@@ -103,11 +104,10 @@ def read_sevenscenes(root: Path, intrinsics=None) -> Dataset:
         return frame
 
     frames, problems = collect_frames(colors, build)
-    by_folder: dict[Path, list] = {}
+    by_source: dict[str, list] = {}  # one camera-intrinsics.txt may serve several folders below it
     for f in frames:
-        by_folder.setdefault(f.color_path.parent, []).append(f)
-    frames = [f for folder, group in by_folder.items()
-              for f in frames_of_one_size(group, problems, cameras[folder].description.split(";")[0])]
+        by_source.setdefault(cameras[f.color_path.parent].source, []).append(f)
+    frames = [f for source, group in by_source.items() for f in frames_of_one_size(group, problems, source)]
     camera = "; ".join(dict.fromkeys(cameras[f.color_path.parent].description for f in frames))
     return Dataset(root, "7scenes", frames, problems, camera)
 
@@ -118,12 +118,12 @@ def _sevenscenes_camera(folder: Path, root: Path, intrinsics) -> _Camera:
     if intrinsics is not None:
         K = checked_intrinsics(intrinsics, path or folder)
         return _Camera(K, None, f"intrinsics given (fx {K[0, 0]:g}, fy {K[1, 1]:g}, cx {K[0, 2]:g}, cy {K[1, 2]:g}); "
-                                f"{REGISTERED}")
+                                f"{REGISTERED}", "--intrinsics")
     if path is not None:
         K = checked_intrinsics(io.read_matrix(path, (3, 3), "intrinsics file"), path)
-        return _Camera(K, None, f"camera-intrinsics.txt; {REGISTERED}")
+        return _Camera(K, None, f"camera-intrinsics.txt; {REGISTERED}", str(path))
     return _Camera(intrinsics_matrix(*SEVENSCENES_COLOR_INTRINSICS), intrinsics_matrix(*SEVENSCENES_DEPTH_INTRINSICS),
-                   SEVENSCENES_DEFAULT_CAMERA)
+                   SEVENSCENES_DEFAULT_CAMERA, "7-Scenes' default cameras")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -386,6 +386,6 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
         save_checkpoint(output / LAST, model, optimizer, state, config)
     if not (output / BEST).exists():
         save_checkpoint(output / BEST, model, None, state, config)
-    if flag.signum is not None:
+    if flag.signum is not None and state["step"] < total_steps:  # a signal during the last step: finished anyway
         raise TrainingStopped(flag.signum, state["step"])
     return output / BEST
