@@ -234,6 +234,10 @@ def import_superglue(npz_dir: Path, pairs: list[tuple[str, str]], references: Da
 
 
 def _npz_files(npz_dir: Path) -> dict[str, Path]:
+    if not npz_dir.exists():
+        raise DatasetError(npz_dir, "missing folder (match_pairs.py's --output_dir)")
+    if not npz_dir.is_dir():
+        raise DatasetError(npz_dir, "is a file: give the folder that holds the *_matches.npz files")
     try:
         os.listdir(npz_dir)  # glob says nothing of a folder it cannot list
         files = {p.name: p for p in npz_dir.glob("*_matches.npz")}
@@ -252,8 +256,8 @@ def _superglue_arrays(path: Path, where: str) -> tuple[np.ndarray, np.ndarray, n
     try:
         with np.load(path) as data:
             k0, k1, m, c = data["keypoints0"], data["keypoints1"], data["matches"], data["match_confidence"]
-    except (KeyError, ValueError, OSError, IndexError, TypeError, AttributeError, zipfile.BadZipFile) as exc:
-        raise DatasetError(path, f"is not a SuperGlue matches file ({exc})") from None
+    except (KeyError, ValueError, OSError, EOFError, IndexError, TypeError, AttributeError, zipfile.BadZipFile) as exc:
+        raise DatasetError(path, f"is not a SuperGlue matches file ({exc or type(exc).__name__})") from None
     k0, k1 = _points(path, where, "keypoints0", k0), _points(path, where, "keypoints1", k1)
     m = _indices(path, where, "matches", m, len(k0), len(k1))
     return k0, k1, m, _scores(path, where, "match_confidence", c, len(m))

@@ -167,6 +167,17 @@ def test_malformed_superglue_arrays_are_one_line_before_anything_is_written(scen
     assert_untouched(tmp_path, good_import)
 
 
+def test_an_empty_superglue_file_or_a_missing_folder_is_one_line(scene, tmp_path, good_import):
+    path = write_superglue(tmp_path / "dump")
+    path.write_bytes(b"")  # a match_pairs.py run killed while writing it
+    refused(["import", "superglue", tmp_path / "dump", *inputs(scene), "--output", tmp_path / "m.h5"], path,
+            "is not a SuperGlue matches file")
+    refused(["import", "superglue", tmp_path / "none", *inputs(scene), "--output", tmp_path / "m.h5"], tmp_path / "none",
+            "missing folder")
+    refused(["import", "superglue", path, *inputs(scene), "--output", tmp_path / "m.h5"], path, "is a file: give the folder")
+    assert_untouched(tmp_path, good_import)
+
+
 # --- LoFTR dumps -------------------------------------------------------------------------------------------------
 
 

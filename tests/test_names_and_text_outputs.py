@@ -193,7 +193,7 @@ FOREIGN = {  # name -> (what is there, the output's kind, the words that say wha
     "pairs.txt": (lambda p, s: _pairs_file(p, ("a.png", "b.png")), "a check-poses report",
                   "does not read as a check-poses report (line 1 is not a check-poses line)"),
     "notes.json": (lambda p, s: p.write_text('{"notes": 1}'), "a model validate output",
-                   "does not read as a model validate output (JSON without the keys weights, precision, datasets)"),
+                   "does not read as a model validate output (JSON without the keys weights, datasets)"),
 }
 
 

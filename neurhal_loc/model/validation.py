@@ -40,7 +40,7 @@ class ValidateOptions:
             raise UsageError(f"the time range is START,END shares of the sequence, 0 <= START < END <= 1; got {self.time_range}")
 
 
-VALIDATION_KEYS = ("weights", "precision", "datasets")  # what validate_checkpoint writes
+VALIDATION_KEYS = ("weights", "datasets")  # what every validate_checkpoint output holds (precision came later)
 
 
 def _validation_problem(text: str) -> str | None:
