@@ -466,7 +466,7 @@ def evaluate(dataset: Dataset, pairs_path: str | Path, results: dict[str, Path],
     """The evaluate stage: every method's ``results`` on the pairs of ``pairs_path``, side by side, into
     the report folder ``output_dir`` (report.md, metrics.json, plots); returns the metrics."""
     from .naming import features_path_for
-    from .stores.matches import open_hdf5
+    from .stores.hdf5 import open_hdf5
     from .stores.pairs import read_pairs
 
     matchers = {name: (Path(path), features_path_for(path)) for name, path in options.matches.items()}

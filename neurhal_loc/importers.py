@@ -27,7 +27,8 @@ from .data.dataset import Dataset
 from .errors import DatasetError
 from .geometry import Size, scale_intrinsics
 from .plain_data import load_npy_plain
-from .stores.matches import FeatureMatchWriter, check_readable, find_pair, import_settings, open_hdf5
+from .stores.hdf5 import check_readable, open_hdf5
+from .stores.matches import FeatureMatchWriter, find_pair, import_settings
 
 logger = logging.getLogger(__name__)
 

@@ -17,10 +17,10 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from ..errors import DatasetError, StoreWriteError
+from .hdf5 import HDF5_SIGNATURE
 from ..naming import records_path
 from .newfile import create_new
 
-HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"  # the first bytes of maps.h5, matches.h5 and features.h5
 
 
 @dataclass(frozen=True)

@@ -34,6 +34,7 @@ import h5py
 import numpy as np
 
 from ..errors import DatasetError, StoreWriteError
+from .hdf5 import HDF5_SIGNATURE
 from ..naming import names_to_pair, shard_files, shards_dir
 from .lock import OutputLock, writer_is_live
 from .newfile import create_new_hdf5
@@ -148,7 +149,6 @@ def _read_attrs(f: h5py.File, path: Path) -> dict:
     return {k: json.loads(v) for k, v in f.attrs.items() if k not in ("format", "version")}
 
 
-HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 READ_ADVICE = "match again into another --output"
 RESUME_ADVICE = "move it away or pass another --output"
 SHARD_ADVICE = "move it out of the shards folder: the next match run redoes its pairs"

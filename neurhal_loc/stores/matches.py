@@ -18,6 +18,7 @@ import numpy as np
 
 from ..errors import DatasetError, MissingInputError, StoreWriteError
 from ..naming import features_path_for, names_to_pair, names_to_pair_old
+from .hdf5 import open_hdf5
 from .lock import OutputLock
 from .newfile import clear, create_new, keep_if_ours
 from .space import CONTIGUOUS_MARGIN_BYTES, ensure_room
@@ -256,31 +257,6 @@ def refuse_non_hdf5_output(path: Path, kind: str) -> None:
     flag = "--features" if kind == "features" else "--output"
     with open_hdf5(path, f"the {kind} file to write", f"neurhal-loc never replaces it: use another {flag}"):
         pass
-
-
-def open_hdf5(path: str | Path, what: str, advice: str = "") -> h5py.File:
-    """``path`` opened read-only as HDF5, else one DatasetError naming it: missing, a folder, unreadable (its
-    permissions), or not an HDF5 file (text, another format)."""
-    path = Path(path)
-    tail = f"; {advice}" if advice else ""
-    check_readable(path, what, tail)  # the OS's reason first: h5py says 'file signature not found' for an unreadable file
-    try:
-        return h5py.File(path, "r")
-    except OSError:
-        raise DatasetError(path, f"is not an HDF5 file ({what}){tail}") from None
-
-
-def check_readable(path: Path, what: str, tail: str = "") -> None:
-    """One DatasetError naming ``path`` if it is missing, a folder or unreadable (its permissions)."""
-    try:
-        with open(path, "rb"):
-            pass
-    except FileNotFoundError:
-        raise DatasetError(path, f"missing ({what})") from None
-    except IsADirectoryError:
-        raise DatasetError(path, f"is a folder, not {what}{tail}") from None
-    except PermissionError as exc:
-        raise DatasetError(path, f"cannot be read ({exc.strerror}): {what}{tail}") from None
 
 
 def read_keypoints(features: str | Path, name: str) -> np.ndarray:

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DatasetError, StoreWriteError
+from .hdf5 import HDF5_SIGNATURE
 from ..geometry import make_pose, qvec_to_rotmat, rotmat_to_qvec
 from ..naming import records_path, settings_path
 from .atomic import write_text_atomic
@@ -33,7 +34,6 @@ def format_pose_line(name: str, cam_from_world: np.ndarray) -> str:
     return f"{name} " + " ".join(f"{v:.10g}" for v in pose_vector(cam_from_world))
 
 
-HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"  # the first bytes of maps.h5 and matches.h5
 
 
 def _results_text(path: Path) -> str:
