@@ -268,14 +268,24 @@ def test_synth_onto_a_file_or_under_one_is_one_line(tmp_path):
     assert file.read_text() == "mine"
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
 def test_synth_into_a_read_only_folder_is_one_line(tmp_path):
+    import subprocess
+    import sys
+    from types import SimpleNamespace
+
+    from .privileges import as_a_user
+
+    def run_as_a_user(*args):  # root writes into read-only folders: run the command without that power
+        done = subprocess.run([*as_a_user(), str(Path(sys.executable).parent / "neurhal-loc"), *map(str, args)],
+                              capture_output=True, text=True, timeout=300, env={**os.environ, "COLUMNS": "1000"})
+        return SimpleNamespace(exit_code=done.returncode, output=done.stdout + done.stderr)
+
     folder = tmp_path / "ro"
     folder.mkdir()
     folder.chmod(0o555)
     try:
-        assert f"{folder}: is not writable by this user" in one_error(run("dataset", "synth", folder, "--size", "64x48"))
-        text = one_error(run("dataset", "synth", folder / "room", "--size", "64x48"))
+        assert f"{folder}: is not writable by this user" in one_error(run_as_a_user("dataset", "synth", folder, "--size", "64x48"))
+        text = one_error(run_as_a_user("dataset", "synth", folder / "room", "--size", "64x48"))
         assert f"{folder / 'room'}: cannot be made or read (Permission denied)" in text
     finally:
         folder.chmod(0o755)
