@@ -157,4 +157,4 @@ def require_distinct_names(references: Dataset, queries: Dataset) -> None:
     more = f" (and {len(clashes) - 1} more names like it)" if len(clashes) > 1 else ""
     raise DatasetError(queries[name].color_path, f"query and reference {references[name].color_path} are two images with "
                        f"one name {name}{more}, which pairs, maps and matches would take for one image: rename the images "
-                       "of one side, or move them into a folder of their root (their names then start with it)")
+                       "of one side, or give a folder above them (--queries scene/ for scene/seq-02: names then start seq-02/)")

@@ -17,10 +17,9 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from ..errors import DatasetError, StoreWriteError
-from .hdf5 import HDF5_SIGNATURE
 from ..naming import records_path
+from .hdf5 import HDF5_SIGNATURE
 from .newfile import create_new
-
 
 
 @dataclass(frozen=True)
@@ -62,9 +61,10 @@ def foreign_content(path: Path, kind: TextKind) -> str | None:
     """What the existing file at ``path`` is ("is an HDF5 file ..."), unless it is missing, empty or of ``kind``."""
     if not path.is_file():  # missing (a folder is refused where it is written)
         return None
+    with path.open("rb") as f:  # a store can be large: its first bytes say what it is
+        if f.read(len(HDF5_SIGNATURE)) == HDF5_SIGNATURE:
+            return "is an HDF5 file (a maps, matches or features store?)"
     data = path.read_bytes()
-    if data.startswith(HDF5_SIGNATURE):
-        return "is an HDF5 file (a maps, matches or features store?)"
     if _holds_records(records_path(path)):
         return f"is a localize results file (its records are in {records_path(path).name} beside it)"
     if _are_records(data.splitlines()):

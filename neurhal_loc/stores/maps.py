@@ -34,8 +34,8 @@ import h5py
 import numpy as np
 
 from ..errors import DatasetError, StoreWriteError
-from .hdf5 import HDF5_SIGNATURE
 from ..naming import names_to_pair, shard_files, shards_dir
+from .hdf5 import HDF5_SIGNATURE
 from .lock import OutputLock, writer_is_live
 from .newfile import create_new_hdf5
 from .space import ensure_room

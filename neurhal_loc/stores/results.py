@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DatasetError, StoreWriteError
-from .hdf5 import HDF5_SIGNATURE
 from ..geometry import make_pose, qvec_to_rotmat, rotmat_to_qvec
 from ..naming import records_path, settings_path
 from .atomic import write_text_atomic
+from .hdf5 import HDF5_SIGNATURE
 from .lock import OutputLock
 
 # Settings added in a later version, with the value that gives the earlier behaviour: a settings file
