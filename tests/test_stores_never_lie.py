@@ -304,14 +304,16 @@ def test_an_output_that_is_a_folder_is_refused(small_scene_dir, pairs_file, tmp_
         assert r.exit_code == 2 and "is a folder" in r.output, r.output
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders: run as a user to test this")
 def test_an_unwritable_output_folder_is_refused(small_scene_dir, pairs_file, tmp_path):
+    from .privileges import as_a_user
+
     folder = tmp_path / "ro"
     folder.mkdir()
     folder.chmod(0o500)
-    r = CliRunner().invoke(main, ["localize", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file), "--output",
-                                  str(folder / "r.txt"), "--estimator", "identity"])
-    assert r.exit_code == 2 and "is not writable" in r.output, r.output
+    done = subprocess.run([*as_a_user(), str(Path(sys.executable).parent / "neurhal-loc"), "localize", "--dataset",
+                           str(small_scene_dir), "--pairs", str(pairs_file), "--output", str(folder / "r.txt"),
+                           "--estimator", "identity"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and "is not writable" in done.stdout + done.stderr, done.stdout + done.stderr
 
 
 def test_a_damaged_maps_store_is_one_line_per_pair(small_scene_dir, tmp_path):
