@@ -234,3 +234,15 @@ def test_resuming_a_store_another_process_reads_says_so_not_damaged(matched, tmp
     done = run_cli(reading_commands(matched, store, tmp_path)["match"])
     assert_one_error_line(done, f"{store}: is not an HDF5 maps store")
     assert store.read_text() == "my notes\n"
+
+
+def test_a_lock_of_another_machine_counts_as_a_live_writer(tmp_path):
+    """Shards on a shared file system: a writer elsewhere holds a pid this machine cannot ask about."""
+    import socket
+
+    store = tmp_path / "maps.h5"
+    dead = 2**22 + 12345  # above Linux's largest pid: no such process here
+    for content, live in ((f"{dead} {socket.gethostname()}", False), (f"{dead}", False), (f"{dead} another-host", True),
+                          (f"{os.getpid()} {socket.gethostname()}", True)):
+        lock_path(store).write_text(content)
+        assert writer_is_live(store) is live, content

@@ -9,6 +9,7 @@ from __future__ import annotations
 import errno
 import fcntl
 import os
+import socket
 from pathlib import Path
 
 from ..errors import DatasetError
@@ -32,7 +33,8 @@ class OutputLock:
             raise DatasetError(self.path, "was removed and made again 100 times while it was being locked")
         try:
             os.ftruncate(self.fd, 0)
-            os.pwrite(self.fd, str(os.getpid()).encode(), 0)  # for the message of a second writer
+            # "PID HOST": for the message of a second writer, and for readers to tell a live writer (writer_is_live)
+            os.pwrite(self.fd, f"{os.getpid()} {socket.gethostname()}".encode(), 0)
         except OSError as exc:  # a full disk: the lock holds without the pid; say so rather than fail
             if exc.errno != errno.ENOSPC:
                 self.release()
@@ -48,10 +50,11 @@ class OutputLock:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
+            pid, host = _holder(fd)
             os.close(fd)
-            raise DatasetError(self.output, f"is being written by another process (pid {holder}); wait for it or use "
-                               "another --output") from None
+            where = f" on {host}" if host and host != socket.gethostname() else ""
+            raise DatasetError(self.output, f"is being written by another process (pid {pid or 'unknown'}{where}); wait "
+                               "for it or use another --output") from None
         return fd
 
     def _still_at_path(self) -> bool:
@@ -76,18 +79,27 @@ class OutputLock:
 
 def writer_is_live(output: str | Path) -> bool:
     """Whether a writer holds OUTPUT's lock now, tested without taking it (a reader holding it even for a moment
-    could make a writer starting then fail): the lock file is there and names a running process. A writer that
-    ends removes its lock file and a killed one leaves the pid of a process gone. A lock file without a pid
+    could make a writer starting then fail): the lock file is there and names a running process of this machine, or
+    a process of another one (whose pids cannot be asked here). A writer that ends removes its lock file and a
+    killed one leaves the pid of a process gone. A lock file without a pid
     (a writer that has just made it, or one on a full disk) counts as live."""
     try:
         fd = os.open(lock_path(output), os.O_RDONLY | os.O_NOFOLLOW)
     except OSError:
         return False  # no lock file, or a planted link that no writer can lock
     try:
-        holder = os.pread(fd, 64, 0).decode(errors="replace").strip()
+        pid, host = _holder(fd)
     finally:
         os.close(fd)
-    return not holder.isdigit() or _running(int(holder))
+    if host and host != socket.gethostname():
+        return True  # a writer on another machine (shards on a shared file system): its pid says nothing here
+    return not pid.isdigit() or _running(int(pid))
+
+
+def _holder(fd: int) -> tuple[str, str]:
+    """(pid, host) a lock file names; host is "" in a lock file of an earlier version (the pid alone)."""
+    pid, _, host = os.pread(fd, 320, 0).decode(errors="replace").strip().partition(" ")
+    return pid, host.strip()
 
 
 def _running(pid: int) -> bool:
