@@ -118,9 +118,14 @@ def test_two_pairs_with_one_store_key_are_refused_naming_the_file_both_lines_and
     with pytest.raises(DatasetError) as err:
         read_pairs(path)
     assert str(err.value) == (f"{path}: lines 1 (q.png a/b.png) and 3 (q.png a-b.png) are two pairs with one store key "
-                              "q.png/a-b.png ('/' in names is '-' in keys): rename one of the images")
+                              "q.png/a-b.png ('/' in names is '-' in keys, in either order): rename one of the images")
+    _pairs_file(path, ("q.png", "a/b.png"), ("a-b.png", "q.png"))  # the stores also look a pair up reversed
+    with pytest.raises(DatasetError, match="lines 1 \\(q.png a/b.png\\) and 2 \\(a-b.png q.png\\) are two pairs"):
+        read_pairs(path)
     _pairs_file(path, ("q.png", "a/b.png"), ("q.png", "a/b.png"))  # one pair listed twice is one pair, as before
     assert read_pairs(path) == [("q.png", "a/b.png")] * 2
+    _pairs_file(path, ("q.png", "r.png"), ("r.png", "q.png"))  # each image the other's query: two pairs, two keys
+    assert read_pairs(path) == [("q.png", "r.png"), ("r.png", "q.png")]
 
 
 @pytest.fixture

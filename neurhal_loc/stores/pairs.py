@@ -67,10 +67,14 @@ def check_pair_keys(path: Path, numbered: Sequence[tuple[int, Pair]], what: str 
     first: dict[str, tuple[int, Pair]] = {}
     for number, pair in numbered:
         key = names_to_pair(*pair)
-        seen_number, seen = first.setdefault(key, (number, pair))
-        if seen != pair:
-            raise DatasetError(path, f"{what} {seen_number} ({' '.join(seen)}) and {number} ({' '.join(pair)}) are two "
-                               f"pairs with one store key {key} ('/' in names is '-' in keys): rename one of the images")
+        first.setdefault(key, (number, pair))
+        # the stores find a pair under its key in either order: the reversed key may not be another pair's either
+        for shared in (key, names_to_pair(pair[1], pair[0])):
+            other_number, other = first.get(shared, (number, pair))
+            if other != pair and set(other) != set(pair):
+                raise DatasetError(path, f"{what} {other_number} ({' '.join(other)}) and {number} ({' '.join(pair)}) are "
+                                   f"two pairs with one store key {shared} ('/' in names is '-' in keys, in either "
+                                   "order): rename one of the images")
 
 
 def read_pairs(path: str | Path) -> list[Pair]:
