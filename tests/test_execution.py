@@ -224,9 +224,17 @@ def test_ray_starts_no_more_workers_than_items_or_cpus(ray_runtime, caplog):
     assert worker_count(ExecutorOptions("ray", 6), items=6, cpus=2) == 2
     assert worker_count(ExecutorOptions("ray", 6), items=3, cpus=16) == 3
     assert "2 CPU(s)" in caplog.text  # the CPU cap is said; the runtime here has 2
-    # asked for 6 on the 2-CPU runtime: 3 items run on at most 2 worker processes
-    outcomes = list(execute(SlowWorker().factory, [1, 2, 3], ExecutorOptions("ray", 6)))
-    assert all(o.ok for o in outcomes) and len({o.value for o in outcomes}) <= 2
+    # asked for 6 on the 2-CPU runtime: 3 items run on at most 2 worker processes. Uncapped, the extra workers
+    # would wait for CPUs for ever with items sent to them: run it beside, so that this fails instead of hanging
+    import threading
+
+    outcomes: list = []
+    run = threading.Thread(target=lambda: outcomes.extend(execute(SlowWorker().factory, [1, 2, 3], ExecutorOptions("ray", 6))),
+                           daemon=True)
+    run.start()
+    run.join(timeout=120)
+    assert not run.is_alive(), "items sent to workers that never start"
+    assert len(outcomes) == 3 and all(o.ok for o in outcomes) and len({o.value for o in outcomes}) <= 2
 
 
 def test_a_ray_address_where_nothing_listens_is_one_line_before_any_store(small_scene_dir, tmp_path):
