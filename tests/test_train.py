@@ -129,18 +129,15 @@ def test_fine_tuning_starts_from_the_named_checkpoint(small_scene_dir, tmp_path)
     assert str(foreign) in str(err.value)
 
 
-def test_shipped_config_parses():
-    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "neurhal-cpu.toml")
-    assert cfg.model.gamma == 0.5 and cfg.data.image_size == (256, 192)
-    assert all("hololens" not in spec.path for spec in cfg.data.train)
-    tuned = load_config(Path(__file__).resolve().parents[1] / "configs" / "neurhal-cpu-ft.toml")
-    assert tuned.init_from and tuned.model == cfg.model  # fine-tunes the first stage: same architecture
-    assert tuned.precision == "auto"
-    third = load_config(Path(__file__).resolve().parents[1] / "configs" / "neurhal-cpu-ft2.toml")
-    fourth = load_config(Path(__file__).resolve().parents[1] / "configs" / "neurhal-cpu-ft3.toml")
-    assert third.init_from and fourth.init_from and third.model == fourth.model == cfg.model
-    assert all("hololens" not in spec.path for spec in tuned.data.train + third.data.train + fourth.data.train)
-    assert [spec.crop for spec in fourth.data.train if spec.kind == "folder"] == [0.7]
+def test_the_configs_in_the_tree_are_the_papers_network_the_shipped_chain_and_smoke():
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    paper = load_config(configs / "neurhal-cpu.toml")  # the paper's network, from random initialisation
+    assert paper.model.gamma == 0.5 and paper.data.image_size == (256, 192) and not paper.init_from
+    assert all("hololens" not in spec.path for spec in paper.data.train)
+    assert not load_config(configs / "neurhal-lighterglue.toml").init_from  # the shipped chain starts from the wheel
+    assert sorted(p.name for p in configs.glob("*.toml")) == [  # experiments that lost live under a git tag
+        "neurhal-cpu.toml", "neurhal-lighterglue-finetune.toml", "neurhal-lighterglue-lowoverlap.toml",
+        "neurhal-lighterglue.toml", "neurhal-outpaint.toml", "smoke.toml"]
 
 
 def test_validate_command_on_a_trained_checkpoint(small_scene_dir, tmp_path):
@@ -332,20 +329,13 @@ def test_the_residual_scale_learns_at_its_own_rate(small_scene_dir, tmp_path):
 
 def test_real_frame_configs_keep_validation_and_the_unseen_scene_out_of_training():
     root = Path(__file__).resolve().parents[1] / "configs"
-    for name in ("neurhal-real.toml", "neurhal-real-b.toml", "neurhal-xfeat.toml", "neurhal-xfeat-vis.toml", "neurhal-xfeat-sup.toml",
-                 "neurhal-xfeat-pad.toml", "neurhal-xfeat-anneal.toml", "neurhal-xfeat-288.toml", "neurhal-xfeat-evidence.toml",
-                 "neurhal-xfeat-region.toml"):
-        cfg = load_config(root / name)
-        assert cfg.model.residual_nn and (cfg.init_from or cfg.model.gated_head)
-        _check_real_frame_split(cfg)
     cfg = load_config(root / "neurhal-lighterglue.toml")  # the shipped weights' recipe: no synthetic rooms
     assert cfg.model.head == "lighterglue" and cfg.optim.nre_loss == 0 and all(s.kind == "folder" for s in cfg.data.train)
     _check_real_frame_split(cfg)
     # the fine-tunes after it, each from the file shipped before it (brought back from git history, so that
     # a stage is made again from its own start, not from whatever is shipped now)
     for name, start in (("neurhal-lighterglue-finetune.toml", "neurhal-stage7.pt"),
-                        ("neurhal-lighterglue-lowoverlap.toml", "neurhal-stage8.pt"),
-                        ("neurhal-lighterglue-lowoverlap2.toml", "neurhal-stage9.pt")):
+                        ("neurhal-lighterglue-lowoverlap.toml", "neurhal-stage8.pt")):
         cfg = load_config(root / name)
         assert cfg.model.head == "lighterglue" and Path(cfg.init_from).name == start
         _check_real_frame_split(cfg)
@@ -477,11 +467,10 @@ def test_the_outpainting_branch_fine_tunes_alone_from_the_shipped_weights(small_
     config.model = dataclasses.replace(config.model, gamma=0.0)
     train(config, tmp_path / "gamma0")
     root = Path(__file__).resolve().parents[1] / "configs"
-    for name, gamma in (("neurhal-outpaint.toml", 0.5), ("neurhal-outpaint-gamma0.toml", 0.0)):
-        cfg = load_config(root / name)
-        assert cfg.model.outpaint_layers and cfg.model.gamma == gamma and cfg.optim.train_added_only
-        assert Path(cfg.init_from).name == "neurhal-stage9.pt"
-        _check_real_frame_split(cfg)
+    cfg = load_config(root / "neurhal-outpaint.toml")
+    assert cfg.model.outpaint_layers and cfg.model.gamma == 0.5 and cfg.optim.train_added_only
+    assert Path(cfg.init_from).name == "neurhal-stage9.pt"
+    _check_real_frame_split(cfg)
 
 
 def test_a_run_stopped_by_a_signal_checkpoints_and_exits_as_stopped_not_finished(small_scene_dir, tmp_path, monkeypatch):
