@@ -3,6 +3,7 @@ naming the file, the pair or image and the problem, before anything is written; 
 replaced or extended by a run with other settings than the ones that wrote it."""
 
 import os
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -275,21 +276,33 @@ def import_directly(importer: str, scene, tmp_path) -> None:
 
 @pytest.mark.parametrize("importer", ["hloc", "superglue", "loftr"])
 def test_an_unreadable_input_file_is_one_line_naming_it(scene, tmp_path, importer):
-    if os.geteuid() == 0:
-        pytest.skip("running as root: chmod 000 does not stop root from reading a file")
-    from neurhal_loc.errors import DatasetError
+    """Run without root's power to read any file (setpriv as root): the command, and the importer as a Python
+    caller runs it, each in its own process."""
+    import subprocess
+    import sys
 
+    from .privileges import as_a_user
+
+    user = as_a_user()
     path, args = unreadable_inputs(scene, tmp_path)[importer]
+    root, q, r, other, _ = scene
+    direct = ("import sys; from pathlib import Path; sys.path.insert(0, sys.argv[1]);"
+              "from tests.test_import_validation import import_directly; from neurhal_loc.errors import DatasetError\n"
+              "try:\n    import_directly(sys.argv[2], (Path(sys.argv[3]), *sys.argv[4:7], None), Path(sys.argv[7]))\n"
+              "except DatasetError as err:\n    print(f'{err.path}|{err}')")
     path.chmod(0)
     try:
+        done = subprocess.run([*user, str(Path(sys.executable).parent / "neurhal-loc"), *map(str, args)],
+                              capture_output=True, text=True, timeout=300, env={**os.environ, "COLUMNS": "1000"})
+        text = done.stdout + done.stderr
         if importer == "superglue":  # a file inside NPZ_DIR: only the importer reads it
-            refused(args, path, "cannot be read (Permission denied)")
+            assert done.returncode == 2 and f"{path}: cannot be read (Permission denied)" in text, text
         else:  # named on the command line: click's own check refuses it first, naming it
-            res = invoke(args)
-            assert res.exit_code == 2 and f"{path}' is not readable" in res.output, res.output
-            with pytest.raises(DatasetError, match="cannot be read \\(Permission denied\\)") as err:
-                import_directly(importer, scene, tmp_path)
-            assert err.value.path == path
+            assert done.returncode == 2 and f"{path}' is not readable" in text, text
+            done = subprocess.run([*user, sys.executable, "-c", direct, str(Path(__file__).resolve().parents[1]), importer,
+                                   str(root), q, r, other, str(tmp_path)], capture_output=True, text=True, timeout=300)
+            assert done.stdout.startswith(f"{path}|") and "cannot be read (Permission denied)" in done.stdout, \
+                done.stdout + done.stderr
     finally:
         path.chmod(0o644)
     assert not (tmp_path / "m.h5").exists()
