@@ -20,21 +20,19 @@ import numpy as np
 
 from .data.dataset import Dataset
 from .errors import DatasetError, MissingInputError, UsageError
+from .estimators import SHIPPED_ESTIMATORS, QueryInputs, estimator_class
+from .estimators.lo_ransac import ARGMAX_THRESHOLD_CELLS
 from .execution import ExecutorOptions, execute
-from .model.plane import MapPlane
 from .options import setting
-from .pose.correspondences import MatchedPoints, argmax_correspondences, matched_points
-from .pose.match_terms import DEFAULT_MATCH_OUTLIER_SHARE, DEFAULT_MATCH_SIGMA_PX, MatchTerms
-from .pose.nre import (DEFAULT_HALLUCINATION_WEIGHT, DEFAULT_MAP_WEIGHT, NREEstimator, build_correspondences,
-                       matches_only_correspondences)
-from .pose.ransac import DEFAULT_MAX_ERROR_PX, DEFAULT_MIN_INLIERS, estimate_pose
-from .stores.maps import MapsReader, PairMaps
+from .pose.match_terms import DEFAULT_MATCH_OUTLIER_SHARE, DEFAULT_MATCH_SIGMA_PX
+from .pose.nre import DEFAULT_HALLUCINATION_WEIGHT, DEFAULT_MAP_WEIGHT
+from .pose.ransac import DEFAULT_MAX_ERROR_PX, DEFAULT_MIN_INLIERS
+from .stores.maps import MapsReader
 from .stores.pairs import group_by_query
-from .stores.results import ResultsWriter, pose_vector
+from .stores.results import ResultsWriter
 
 logger = logging.getLogger(__name__)
 
-ESTIMATORS = ("nre", "auto", "lo-ransac", "identity")
 FALLBACKS = ("none", "reference-pose")
 # NRE: a pose needs this many supporting keypoints (pose/nre.py SUPPORT_NATS), and this share of all
 # keypoints. With the shipped weights, 0.3 kept every right pose of 76 on the real HoloLens frames
@@ -49,7 +47,6 @@ DEFAULT_MIN_CONFIDENT_SUPPORT = 0
 # NRE: a pose needs this share of the peaked keypoints to agree with it (pose/nre.py SHARE_FIT_NATS). Off (0)
 # unless the weights carry a calibrated value.
 DEFAULT_MIN_CONFIDENT_SHARE = 0.0
-ARGMAX_THRESHOLD_CELLS = 1.5  # LO-RANSAC on NeurHal's argmax: threshold in map cells
 # LO-RANSAC on NeurHal's argmax (every keypoint gives a correspondence, most of them wrong when the
 # maps are diffuse): a pose needs this share of inliers. With the shipped weights 0.2 kept all 79
 # right poses of 150 HoloLens queries and failed 37 of the 71 wrong ones; on the demo scene it kept
@@ -74,9 +71,6 @@ DEFAULT_AUTO_MIN_INLIER_RATIO = 0.2
 # confident-keypoint count or share (min_confident_support, min_confident_share), the maps' share is the smallest
 # of their shares of each test.
 DEFAULT_MIN_MATCH_SUPPORT = 30
-# A query without maps (matches alone under NRE) gets the plane NeurHal would give it: cells of
-# 8 query pixels, padded by half the image on each side.
-MATCHES_ONLY_STRIDE, MATCHES_ONLY_GAMMA = 8, 0.5
 
 
 PATH_SETTINGS = ("maps", "matches", "features")  # LocalizeOptions' stores, recorded as absolute paths
@@ -88,7 +82,7 @@ class LocalizeOptions:
 
     estimator: str = setting("nre", "nre: NRE over --maps and/or --matches; auto: LO-RANSAC on --matches when confident, "
                              "else NRE over both; lo-ransac: on --matches, or on the maps' argmax; identity: the first "
-                             "reference's pose.", choices=ESTIMATORS)
+                             "reference's pose.", choices=SHIPPED_ESTIMATORS)
     p3p_iterations: int = setting(5000, "NRE: P3P-MSAC iterations.", flag="--iterations", low=1)
     top_fraction: float = 0.2
     min_support: int = setting(DEFAULT_MIN_SUPPORT, "NRE: fewer supporting keypoints is a failure.", low=0)
@@ -196,18 +190,10 @@ def failure_kind(reason: str) -> str:
 
 def check_options(options: LocalizeOptions) -> None:
     """Options that do not go together are a UsageError, before any data is read."""
-    if options.estimator not in ESTIMATORS:
-        raise UsageError(f"unknown estimator {options.estimator!r}; known: {', '.join(ESTIMATORS)}")
+    estimator = estimator_class(options.estimator)  # an unknown name is a UsageError naming the known ones
     if options.fallback not in FALLBACKS:
         raise UsageError(f"unknown fallback {options.fallback!r}; known: {', '.join(FALLBACKS)}")
-    if options.matches is not None and options.estimator == "identity":
-        raise UsageError("the identity estimator uses no matches (--matches)")
-    if options.matches is not None and options.maps is not None and options.estimator == "lo-ransac":
-        raise UsageError("lo-ransac takes --maps or --matches, not both: NRE and auto use both")
-    if options.estimator != "identity" and options.maps is None and options.matches is None:
-        raise UsageError(f"estimator {options.estimator} needs --maps or --matches (or both)")
-    if options.estimator == "auto" and options.matches is None:
-        raise UsageError("estimator auto needs --matches (with --maps, or alone)")
+    estimator.check_options(options)
 
 
 def localize(
@@ -343,16 +329,13 @@ def with_calibrated_thresholds(options: LocalizeOptions, calibrated: dict) -> Lo
 
 
 class QueryLocalizer:
-    """Estimates one query's pose from its references; picklable, opening its stores once per worker
-    (read-only, so any number of workers read the same maps.h5)."""
+    """Estimates one query's pose from its references with the registered estimator (estimators/); picklable,
+    opening its stores once per worker (read-only, so any number of workers read the same maps.h5)."""
 
     def __init__(self, references: Dataset, queries: Dataset, maps: str | Path | None, options: LocalizeOptions):
         self.references, self.queries, self.maps, self.options = references, queries, maps, options
         self.reader = None
-        self.estimator = NREEstimator(options.p3p_iterations, options.top_fraction, seed=options.seed,
-                                      map_weight=options.map_weight,
-                                      hallucination_weight=DEFAULT_HALLUCINATION_WEIGHT if options.hallucination_weight is None
-                                      else options.hallucination_weight)
+        self.estimator = estimator_class(options.estimator)(options)
 
     def factory(self) -> "QueryLocalizer":
         return self
@@ -366,7 +349,7 @@ class QueryLocalizer:
         q, refs = item
         t0 = time.perf_counter()
         try:
-            pose, details = _localize_one(q, list(refs), self.references, self.queries, self.reader, self.estimator, self.options)
+            pose, details = self.estimator.estimate(self.inputs(q, list(refs)))
         except MissingInputError as err:  # not final: a later run tries the query again
             pose, details = None, {"status": "failed", "reason": str(err), "retry": True}
         except DatasetError as err:
@@ -374,191 +357,11 @@ class QueryLocalizer:
         details["seconds"] = round(time.perf_counter() - t0, 4)
         return pose, details
 
-
-def _localize_one(q, refs, references: Dataset, queries: Dataset, reader, estimator: NREEstimator, options):
-    if q not in queries:
-        raise DatasetError(queries.root, f"query {q} is not in the dataset")
-    missing = [r for r in refs if r not in references]
-    if missing:
-        raise DatasetError(references.root, f"reference {missing[0]} is not in the dataset")
-    ref_frames = [references[r] for r in refs]
-    if options.estimator == "identity":
-        return ref_frames[0].cam_from_world.copy(), {"status": "ok"}
-    query = queries[q]
-    if options.estimator == "lo-ransac" and options.matches is not None:
-        return _localize_from_matches(q, query, refs, ref_frames, options)
-    available = [(r, f) for r, f in zip(refs, ref_frames) if reader is not None and (q, r) in reader]
-    if not available and reader is not None:  # given maps, none for this query yet: wait, do not pose without them
-        raise MissingInputError(reader.path, f"has no maps for query {q} yet (run match first; a rerun tries it again)")
-    pair_maps = reader.read_batch([(q, r) for r, _ in available]) if available else []
-    frames = [f for _, f in available]
-    details = {"references_used": [r for r, _ in available]}
-    if options.estimator == "lo-ransac":
-        result, threshold = _argmax_ransac(pair_maps, frames, query, options)
-        details.update(threshold_px=round(threshold, 3), timings={"total_s": round(result.seconds, 4)})
-        return _ransac_outcome(result, details, options.ransac_min_inlier_ratio)  # resolved by with_calibrated_thresholds
-    matched = matched_points(options.matches, options.features, q, refs, ref_frames) if options.matches is not None else None
-    if matched is not None and not matched.references:  # given matches, none for this query yet: wait for them
-        raise MissingInputError(options.matches, f"has no matches for query {q} yet (a rerun tries it again)")
-    return _localize_nre(query, pair_maps, frames, matched, estimator, options, details)
-
-
-def _localize_from_matches(q, query, refs, ref_frames, options):
-    matched = matched_points(options.matches, options.features, q, refs, ref_frames)
-    if not matched.references:
-        raise MissingInputError(options.matches, f"has no matches for query {q} yet (a rerun tries it again)")
-    result = _matches_ransac(matched, query, options)
-    details = {"references_used": matched.references, "timings": {"total_s": round(result.seconds, 4)}}
-    if matched.without_depth:
-        details["matches_without_depth"] = matched.without_depth
-    return _ransac_outcome(result, details, options.ransac_min_inlier_ratio or 0.0)
-
-
-def _matches_ransac(matched: MatchedPoints, query, options):
-    return estimate_pose(matched.pixels, matched.points3d, query.K, query.image_size,
-                         options.ransac_max_error_px or DEFAULT_MAX_ERROR_PX, options.ransac_min_inliers, options.seed)
-
-
-def _match_terms(matched: MatchedPoints, K_C: np.ndarray, K_query: np.ndarray, options) -> MatchTerms:
-    """The matches on the query's map plane (pose/match_terms.py), their noise converted to cells."""
-    Kp = K_C @ K_query
-    return MatchTerms(matched.points3d, np.tile([Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2]], (len(matched.points3d), 1)),
-                      matched.pixels @ K_C[:2, :2].T + K_C[:2, 2], options.match_sigma_px * float(K_C[0, 0]),
-                      options.match_outlier_share)
-
-
-def _localize_nre(query, pair_maps: list[PairMaps], frames: list, matched: MatchedPoints | None, estimator: NREEstimator,
-                  options, details: dict):
-    """NRE over the maps and the matches (either may be missing); ``auto`` first tries the matches' LO-RANSAC."""
-    if matched is not None:
-        details["references_matched"] = matched.references
-        details["matches_without_depth"] = matched.without_depth
-    has_matches = matched is not None and len(matched.pixels) >= 4
-    ransac = _matches_ransac(matched, query, options) if has_matches else None
-    if options.estimator == "auto":
-        confident = ransac is not None and ransac.cam_from_world is not None and \
-            ransac.inliers >= options.auto_min_inliers and ransac.inliers >= options.auto_min_inlier_ratio * ransac.correspondences
-        inliers = 0 if ransac is None else ransac.inliers
-        share = inliers / max(ransac.correspondences, 1) if ransac is not None else 0.0
-        details.update(path="matches" if confident else "nre",
-                       path_reason=f"{inliers} match inliers, share {share:.2f} "
-                                   f"({'>=' if confident else 'below'} {options.auto_min_inliers} and {options.auto_min_inlier_ratio:g})")
-    if pair_maps:
-        K_C, plane_size, log_omega = pair_maps[0].K_C, pair_maps[0].plane_size, float(pair_maps[0].log_omega)
-    else:
-        w, h = query.image_size
-        s = MATCHES_ONLY_STRIDE
-        plane = MapPlane((w, h), s, (int(round(MATCHES_ONLY_GAMMA * w / s)), int(round(MATCHES_ONLY_GAMMA * h / s))))
-        K_C, plane_size, log_omega = plane.K_C, plane.size, float(np.log(plane.cells + 1))
-    terms = _match_terms(matched, K_C, query.K, options) if has_matches else None
-    if pair_maps:
-        corr = build_correspondences(pair_maps, frames, query.K, terms)
-    elif terms is not None:
-        corr = matches_only_correspondences(terms, plane_size, log_omega)
-    else:
-        raise DatasetError(options.matches, "has no matches with reference depth for this query, and there are no maps")
-    if options.estimator == "auto" and details["path"] == "matches":
-        return _confident_matches_pose(ransac, corr, estimator, options, details)
-    extra = [ransac.cam_from_world] if ransac is not None and ransac.cam_from_world is not None else []
-    if options.ransac_start and pair_maps:
-        start, _ = _argmax_ransac(pair_maps, frames, query, options)
-        extra.append(start.cam_from_world)
-    result = estimator.estimate(corr, extra_starts=extra)
-    _nre_details(details, result)
-    if result.cam_from_world is None:
-        return None, {**details, "status": "failed", "reason": result.status}
-    needed = max(options.min_support, int(np.ceil(options.min_support_fraction * result.keypoints)))
-    confident, share = options.min_confident_support or 0, options.min_confident_share or 0.0
-    if not result.matches:
-        if result.support < needed:
-            return _rejected(details, f"low support ({result.support} < {needed} keypoints)", result.cam_from_world)
-        if result.confident_support < confident:
-            return _rejected(details, f"few confident keypoints ({result.confident_support} < {confident})",
-                             result.cam_from_world)
-        if result.confident_share < share:
-            return _rejected(details, f"few peaked keypoints agree ({result.peaked_agreeing} of {result.peaked}, "
-                             f"{result.confident_share:.2f} < {share:g})", result.cam_from_world)
-        return result.cam_from_world, {**details, "status": "ok"}
-    maps_share = (result.support / needed if needed else 1.0) if result.keypoints else 0.0
-    if confident and result.keypoints:  # the maps' share is that of their weakest test
-        maps_share = min(maps_share, result.confident_support / confident)
-    if share and result.keypoints:
-        maps_share = min(maps_share, result.confident_share / share)
-    evidence = maps_share + result.match_support / options.min_match_support
-    if evidence >= 1.0:
-        return result.cam_from_world, {**details, "status": "ok"}
-    tests = [f"{result.support} supporting keypoints of {needed} needed"]
-    tests += [f"{result.confident_support} confident of {confident}"] if confident else []
-    tests += [f"a peaked share of {result.confident_share:.2f} of {share:g}"] if share else []
-    reason = (f"low support (maps {maps_share:.2f} of their threshold: {', '.join(tests)}; matches "
-              f"{result.match_support / options.min_match_support:.2f}: {result.match_support} supporting of "
-              f"{options.min_match_support}; {evidence:.2f} in all, 1 needed)")
-    if options.estimator == "auto" and ransac is not None and ransac.cam_from_world is not None:
-        # the matches' pose passed LO-RANSAC's own test (its minimum inliers): auto never gives less than the matcher
-        details.update(path="matches", path_reason=f"{details['path_reason']}; NRE over both: {reason}; LO-RANSAC's "
-                       f"{ransac.inliers} inliers pass its minimum {options.ransac_min_inliers}",
-                       rejected_pose=[round(v, 8) for v in pose_vector(result.cam_from_world)])
-        return _confident_matches_pose(ransac, corr, estimator, replace(options, auto_joint_refinement=False), details)
-    return _rejected(details, reason, result.cam_from_world)
-
-
-def _confident_matches_pose(ransac, corr, estimator: NREEstimator, options, details: dict):
-    """auto's confident path: the matches' LO-RANSAC pose, accepted without the support test. With
-    ``auto_joint_refinement`` it is refined jointly with the maps at the finest scale, the refinement
-    kept only where the matches fit it no worse (where the matches leave a direction loose, few of them
-    in one corner of a low-overlap view, the maps would pull the pose along it)."""
-    pose = ransac.cam_from_world
-    score = estimator.evaluate(corr, pose)
-    refinement = "off"
-    if options.auto_joint_refinement:
-        refined = estimator.refine(corr, pose, sigmas=estimator.sigmas[-1:])
-        at_refined = estimator.evaluate(corr, refined)
-        refinement = "kept" if at_refined.match_cost <= score.match_cost else "dropped"
-        if refinement == "kept":
-            pose, score = refined, at_refined
-    details.update(inliers=ransac.inliers, correspondences=ransac.correspondences,
-                   inlier_ratio=round(ransac.inliers / max(ransac.correspondences, 1), 4), joint_refinement=refinement,
-                   cost=score.cost, support=score.support, keypoints=len(corr.points3d), match_support=score.match_support,
-                   matches=corr.match_count, support_fraction=round(score.support / max(len(corr.points3d), 1), 4),
-                   start="matches-lo-ransac")
-    details.pop("timings", None)  # those of the NRE run whose pose this is not, if any
-    return pose, {**details, "status": "ok"}
-
-
-def _nre_details(details: dict, result) -> None:
-    details.update(cost=result.cost, support=result.support, confident_support=result.confident_support,
-                   peaked=result.peaked, confident_share=round(result.confident_share, 4),
-                   keypoints=result.keypoints, start=result.start,
-                   support_fraction=round(result.support / max(result.keypoints, 1), 4),
-                   timings={k: round(v, 4) for k, v in result.timings.items()})
-    if result.matches:
-        details.update(match_support=result.match_support, matches=result.matches)
-
-
-def _argmax_ransac(pair_maps: list[PairMaps], frames: list, query, options: LocalizeOptions):
-    """NeurHal + LO-RANSAC: pycolmap on the maps' argmax; (result, threshold in query pixels)."""
-    pts2d, pts3d = argmax_correspondences(pair_maps, frames)
-    # an argmax is only known to a map cell: the threshold is in cells unless one is given
-    cell_px = 1.0 / pair_maps[0].K_C[0, 0]
-    threshold = options.ransac_max_error_px or ARGMAX_THRESHOLD_CELLS * cell_px
-    return estimate_pose(pts2d, pts3d, query.K, query.image_size, threshold, options.ransac_min_inliers, options.seed), threshold
-
-
-def _ransac_outcome(result, details: dict, min_inlier_ratio: float) -> tuple[np.ndarray | None, dict]:
-    """The pose and record of a LO-RANSAC run; too small a share of inliers is a failure, its pose kept
-    in the record."""
-    ratio = result.inliers / max(result.correspondences, 1)
-    details = {**details, "inliers": result.inliers, "correspondences": result.correspondences,
-               "inlier_ratio": round(ratio, 4)}
-    if result.cam_from_world is None:
-        return None, {**details, "status": "failed", "reason": result.status}
-    if ratio < min_inlier_ratio:
-        return _rejected(details, f"low inlier share ({ratio:.3f} < {min_inlier_ratio:g})", result.cam_from_world)
-    return result.cam_from_world, {**details, "status": "ok"}
-
-
-def _rejected(details: dict, reason: str, cam_from_world: np.ndarray) -> tuple[None, dict]:
-    """A pose too weakly supported: a failure whose record keeps the pose, so that a looser threshold
-    needs no rerun."""
-    return None, {**details, "status": "failed", "reason": reason,
-                  "rejected_pose": [round(v, 8) for v in pose_vector(cam_from_world)]}
+    def inputs(self, q: str, refs: list[str]) -> QueryInputs:
+        """The query's inputs for the estimator; a DatasetError where a frame the pairs name is not in its dataset."""
+        if q not in self.queries:
+            raise DatasetError(self.queries.root, f"query {q} is not in the dataset")
+        missing = [r for r in refs if r not in self.references]
+        if missing:
+            raise DatasetError(self.references.root, f"reference {missing[0]} is not in the dataset")
+        return QueryInputs(q, self.queries[q], refs, [self.references[r] for r in refs], self.reader, self.options)

@@ -43,6 +43,10 @@ def _lightglue_modules() -> tuple[types.ModuleType, types.ModuleType]:
 class DiskLightGlueMatcher:
     name = "disk-lightglue"
 
+    @staticmethod
+    def check_installed() -> None:
+        _lightglue_modules()
+
     def __init__(self, max_keypoints: int = 2048):
         import torch
 
