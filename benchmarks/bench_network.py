@@ -26,7 +26,7 @@ def run_one(width: int, height: int, keypoints: int, dtype: str, attention: str,
     import torch
 
     import neurhal_loc.model.attention as attn
-    from neurhal_loc.model.neurhal import NeurHal, NeurHalConfig
+    from neurhal_loc.model.paper import PaperNeurHal
     from neurhal_loc.model.precision import autocast
 
     if attention == "naive":
@@ -41,7 +41,7 @@ def run_one(width: int, height: int, keypoints: int, dtype: str, attention: str,
 
         model, _ = load_model(weights)
     else:
-        model = NeurHal(NeurHalConfig()).eval()
+        model = PaperNeurHal().eval()
     src, tgt = torch.rand(1, 3, height, width), torch.rand(1, 3, height, width)
     kps = torch.rand(1, keypoints, 2) * torch.tensor([width - 1.0, height - 1.0])
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss

@@ -457,13 +457,14 @@ def model() -> None:
 @click.option("--cross-layers", type=click.IntRange(min=1), help="k, cross-attention layers to the target (default: the paper's).")
 def model_params(dim: int | None, cross_layers: int | None) -> None:
     """Print the parameter count per block (the paper's configuration by default: 11.7 M)."""
-    from .model.neurhal import NeurHal, NeurHalConfig, parameter_counts
+    from .model.paper import PaperConfig, PaperNeurHal
     from .tables import parameter_table
 
-    config = NeurHalConfig(**{k: v for k, v in (("dim", dim), ("cross_layers", cross_layers)) if v is not None})
+    config = PaperConfig(**{k: v for k, v in (("dim", dim), ("cross_layers", cross_layers)) if v is not None})
     if config.dim % config.heads:  # the attention splits its width over the heads
         raise click.BadParameter(f"{config.dim} is not a multiple of the {config.heads} attention heads", param_hint="--dim")
-    console.print(parameter_table(parameter_counts(NeurHal(config)), f"NeurHal parameters (dim {config.dim}, k = {config.cross_layers})"))
+    console.print(parameter_table(PaperNeurHal(config).parameter_counts(),
+                                  f"NeurHal parameters (dim {config.dim}, k = {config.cross_layers})"))
 
 
 @model.command("validate")

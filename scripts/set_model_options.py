@@ -1,7 +1,7 @@
-"""Write a copy of a NeurHal checkpoint with model options changed that add no parameters (e.g. the
-evidence mixture's extrapolation prior), every tensor kept as it is.
+"""Write a copy of a NeurHal checkpoint with options of its architecture changed that add no parameters (e.g.
+gamma, the plane's padding: the paper's ablation at gamma = 0), every tensor kept as it is.
 
-    python scripts/set_model_options.py IN.pt OUT.pt extrapolation=homography extrapolation_sigma=3
+    python scripts/set_model_options.py IN.pt OUT.pt gamma=0.0
 
 Values are read as TOML values (3 is an integer, 3.0 a float, true a boolean, anything else a string).
 The copy is refused if the options ask for parameters the checkpoint does not have, or if they are not a
@@ -17,7 +17,8 @@ from pathlib import Path
 
 import torch
 
-from neurhal_loc.model.neurhal import NeurHal, NeurHalConfig
+from neurhal_loc.errors import DatasetError
+from neurhal_loc.model import architecture_class, build_conf, legacy_conf
 
 
 def parse_option(text: str) -> tuple[str, object]:
@@ -38,20 +39,24 @@ def main() -> None:
     args = parser.parse_args()
     ckpt = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
     options = dict(map(parse_option, args.options))
-    unknown = [name for name in options if name not in NeurHalConfig.__dataclass_fields__]
+    architecture, stored = ckpt.get("architecture"), ckpt["model_config"]
+    if architecture is None:  # from before the registry
+        architecture, stored = legacy_conf(stored, args.checkpoint)
+    names = architecture_class(architecture).Conf.__dataclass_fields__
+    unknown = [name for name in options if name not in names]
     if unknown:
-        raise SystemExit(f"not model options: {', '.join(unknown)}")
-    config = NeurHalConfig.from_dict(dict(ckpt["model_config"], **options))
+        raise SystemExit(f"not options of architecture {architecture!r}: {', '.join(unknown)}")
     try:
-        model = NeurHal(config)
-    except ValueError as exc:
+        config = build_conf(architecture, dict(stored, **options), args.checkpoint)
+        model = architecture_class(architecture)(config)
+    except (DatasetError, ValueError) as exc:
         raise SystemExit(f"not a valid model configuration: {exc}") from None
     wanted = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     held = {k: tuple(v.shape) for k, v in ckpt["model"].items()}
     if wanted != held:
         changed = sorted(k for k in wanted.keys() | held.keys() if wanted.get(k) != held.get(k))
         raise SystemExit(f"these options change the parameters ({', '.join(changed)}): train instead")
-    ckpt["model_config"] = config.to_dict()
+    ckpt["architecture"], ckpt["model_config"] = architecture, model.conf_dict()
     if ckpt.pop("localize_defaults", None):
         print("thresholds calibrated on the old options dropped: recalibrate them")
     torch.save(ckpt, args.output)

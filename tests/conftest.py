@@ -56,12 +56,12 @@ def tiny_weights(tmp_path_factory) -> Path:
     """An untrained tiny NeurHal checkpoint: real network code, seconds per pair."""
     import torch
 
-    from neurhal_loc.model.neurhal import NeurHal, NeurHalConfig
+    from neurhal_loc.model.paper import PaperConfig, PaperNeurHal
     from neurhal_loc.train.config import TrainConfig
     from neurhal_loc.train.loop import save_checkpoint
 
     torch.manual_seed(0)
-    model = NeurHal(NeurHalConfig(dim=32, cross_layers=1, pe_widths=(16, 32)))
+    model = PaperNeurHal(PaperConfig(dim=32, cross_layers=1, pe_widths=(16, 32)))
     path = tmp_path_factory.mktemp("weights") / "tiny.pt"
     save_checkpoint(path, model, None, {"step": 0}, TrainConfig(model=model.config))
     return path

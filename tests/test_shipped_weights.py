@@ -29,7 +29,7 @@ def test_shipped_weights_on_real_frames_never_trained_on(hololens_dir):
     better than uniform, outpainted ones not worse than uniform, and the maps' argmax more often right
     than the trunk's own nearest neighbour (LighterGlue's layers over the same XFeat features)."""
     model, meta = load_model()
-    assert meta["model_config"]["head"] == "lighterglue"
+    assert meta["architecture"] == "xfeat-lighterglue"
     # calibrated thresholds travel with the weights: NRE's confident share, its count and support share off
     defaults = meta["localize_defaults"]
     assert defaults["min_confident_share"] > 0 and defaults["min_confident_support"] == defaults["min_support_fraction"] == 0

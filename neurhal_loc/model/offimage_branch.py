@@ -1,4 +1,4 @@
-"""Learned hallucination for the lighterglue head (NeurHalConfig.outpaint_layers): each reference keypoint's
+"""Learned hallucination for the xfeat-lighterglue network (its conf's outpaint_layers): each reference keypoint's
 distribution over the whole padded plane Omega of the paper, its off-image cells included.
 
 The cells of the plane outside the query image become tokens: a learned vector lambda at each, its position
@@ -43,6 +43,7 @@ class Hallucination:
     offimage_codes: torch.Tensor
     inside: torch.Tensor
     in_image_logit: torch.Tensor
+    share: float = 1.0  # of the learned map in the hallucination, the rest uniform (XFeatLighterGlueConfig)
 
     def log_maps(self, start: int, stop: int) -> torch.Tensor:
         """Log-probabilities over the plane (B, stop - start, cells) of keypoints start..stop, float32."""
@@ -50,7 +51,13 @@ class Hallucination:
         logits = self.in_image_logit[:, start:stop].float().expand(-1, -1, self.inside.numel()).clone()
         with torch.autocast(codes.device.type, enabled=False):  # under bfloat16 autocast the product would be bf16
             logits[..., ~self.inside] = codes.float() @ self.offimage_codes.float().transpose(1, 2)
-        return logits.log_softmax(-1)
+        learned = logits.log_softmax(-1)
+        if self.share >= 1.0:
+            return learned
+        uniform = torch.full_like(learned, -math.log(self.inside.numel()))
+        if self.share <= 0.0:
+            return uniform
+        return torch.logaddexp(learned + math.log(self.share), uniform + math.log1p(-self.share))
 
 
 class OffImageBranch(nn.Module):

@@ -70,3 +70,24 @@ def store_plane(attrs: dict) -> MapPlane:
 def cell_xy(index: torch.Tensor, width: int) -> torch.Tensor:
     """(x, y) float cells (..., 2) of flat indices into a row-major grid ``width`` cells wide."""
     return torch.stack([index % width, torch.div(index, width, rounding_mode="floor")], -1).float()
+
+
+def cell_centres(h: int, w: int, stride: int, device) -> torch.Tensor:
+    """(1, h*w, 2) pixel coordinates (x, y) of the centres of a 1/stride grid's cells, row by row."""
+    ys, xs = torch.meshgrid(torch.arange(h, device=device), torch.arange(w, device=device), indexing="ij")
+    return torch.stack([(xs + 0.5) * stride - 0.5, (ys + 0.5) * stride - 0.5], -1).view(1, -1, 2).float()
+
+
+def plane_cell_centres(plane: MapPlane, device) -> torch.Tensor:
+    """(1, cells, 2) query-pixel coordinates (x, y) of the centres of every cell of the padded plane, row by row
+    (outside the image for the padding's)."""
+    (wp, hp), (px, py) = plane.size, plane.pad
+    return cell_centres(hp, wp, plane.stride, device) - plane.stride * torch.tensor([px, py], device=device)
+
+
+def in_image_mask(plane: MapPlane, device) -> torch.Tensor:
+    """(cells,) bool over the padded plane, row by row: True on the query image's cells."""
+    (wp, hp), (px, py), (w, h) = plane.size, plane.pad, plane.feature_size
+    mask = torch.zeros(hp, wp, dtype=torch.bool, device=device)
+    mask[py : py + h, px : px + w] = True
+    return mask.flatten()

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .lighterglue_head import cell_centres
+from .plane import cell_centres
 
 # A mutual nearest neighbour counts when its cosine is above this: XFeat's 1/8 features of matching cells
 # lie around 0.9, while at a wrong turn most mutual pairs are chance ones, under 0.8.

@@ -11,9 +11,8 @@ import torch
 from ..errors import DatasetError, UsageError
 from ..geometry import Size, default_network_size
 from ..localization import check_calibrated_thresholds
-from .neurhal import NeurHal, NeurHalConfig
-
-SHIPPED = Path(__file__).resolve().parents[1] / "weights" / "neurhal-cpu.pt"
+from . import SHIPPED, network_from_stored
+from .network import MapNetwork
 
 
 def weights_identity(path: Path) -> str:
@@ -25,7 +24,7 @@ def weights_identity(path: Path) -> str:
     return h.hexdigest()[:16]
 
 
-def load_model(path: str | Path | None = None, device: str | torch.device = "cpu") -> tuple[NeurHal, dict]:
+def load_model(path: str | Path | None = None, device: str | torch.device = "cpu") -> tuple[MapNetwork, dict]:
     """(model in eval mode, checkpoint metadata) from ``path`` (default: the shipped weights)."""
     path = Path(path) if path is not None else SHIPPED
     if not path.is_file():
@@ -33,11 +32,12 @@ def load_model(path: str | Path | None = None, device: str | torch.device = "cpu
     try:
         # weights_only: tensors and plain data only, so a crafted file cannot run code while it is read
         ckpt = torch.load(path, map_location=device, weights_only=True)
-        config = NeurHalConfig.from_dict(ckpt["model_config"])
-        model = NeurHal(config)
+        model = network_from_stored(ckpt.get("architecture"), ckpt["model_config"], path)
         model.load_state_dict(ckpt["model"])
     except ImportError as exc:  # weights on a trunk from a wheel that is not installed (trunk = "xfeat")
         raise UsageError(f"{path}: {exc}") from None
+    except DatasetError:  # a retired option, named with the commit that loads it
+        raise
     except pickle.UnpicklingError:  # it holds Python objects: refused before any of them is built
         raise DatasetError(path, "not a NeurHal checkpoint: it holds Python objects besides tensors and plain data, "
                            "which are never loaded (they could run code)") from None
@@ -49,7 +49,8 @@ def load_model(path: str | Path | None = None, device: str | torch.device = "cpu
     meta = {
         "weights": str(path),
         "weights_id": weights_identity(path),
-        "model_config": config.to_dict(),  # with every field, defaults for those added since it was saved
+        "architecture": model.name,
+        "model_config": model.conf_dict(),  # with every field, defaults for those added since it was saved
         "step": (ckpt.get("state") or {}).get("step"),
         "image_size": ((ckpt.get("train_config") or {}).get("data") or {}).get("image_size"),
         # the network input height match and model validate use by default, measured on real pairs

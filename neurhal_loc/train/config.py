@@ -11,11 +11,12 @@ from pathlib import Path
 from types import UnionType
 from typing import Union, get_args, get_origin, get_type_hints
 
-from ..errors import DatasetError
-from ..model.backbone import TRUNKS
+from ..errors import DatasetError, UsageError
+from ..model import ARCHITECTURES, architecture_class
 from ..model.loss import VISIBILITY_TARGETS
-from ..model.neurhal import EVIDENCE_MIXTURES, NeurHalConfig
+from ..model.paper import PaperConfig
 from ..model.precision import PRECISIONS, device_problem
+from .released import is_released, released_checkpoint
 
 
 @dataclass
@@ -62,11 +63,11 @@ class OptimConfig:
     halve_every_epochs: int = 8
     patience_epochs: int = 5  # early stopping on the validation loss
     grad_clip: float = 1.0
-    # The residual cosine's scale (one scalar, in log space) learns this many times faster: at the base
-    # rate Adam moves it about lr per step, 0.08 in 750 steps of lr 1e-4 (measured: 10.0 -> 9.95).
+    # Single scalars that set how much of a term the maps take (the off-image branch's log scale) learn this
+    # many times faster: at the base rate Adam moves them about lr per step (0.08 in 750 steps of lr 1e-4).
     nn_scale_lr_factor: float = 100.0
-    # Weight of the visibility gate's cross-entropy against the covisibility labels (model.visibility_gate);
-    # 0 leaves the gate to learn from the NRE loss alone, which barely moved it (issue 14, run B).
+    # Weight of the visibility's cross-entropy against the covisibility labels (xfeat-lighterglue); 0 leaves
+    # the visibility to learn from the NRE loss alone, which barely moved it (issue 14, run B).
     visibility_loss: float = 0.0
     # Weight of the NRE loss: 0 (with visibility_loss) teaches the visibility alone, as for the lighterglue
     # head, whose maps the NRE loss flattens at the poses' expense (model card, "Stage 7")
@@ -79,7 +80,7 @@ class OptimConfig:
     # lies within 1.5 cells of the truth (model/loss.py visibility_targets)
     visibility_target: str = "identified"
     # Fine-tuning (init_from): train only the parameters the config adds to the checkpoint's architecture
-    # (such as model.evidence_calibration's gate), every other weight as the checkpoint has it.
+    # (such as xfeat-lighterglue's outpaint_layers), every other weight as the checkpoint has it.
     train_added_only: bool = False
 
 
@@ -90,13 +91,20 @@ class TrainConfig:
     precision: str = "auto"  # fp32 | bf16 (autocast; maps and loss in float32) | auto: bf16 where the device runs it natively
     checkpoint_every_steps: int = 50
     max_minutes: float | None = None  # stop (with a checkpoint) after this much wall time
-    init_from: str | None = None  # start from this checkpoint's weights (fresh optimiser and schedule)
-    model: NeurHalConfig = field(default_factory=NeurHalConfig)
+    # start from this checkpoint's weights (fresh optimiser and schedule): a path, or "git:COMMIT:PATH", the file as
+    # that commit has it (train/released.py)
+    init_from: str | None = None
+    # the network: [model] architecture (a name in model.ARCHITECTURES) and its conf's values in [model]
+    architecture: str = "paper"
+    model: object = field(default_factory=PaperConfig)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """As a config file has it: the architecture inside [model]."""
+        d = asdict(self)
+        d["model"] = {"architecture": d.pop("architecture"), **d["model"]}
+        return d
 
 
 # Values that must be above 0, or at least 0 (the rest of the numbers: any finite value of their type).
@@ -197,28 +205,20 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
     data_cfg.train, data_cfg.validation = train, validation
     if not train:
         raise DatasetError(where, "no training dataset ([[data.train]] entries)")
-    model = _build(NeurHalConfig, doc.pop("model", {}), where, "model")
-    model = NeurHalConfig.from_dict(model.to_dict())
-    if model.trunk not in TRUNKS:
-        raise DatasetError(where, f"model trunk must be one of {', '.join(TRUNKS)}, got {model.trunk!r}")
-    if model.problem():
-        raise DatasetError(where, f"model: {model.problem()}")
-    if model.head == "attention" and model.dim % model.heads:
-        raise DatasetError(where, f"model.dim ({model.dim}) must be a multiple of model.heads ({model.heads})")
+    architecture, model = _model(doc.pop("model", {}), where)
     if any(side % model.stride for side in data_cfg.image_size):
         raise DatasetError(where, f"data.image_size {list(data_cfg.image_size)} must be multiples of model.stride "
                                   f"({model.stride})")
     optim = _build(OptimConfig, doc.pop("optim", {}), where, "optim")
     cfg = _build(TrainConfig, doc, where)
-    if optim.visibility_loss and not model.has_visibility:
-        raise DatasetError(where, "optim.visibility_loss needs model.visibility_gate = true, an evidence_calibration "
-                                  f"mixture ({', '.join(EVIDENCE_MIXTURES)}) or head = \"lighterglue\": it trains that gate")
     losses = {"nre_loss": optim.nre_loss, "visibility_loss": optim.visibility_loss, "assignment_loss": optim.assignment_loss}
     if min(losses.values()) < 0 or not any(losses.values()):
         raise DatasetError(where, "optim.nre_loss, optim.visibility_loss and optim.assignment_loss must be at least 0 "
                                   f"and not all 0, got {', '.join(f'{k} = {v!r}' for k, v in losses.items())}")
-    if optim.assignment_loss and model.head != "lighterglue":
-        raise DatasetError(where, "optim.assignment_loss trains the lighterglue head's maps: it needs model.head = \"lighterglue\"")
+    own = architecture_class(architecture).losses
+    if other := next((name for name, weight in losses.items() if weight and name not in own), None):
+        raise DatasetError(where, f"optim.{other} is not a loss of architecture {architecture!r} (its losses: "
+                                  f"{', '.join(own)})")
     if optim.visibility_target not in VISIBILITY_TARGETS:
         raise DatasetError(where, f"optim.visibility_target must be one of {', '.join(VISIBILITY_TARGETS)}, "
                                   f"got {optim.visibility_target!r}")
@@ -228,10 +228,29 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
         raise DatasetError(where, f"device {problem}")
     if cfg.precision not in PRECISIONS:
         raise DatasetError(where, f"precision must be one of {', '.join(PRECISIONS)}, got {cfg.precision!r}")
-    if cfg.init_from and not Path(cfg.init_from).is_absolute():
+    if cfg.init_from and is_released(cfg.init_from):
+        cfg.init_from = str(released_checkpoint(cfg.init_from, base, where))
+    elif cfg.init_from and not Path(cfg.init_from).is_absolute():
         cfg.init_from = str((base / cfg.init_from).resolve())
-    cfg.model, cfg.data, cfg.optim = model, data_cfg, optim
+    cfg.architecture, cfg.model, cfg.data, cfg.optim = architecture, model, data_cfg, optim
     return cfg
+
+
+def _model(table: object, where: Path) -> tuple[str, object]:
+    """(architecture, its conf) from the [model] table, each value of its field's type and range."""
+    if not isinstance(table, dict):
+        raise DatasetError(where, f"model must be a table of keys ([model]), got {table!r}")
+    table = dict(table)
+    architecture = table.pop("architecture", TrainConfig.architecture)
+    try:
+        cls = architecture_class(architecture)
+    except UsageError:
+        raise DatasetError(where, f"model.architecture must be one of {', '.join(ARCHITECTURES)}, got {architecture!r}") from None
+    conf = _build(cls.Conf, table, where, "model")
+    conf = cls.Conf(**{k: tuple(v) if isinstance(v, list) else v for k, v in asdict(conf).items()})
+    if conf.problem():
+        raise DatasetError(where, f"model: {conf.problem()}")
+    return architecture, conf
 
 
 def load_config(path: str | Path) -> TrainConfig:

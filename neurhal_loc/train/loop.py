@@ -18,9 +18,10 @@ import torch
 from ..data import load_dataset
 from ..data.synthetic import SceneConfig, SyntheticScene
 from ..errors import DatasetError
-from ..model.loss import assignment_loss, nre_loss, visibility_loss, visibility_targets
+from ..model import architecture_class
+from ..model.loss import nre_loss
 from ..model.metrics import MapStatistics
-from ..model.neurhal import NeurHal
+from ..model.network import MapNetwork
 from ..model.precision import autocast, resolve_precision
 from ..model.weights import load_model
 from ..stores.lock import OutputLock
@@ -87,14 +88,15 @@ def pair_sources(specs: list[DatasetSpec], image_size, cache_dir: Path) -> tuple
 # Checkpoints and logs
 
 
-def save_checkpoint(path: Path, model: NeurHal, optimizer, state: dict, config: TrainConfig) -> None:
+def save_checkpoint(path: Path, model: MapNetwork, optimizer, state: dict, config: TrainConfig) -> None:
     """Atomic: written beside, then renamed, so a kill never leaves a half checkpoint."""
     tmp = path.with_suffix(".tmp")
     with create_new(tmp, binary=True) as f:  # never through a link planted at the temporary path
         torch.save(
             {
                 "model": model.state_dict(),
-                "model_config": model.config.to_dict(),
+                "architecture": model.name,
+                "model_config": model.conf_dict(),
                 "optimizer": optimizer.state_dict() if optimizer is not None else None,
                 "state": state,
                 "train_config": config.to_dict(),
@@ -133,7 +135,7 @@ def _truncate_csv(path: Path, key: str, keep_at_most: float) -> None:
 
 
 @torch.no_grad()
-def validate(model: NeurHal, samples, device, batch_size: int, precision: str = "fp32") -> tuple[float, dict]:
+def validate(model: MapNetwork, samples, device, batch_size: int, precision: str = "fp32") -> tuple[float, dict]:
     was_training = model.training
     model.eval()
     plane = model.plane(samples[0].target.shape[1::-1])
@@ -185,52 +187,41 @@ class _StopFlag:
             signal.signal(sig, handler)
 
 
-# Parameters a fine-tune may add to its starting checkpoint's architecture: they keep their initial values.
-ADDABLE_PARAMETERS = {"residual_nn": {"nn_log_scale"}, "visibility_gate": {"visibility.weight", "visibility.bias"},
-                      "padding_cosine": {"nn_padding_cosine"},
-                      "evidence_calibration": {f"evidence_gate.{i}.{k}" for i in (0, 2) for k in ("weight", "bias")},
-                      "outpaint_layers": {"head.offimage."}}  # a name ending in "." stands for all those under it
-# Fields that come with a switch: what the added parameters are, so an init_from checkpoint without the
-# switch has only its default.
-SWITCH_FIELDS = {"evidence_calibration": ("evidence_features",)}
 # Single scalars that set how much of each term the maps take; at the base rate Adam moves them about
 # lr per step, far too slowly (nn_scale_lr_factor).
-FAST_SCALARS = {"nn_log_scale", "attention_gate", "nn_padding_cosine", "head.offimage.log_scale"}
+FAST_SCALARS = {"head.offimage.log_scale"}
 
 
-def _switched_on(model_config: dict, switch: str) -> bool:
-    return model_config.get(switch) not in (None, False, "none")
-
-
-def added_parameters(model_config, initial_config: dict) -> set[str]:
-    """Names (or name prefixes ending in ".") of the parameters ``model_config`` switches on (ADDABLE_PARAMETERS)
-    that a checkpoint of ``initial_config`` lacks."""
-    wanted = model_config.to_dict()
-    return {name for switch, names in ADDABLE_PARAMETERS.items()
-            if _switched_on(wanted, switch) and not _switched_on(initial_config, switch) for name in names}
+def added_parameters(model: MapNetwork, initial_config: dict) -> set[str]:
+    """Name prefixes of the parameters ``model``'s conf switches on (its class's ``addable``) that a checkpoint
+    of ``initial_config`` lacks."""
+    wanted = model.conf_dict()
+    return {prefix for option, prefixes in model.addable.items()
+            if wanted.get(option) and not initial_config.get(option) for prefix in prefixes}
 
 
 def is_added(name: str, added: set[str]) -> bool:
-    """Whether parameter ``name`` is one of ``added`` (names, or prefixes ending in ".")."""
-    return name in added or any(a.endswith(".") and name.startswith(a) for a in added)
+    """Whether parameter ``name`` lies under one of the prefixes ``added``."""
+    return any(name.startswith(prefix) for prefix in added)
 
 
-def _load_initial_weights(model: NeurHal, path: Path, device) -> None:
-    """Fine-tuning: copy a checkpoint's weights into ``model``; its architecture must match the config's,
-    but for the additions in ADDABLE_PARAMETERS that the config switches on (such as the residual cosine)."""
+def _load_initial_weights(model: MapNetwork, path: Path, device) -> None:
+    """Fine-tuning: copy a checkpoint's weights into ``model``; its architecture and conf must match the
+    config's, but for the additions (the class's ``addable``) the config switches on."""
     if not path.is_file():
         raise DatasetError(path, "missing checkpoint named by init_from")
     initial, meta = load_model(path, device)  # a foreign or truncated file is a clear error there
-    wanted = model.config.to_dict()
-    added = {k for k in ADDABLE_PARAMETERS if _switched_on(wanted, k) and not _switched_on(meta["model_config"], k)}
-    # head_trainable says what learns, not what the network is: a frozen head's checkpoint fine-tunes; gamma
-    # sizes the plane, not a weight (the ablation of outpainting fine-tunes a gamma = 0.5 file at gamma = 0)
-    with_switches = added | {field for k in added for field in SWITCH_FIELDS.get(k, ())} | {"head_trainable", "gamma"}
-    if {**meta["model_config"], **{k: wanted[k] for k in with_switches}} != wanted:
+    if meta["architecture"] != model.name:
+        raise DatasetError(path, f"init_from checkpoint is a {meta['architecture']!r} network, the config asks for "
+                           f"{model.name!r}")
+    wanted = model.conf_dict()
+    added = {option for option in model.addable if wanted.get(option) and not meta["model_config"].get(option)}
+    free = added | set(model.weightless)
+    if {**meta["model_config"], **{k: wanted[k] for k in free}} != wanted:
         raise DatasetError(path, f"init_from checkpoint has model {meta['model_config']}, the config asks for {wanted}")
     missing, unexpected = model.load_state_dict(initial.state_dict(), strict=False)
-    addable = set().union(*(ADDABLE_PARAMETERS[k] for k in added))
-    if unexpected or any(not is_added(name, addable) for name in missing):
+    prefixes = added_parameters(model, meta["model_config"])
+    if unexpected or any(not is_added(name, prefixes) for name in missing):
         raise DatasetError(path, f"init_from checkpoint does not fit the model: missing {missing}, unexpected {unexpected}")
     logger.info("initialised from %s (step %s)%s", path, meta["step"], f", adding {', '.join(sorted(added))}" if added else "")
 
@@ -256,15 +247,14 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
     precision = resolve_precision(config.precision, device)  # the train command says which
     data, opt = config.data, config.optim
 
-    model = NeurHal(config.model).to(device)
+    model = architecture_class(config.architecture)(config.model).to(device)
     if config.init_from and not (resume and (output / LAST).exists()):
         _load_initial_weights(model, Path(config.init_from), device)
     if opt.train_added_only:  # the checkpoint's own weights stay as they are: only what the config adds learns
-        added = added_parameters(config.model, load_model(Path(config.init_from), device)[1]["model_config"])
+        added = added_parameters(model, load_model(Path(config.init_from), device)[1]["model_config"])
         for name, p in model.named_parameters():
             p.requires_grad_(is_added(name, added))
-    if opt.assignment_loss:  # LightGlue's loss has no temperature: the layers learn their own sharpness
-        model.head.log_temperature.requires_grad_(False)
+    model.configure_training(opt)
     plane = model.plane(data.image_size)
     cache = output / "cache"
     sources, weights = pair_sources(data.train, data.image_size, cache)
@@ -338,35 +328,16 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
             t0 = time.perf_counter()
             batch = {k: v.to(device) for k, v in collate([sampler.sample(step, k) for k in range(opt.batch_size)]).items()}
             with autocast(precision, device):  # the maps come out float32, so the loss is float32
-                if opt.assignment_loss:
-                    in_image, gate, hallucination = model.in_image_maps_and_visibility(
-                        batch["source"], batch["target"], batch["keypoints"])
-                    log_maps, visibility = model.lighterglue_maps(in_image, gate, batch["keypoints"], plane,
-                                                                  hallucination=hallucination)
-                else:
-                    log_maps, visibility = model.maps_and_visibility(batch["source"], batch["target"], batch["keypoints"])
-            loss, n = nre_loss(log_maps, batch["cells"], batch["valid"])
-            total, vis_loss, match_loss = loss * opt.nre_loss, None, None
-            if opt.assignment_loss:
-                match_loss, n["matched"] = assignment_loss(in_image, batch["cells"], batch["labels"], batch["valid"],
-                                                           plane.pad, plane.feature_size)
-                total = total + opt.assignment_loss * match_loss
-            if opt.visibility_loss and visibility is not None:
-                targets = visibility_targets(opt.visibility_target, batch["labels"], log_maps, batch["cells"])
-                vis_loss = visibility_loss(visibility, targets, batch["valid"])
-                total = total + opt.visibility_loss * vis_loss
+                prediction = model.predict(batch)
+            total, figures = model.loss(prediction, batch, opt)
             optimizer.zero_grad(set_to_none=True)
             total.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), opt.grad_clip)
             optimizer.step()
             state["step"] = step + 1
             state["wall_s"] = wall_at_start + time.perf_counter() - started
-            row = {"step": step, "epoch": round(epoch, 4), "lr": lr, "loss": loss.item(), "used": n["used"],
-                   "outside": n["outside"], "seconds": round(time.perf_counter() - t0, 3)}
-            if vis_loss is not None:
-                row["visibility_loss"] = round(vis_loss.item(), 4)
-            if match_loss is not None:
-                row["assignment_loss"], row["matched"] = round(match_loss.item(), 4), n["matched"]
+            row = {"step": step, "epoch": round(epoch, 4), "lr": lr, "loss": figures.pop("loss"), "used": figures.pop("used"),
+                   "outside": figures.pop("outside"), "seconds": round(time.perf_counter() - t0, 3), **figures}
             _append_csv(output / "train_log.csv", row)
             if progress:
                 progress({**row, "total_steps": total_steps})
