@@ -31,6 +31,8 @@ class MapNetwork(nn.Module):
     losses: ClassVar[tuple[str, ...]] = ("nre_loss",)
     addable: ClassVar[dict[str, tuple[str, ...]]] = {}
     weightless: ClassVar[tuple[str, ...]] = ("gamma",)
+    # single scalars that set how much of a term the maps take: they learn optim.nn_scale_lr_factor times faster
+    fast_scalars: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, config):
         super().__init__()

@@ -122,6 +122,7 @@ class XFeatLighterGlue(MapNetwork):
     addable = {"outpaint_layers": ("head.offimage.",)}
     # head_trainable says what learns, not what the network is: a frozen head's checkpoint fine-tunes
     weightless = ("gamma", "head_trainable", "hallucination_share")
+    fast_scalars = ("head.offimage.log_scale",)
 
     def __init__(self, config: XFeatLighterGlueConfig | None = None):
         config = config or XFeatLighterGlueConfig()

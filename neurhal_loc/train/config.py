@@ -210,6 +210,8 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
         raise DatasetError(where, f"data.image_size {list(data_cfg.image_size)} must be multiples of model.stride "
                                   f"({model.stride})")
     optim = _build(OptimConfig, doc.pop("optim", {}), where, "optim")
+    if "architecture" in doc:
+        raise DatasetError(where, "architecture belongs in the [model] table (model.architecture)")
     cfg = _build(TrainConfig, doc, where)
     losses = {"nre_loss": optim.nre_loss, "visibility_loss": optim.visibility_loss, "assignment_loss": optim.assignment_loss}
     if min(losses.values()) < 0 or not any(losses.values()):

@@ -187,11 +187,6 @@ class _StopFlag:
             signal.signal(sig, handler)
 
 
-# Single scalars that set how much of each term the maps take; at the base rate Adam moves them about
-# lr per step, far too slowly (nn_scale_lr_factor).
-FAST_SCALARS = {"head.offimage.log_scale"}
-
-
 def added_parameters(model: MapNetwork, initial_config: dict) -> set[str]:
     """Name prefixes of the parameters ``model``'s conf switches on (its class's ``addable``) that a checkpoint
     of ``initial_config`` lacks."""
@@ -270,7 +265,7 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
     for name, p in model.named_parameters():
         if not p.requires_grad:
             continue
-        if name in FAST_SCALARS:
+        if name in model.fast_scalars:  # at the base rate Adam moves a scalar about lr a step: too slowly
             scale.append(p)
         else:
             (no_decay if p.ndim <= 1 else decay).append(p)  # no weight decay on norms, biases and lambda
