@@ -21,7 +21,7 @@ from neurhal_loc.data import load_dataset
 from neurhal_loc.data.synthetic import SceneConfig, SyntheticScene
 from neurhal_loc.execution import ExecutorOptions, start_ray
 from neurhal_loc.localization import LocalizeOptions, localize
-from neurhal_loc.matching import match_pairs
+from neurhal_loc.matching import MatchOptions, match_pairs
 from neurhal_loc.pairs import overlap_bin_pairs
 from neurhal_loc.stores.maps import MapsReader, MapsWriter
 
@@ -61,8 +61,8 @@ def main() -> None:
         for n, (name, executor) in enumerate(runs):
             out = tmp / f"maps-{n}.h5"
             t0 = time.perf_counter()
-            s = match_pairs(ds, ds, pairs, out, args.weights, network_size=(w, h), executor=executor,
-                            sharded="sharded" in name)
+            s = match_pairs(ds, ds, pairs, out, MatchOptions(weights=args.weights, network_size=(w, h), sharded="sharded" in name),
+                            executor=executor)
             match_rate[name] = s.done / (time.perf_counter() - t0)
             t0 = time.perf_counter()
             loc = localize(ds, ds, pairs, tmp / f"results-{n}.txt", LocalizeOptions("nre", maps=out), executor=executor)

@@ -24,7 +24,7 @@ from benchmarks.bench_match import bench_pairs  # noqa: E402
 from neurhal_loc.data import load_dataset  # noqa: E402
 from neurhal_loc.geometry import pose_errors  # noqa: E402
 from neurhal_loc.localization import LocalizeOptions, localize  # noqa: E402
-from neurhal_loc.matching import match_pairs  # noqa: E402
+from neurhal_loc.matching import MatchOptions, match_pairs  # noqa: E402
 from neurhal_loc.naming import records_path  # noqa: E402
 from neurhal_loc.stores.results import read_results  # noqa: E402
 from tests.test_pose import write_oracle_store  # noqa: E402
@@ -34,7 +34,7 @@ SIZES = ((384, 288), (640, 480))
 
 def make_maps(ds, pairs, size, path: Path, real: bool) -> Path:
     if real:
-        match_pairs(ds, ds, pairs, path, network_size=size, grid_cell=8, precision="fp32")
+        match_pairs(ds, ds, pairs, path, MatchOptions(network_size=size, grid_cell=8, precision="fp32"))
         return path
     return write_oracle_store(ds, pairs, path, cell=8, network=size)
 

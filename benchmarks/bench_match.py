@@ -21,7 +21,7 @@ from neurhal_loc.covisibility import grid_keypoints
 from neurhal_loc.data import load_dataset
 from neurhal_loc.data.synthetic import SceneConfig, SyntheticScene
 from neurhal_loc.geometry import default_network_size
-from neurhal_loc.matching import match_pairs, match_pairs_local
+from neurhal_loc.matching import MatchOptions, match_pairs, match_pairs_local
 from neurhal_loc.matchers import MatcherSpec
 from neurhal_loc.matchers.sift import SiftMatcher
 from neurhal_loc.model.precision import cpu_has_native_bf16
@@ -117,8 +117,8 @@ def main() -> None:
             for precision in precisions:
                 out = tmp / f"maps-{size[0]}-{grid}-{precision}.h5"
                 t0 = time.perf_counter()
-                summary = match_pairs(ds, ds, pairs, out, args.weights, network_size=size, grid_cell=grid,
-                                      precision=precision)
+                summary = match_pairs(ds, ds, pairs, out,
+                                      MatchOptions(weights=args.weights, network_size=size, grid_cell=grid, precision=precision))
                 seconds = (time.perf_counter() - t0 - load) / max(summary.done, 1)
                 mb = out.stat().st_size / 1e6 / max(summary.done, 1)
                 print(f"NeurHal {size[0]}x{size[1]} grid {grid} {precision}: {seconds:.3f} s/pair "

@@ -11,7 +11,7 @@ from typing import Callable
 from .data import load_dataset
 from .data.synthetic import SceneConfig, render_scene
 from .localization import LocalizeOptions, localize
-from .matching import match_pairs, match_pairs_local
+from .matching import MatchOptions, match_pairs, match_pairs_local
 from .model.precision import resolve_precision
 from .naming import features_path_for
 from .matchers import MatcherSpec
@@ -70,7 +70,7 @@ def compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None = None
     note = " (native on this CPU: the figures may differ from the README's float32 ones by a query or two)" \
         if precision == "bf16" else ""
     say(f"match: NeurHal maps for {len(pairs)} pairs, on cpu in {precision}{note}")
-    say(_done(match_pairs(ds, ds, pairs, maps, weights), "pairs"))
+    say(_done(match_pairs(ds, ds, pairs, maps, MatchOptions(weights=weights)), "pairs"))
     runs = [("NeurHal+NRE", LocalizeOptions("nre", p3p_iterations, maps=maps)),
             ("NeurHal+LO-RANSAC", LocalizeOptions("lo-ransac", maps=maps))]
     matcher_files = {}

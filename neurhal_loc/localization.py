@@ -25,7 +25,7 @@ from .estimators.lo_ransac import ARGMAX_THRESHOLD_CELLS
 from .execution import ExecutorOptions, execute
 from .options import setting
 from .pose.match_terms import DEFAULT_MATCH_OUTLIER_SHARE, DEFAULT_MATCH_SIGMA_PX
-from .pose.nre import DEFAULT_HALLUCINATION_WEIGHT, DEFAULT_MAP_WEIGHT
+from .pose.nre import DEFAULT_HALLUCINATION_WEIGHT, DEFAULT_MAP_WEIGHT, DEFAULT_P3P_ITERATIONS, DEFAULT_TOP_FRACTION
 from .pose.ransac import DEFAULT_MAX_ERROR_PX, DEFAULT_MIN_INLIERS
 from .stores.maps import MapsReader
 from .stores.pairs import group_by_query
@@ -83,8 +83,8 @@ class LocalizeOptions:
     estimator: str = setting("nre", "nre: NRE over --maps and/or --matches; auto: LO-RANSAC on --matches when confident, "
                              "else NRE over both; lo-ransac: on --matches, or on the maps' argmax; identity: the first "
                              "reference's pose.", choices=SHIPPED_ESTIMATORS)
-    p3p_iterations: int = setting(5000, "NRE: P3P-MSAC iterations.", flag="--iterations", low=1)
-    top_fraction: float = 0.2
+    p3p_iterations: int = setting(DEFAULT_P3P_ITERATIONS, "NRE: P3P-MSAC iterations.", flag="--iterations", low=1)
+    top_fraction: float = DEFAULT_TOP_FRACTION
     min_support: int = setting(DEFAULT_MIN_SUPPORT, "NRE: fewer supporting keypoints is a failure.", low=0)
     min_support_fraction: float | None = setting(
         None, "NRE: a smaller share of supporting keypoints is a failure (0 keeps every pose; default: the value "

@@ -176,8 +176,7 @@ def match(
     matcher's matches into the matches.h5 ``output`` (+ its features.h5); resumable, one writer."""
     o = options
     if o.method == "neurhal":
-        return match_pairs(references, queries, pairs, output, o.weights, o.network_size, o.grid_cell, o.max_cells,
-                           o.device, progress, executor, o.sharded, o.precision, o.rotation_search)
+        return match_pairs(references, queries, pairs, output, o, executor, progress)
     if o.sharded:
         raise UsageError("--sharded is for --method neurhal")
     return match_pairs_local(references, queries, pairs, output, MatcherSpec(o.method, o.max_keypoints), o.features,
@@ -189,33 +188,28 @@ def match_pairs(
     queries: Dataset,
     pairs: list[tuple[str, str]],
     output: str | Path,
-    weights: str | Path | None = MatchOptions.weights,
-    network_size: Size | None = MatchOptions.network_size,
-    grid_cell: int = MatchOptions.grid_cell,
-    max_cells: int = MatchOptions.max_cells,
-    device: str = MatchOptions.device,
-    progress: Callable[[int, int], None] | None = None,
+    options: MatchOptions = MatchOptions(),
     executor: ExecutorOptions | None = None,
-    sharded: bool = MatchOptions.sharded,
-    precision: str = MatchOptions.precision,
-    rotation_search: bool = MatchOptions.rotation_search,
+    progress: Callable[[int, int], None] | None = None,
 ) -> MatchSummary:
-    """Write the maps of every (query, reference) pair into ``output``; returns what was done.
+    """Write the NeurHal maps of every (query, reference) pair into ``output``; returns what was done.
 
-    ``sharded`` (Ray executor only): each worker writes its own store in OUTPUT.shards/ instead of
+    ``options.sharded`` (Ray executor only): each worker writes its own store in OUTPUT.shards/ instead of
     sending its maps to this process, for when one writer would hold many workers back; readers
-    see the store and its shards as one, and ``merge_shards`` makes them one file. ``precision``: fp32, bf16
-    (autocast) or auto (bf16 where the device runs it natively; each worker asks its own hardware).
-    ``rotation_search``: each query is turned by the quarter turn nearest upright against its reference
+    see the store and its shards as one, and ``merge_shards`` makes them one file. ``options.precision``: fp32,
+    bf16 (autocast) or auto (bf16 where the device runs it natively; each worker asks its own hardware).
+    ``options.rotation_search``: each query is turned by the quarter turn nearest upright against its reference
     (model/rotation.py) and its maps turned back, so the store's maps are in the query's own frame."""
     import torch  # here, not at the top: the CLI imports this module for its options
 
     from .model.weights import load_model, weights_network_size
 
+    o = options
+    weights, grid_cell, device, precision = o.weights, o.grid_cell, o.device, o.precision
     model, meta = load_model(weights, device)
     stride = model.config.stride
     first_ref = references[pairs[0][1]] if pairs and pairs[0][1] in references else references.frames[0]
-    size = tuple(network_size) if network_size else weights_network_size(meta, first_ref.image_size)
+    size = tuple(o.network_size) if o.network_size else weights_network_size(meta, first_ref.image_size)
     if size[0] % stride or size[1] % stride:
         down = f"{size[0] // stride * stride}x{size[1] // stride * stride}"
         up = f"{-(-size[0] // stride) * stride}x{-(-size[1] // stride) * stride}"
@@ -230,16 +224,16 @@ def match_pairs(
         "network_size": list(size),
         "plane_size": list(plane.size),
         "log_omega": float(np.log(plane.cells + 1)),
-        "max_cells": max_cells,
+        "max_cells": o.max_cells,
         "grid_cell": grid_cell,
         "precision": resolve_precision(precision, device),  # bf16 maps differ from fp32 ones within rounding
         "device_kind": torch.device(device).type,  # cpu and cuda kernels differ in the last bits
         "localize_defaults": meta["localize_defaults"],  # travel with the maps to localize
-        "rotation_search": rotation_search,
+        "rotation_search": o.rotation_search,
     }
-    worker = NeurHalPairWorker(references, queries, weights, size, grid_cell, max_cells, device, settings["log_omega"],
-                               precision, rotation_search)
-    if sharded:
+    worker = NeurHalPairWorker(references, queries, weights, size, grid_cell, o.max_cells, device, settings["log_omega"],
+                               precision, o.rotation_search)
+    if o.sharded:
         return _match_sharded(pairs, worker, Path(output), settings, executor, progress)
     if executor is None or executor.kind == "local":
         worker.model = model  # already loaded: no second copy in this process

@@ -76,14 +76,14 @@ def test_the_report_names_each_methods_estimator_weights_and_thresholds(small_sc
     """localize's settings file beside each results file: the report's header names the estimator, the weights id
     of the maps and the thresholds that decided the poses; the maps table's ln|Omega| does not break its row."""
     from neurhal_loc.localization import LocalizeOptions, localize
-    from neurhal_loc.matching import match_pairs
+    from neurhal_loc.matching import MatchOptions, match_pairs
     from neurhal_loc.pairs import overlap_bin_pairs
 
     ds = load_dataset(small_scene_dir)
     pairs, overlaps = overlap_bin_pairs(ds.frames, ds.frames, 3, (0.2, 0.5, 0.8), seed=0)
     pairs_file = write_pairs(tmp_path / "pairs.txt", pairs, overlaps)
     maps = tmp_path / "maps.h5"
-    match_pairs(ds, ds, pairs, maps, tiny_weights, rotation_search=False)
+    match_pairs(ds, ds, pairs, maps, MatchOptions(weights=tiny_weights, rotation_search=False))
     localize(ds, ds, pairs, tmp_path / "nre.txt", LocalizeOptions("nre", p3p_iterations=200, maps=maps,
                                                                    min_confident_share=0.25))
     res = CliRunner().invoke(main, ["evaluate", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file),
@@ -189,7 +189,7 @@ def test_the_figures_default_keypoints_are_peaked_and_spread_over_the_reference(
 def test_evaluate_drops_no_input_without_a_word(small_scene_dir, tiny_weights, tmp_path):
     """Issue 32 item 21: a query posed twice, one name for two files and another pairs file's results are
     refused naming the file; maps for part of the pairs are a warning; a method name with | keeps its row."""
-    from neurhal_loc.matching import match_pairs
+    from neurhal_loc.matching import MatchOptions, match_pairs
 
     ds = load_dataset(small_scene_dir)
     q = [f.name for f in ds.frames[:4]]
@@ -214,7 +214,7 @@ def test_evaluate_drops_no_input_without_a_word(small_scene_dir, tiny_weights, t
     r = run("--results", f"A={other}")
     assert r.exit_code == 2 and "none of its 1 poses is for a query of" in " ".join(r.output.split()), r.output
     maps = tmp_path / "maps.h5"
-    match_pairs(ds, ds, pairs[:2], maps, tiny_weights, rotation_search=False)
+    match_pairs(ds, ds, pairs[:2], maps, MatchOptions(weights=tiny_weights, rotation_search=False))
     r = run("--results", f"a|b={good}", "--maps", str(maps))
     assert r.exit_code == 0, r.output
     assert "maps.h5 holds the maps of 2 of the 4 pairs" in " ".join(r.output.split()), r.output  # the log wraps

@@ -17,7 +17,7 @@ from neurhal_loc.data import load_dataset
 from neurhal_loc.errors import DatasetError
 from neurhal_loc.execution import ExecutorOptions, execute
 from neurhal_loc.localization import LocalizeOptions, localize
-from neurhal_loc.matching import match_pairs
+from neurhal_loc.matching import MatchOptions, match_pairs
 from neurhal_loc.naming import failures_path, records_path
 from neurhal_loc.pairs import exhaustive_pairs
 from neurhal_loc.stores.maps import MapsReader
@@ -97,7 +97,7 @@ def test_ray_and_local_give_the_same_maps_and_poses(ray_runtime, scene_pairs, ti
     stores = {}
     for kind in ("local", "ray"):
         stores[kind] = tmp_path / f"{kind}.h5"
-        summary = match_pairs(ds, ds, pairs, stores[kind], tiny_weights, network_size=(96, 72),
+        summary = match_pairs(ds, ds, pairs, stores[kind], MatchOptions(weights=tiny_weights, network_size=(96, 72)),
                               executor=ExecutorOptions(kind, 2))
         assert summary.done == len(pairs) and not summary.failed
     with MapsReader(stores["local"]) as a, MapsReader(stores["ray"]) as b:
@@ -154,8 +154,8 @@ def test_ray_worker_killed_mid_run_loses_no_pair(ray_runtime, scene_pairs, tiny_
             killed.append(pids[0])
 
     out = tmp_path / "maps.h5"
-    summary = match_pairs(ds, ds, pairs, out, tiny_weights, network_size=(96, 72), progress=kill_a_worker_after_two_pairs,
-                          executor=ExecutorOptions("ray", 2))
+    summary = match_pairs(ds, ds, pairs, out, MatchOptions(weights=tiny_weights, network_size=(96, 72)),
+                          executor=ExecutorOptions("ray", 2), progress=kill_a_worker_after_two_pairs)
     assert killed
     # whether the killed worker had a pair in flight is a race here (a pair takes milliseconds):
     # test_ray_retries_the_items_of_a_worker_killed_while_running_one shows the retry itself
@@ -173,11 +173,11 @@ def test_sharded_store_reads_as_one_and_merges_into_one_file(ray_runtime, scene_
 
     ds, pairs = scene_pairs
     out = tmp_path / "maps.h5"
-    first = match_pairs(ds, ds, pairs[:6], out, tiny_weights, network_size=(96, 72), executor=ExecutorOptions("ray", 2),
-                        sharded=True)
+    first = match_pairs(ds, ds, pairs[:6], out, MatchOptions(weights=tiny_weights, network_size=(96, 72), sharded=True),
+                        executor=ExecutorOptions("ray", 2))
     assert first.done == 6 and not out.exists() and 1 <= len(shard_files(out)) <= 2  # one shard per worker
-    resumed = match_pairs(ds, ds, pairs[:10], out, tiny_weights, network_size=(96, 72),
-                          executor=ExecutorOptions("ray", 2), sharded=True)
+    resumed = match_pairs(ds, ds, pairs[:10], out, MatchOptions(weights=tiny_weights, network_size=(96, 72), sharded=True),
+                          executor=ExecutorOptions("ray", 2))
     assert resumed.skipped == 6 and resumed.done == 4
     with MapsReader(out) as reader:  # the shards read as one store
         assert sorted(reader.pairs) == sorted(pairs[:10])
@@ -197,7 +197,7 @@ def test_sharded_store_reads_as_one_and_merges_into_one_file(ray_runtime, scene_
             np.testing.assert_array_equal(reader.read(*p).dense_nll(), nll)  # merging loses nothing
 
     with pytest.raises(DatasetError, match="use --executor ray"):
-        match_pairs(ds, ds, pairs, out, tiny_weights, network_size=(96, 72), sharded=True)
+        match_pairs(ds, ds, pairs, out, MatchOptions(weights=tiny_weights, network_size=(96, 72), sharded=True))
 
 
 def test_local_feature_matches_on_ray_equal_local(ray_runtime, scene_pairs, tmp_path):

@@ -158,7 +158,7 @@ def test_bad_pairs_are_reported_and_skipped(small_scene_dir, tiny_weights, tmp_p
 
 def test_disk_full_stops_the_batch_and_keeps_what_was_stored(small_scene_dir, tiny_weights, tmp_path, monkeypatch):
     from neurhal_loc.errors import StoreWriteError
-    from neurhal_loc.matching import match_pairs
+    from neurhal_loc.matching import MatchOptions, match_pairs
 
     ds = load_dataset(small_scene_dir)
     pairs = exhaustive_pairs(ds.names[:3], ds.names[:3])  # 6 pairs
@@ -174,9 +174,10 @@ def test_disk_full_stops_the_batch_and_keeps_what_was_stored(small_scene_dir, ti
     monkeypatch.setattr(MapsWriter, "_append", append_until_full)
     out = tmp_path / "maps.h5"
     with pytest.raises(StoreWriteError, match="No space left on device.*2 pairs stored before are safe"):
-        match_pairs(ds, ds, pairs, out, tiny_weights, network_size=(96, 72))
+        match_pairs(ds, ds, pairs, out, MatchOptions(weights=tiny_weights, network_size=(96, 72)))
     monkeypatch.setattr(MapsWriter, "_append", real_append)
     with MapsReader(out) as r:
         assert len(r) == 2
-    summary = match_pairs(ds, ds, pairs, out, tiny_weights, network_size=(96, 72))  # space is back: resume
+    summary = match_pairs(ds, ds, pairs, out,
+                          MatchOptions(weights=tiny_weights, network_size=(96, 72)))  # space is back: resume
     assert summary.skipped == 2 and summary.done == 4

@@ -205,7 +205,7 @@ def maps_with_localize_defaults(scene_dir, weights, tmp_path, defaults: dict, qu
     as their calibrated localize thresholds: (dataset, pairs, maps path)."""
     import torch
 
-    from neurhal_loc.matching import match_pairs
+    from neurhal_loc.matching import MatchOptions, match_pairs
     from neurhal_loc.pairs import exhaustive_pairs
 
     ckpt = torch.load(weights, weights_only=False)
@@ -215,7 +215,7 @@ def maps_with_localize_defaults(scene_dir, weights, tmp_path, defaults: dict, qu
     ds = load_dataset(scene_dir)
     pairs = exhaustive_pairs(ds.names[:queries], ds.names[3:4])
     maps = tmp_path / "maps.h5"
-    match_pairs(ds, ds, pairs, maps, calibrated, network_size=(96, 72))
+    match_pairs(ds, ds, pairs, maps, MatchOptions(weights=calibrated, network_size=(96, 72)))
     return ds, pairs, maps
 
 

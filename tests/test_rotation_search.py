@@ -7,7 +7,7 @@ import torch
 
 from neurhal_loc.data import load_dataset
 from neurhal_loc.errors import DatasetError
-from neurhal_loc.matching import match_pairs
+from neurhal_loc.matching import MatchOptions, match_pairs
 from neurhal_loc.model.rotation import MIN_TURN_INLIERS, TURN_MARGIN, quarter_turn_scores, upright_quarter_turns
 from neurhal_loc.model.weights import load_model
 
@@ -62,12 +62,15 @@ def test_match_searches_by_default_records_it_and_refuses_to_mix_it_into_a_store
     ds = load_dataset(small_scene_dir)
     pairs = [(ds.frames[i + 1].name, ds.frames[i].name) for i in range(0, 6, 2)]
     out = tmp_path / "maps.h5"
-    plain = match_pairs(ds, ds, pairs[:2], tmp_path / "plain.h5", tiny_weights, network_size=(96, 72), rotation_search=False)
-    searched = match_pairs(ds, ds, pairs[:2], out, tiny_weights, network_size=(96, 72))  # the default: search
+    plain = match_pairs(ds, ds, pairs[:2], tmp_path / "plain.h5",
+                        MatchOptions(weights=tiny_weights, network_size=(96, 72), rotation_search=False))
+    searched = match_pairs(ds, ds, pairs[:2], out,
+                           MatchOptions(weights=tiny_weights, network_size=(96, 72)))  # the default: search
     assert plain.done == searched.done == 2
     with pytest.raises(DatasetError, match="rotation_search"):
-        match_pairs(ds, ds, pairs, tmp_path / "plain.h5", tiny_weights, network_size=(96, 72), rotation_search=True)
-    assert match_pairs(ds, ds, pairs, out, tiny_weights, network_size=(96, 72)).done == 1
+        match_pairs(ds, ds, pairs, tmp_path / "plain.h5",
+                    MatchOptions(weights=tiny_weights, network_size=(96, 72), rotation_search=True))
+    assert match_pairs(ds, ds, pairs, out, MatchOptions(weights=tiny_weights, network_size=(96, 72))).done == 1
 
 
 def test_a_store_written_before_the_search_existed_resumes_only_without_it(small_scene_dir, tiny_weights, tmp_path):
@@ -78,12 +81,13 @@ def test_a_store_written_before_the_search_existed_resumes_only_without_it(small
     ds = load_dataset(small_scene_dir)
     pairs = [(ds.frames[i + 1].name, ds.frames[i].name) for i in range(0, 6, 2)]
     old = tmp_path / "old.h5"
-    match_pairs(ds, ds, pairs[:2], old, tiny_weights, network_size=(96, 72), rotation_search=False)
+    match_pairs(ds, ds, pairs[:2], old, MatchOptions(weights=tiny_weights, network_size=(96, 72), rotation_search=False))
     with h5py.File(old, "a") as f:
         del f.attrs["rotation_search"]  # as an earlier version wrote it
     with pytest.raises(DatasetError, match="rotation_search: file False, now True"):
-        match_pairs(ds, ds, pairs, old, tiny_weights, network_size=(96, 72))
-    assert match_pairs(ds, ds, pairs, old, tiny_weights, network_size=(96, 72), rotation_search=False).done == 1
+        match_pairs(ds, ds, pairs, old, MatchOptions(weights=tiny_weights, network_size=(96, 72)))
+    assert match_pairs(ds, ds, pairs, old,
+                       MatchOptions(weights=tiny_weights, network_size=(96, 72), rotation_search=False)).done == 1
 
 
 

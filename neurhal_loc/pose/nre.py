@@ -38,6 +38,8 @@ from .correspondences import world_points
 from .match_terms import MatchTerms, match_nll, reward_moments
 
 SIGMAS = (2.0, 1.0, 0.9, 0.8, 0.7, 0.6)  # the public estimator's schedule from 2.0 to 0.6
+DEFAULT_P3P_ITERATIONS = 5000  # P3P-MSAC samples of the initialisation
+DEFAULT_TOP_FRACTION = 0.2  # the share of keypoints, by peak, that P3P samples from
 LAMBDA_MIN, LAMBDA_MAX, ETA = 1e-8, 1e7, 0.1
 # A keypoint supports a pose when its NRE there is this far below ln|Omega| (e^3 = 20 times the
 # uniform likelihood). At 1 nat, diffuse maps of wrong poses supported them as much as sharp maps of
@@ -297,7 +299,8 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
 
 
 class NREEstimator:
-    def __init__(self, iterations: int = 5000, top_fraction: float = 0.2, sigmas: Sequence[float] = SIGMAS,
+    def __init__(self, iterations: int = DEFAULT_P3P_ITERATIONS, top_fraction: float = DEFAULT_TOP_FRACTION,
+                 sigmas: Sequence[float] = SIGMAS,
                  max_iters_per_sigma: int = 30, seed: int = 0, map_weight: float = DEFAULT_MAP_WEIGHT,
                  hallucination_weight: float = DEFAULT_HALLUCINATION_WEIGHT):
         self.iterations, self.top_fraction, self.sigmas = iterations, top_fraction, tuple(sigmas)

@@ -16,6 +16,7 @@ from ..model import ARCHITECTURES, architecture_class
 from ..model.loss import VISIBILITY_TARGETS
 from ..model.paper import PaperConfig
 from ..model.precision import PRECISIONS, device_problem
+from .data import TRAINING_GRID_CELL
 from .released import is_released, released_checkpoint
 
 
@@ -46,7 +47,7 @@ class DatasetSpec:
 class DataConfig:
     image_size: tuple[int, int] = (320, 240)
     keypoints_per_pair: int = 128
-    grid_cell: int = 16
+    grid_cell: int = TRAINING_GRID_CELL
     train: list[DatasetSpec] = field(default_factory=list)
     validation: list[DatasetSpec] = field(default_factory=list)
     validation_pairs: int = 48

@@ -22,6 +22,10 @@ from ..geometry import Size, in_image, relative_pose, warp
 from ..model.plane import MapPlane
 from ..covisibility import frame_overlaps
 
+# Training's keypoint grid cell (network pixels; DataConfig.grid_cell): sparser than match's (MatchOptions.grid_cell)
+# so that a pair's keypoints_per_pair spread over the whole source image.
+TRAINING_GRID_CELL = 16
+
 logger = logging.getLogger(__name__)
 
 
@@ -124,7 +128,7 @@ def build_sample(
     plane: MapPlane,
     n_keypoints: int,
     rng: np.random.Generator,
-    grid_cell: int = 16,
+    grid_cell: int = TRAINING_GRID_CELL,
     overlap: float = float("nan"),
     jitter: bool = False,
     windows: tuple[Window, Window] = (Window(), Window()),
@@ -183,7 +187,7 @@ def build_homography_sample(
     plane: MapPlane,
     n_keypoints: int,
     rng: np.random.Generator,
-    grid_cell: int = 16,
+    grid_cell: int = TRAINING_GRID_CELL,
     jitter: bool = False,
 ) -> PairSample:
     """A pair cut from one real frame: the source a window at one side, the target a perspective-distorted
@@ -237,7 +241,7 @@ class PairSampler:
     """Deterministic pair sampling: sample (step, k) depends only on the seed, so resuming repeats it."""
 
     def __init__(self, sources: Sequence[PairSource], weights: Sequence[float], image_size: Size, plane: MapPlane,
-                 n_keypoints: int, seed: int, grid_cell: int = 16):
+                 n_keypoints: int, seed: int, grid_cell: int = TRAINING_GRID_CELL):
         self.sources = list(sources)
         w = np.asarray(weights, dtype=np.float64)
         self.weights = w / w.sum()
