@@ -1,4 +1,5 @@
-"""The demo end to end in a small configuration: every stage runs and the report has every method."""
+"""The demo end to end in a small configuration with the shipped network: every stage runs, the report has every
+method, and the network poses queries of a room it never saw."""
 
 import json
 
@@ -8,15 +9,17 @@ from neurhal_loc.cli import main
 from tests.markdown_tables import table_problems
 
 
-def test_demo_small(tmp_path, tiny_weights):
+def test_demo_small(tmp_path):
     out = tmp_path / "demo"
-    result = CliRunner().invoke(main, ["demo", "--output", str(out), "--weights", str(tiny_weights), "--frames", "12",
-                                       "--size", "160x120", "--pair-count", "5"])
+    result = CliRunner().invoke(main, ["demo", "--output", str(out), "--frames", "12", "--size", "320x240",
+                                       "--pair-count", "5"])
     assert result.exit_code == 0, result.output
     metrics = json.loads((out / "report" / "metrics.json").read_text())
     assert set(metrics["methods"]) == {"NeurHal+NRE", "NeurHal+LO-RANSAC", "SIFT+LO-RANSAC", "NeurHal+SIFT NRE",
                                        "auto NeurHal+SIFT", "identity"}
     assert all(m["queries"] == 5 for m in metrics["methods"].values())
+    fine = {name: m["0.25m_5deg"]["recall_all"] for name, m in metrics["methods"].items()}
+    assert fine["NeurHal+NRE"] >= 40.0 > fine["identity"], fine  # 60 and 0 here: the shipped network in a room it never saw
     report = (out / "report" / "report.md").read_text()
     assert all(name in report for name in metrics["methods"])
     assert table_problems(report) == []
@@ -32,8 +35,8 @@ def test_demo_small(tmp_path, tiny_weights):
     assert "Local matchers on the same pairs" in report
     assert "identified, outpainted maps" in report  # the maps outpainted by each pair's motion, beside the stored ones
     # a second run resumes: nothing is redone, the same report comes back
-    again = CliRunner().invoke(main, ["demo", "--output", str(out), "--weights", str(tiny_weights), "--frames", "12",
-                                      "--size", "160x120", "--pair-count", "5"])
+    again = CliRunner().invoke(main, ["demo", "--output", str(out), "--frames", "12", "--size", "320x240",
+                                      "--pair-count", "5"])
     assert again.exit_code == 0, again.output
     assert json.loads((out / "report" / "metrics.json").read_text()) == metrics
     assert again.output.count("nothing to do; 5 done before") == 8  # 2 match stages, 6 localize runs

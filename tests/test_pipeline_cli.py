@@ -11,15 +11,15 @@ from neurhal_loc.naming import records_path
 from neurhal_loc.stores.results import read_results
 
 
-def test_pairs_match_localize_chain(small_scene_dir, tiny_weights, tmp_path):
+def test_pairs_match_localize_chain(small_scene_dir, tmp_path):
+    """pairs -> match (the shipped network) -> localize with each estimator, through the command line."""
     run = CliRunner().invoke
     pairs = tmp_path / "pairs.txt"
     r = run(main, ["pairs", "overlap", "--dataset", str(small_scene_dir), "--total", "4", "--bins", "0.1,0.4,0.8",
                    "--output", str(pairs)])
     assert r.exit_code == 0, r.output
     maps = tmp_path / "maps.h5"
-    r = run(main, ["match", "--dataset", str(small_scene_dir), "--pairs", str(pairs), "--output", str(maps),
-                   "--weights", str(tiny_weights), "--resize", "96x72"])
+    r = run(main, ["match", "--dataset", str(small_scene_dir), "--pairs", str(pairs), "--output", str(maps)])
     assert r.exit_code == 0, r.output
     with MapsReader(maps) as reader:
         assert len(reader) == 4
@@ -34,10 +34,12 @@ def test_pairs_match_localize_chain(small_scene_dir, tiny_weights, tmp_path):
         assert len(records) == 4 and all(rec["status"] in ("ok", "failed") for rec in records)
         localized = sum(rec["status"] == "ok" for rec in records)
         assert len(read_results(out)) == localized
-        # the tiny weights are untrained: where they pose no query, the run says so and exits 1
-        assert r.exit_code == (0 if localized else 1), r.output
-        assert ("error: all 4 queries failed" in r.output) == (not localized), r.output
+        assert localized >= 2 and r.exit_code == 0, r.output  # the shipped network poses a synthetic room's pairs
     assert len(read_results(tmp_path / "results-identity.txt")) == 4
+    # a run where every query fails (here a support no pose reaches) says so and exits 1
+    r = run(main, ["localize", "--dataset", str(small_scene_dir), "--pairs", str(pairs), "--estimator", "nre", "--maps",
+                   str(maps), "--min-support", "100000", "--iterations", "200", "--output", str(tmp_path / "none.txt")])
+    assert r.exit_code == 1 and "error: all 4 queries failed" in r.output, r.output
     r = run(main, ["localize", "--dataset", str(small_scene_dir), "--pairs", str(pairs), "--estimator", "nre",
                    "--output", str(tmp_path / "x.txt")])
     assert r.exit_code == 2 and "needs --maps" in r.output
