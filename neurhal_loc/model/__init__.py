@@ -11,8 +11,13 @@ import dataclasses
 from functools import lru_cache
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 from ..errors import DatasetError
 from ..registry import lookup
+
+if TYPE_CHECKING:
+    from .network import MapNetwork
 
 ARCHITECTURES: dict[str, str | type] = {
     "paper": "neurhal_loc.model.paper:PaperNeurHal",  # the paper's network: Inception trunk, gated attention
@@ -29,7 +34,7 @@ def architecture_class(name: str) -> type:
     return lookup(ARCHITECTURES, name, "architecture")
 
 
-def build_conf(architecture: str, values: dict, where: str | Path):
+def build_conf(architecture: str, values: dict, where: str | Path) -> object:
     """The architecture's conf from stored or configured ``values``; a DatasetError naming ``where`` for a key it
     lacks or a value it refuses."""
     conf_class = architecture_class(architecture).Conf
@@ -45,7 +50,7 @@ def build_conf(architecture: str, values: dict, where: str | Path):
     return conf
 
 
-def network_from_stored(architecture: str | None, stored: dict, where: str | Path):
+def network_from_stored(architecture: str | None, stored: dict, where: str | Path) -> "MapNetwork":
     """The network a checkpoint describes (its "architecture" and "model_config"), untrained; a checkpoint from
     before the registry (no architecture) through ``legacy_conf``."""
     if architecture is None:
