@@ -41,7 +41,7 @@ BAD = [
     ("data.train.0.overlap", [0.1, 0.2, 0.3], "overlap must be a list of 2 numbers"),
     ("data.train.0.overlap", [0.5, 0.2], "overlap is a range of shares, 0 <= low < high <= 1"),
     ("data.train.0.scenes", 0, "renders at least 1 scene"),
-    ("model.dim", 63, "model: dim (63) must be a multiple of heads (4)"),
+    ("model.dim", 63, "model (paper): dim (63) must be a multiple of heads (4)"),
     ("model.architecture", "transformer", "model.architecture must be one of paper, xfeat-lighterglue, got 'transformer'"),
     ("architecture", "paper", "architecture belongs in the [model] table"),
     ("device", "banana", "device 'banana' is not a device"),

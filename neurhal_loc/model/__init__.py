@@ -46,7 +46,7 @@ def build_conf(architecture: str, values: dict, where: str | Path) -> object:
     values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
     conf = conf_class(**values)
     if conf.problem():
-        raise DatasetError(where, f"architecture {architecture!r}: {conf.problem()}")
+        raise DatasetError(where, f"model ({architecture}): {conf.problem()}")
     return conf
 
 

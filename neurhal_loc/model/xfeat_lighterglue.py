@@ -154,11 +154,9 @@ class XFeatLighterGlue(MapNetwork):
         maps = [plane_log_maps(in_image[:, i : i + chunk], plane) for i in starts]
         gates = [gate[:, i : i + chunk] for i in starts]
         if hallucination is not None:
-            maps = [torch.logaddexp(F.logsigmoid(g) + m, F.logsigmoid(-g) + hallucination.log_maps(i, i + m.shape[1]))
-                    for i, m, g in zip(starts, maps, gates)]
+            maps = [mixed_by_visibility(m, g, hallucination.log_maps(i, i + m.shape[1])) for i, m, g in zip(starts, maps, gates)]
         else:
-            log_uniform = -math.log(plane.cells)
-            maps = [torch.logaddexp(F.logsigmoid(g) + m, F.logsigmoid(-g) + log_uniform) for m, g in zip(maps, gates)]
+            maps = [mixed_by_visibility(m, g, -math.log(plane.cells)) for m, g in zip(maps, gates)]
         wp, hp = plane.size
         return torch.cat(maps, 1).view(len(in_image), -1, hp, wp), gate[..., 0]
 
@@ -171,12 +169,10 @@ class XFeatLighterGlue(MapNetwork):
             return super().top_cells(source, target, keypoints, count, keypoint_chunk, trunk)
         plane = self.plane(target.shape[-1:-3:-1])
         in_image, gate, _ = self.in_image_maps_and_visibility(source, target, keypoints, trunk)
-        log_uniform = -math.log(plane.cells)
         k, chunk = min(count, in_image.shape[-1]), keypoint_chunk or in_image.shape[1]
         indices, values = [], []
         for i in range(0, in_image.shape[1], chunk):
-            g = gate[:, i : i + chunk]
-            top = torch.logaddexp(F.logsigmoid(g) + in_image[:, i : i + chunk], F.logsigmoid(-g) + log_uniform).topk(k, dim=-1)
+            top = mixed_by_visibility(in_image[:, i : i + chunk], gate[:, i : i + chunk], -math.log(plane.cells)).topk(k, dim=-1)
             indices.append(top.indices)
             values.append(top.values)
         (w, _), (px, py), (wp, _) = plane.feature_size, plane.pad, plane.size
@@ -216,6 +212,12 @@ class XFeatLighterGlue(MapNetwork):
             total = total + optim.assignment_loss * match
             row.update(assignment_loss=round(match.item(), 4), matched=matched)
         return total, row
+
+
+def mixed_by_visibility(log_map: torch.Tensor, visibility_logit: torch.Tensor, hidden: torch.Tensor | float) -> torch.Tensor:
+    """log(v * map + (1 - v) * hidden) with v = sigmoid(visibility_logit) (B, n, 1): a keypoint's map given that it is
+    visible (B, n, cells) mixed with where it lies if hidden (a log map of the same cells, or the uniform log)."""
+    return torch.logaddexp(F.logsigmoid(visibility_logit) + log_map, F.logsigmoid(-visibility_logit) + hidden)
 
 
 def _normalised(points: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:

@@ -12,7 +12,7 @@ from types import UnionType
 from typing import Union, get_args, get_origin, get_type_hints
 
 from ..errors import DatasetError, UsageError
-from ..model import ARCHITECTURES, architecture_class
+from ..model import ARCHITECTURES, architecture_class, build_conf
 from ..model.loss import VISIBILITY_TARGETS
 from ..model.paper import PaperConfig
 from ..model.precision import PRECISIONS, device_problem
@@ -249,11 +249,8 @@ def _model(table: object, where: Path) -> tuple[str, object]:
         cls = architecture_class(architecture)
     except UsageError:
         raise DatasetError(where, f"model.architecture must be one of {', '.join(ARCHITECTURES)}, got {architecture!r}") from None
-    conf = _build(cls.Conf, table, where, "model")
-    conf = cls.Conf(**{k: tuple(v) if isinstance(v, list) else v for k, v in asdict(conf).items()})
-    if conf.problem():
-        raise DatasetError(where, f"model: {conf.problem()}")
-    return architecture, conf
+    _build(cls.Conf, table, where, "model")  # each value of its field's type and range, named if not
+    return architecture, build_conf(architecture, table, where)
 
 
 def load_config(path: str | Path) -> TrainConfig:

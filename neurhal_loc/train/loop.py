@@ -187,12 +187,16 @@ class _StopFlag:
             signal.signal(sig, handler)
 
 
-def added_parameters(model: MapNetwork, initial_config: dict) -> set[str]:
-    """Name prefixes of the parameters ``model``'s conf switches on (its class's ``addable``) that a checkpoint
-    of ``initial_config`` lacks."""
+def added_options(model: MapNetwork, initial_config: dict) -> set[str]:
+    """The conf options of ``model`` that add parameters (its class's ``addable``) and that a checkpoint of
+    ``initial_config`` has off."""
     wanted = model.conf_dict()
-    return {prefix for option, prefixes in model.addable.items()
-            if wanted.get(option) and not initial_config.get(option) for prefix in prefixes}
+    return {option for option in model.addable if wanted.get(option) and not initial_config.get(option)}
+
+
+def added_parameters(model: MapNetwork, initial_config: dict) -> set[str]:
+    """Name prefixes of the parameters those options add."""
+    return {prefix for option in added_options(model, initial_config) for prefix in model.addable[option]}
 
 
 def is_added(name: str, added: set[str]) -> bool:
@@ -200,9 +204,10 @@ def is_added(name: str, added: set[str]) -> bool:
     return any(name.startswith(prefix) for prefix in added)
 
 
-def _load_initial_weights(model: MapNetwork, path: Path, device) -> None:
+def _load_initial_weights(model: MapNetwork, path: Path, device) -> set[str]:
     """Fine-tuning: copy a checkpoint's weights into ``model``; its architecture and conf must match the
-    config's, but for the additions (the class's ``addable``) the config switches on."""
+    config's, but for the additions (the class's ``addable``) the config switches on. Returns the added
+    parameters' name prefixes."""
     if not path.is_file():
         raise DatasetError(path, "missing checkpoint named by init_from")
     initial, meta = load_model(path, device)  # a foreign or truncated file is a clear error there
@@ -210,7 +215,7 @@ def _load_initial_weights(model: MapNetwork, path: Path, device) -> None:
         raise DatasetError(path, f"init_from checkpoint is a {meta['architecture']!r} network, the config asks for "
                            f"{model.name!r}")
     wanted = model.conf_dict()
-    added = {option for option in model.addable if wanted.get(option) and not meta["model_config"].get(option)}
+    added = added_options(model, meta["model_config"])
     free = added | set(model.weightless)
     if {**meta["model_config"], **{k: wanted[k] for k in free}} != wanted:
         raise DatasetError(path, f"init_from checkpoint has model {meta['model_config']}, the config asks for {wanted}")
@@ -219,6 +224,7 @@ def _load_initial_weights(model: MapNetwork, path: Path, device) -> None:
     if unexpected or any(not is_added(name, prefixes) for name in missing):
         raise DatasetError(path, f"init_from checkpoint does not fit the model: missing {missing}, unexpected {unexpected}")
     logger.info("initialised from %s (step %s)%s", path, meta["step"], f", adding {', '.join(sorted(added))}" if added else "")
+    return prefixes
 
 
 def train(config: TrainConfig, output: Path, resume: bool = False, progress=None) -> Path:
@@ -243,10 +249,12 @@ def _train(config: TrainConfig, output: Path, resume: bool, progress) -> Path:
     data, opt = config.data, config.optim
 
     model = architecture_class(config.architecture)(config.model).to(device)
+    added = None
     if config.init_from and not (resume and (output / LAST).exists()):
-        _load_initial_weights(model, Path(config.init_from), device)
+        added = _load_initial_weights(model, Path(config.init_from), device)
     if opt.train_added_only:  # the checkpoint's own weights stay as they are: only what the config adds learns
-        added = added_parameters(model, load_model(Path(config.init_from), device)[1]["model_config"])
+        if added is None:  # resuming: the weights come from the run's own checkpoint, what was added from init_from
+            added = added_parameters(model, load_model(Path(config.init_from), device)[1]["model_config"])
         for name, p in model.named_parameters():
             p.requires_grad_(is_added(name, added))
     model.configure_training(opt)
