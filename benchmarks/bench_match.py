@@ -1,7 +1,7 @@
 """match's seconds per pair and maps.h5 size: NeurHal end to end at 384x288, 480x360 and 640x480 network input
-(keypoint grids of 8 and 16 px at 640x480), its parts (trunk, head, the maps' top cells to the store, the
-rotation search), against XFeat, DISK+LightGlue and SIFT at the images' own size, on the same pairs in the
-same run. Pairs: real TUM fr1/rpy frames (640x480) when ../shared/data is there, else a synthetic 640x480 scene.
+(keypoint grids of 8 and 16 px at 640x480), with its default pruning and without, its parts (trunk, head with and
+without pruning, the maps' top cells to the store, the rotation search), against XFeat, DISK+LightGlue and SIFT at
+the images' own size, on the same pairs in the same run. Pairs: real TUM fr1/rpy frames (640x480) when ../shared/data is there, else a synthetic 640x480 scene.
 
     python benchmarks/bench_match.py [--pairs 8] [--weights PATH]   (default: the shipped weights)
 """
@@ -21,7 +21,7 @@ from neurhal_loc.covisibility import grid_keypoints
 from neurhal_loc.data import load_dataset
 from neurhal_loc.data.synthetic import SceneConfig, SyntheticScene
 from neurhal_loc.geometry import default_network_size
-from neurhal_loc.matching import MatchOptions, match_pairs, match_pairs_local
+from neurhal_loc.matching import DEFAULT_PRUNE_BELOW, MatchOptions, match_pairs, match_pairs_local
 from neurhal_loc.matchers import MatcherSpec
 from neurhal_loc.matchers.sift import SiftMatcher
 from neurhal_loc.model.precision import cpu_has_native_bf16
@@ -52,8 +52,9 @@ def image(frame, size) -> torch.Tensor:
 
 
 def part_seconds(model, ds, pairs, size, grid) -> dict[str, float]:
-    """Seconds per pair of each part of one NeurHal pair, float32, as match runs them."""
-    times = dict.fromkeys(("rotation search", "trunk", "head", "top cells + encode"), 0.0)
+    """Seconds per pair of each part of one NeurHal pair, float32, as match runs them (the head pruned as match
+    prunes it by default, and without pruning)."""
+    times = dict.fromkeys(("rotation search", "trunk", "head", "head unpruned", "top cells + encode"), 0.0)
     plane = model.plane(size)
     log_omega = float(np.log(plane.cells + 1))
     for q, r in pairs:
@@ -71,6 +72,11 @@ def part_seconds(model, ds, pairs, size, grid) -> dict[str, float]:
             t1 = time.perf_counter()
             trunk = model.pair_trunk_features(src, tgt)
             t2 = time.perf_counter()
+            model.set_pruning(0.0)
+            model.head(*trunk, keypoints, src.shape[-2:], plane)
+            unpruned = time.perf_counter() - t2
+            model.set_pruning(DEFAULT_PRUNE_BELOW)
+            t2 = time.perf_counter()
             model.head(*trunk, keypoints, src.shape[-2:], plane)
             t3 = time.perf_counter()
             index, log_p = model.top_cells(src, tgt, keypoints, 256, keypoint_chunk=512, trunk=trunk)
@@ -79,6 +85,7 @@ def part_seconds(model, ds, pairs, size, grid) -> dict[str, float]:
         times["rotation search"] += t1 - t0
         times["trunk"] += t2 - t1
         times["head"] += t3 - t2
+        times["head unpruned"] += unpruned
         times["top cells + encode"] += t4 - t3 - (t3 - t2)  # top_cells runs the head again: its own cost only
     return {k: v / len(pairs) for k, v in times.items()}
 
@@ -113,15 +120,16 @@ def main() -> None:
         model, _ = load_model(args.weights)
         load = time.perf_counter() - t0  # match_pairs loads the weights too: not a pair's cost
         precisions = ["fp32", "bf16"] if cpu_has_native_bf16() else ["fp32"]  # emulated bf16 is not worth timing
+        runs = [(precision, DEFAULT_PRUNE_BELOW) for precision in precisions] + [("fp32", 0.0)]
         for (size, grid) in SIZES:
-            for precision in precisions:
-                out = tmp / f"maps-{size[0]}-{grid}-{precision}.h5"
+            for precision, prune in runs:
+                out = tmp / f"maps-{size[0]}-{grid}-{precision}-{prune}.h5"
                 t0 = time.perf_counter()
-                summary = match_pairs(ds, ds, pairs, out,
-                                      MatchOptions(weights=args.weights, network_size=size, grid_cell=grid, precision=precision))
+                summary = match_pairs(ds, ds, pairs, out, MatchOptions(weights=args.weights, network_size=size, grid_cell=grid,
+                                                                       precision=precision, prune_below=prune))
                 seconds = (time.perf_counter() - t0 - load) / max(summary.done, 1)
                 mb = out.stat().st_size / 1e6 / max(summary.done, 1)
-                print(f"NeurHal {size[0]}x{size[1]} grid {grid} {precision}: {seconds:.3f} s/pair "
+                print(f"NeurHal {size[0]}x{size[1]} grid {grid} {precision} prune below {prune:g}: {seconds:.3f} s/pair "
                       f"({seconds / reference:.2f}x {against}), {mb:.2f} MB/pair in maps.h5")
             parts = part_seconds(model, ds, pairs, size, grid)
             print("    parts, fp32: " + ", ".join(f"{k} {v:.3f} s" for k, v in parts.items()))

@@ -48,6 +48,11 @@ IMPORTED_METHODS = {name: f"{name}'s outputs come in with `neurhal-loc import {c
                     (("superglue", "superglue"), ("superpoint", "superglue"), ("loftr", "loftr"), ("hloc", "hloc"))}
 
 
+# LightGlue's own pruning threshold for XFeat (the wheel's width_confidence 0.95); chosen on the HoloLens validation
+# half against 0.1 and none (model card, "Pruning").
+DEFAULT_PRUNE_BELOW = 0.05
+
+
 @dataclass(frozen=True)
 class MatchOptions:
     """Every setting of the match stage, each default written once (the CLI builds its options from these)."""
@@ -67,6 +72,9 @@ class MatchOptions:
     max_keypoints: int = setting(2048, "Local matchers: keypoint budget.", low=1)
     sharded: bool = setting(False, "NeurHal with --executor ray: each worker writes its own shard (OUTPUT.shards/), "
                             "read with OUTPUT as one store; 'maps merge OUTPUT' makes one file.", negatable=False)
+    prune_below: float = setting(
+        DEFAULT_PRUNE_BELOW, "NeurHal: tokens whose matchability after an attention layer is below this leave the later "
+        "layers (LightGlue's point pruning; a pruned keypoint's map is uniform); 0 keeps every token.", low=0.0, high=0.99)
     rotation_search: bool = setting(True, "NeurHal: turn each query by the quarter turn that faces its reference most "
                                     "nearly upright (from the trunk's features) before its maps, for cameras that roll.")
 
@@ -207,6 +215,7 @@ def match_pairs(
     o = options
     weights, grid_cell, device, precision = o.weights, o.grid_cell, o.device, o.precision
     model, meta = load_model(weights, device)
+    pruning = model.set_pruning(o.prune_below)
     stride = model.config.stride
     first_ref = references[pairs[0][1]] if pairs and pairs[0][1] in references else references.frames[0]
     size = tuple(o.network_size) if o.network_size else weights_network_size(meta, first_ref.image_size)
@@ -230,9 +239,10 @@ def match_pairs(
         "device_kind": torch.device(device).type,  # cpu and cuda kernels differ in the last bits
         "localize_defaults": meta["localize_defaults"],  # travel with the maps to localize
         "rotation_search": o.rotation_search,
+        "prune_below": pruning,
     }
     worker = NeurHalPairWorker(references, queries, weights, size, grid_cell, o.max_cells, device, settings["log_omega"],
-                               precision, o.rotation_search)
+                               precision, o.rotation_search, pruning)
     if o.sharded:
         return _match_sharded(pairs, worker, Path(output), settings, executor, progress)
     if executor is None or executor.kind == "local":
@@ -308,9 +318,9 @@ class NeurHalPairWorker:
 
     def __init__(self, references: Dataset, queries: Dataset, weights, size: Size, grid_cell: int, max_cells: int,
                  device: str, log_omega: float, precision: str = "auto",
-                 rotation_search: bool = MatchOptions.rotation_search):
+                 rotation_search: bool = MatchOptions.rotation_search, prune_below: float = 0.0):
         self.references, self.queries, self.weights = references, queries, weights
-        self.rotation_search = rotation_search
+        self.rotation_search, self.prune_below = rotation_search, prune_below
         self.size, self.grid_cell, self.max_cells, self.device, self.log_omega = size, grid_cell, max_cells, device, log_omega
         resolve_precision(precision, device)  # a bad value fails here, before any work
         self.precision = precision  # resolved where the model is loaded: a Ray worker asks its own hardware
@@ -330,6 +340,7 @@ class NeurHalPairWorker:
 
         if self.model is None:
             self.model, _ = load_model(self.weights, self.device)
+            self.model.set_pruning(self.prune_below)
         q, r = pair
         check_pair_names(self.references, self.queries, q, r)
         ref, query, size = self.references[r], self.queries[q], self.size

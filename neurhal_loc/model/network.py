@@ -78,6 +78,11 @@ class MapNetwork(nn.Module):
         top = maps.topk(min(count, maps.shape[-1]), dim=-1)
         return top.indices, top.values
 
+    def set_pruning(self, threshold: float) -> float:
+        """At inference, let the tokens whose matchability falls below ``threshold`` (0 to 1; 0: none) leave the
+        later attention layers, where the architecture can -> the threshold it now runs with (0 where it cannot)."""
+        return 0.0
+
     def parameter_counts(self) -> dict[str, int]:
         """Parameters per block, and their total."""
         raise NotImplementedError

@@ -49,10 +49,10 @@ PAIR_DTYPE = np.dtype([("key", f"S{2 * NAME_BYTES + 1}"), ("query", f"S{NAME_BYT
                        ("start", "<i8"), ("count", "<i4")])
 # Settings a resumed run must share with the file, or mixing would corrupt the results.
 SETTINGS = ("weights_id", "gamma", "network_size", "plane_size", "max_cells", "grid_cell", "precision", "device_kind",
-            "rotation_search")
+            "rotation_search", "prune_below")
 # Settings recorded only since a later version, with the value a store written before then was made with,
 # so that it resumes only with that value; None where it is not known (the store is resumed as it is).
-LATER_SETTINGS = {"precision": None, "device_kind": None, "rotation_search": False}
+LATER_SETTINGS = {"precision": None, "device_kind": None, "rotation_search": False, "prune_below": 0.0}
 
 
 @dataclass
@@ -336,9 +336,11 @@ class MapsWriter:
         attrs = _read_attrs(f, self.path)
         made_with = {k: attrs.get(k, LATER_SETTINGS.get(k)) for k in SETTINGS}
         unknown = {k for k in LATER_SETTINGS if k not in attrs and LATER_SETTINGS[k] is None}
-        diff = [k for k in SETTINGS if k not in unknown and made_with[k] != settings.get(k)]
+        # a setting the writer does not give is what stores were made with before it was recorded
+        now = {k: settings.get(k, LATER_SETTINGS.get(k)) for k in SETTINGS}
+        diff = [k for k in SETTINGS if k not in unknown and made_with[k] != now[k]]
         if diff:
-            detail = "; ".join(f"{k}: file {made_with[k]!r}, now {settings.get(k)!r}" for k in diff)
+            detail = "; ".join(f"{k}: file {made_with[k]!r}, now {now[k]!r}" for k in diff)
             raise DatasetError(self.path, f"was written with other settings ({detail}); use another --output or the same settings")
 
     def __contains__(self, pair: tuple[str, str]) -> bool:
