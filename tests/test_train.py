@@ -449,3 +449,41 @@ def test_a_run_stopped_by_a_signal_checkpoints_and_exits_as_stopped_not_finished
     config.write_text(f'[data]\n[[data.train]]\npath = "{small_scene_dir}"\n')
     r = CliRunner().invoke(main, ["train", "--config", str(config), "--output", str(tmp_path / "cli")])
     assert r.exit_code == 143 and "stopped by SIGTERM at step 2" in r.output, r.output
+
+
+def test_rolled_targets_keep_true_ground_truth_and_outpaint_their_unseen_corners(hololens_dir):
+    from neurhal_loc.covisibility import Label
+    from neurhal_loc.data import load_dataset
+    from neurhal_loc.model.plane import MapPlane
+    from neurhal_loc.train.data import build_sample
+
+    frames = load_dataset(hololens_dir).frames
+    size = (256, 192)
+    plane = MapPlane.for_image(size, stride=8, gamma=0.5)
+    source, target = frames[10], frames[12]
+    upright = build_sample(source, target, size, plane, 300, np.random.default_rng(0), grid_cell=8)
+    rolled = build_sample(source, target, size, plane, 300, np.random.default_rng(0), grid_cell=8, roll_degrees=25.0)
+    np.testing.assert_array_equal(rolled.keypoints, upright.keypoints)
+    assert (rolled.target[:4, :4] == 0).all()  # a corner the rolled camera never saw is black
+    # each ground-truth pixel moves by the image homography of the roll, K R K^-1
+    K = target.intrinsics(size)
+    a = np.deg2rad(25.0)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    ok = upright.valid & np.isfinite(upright.cells).all(1)
+    uvw = np.c_[plane.cell_to_pixel(upright.cells[ok]), np.ones(ok.sum())] @ (K @ R @ np.linalg.inv(K)).T
+    np.testing.assert_allclose(plane.cell_to_pixel(rolled.cells[ok]), uvw[:, :2] / uvw[:, 2:], atol=0.05)
+    # identified keypoints match their rolled target pixel in colour as well as upright ones do (real frames differ
+    # in exposure); 12 px off they do not
+    assert (rolled.labels[rolled.valid] == Label.IDENTIFIED).sum() >= 30
+    assert _photo_error(rolled, plane) < _photo_error(upright, plane) + 2
+    assert _photo_error(dataclasses.replace(rolled, cells=rolled.cells + np.float32(1.5)), plane) > _photo_error(rolled, plane) + 5
+    # what lands in the black corners is outpainted, and more keypoints are than upright
+    outpainted = lambda s: np.sum(s.labels[s.valid] == Label.OUTPAINTED)  # noqa: E731
+    assert outpainted(rolled) > outpainted(upright)
+
+
+def test_a_roll_outside_0_180_is_a_config_error(tmp_path):
+    doc = {"data": {"train": [{"path": str(tmp_path), "roll": -5.0}]}}
+    with pytest.raises(DatasetError, match="roll") as err:
+        config_from_dict(doc, tmp_path / "bad.toml")
+    assert "bad.toml" in str(err.value)

@@ -36,6 +36,9 @@ class DatasetSpec:
     # share of pairs that are homographies of one real frame (identified and outpainted keypoints on
     # real appearance, ground truth extrapolated by the homography outside the image)
     homography: float = 0.0
+    # the largest roll of a pair's target camera about its optical axis, degrees, drawn uniformly from -roll to
+    # roll (train/data.py rolled_target): hand-held cameras roll; 0: none
+    roll: float = 0.0
     # synthetic only: scenes rendered into path/scene-<seed> when missing
     scenes: int = 0
     frames: int = 40
@@ -183,6 +186,8 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
             s.texture_images = str((base / s.texture_images).resolve())
         if s.kind not in ("folder", "synthetic"):
             raise DatasetError(where, f"dataset kind must be 'folder' or 'synthetic', got {s.kind!r}")
+        if not 0.0 <= s.roll <= 180.0:
+            raise DatasetError(where, f"roll is the largest roll in degrees, from 0 to 180; got {s.roll!r} for {s.path}")
         if not 0.0 <= s.crop <= 1.0:
             raise DatasetError(where, f"crop is a share of pairs, between 0 and 1; got {s.crop!r} for {s.path}")
         if not 0.0 <= s.overlap[0] < s.overlap[1] <= 1.0:

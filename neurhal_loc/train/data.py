@@ -61,9 +61,10 @@ class PairSource:
 
     def __init__(self, dataset: Dataset, overlap_range: tuple[float, float], cache_dir: Path | None = None,
                  crop: float = 0.0, time_range: tuple[float, float] = (0.0, 1.0), max_frame_gap: int | None = None,
-                 homography: float = 0.0):
+                 homography: float = 0.0, roll: float = 0.0):
         self.dataset = dataset
         self.crop = crop  # probability that a pair is cut to windows on opposite sides (see Window.opposite_windows)
+        self.roll = roll  # the largest roll of a pair's target camera about its optical axis, degrees (rolled_target)
         self.homography = homography  # probability that a sample is a homography pair of one frame
         frames = [f for f in dataset.frames if f.has_depth and f.has_pose]
         # A share of the sequence in capture order: one walk split in two by time trains on one half
@@ -132,21 +133,31 @@ def build_sample(
     overlap: float = float("nan"),
     jitter: bool = False,
     windows: tuple[Window, Window] = (Window(), Window()),
+    roll_degrees: float = 0.0,
 ) -> PairSample:
     """Network inputs and ground truth for one pair at ``image_size``; keypoints on the grid,
-    ``n_keypoints`` drawn at random (padded with invalid ones when the grid has fewer)."""
+    ``n_keypoints`` drawn at random (padded with invalid ones when the grid has fewer); the target camera
+    rolled by ``roll_degrees`` about its optical axis (rolled_target)."""
     color_s, depth_s, K_s = windows[0].load(source, image_size)
     color_t, depth_t, K_t = windows[1].load(target, image_size)
+    T = relative_pose(target.cam_from_world, source.cam_from_world)
+    seen = None
+    if roll_degrees:
+        color_t, depth_t, seen, T = rolled_target(color_t, depth_t, K_t, T, roll_degrees)
     points = grid_keypoints(depth_s, grid_cell)
     if len(points) == 0:
         raise DatasetError(source.depth_path, "no keypoint with valid, smooth depth")
     points, valid = draw_keypoints(points, n_keypoints, rng)
     d = depth_s[points[:, 1].astype(int), points[:, 0].astype(int)]
-    T = relative_pose(target.cam_from_world, source.cam_from_world)
     uv, z = warp(points, d, K_s, K_t, T)
     cells = plane.pixel_to_cell(uv)
     cells[~(z > 1e-6)] = np.nan
     labels = label_keypoints(points, depth_s, K_s, depth_t, K_t, T)
+    if seen is not None:  # a rolled image's corners were never seen: what lands there is outpainted
+        inside = in_image(uv, image_size) & (z > 1e-6)
+        ix = np.clip(np.rint(uv[:, 0]), 0, image_size[0] - 1).astype(np.intp)
+        iy = np.clip(np.rint(uv[:, 1]), 0, image_size[1] - 1).astype(np.intp)
+        labels[inside & ~seen[iy, ix]] = Label.OUTPAINTED
     images = [color_s, color_t]
     if jitter:
         images = [_jitter(im, rng) for im in images]
@@ -160,6 +171,26 @@ def build_sample(
         overlap=float(overlap),
         names=(source.name, target.name),
     )
+
+
+def rolled_target(color: np.ndarray, depth: np.ndarray, K: np.ndarray, target_from_source: np.ndarray, degrees: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The target image as its camera would see it rolled by ``degrees`` about its optical axis: the image warped
+    by K R K^-1 (exact for a rotation about the centre of projection; depth along the axis is unchanged), with
+    black, depthless corners where the camera saw nothing -> (colour, depth, seen mask (H, W) bool, the new
+    target_from_source). Why: TUM-like hand-held cameras roll; the rotation search turns only quarter turns."""
+    a = np.deg2rad(degrees)
+    R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    H = K @ R @ np.linalg.inv(K)  # K and OpenCV's warp alike put pixel centres at integers
+    h, w = depth.shape
+    rolled = cv2.warpPerspective(color, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    rolled_depth = cv2.warpPerspective(depth.astype(np.float32), H, (w, h), flags=cv2.INTER_NEAREST,
+                                       borderMode=cv2.BORDER_CONSTANT)
+    seen = cv2.warpPerspective(np.ones((h, w), np.uint8), H, (w, h), flags=cv2.INTER_NEAREST,
+                               borderMode=cv2.BORDER_CONSTANT) > 0
+    pose = np.eye(4)
+    pose[:3, :3] = R
+    return rolled, rolled_depth.astype(depth.dtype), seen, pose @ target_from_source
 
 
 def draw_keypoints(points: np.ndarray, n_keypoints: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -264,9 +295,10 @@ class PairSampler:
             # No draw when crop is 0, so the pairs of configs without it stay what they were.
             cropped = src.crop > 0 and rng.random() < src.crop
             windows = Window.opposite_windows(rng) if cropped else (Window(), Window())
+            roll = float(rng.uniform(-src.roll, src.roll)) if src.roll > 0 else 0.0  # no draw without roll, as crop
             try:
                 return build_sample(src.frames[i], src.frames[j], self.image_size, self.plane, self.n_keypoints, rng,
-                                    self.grid_cell, float("nan") if cropped else src.overlaps[p], jitter, windows)
+                                    self.grid_cell, float("nan") if cropped else src.overlaps[p], jitter, windows, roll)
             except DatasetError as err:  # a bad frame is skipped, never the end of training
                 logger.warning("skipping training pair: %s", err)
         raise RuntimeError("20 training pairs in a row failed to load; see the warnings above")

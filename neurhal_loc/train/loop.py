@@ -79,7 +79,7 @@ def pair_sources(specs: list[DatasetSpec], image_size, cache_dir: Path) -> tuple
         folders = ensure_synthetic(spec, image_size) if spec.kind == "synthetic" else [Path(spec.path)]
         for folder in folders:
             sources.append(PairSource(load_dataset(folder), spec.overlap, cache_dir, spec.crop, spec.time_range,
-                                      spec.max_frame_gap, spec.homography))
+                                      spec.max_frame_gap, spec.homography, spec.roll))
             weights.append(spec.weight / len(folders))
     return sources, weights
 
