@@ -57,6 +57,7 @@ def part_seconds(model, ds, pairs, size, grid) -> dict[str, float]:
     times = dict.fromkeys(("rotation search", "trunk", "head", "head unpruned", "top cells + encode"), 0.0)
     plane = model.plane(size)
     log_omega = float(np.log(plane.cells + 1))
+    model.set_pruning(DEFAULT_PRUNE_BELOW)
     for q, r in pairs:
         ref, query = ds[r], ds[q]
         depth = ref.load_depth(size)
@@ -72,13 +73,13 @@ def part_seconds(model, ds, pairs, size, grid) -> dict[str, float]:
             t1 = time.perf_counter()
             trunk = model.pair_trunk_features(src, tgt)
             t2 = time.perf_counter()
-            model.set_pruning(0.0)
-            model.head(*trunk, keypoints, src.shape[-2:], plane)
-            unpruned = time.perf_counter() - t2
-            model.set_pruning(DEFAULT_PRUNE_BELOW)
-            t2 = time.perf_counter()
             model.head(*trunk, keypoints, src.shape[-2:], plane)
             t3 = time.perf_counter()
+            model.set_pruning(0.0)
+            model.head(*trunk, keypoints, src.shape[-2:], plane)
+            unpruned = time.perf_counter() - t3
+            model.set_pruning(DEFAULT_PRUNE_BELOW)
+            t_top = time.perf_counter()
             index, log_p = model.top_cells(src, tgt, keypoints, 256, keypoint_chunk=512, trunk=trunk)
             encode_top_cells(points, depth[:1], np.eye(3), index[0].numpy(), (-log_p[0]).numpy(), log_omega)
             t4 = time.perf_counter()
@@ -86,7 +87,7 @@ def part_seconds(model, ds, pairs, size, grid) -> dict[str, float]:
         times["trunk"] += t2 - t1
         times["head"] += t3 - t2
         times["head unpruned"] += unpruned
-        times["top cells + encode"] += t4 - t3 - (t3 - t2)  # top_cells runs the head again: its own cost only
+        times["top cells + encode"] += t4 - t_top - (t3 - t2)  # top_cells runs the head again: its own cost only
     return {k: v / len(pairs) for k, v in times.items()}
 
 

@@ -487,3 +487,17 @@ def test_a_roll_outside_0_180_is_a_config_error(tmp_path):
     with pytest.raises(DatasetError, match="roll") as err:
         config_from_dict(doc, tmp_path / "bad.toml")
     assert "bad.toml" in str(err.value)
+
+
+def test_only_keypoints_landing_on_unseen_pixels_become_outpainted():
+    from neurhal_loc.covisibility import Label
+    from neurhal_loc.train.data import outpaint_unseen
+
+    seen = np.ones((10, 20), bool)
+    seen[:3, :3] = False  # a black corner
+    uv = np.array([[1.0, 1.0], [10.0, 5.0], [np.nan, np.nan], [1.0, 1.0], [30.0, 5.0]])
+    z = np.array([2.0, 2.0, np.nan, -1.0, 2.0])  # the fourth is behind the camera
+    labels = np.full(5, Label.IDENTIFIED, np.int8)
+    out = outpaint_unseen(labels, uv, z, seen)
+    assert out.tolist() == [Label.OUTPAINTED, Label.IDENTIFIED, Label.IDENTIFIED, Label.IDENTIFIED, Label.IDENTIFIED]
+    assert (labels == Label.IDENTIFIED).all()  # the input is left as it was

@@ -153,11 +153,8 @@ def build_sample(
     cells = plane.pixel_to_cell(uv)
     cells[~(z > 1e-6)] = np.nan
     labels = label_keypoints(points, depth_s, K_s, depth_t, K_t, T)
-    if seen is not None:  # a rolled image's corners were never seen: what lands there is outpainted
-        inside = in_image(uv, image_size) & (z > 1e-6)
-        ix = np.clip(np.rint(uv[:, 0]), 0, image_size[0] - 1).astype(np.intp)
-        iy = np.clip(np.rint(uv[:, 1]), 0, image_size[1] - 1).astype(np.intp)
-        labels[inside & ~seen[iy, ix]] = Label.OUTPAINTED
+    if seen is not None:
+        labels = outpaint_unseen(labels, uv, z, seen)
     images = [color_s, color_t]
     if jitter:
         images = [_jitter(im, rng) for im in images]
@@ -191,6 +188,18 @@ def rolled_target(color: np.ndarray, depth: np.ndarray, K: np.ndarray, target_fr
     pose = np.eye(4)
     pose[:3, :3] = R
     return rolled, rolled_depth.astype(depth.dtype), seen, pose @ target_from_source
+
+
+def outpaint_unseen(labels: np.ndarray, uv: np.ndarray, z: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """``labels`` (N,) with OUTPAINTED for the keypoints whose target pixel ``uv`` (N, 2; NaN or behind the camera
+    where z <= 0) is inside the image where ``seen`` (H, W) is False: a rolled image's corners were never seen."""
+    h, w = seen.shape
+    inside = np.flatnonzero(in_image(uv, (w, h)) & (z > 1e-6))
+    ix = np.clip(np.rint(uv[inside, 0]), 0, w - 1).astype(np.intp)
+    iy = np.clip(np.rint(uv[inside, 1]), 0, h - 1).astype(np.intp)
+    labels = labels.copy()
+    labels[inside[~seen[iy, ix]]] = Label.OUTPAINTED
+    return labels
 
 
 def draw_keypoints(points: np.ndarray, n_keypoints: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
