@@ -64,8 +64,9 @@ def test_pruning_drops_tokens_and_at_zero_changes_nothing(pair_inputs):
     with torch.no_grad():
         unset = fresh.in_image_maps_and_visibility(source, target, keypoints)
     assert torch.equal(unset[0][0], full[0]) and torch.equal(unset[1][0, :, 0], full[1])
+    torch.manual_seed(0)
     with torch.no_grad():
-        trunk_S, trunk_T = model.pair_trunk_features(source, target)
+        _, trunk_T = model.pair_trunk_features(source, target)
         x0 = head.input_proj(torch.nn.functional.normalize(torch.randn(1, keypoints.shape[1], 64), dim=-1))
         x1 = head.input_proj(torch.nn.functional.normalize(trunk_T.flatten(2).transpose(1, 2), dim=-1))
         e0 = head.posenc(keypoints / 200 - 1)
@@ -75,7 +76,7 @@ def test_pruning_drops_tokens_and_at_zero_changes_nothing(pair_inputs):
     assert torch.isinf(kept.first_left_at[kept.first]).all()
     left = torch.ones(keypoints.shape[1], dtype=torch.bool)
     left[kept.first] = False
-    assert (kept.first_left_at[left] < math.log(0.5 / 0.5)).all()  # each left with a matchability below 0.5
+    assert (kept.first_left_at[left] < 0.0).all()  # each left with a matchability logit below logit(0.5) = 0
 
 
 def test_match_records_the_pruning_it_ran_with(pair_inputs, tmp_path):
