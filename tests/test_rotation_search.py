@@ -126,3 +126,31 @@ def test_match_stores_the_cells_of_the_dense_maps_turned_back(hololens_dir, monk
             assert len(stored.keys() ^ dense.keys()) <= 2 and (stored.keys() == dense.keys() or len(index) == 256)
             differing += stored.keys() != dense.keys()
         assert differing <= 0.01 * points.shape[1]
+
+
+def test_the_search_runs_in_float32_whatever_the_precision(hololens_dir, monkeypatch):
+    """Its counts were set in float32 and some pairs lie at its thresholds (HoloLens 00287 against 00275 turned
+    by three quarter turns in bfloat16 and lost every peaked map): under match's bfloat16 the search's
+    features are float32 and the turn is float32's."""
+    from neurhal_loc.matching import NeurHalPairWorker, image_tensor
+    from neurhal_loc.model import rotation
+    from neurhal_loc.model.precision import autocast
+
+    model, _ = load_model(None, "cpu")
+    dataset = load_dataset(hololens_dir)
+    size = (544, 360)
+    log_omega = float(np.log(model.plane(size).cells + 1))
+    worker = NeurHalPairWorker(dataset, dataset, None, size, 8, 256, "cpu", log_omega, "bf16", rotation_search=True)
+    worker.model = model
+    ref, query = dataset["images/00275.png"], dataset["images/00287.png"]
+    seen = []
+    real_scores = rotation.quarter_turn_scores
+    monkeypatch.setattr(rotation, "quarter_turn_scores",
+                        lambda m, s, t, *rest: seen.append(rest[-1].source.dtype) or real_scores(m, s, t, *rest))
+    turns = {}
+    for precision in ("fp32", "bf16"):
+        with torch.no_grad(), autocast(precision, "cpu"):
+            src, tgt = image_tensor(ref, size, "cpu"), image_tensor(query, size, "cpu")
+            turns[precision] = worker._upright_turns(ref, query, src, tgt, ref.load_depth(size))[0]
+    assert seen == [torch.float32, torch.float32]
+    assert turns["bf16"] == turns["fp32"] == 0  # a HoloLens walk never rolls a quarter turn
