@@ -21,7 +21,7 @@ from neurhal_loc.covisibility import grid_keypoints
 from neurhal_loc.data import load_dataset
 from neurhal_loc.data.synthetic import SceneConfig, SyntheticScene
 from neurhal_loc.geometry import default_network_size
-from neurhal_loc.matching import MatchOptions, match_pairs, match_pairs_local, weights_prune_below
+from neurhal_loc.matching import DEFAULT_PRUNE_BELOW, MatchOptions, match_pairs, match_pairs_local
 from neurhal_loc.matchers import MatcherSpec
 from neurhal_loc.matchers.sift import SiftMatcher
 from neurhal_loc.model.precision import cpu_has_native_bf16
@@ -51,13 +51,13 @@ def image(frame, size) -> torch.Tensor:
     return torch.from_numpy(frame.load_color(size)).permute(2, 0, 1)[None].float().div(255)
 
 
-def part_seconds(model, ds, pairs, size, grid, prune_below: float) -> dict[str, float]:
+def part_seconds(model, ds, pairs, size, grid) -> dict[str, float]:
     """Seconds per pair of each part of one NeurHal pair, float32, as match runs them (the head pruned as match
     prunes it by default, and without pruning)."""
     times = dict.fromkeys(("rotation search", "trunk", "head", "head unpruned", "top cells + encode"), 0.0)
     plane = model.plane(size)
     log_omega = float(np.log(plane.cells + 1))
-    model.set_pruning(prune_below)
+    model.set_pruning(DEFAULT_PRUNE_BELOW)
     for q, r in pairs:
         ref, query = ds[r], ds[q]
         depth = ref.load_depth(size)
@@ -78,7 +78,7 @@ def part_seconds(model, ds, pairs, size, grid, prune_below: float) -> dict[str, 
             model.set_pruning(0.0)
             model.head(*trunk, keypoints, src.shape[-2:], plane)
             unpruned = time.perf_counter() - t3
-            model.set_pruning(prune_below)
+            model.set_pruning(DEFAULT_PRUNE_BELOW)
             t_top = time.perf_counter()
             index, log_p = model.top_cells(src, tgt, keypoints, 256, keypoint_chunk=512, trunk=trunk)
             encode_top_cells(points, depth[:1], np.eye(3), index[0].numpy(), (-log_p[0]).numpy(), log_omega)
@@ -118,11 +118,10 @@ def main() -> None:
         reference = local.get("xfeat", baseline)
         against = "XFeat" if "xfeat" in local else "SIFT"
         t0 = time.perf_counter()
-        model, meta = load_model(args.weights)
+        model, _ = load_model(args.weights)
         load = time.perf_counter() - t0  # match_pairs loads the weights too: not a pair's cost
         precisions = ["fp32", "bf16"] if cpu_has_native_bf16() else ["fp32"]  # emulated bf16 is not worth timing
-        prune_below = weights_prune_below(meta)  # match's default with these weights
-        runs = [(precision, prune_below) for precision in precisions] + [("fp32", 0.0)]
+        runs = [(precision, DEFAULT_PRUNE_BELOW) for precision in precisions] + [("fp32", 0.0)]
         for (size, grid) in SIZES:
             for precision, prune in runs:
                 out = tmp / f"maps-{size[0]}-{grid}-{precision}-{prune}.h5"
@@ -133,7 +132,7 @@ def main() -> None:
                 mb = out.stat().st_size / 1e6 / max(summary.done, 1)
                 print(f"NeurHal {size[0]}x{size[1]} grid {grid} {precision} prune below {prune:g}: {seconds:.3f} s/pair "
                       f"({seconds / reference:.2f}x {against}), {mb:.2f} MB/pair in maps.h5")
-            parts = part_seconds(model, ds, pairs, size, grid, prune_below)
+            parts = part_seconds(model, ds, pairs, size, grid)
             print("    parts, fp32: " + ", ".join(f"{k} {v:.3f} s" for k, v in parts.items()))
 
 

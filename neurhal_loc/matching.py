@@ -48,14 +48,9 @@ IMPORTED_METHODS = {name: f"{name}'s outputs come in with `neurhal-loc import {c
                     (("superglue", "superglue"), ("superpoint", "superglue"), ("loftr", "loftr"), ("hloc", "hloc"))}
 
 
-# LightGlue's own pruning threshold for XFeat (the wheel's width_confidence 0.95), for weights that carry none of
-# their own; chosen with the wheel's heads on the HoloLens validation half against 0.1 and none (model card, "Pruning").
+# LightGlue's own pruning threshold for XFeat (the wheel's width_confidence 0.95); chosen on the HoloLens validation
+# half against 0.1 and none (model card, "Pruning").
 DEFAULT_PRUNE_BELOW = 0.05
-
-
-def weights_prune_below(meta: dict) -> float:
-    """The pruning threshold a checkpoint carries (chosen with its own pruning heads), else DEFAULT_PRUNE_BELOW."""
-    return meta["prune_below"] if meta.get("prune_below") is not None else DEFAULT_PRUNE_BELOW
 
 
 @dataclass(frozen=True)
@@ -77,10 +72,9 @@ class MatchOptions:
     max_keypoints: int = setting(2048, "Local matchers: keypoint budget.", low=1)
     sharded: bool = setting(False, "NeurHal with --executor ray: each worker writes its own shard (OUTPUT.shards/), "
                             "read with OUTPUT as one store; 'maps merge OUTPUT' makes one file.", negatable=False)
-    prune_below: float | None = setting(
-        None, "NeurHal: tokens whose pruning head's score after an attention layer is below this leave the later "
-        "layers (LightGlue's point pruning; a pruned keypoint's map is uniform); 0 keeps every token (default: the "
-        f"weights' own threshold, else {DEFAULT_PRUNE_BELOW}).", low=0.0, high=0.99)
+    prune_below: float = setting(
+        DEFAULT_PRUNE_BELOW, "NeurHal: tokens whose matchability after an attention layer is below this leave the later "
+        "layers (LightGlue's point pruning; a pruned keypoint's map is uniform); 0 keeps every token.", low=0.0, high=0.99)
     rotation_search: bool = setting(True, "NeurHal: turn each query by the quarter turn that faces its reference most "
                                     "nearly upright (from the trunk's features) before its maps, for cameras that roll.")
 
@@ -221,7 +215,7 @@ def match_pairs(
     o = options
     weights, grid_cell, device, precision = o.weights, o.grid_cell, o.device, o.precision
     model, meta = load_model(weights, device)
-    pruning = model.set_pruning(o.prune_below if o.prune_below is not None else weights_prune_below(meta))
+    pruning = model.set_pruning(o.prune_below)
     stride = model.config.stride
     first_ref = references[pairs[0][1]] if pairs and pairs[0][1] in references else references.frames[0]
     size = tuple(o.network_size) if o.network_size else weights_network_size(meta, first_ref.image_size)

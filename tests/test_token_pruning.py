@@ -71,7 +71,7 @@ def test_pruning_drops_tokens_and_at_zero_changes_nothing(pair_inputs):
         x1 = head.input_proj(torch.nn.functional.normalize(trunk_T.flatten(2).transpose(1, 2), dim=-1))
         e0 = head.posenc(keypoints / 200 - 1)
         e1 = head.posenc(torch.rand(1, x1.shape[1], 2) * 2 - 1)
-        _, _, kept = layers_with_pruning(head.layers, head.wheel_pruning_heads, 0.5, x0, x1, e0, e1)
+        _, _, kept = layers_with_pruning(head.layers, head.pruning_heads, 0.5, x0, x1, e0, e1)
     assert len(kept.first) < keypoints.shape[1] and len(kept.second) < x1.shape[1]
     assert torch.isinf(kept.first_left_at[kept.first]).all()
     left = torch.ones(keypoints.shape[1], dtype=torch.bool)
@@ -87,42 +87,3 @@ def test_match_records_the_pruning_it_ran_with(pair_inputs, tmp_path):
                                                       rotation_search=False))
         with MapsReader(out) as store:
             assert store.attrs["prune_below"] == threshold
-
-
-def test_fitted_heads_prune_in_place_of_the_wheels_when_the_file_has_them(pair_inputs):
-    """A file with fitted_pruning prunes with its own heads: started as the wheel's they prune the same tokens;
-    cell heads that keep every cell keep every cell."""
-    from neurhal_loc.model.xfeat_lighterglue import XFeatLighterGlue, XFeatLighterGlueConfig
-
-    _, source, target, keypoints = pair_inputs
-    torch.manual_seed(0)
-    wheel = XFeatLighterGlue(XFeatLighterGlueConfig()).eval()
-    fitted = XFeatLighterGlue(XFeatLighterGlueConfig(fitted_pruning=True)).eval()
-    fitted.load_state_dict(wheel.state_dict(), strict=False)
-    assert fitted.head.pruner is not None and wheel.head.pruner is None
-    same_start = [head_outputs(m, source, target, keypoints, 0.2) for m in (wheel, fitted)]
-    assert torch.equal(same_start[0][0], same_start[1][0]) and torch.equal(same_start[0][1], same_start[1][1])
-    with torch.no_grad():
-        for cell_head in fitted.head.pruner.cells:
-            cell_head.bias.fill_(100.0)
-        trunk_S, trunk_T = fitted.pair_trunk_features(source, target)
-        cells = trunk_T.shape[-2] * trunk_T.shape[-1]
-        pruned, _ = head_outputs(fitted, source, target, keypoints, 0.2)
-    assert torch.isfinite(pruned).all()  # no cell left: every map covers every cell
-    assert not torch.isfinite(same_start[0][0]).all()  # the wheel's heads did drop cells
-    assert pruned.shape[-1] == cells
-
-
-def test_pruning_targets_are_the_tokens_holding_visible_mass():
-    from neurhal_loc.model.token_pruning import CARRIES_MASS, pruning_targets
-
-    cells = 20
-    log_maps = torch.full((1, 3, cells), -math.log(cells))  # flat maps
-    log_maps[0, 0] = torch.log(torch.tensor([0.81] + [0.01] * (cells - 1)))  # keypoint 0 peaks on cell 0
-    log_maps[0, 2] = log_maps[0, 0].roll(3)  # keypoint 2 peaks on cell 3, but it is padding
-    visibility = torch.tensor([[[0.0], [5.0], [5.0]]])  # v = 0.5, 0.99, 0.99
-    valid = torch.tensor([[True, True, False]])
-    keypoints, query_cells = pruning_targets(log_maps, visibility, valid)
-    assert 0.5 * 0.81 >= CARRIES_MASS > 0.99 / cells
-    assert keypoints.tolist() == [[1.0, 0.0, 0.0]]
-    assert query_cells.tolist() == [[1.0] + [0.0] * (cells - 1)]

@@ -56,7 +56,6 @@ def load_model(path: str | Path | None = None, device: str | torch.device = "cpu
         # the network input height match and model validate use by default, measured on real pairs
         # (scripts/calibrate_thresholds.py --network-height); None: the training height
         "network_height": ckpt.get("network_height"),
-        "prune_below": ckpt.get("prune_below"),  # match's pruning threshold for the file's own pruning heads
         # localize thresholds calibrated on these weights (scripts/calibrate_thresholds.py); {} if never
         "localize_defaults": dict(check_calibrated_thresholds(ckpt.get("localize_defaults") or {}, path)),
     }

@@ -34,7 +34,7 @@ from .backbone import build_trunk
 from .loss import assignment_loss
 from .network import MapNetwork, sample_descriptors
 from .offimage_branch import Hallucination, OffImageBranch
-from .token_pruning import FittedPruningHeads, WheelPruningHeads, layers_with_pruning, pruning_loss, pruning_targets
+from .token_pruning import layers_with_pruning
 from .plane import MapPlane, cell_centres, in_image_mask, plane_cell_centres
 
 
@@ -50,9 +50,6 @@ class XFeatLighterGlueConfig:
     # with outpaint_layers: the share of the learned hallucination map in the maps' hidden part, the rest the
     # uniform map (set on a trained checkpoint by scripts/set_model_options.py: no parameters)
     hallucination_share: float = 1.0
-    # pruning heads fitted on this file's layers (model/token_pruning.py FittedPruningHeads, trained with
-    # optim.pruning_loss) in place of the wheel's matchability heads, which predate the fine-tune
-    fitted_pruning: bool = False
 
     def problem(self) -> str | None:
         """What is wrong with these values, or None."""
@@ -67,8 +64,7 @@ class LighterGlueHead(nn.Module):
     """LighterGlue's layers (frozen unless ``trainable``) and a calibration of its maps that always learns:
     a log-temperature of the scores (0 at the start) and the visibility's scale and offset (1 and 0)."""
 
-    def __init__(self, trainable: bool = False, outpaint_layers: int = 0, hallucination_share: float = 1.0,
-                 fitted_pruning: bool = False):
+    def __init__(self, trainable: bool = False, outpaint_layers: int = 0, hallucination_share: float = 1.0):
         super().__init__()
         self.hallucination_share = hallucination_share
         # LightGlue's point pruning at inference (model/token_pruning.py), set by MapNetwork.set_pruning:
@@ -82,10 +78,9 @@ class LighterGlueHead(nn.Module):
             net = LighterGlue().net  # with its pretrained weights; a checkpoint's, if any, are loaded over them
         self.input_proj, self.posenc, self.layers = net.input_proj, net.posenc, net.transformers
         self.assignment = net.log_assignment[-1]
-        # the pruning heads: the earlier layers' matchability as the wheel has them (no part of a checkpoint), or
-        # heads fitted on the file's layers (its tensors head.pruner.*)
-        self.wheel_pruning_heads = WheelPruningHeads(list(net.log_assignment[:-1]))
-        self.pruner = FittedPruningHeads(net.log_assignment[:-1]) if fitted_pruning else None
+        # the earlier layers' matchability, as the wheel has them, for pruning: a plain list, so that they are no
+        # part of a checkpoint (every file predates them and none trains them)
+        self.pruning_heads = list(net.log_assignment[:-1])
         if not trainable:
             self.requires_grad_(False)
         self.log_temperature = nn.Parameter(torch.zeros(()))
@@ -96,13 +91,10 @@ class LighterGlueHead(nn.Module):
             if outpaint_layers else None
 
     def forward(self, trunk_S: torch.Tensor, trunk_T: torch.Tensor, keypoints: torch.Tensor,
-                source_hw: tuple[int, int], plane: MapPlane, layer_states: list | None = None
-                ) -> tuple[torch.Tensor, torch.Tensor, Hallucination | None]:
+                source_hw: tuple[int, int], plane: MapPlane) -> tuple[torch.Tensor, torch.Tensor, Hallucination | None]:
         """XFeat features (B, 64, hs, ws) and (B, 64, h, w), keypoints (B, N, 2) source pixels -> each keypoint's
         log-probabilities over the query cells given that it is visible (B, N, h*w), its visibility logit
-        (B, N, 1), float32, and with ``outpaint_layers`` what its hallucination map over ``plane`` is made of.
-        ``layer_states``, a list, receives the two token sets' states after every layer but the last (what the
-        pruning heads read)."""
+        (B, N, 1), float32, and with ``outpaint_layers`` what its hallucination map over ``plane`` is made of."""
         B, _, h, w = trunk_T.shape
         stride = plane.stride
         with torch.autocast(trunk_T.device.type, enabled=False):
@@ -114,10 +106,8 @@ class LighterGlueHead(nn.Module):
             e1 = self.posenc(_normalised(cell_centres(h, w, stride, trunk_T.device).expand(B, -1, -1), (h * stride, w * stride)))
             if self.prunes(B):
                 return self._pruned_maps(x0, x1, e0, e1, keypoints.shape[1], h * w)
-            for i, layer in enumerate(self.layers):
+            for layer in self.layers:
                 x0, x1 = layer(x0, x1, e0, e1)
-                if layer_states is not None and i < len(self.layers) - 1:
-                    layer_states.append((x0, x1))
             dual, visibility = self._assignment(x0, x1)
             hallucination = None
             if self.offimage is not None:
@@ -144,7 +134,7 @@ class LighterGlueHead(nn.Module):
     def _pruned_maps(self, x0, x1, e0, e1, keypoint_count: int, cells: int) -> tuple[torch.Tensor, torch.Tensor, None]:
         """forward's outputs with the layers pruning (model/token_pruning.py): a kept keypoint's map over the kept
         cells, -inf on the pruned ones; a pruned keypoint's map uniform, at the visibility it left with."""
-        heads = self.pruner if self.pruner is not None else self.wheel_pruning_heads.to(x0.device)
+        heads = [h.to(x0.device) for h in self.pruning_heads]
         x0, x1, kept = layers_with_pruning(self.layers, heads, self.pruning_threshold, x0, x1, e0, e1)
         dual_kept, visibility_kept = self._assignment(x0, x1)
         rows = torch.full((1, len(kept.first), cells), -math.inf, device=x0.device)
@@ -159,8 +149,8 @@ class LighterGlueHead(nn.Module):
 class XFeatLighterGlue(MapNetwork):
     name = "xfeat-lighterglue"
     Conf = XFeatLighterGlueConfig
-    losses = ("nre_loss", "visibility_loss", "assignment_loss", "pruning_loss")
-    addable = {"outpaint_layers": ("head.offimage.",), "fitted_pruning": ("head.pruner.",)}
+    losses = ("nre_loss", "visibility_loss", "assignment_loss")
+    addable = {"outpaint_layers": ("head.offimage.",)}
     # head_trainable says what learns, not what the network is: a frozen head's checkpoint fine-tunes
     weightless = ("gamma", "head_trainable", "hallucination_share")
     fast_scalars = ("head.offimage.log_scale",)
@@ -171,19 +161,16 @@ class XFeatLighterGlue(MapNetwork):
             raise ValueError(config.problem())
         super().__init__(config)
         self.trunk = build_trunk("xfeat", config.stride, config.trunk_trainable)
-        self.head = LighterGlueHead(config.head_trainable, config.outpaint_layers, config.hallucination_share,
-                                    config.fitted_pruning)
-        self.fits_pruning = False  # set by configure_training: predict then keeps the layers' states
+        self.head = LighterGlueHead(config.head_trainable, config.outpaint_layers, config.hallucination_share)
 
     def in_image_maps_and_visibility(self, source: torch.Tensor, target: torch.Tensor, keypoints: torch.Tensor,
-                                     trunk: tuple[torch.Tensor, torch.Tensor] | None = None,
-                                     layer_states: list | None = None
+                                     trunk: tuple[torch.Tensor, torch.Tensor] | None = None
                                      ) -> tuple[torch.Tensor, torch.Tensor, Hallucination | None]:
         """Each keypoint's log-probabilities over the query cells given that it is visible (B, N, h*w), its
         visibility logit (B, N, 1) and, with outpaint_layers, its hallucination, before the mixture over the
         padded plane (plane_maps); training's assignment loss reads the first."""
         trunk_S, trunk_T = trunk if trunk is not None else self.pair_trunk_features(source, target)
-        return self.head(trunk_S, trunk_T, keypoints, source.shape[-2:], self.plane(target.shape[-1:-3:-1]), layer_states)
+        return self.head(trunk_S, trunk_T, keypoints, source.shape[-2:], self.plane(target.shape[-1:-3:-1]))
 
     def maps_and_visibility(self, source, target, keypoints, keypoint_chunk=None, trunk=None):
         in_image, gate, hallucination = self.in_image_maps_and_visibility(source, target, keypoints, trunk)
@@ -244,16 +231,12 @@ class XFeatLighterGlue(MapNetwork):
     def configure_training(self, optim) -> None:
         if optim.assignment_loss:  # LightGlue's loss has no temperature: the layers learn their own sharpness
             self.head.log_temperature.requires_grad_(False)
-        self.fits_pruning = bool(optim.pruning_loss)
 
     def predict(self, batch: dict) -> dict:
-        states = [] if self.fits_pruning else None
-        in_image, gate, hallucination = self.in_image_maps_and_visibility(batch["source"], batch["target"],
-                                                                          batch["keypoints"], layer_states=states)
+        in_image, gate, hallucination = self.in_image_maps_and_visibility(batch["source"], batch["target"], batch["keypoints"])
         plane = self.plane(batch["target"].shape[-1:-3:-1])
         log_maps, visibility = self.plane_maps(in_image, gate, plane, hallucination=hallucination)
-        return {"log_maps": log_maps, "visibility": visibility, "in_image": in_image, "gate": gate, "plane": plane,
-                "layer_states": states}
+        return {"log_maps": log_maps, "visibility": visibility, "in_image": in_image, "plane": plane}
 
     def loss(self, prediction: dict, batch: dict, optim) -> tuple[torch.Tensor, dict]:
         """The NRE and visibility losses, and LightGlue's own matching loss on the in-image maps (model/loss.py
@@ -265,12 +248,6 @@ class XFeatLighterGlue(MapNetwork):
                                              plane.pad, plane.feature_size)
             total = total + optim.assignment_loss * match
             row.update(assignment_loss=round(match.item(), 4), matched=matched)
-        if optim.pruning_loss:  # the pruning heads learn what the full layers' maps say each token carries
-            valid = batch["valid"].float()
-            targets = pruning_targets(prediction["in_image"].detach(), prediction["gate"].detach(), valid)
-            pruning = pruning_loss(self.head.pruner, prediction["layer_states"], targets, valid)
-            total = total + optim.pruning_loss * pruning
-            row.update(pruning_loss=round(pruning.item(), 4), carrying=round(targets[0].sum().item() / valid.sum().clamp(min=1).item(), 4))
         return total, row
 
 

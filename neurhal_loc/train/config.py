@@ -80,10 +80,6 @@ class OptimConfig:
     # assignment_loss), to fine-tune its layers (model.head_trainable) with the loss they were trained with;
     # the maps' temperature then stays as it starts.
     assignment_loss: float = 0.0
-    # Weight of the pruning heads' cross-entropy (model/token_pruning.py pruning_loss; needs model.fitted_pruning):
-    # after each layer, does this token still carry anything at the end; with the other losses at 0 and
-    # train_added_only, only the heads learn and the maps stay as the checkpoint makes them.
-    pruning_loss: float = 0.0
     # What that cross-entropy teaches: "identified" the covisibility label, "peak" whether the map's argmax
     # lies within 1.5 cells of the truth (model/loss.py visibility_targets)
     visibility_target: str = "identified"
@@ -120,7 +116,7 @@ POSITIVE = {"lr", "batch_size", "epochs", "steps_per_epoch", "keypoints_per_pair
             "checkpoint_every_steps", "halve_every_epochs", "patience_epochs", "grad_clip", "nn_scale_lr_factor",
             "image_size", "frames", "dim", "heads", "stride", "max_minutes", "max_frame_gap"}
 AT_LEAST_0 = {"weight_decay", "warmup_epochs", "weight", "scenes", "nre_loss", "visibility_loss", "assignment_loss",
-              "pruning_loss", "gamma", "cross_layers", "outpaint_layers"}
+              "gamma", "cross_layers", "outpaint_layers"}
 
 
 def _build(cls, values: object, where: Path, section: str = ""):
@@ -223,17 +219,14 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
     if "architecture" in doc:
         raise DatasetError(where, "architecture belongs in the [model] table (model.architecture)")
     cfg = _build(TrainConfig, doc, where)
-    losses = {name: getattr(optim, name) for name in ("nre_loss", "visibility_loss", "assignment_loss", "pruning_loss")}
+    losses = {"nre_loss": optim.nre_loss, "visibility_loss": optim.visibility_loss, "assignment_loss": optim.assignment_loss}
     if min(losses.values()) < 0 or not any(losses.values()):
-        raise DatasetError(where, "optim.nre_loss, optim.visibility_loss, optim.assignment_loss and optim.pruning_loss "
-                                  "must be at least 0 and not all 0, got "
-                                  f"{', '.join(f'{k} = {v!r}' for k, v in losses.items())}")
+        raise DatasetError(where, "optim.nre_loss, optim.visibility_loss and optim.assignment_loss must be at least 0 "
+                                  f"and not all 0, got {', '.join(f'{k} = {v!r}' for k, v in losses.items())}")
     own = architecture_class(architecture).losses
     if other := next((name for name, weight in losses.items() if weight and name not in own), None):
         raise DatasetError(where, f"optim.{other} is not a loss of architecture {architecture!r} (its losses: "
                                   f"{', '.join(own)})")
-    if optim.pruning_loss and not getattr(model, "fitted_pruning", False):
-        raise DatasetError(where, "optim.pruning_loss trains the fitted pruning heads: set model.fitted_pruning = true")
     if optim.visibility_target not in VISIBILITY_TARGETS:
         raise DatasetError(where, f"optim.visibility_target must be one of {', '.join(VISIBILITY_TARGETS)}, "
                                   f"got {optim.visibility_target!r}")
