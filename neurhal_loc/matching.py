@@ -380,7 +380,7 @@ class NeurHalPairWorker:
         import torch
 
         # its counts were set in float32 and some pairs lie at its thresholds: in bfloat16 4 of 250 real pairs
-        # (the HoloLens half, TUM) turned otherwise (docs/model-history.md, "Fitted pruning heads")
+        # (the HoloLens half, TUM) turned otherwise (docs/model-history.md, "... the rotation search's precision")
         with torch.autocast(torch.device(self.device).type, enabled=False):
             return self._search_turns(ref, query, src, tgt, depth)
 
