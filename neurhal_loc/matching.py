@@ -375,16 +375,7 @@ class NeurHalPairWorker:
 
     def _upright_turns(self, ref: Frame, query: Frame, src, tgt, depth: np.ndarray) -> tuple[int, TurnFeatures | None]:
         """The quarter turns that bring the query upright against ``ref`` (model/rotation.py), searched at most
-        SEARCH_HEIGHT high, in float32 whatever the precision, and the trunk features of the search when it ran
-        at the network size."""
-        import torch
-
-        # its counts were set in float32 and some pairs lie at its thresholds: in bfloat16 4 of 250 real pairs
-        # (the HoloLens half, TUM) turned otherwise (docs/model-history.md, "... the rotation search's precision")
-        with torch.autocast(torch.device(self.device).type, enabled=False):
-            return self._search_turns(ref, query, src, tgt, depth)
-
-    def _search_turns(self, ref: Frame, query: Frame, src, tgt, depth: np.ndarray) -> tuple[int, TurnFeatures | None]:
+        SEARCH_HEIGHT high, and the trunk features of the search when it ran at the network size."""
         from .model.rotation import SEARCH_HEIGHT, quarter_turn_scores, turn_features, upright_quarter_turns
 
         size = self.size

@@ -48,13 +48,17 @@ class TurnFeatures:
 
 def turn_features(model, source: torch.Tensor, target: torch.Tensor) -> TurnFeatures:
     """The trunk over the source and the four turns of the target, in two batches of one shape each (at a
-    non-square size, the half turn keeps the shape and the quarter turns swap it)."""
+    non-square size, the half turn keeps the shape and the quarter turns swap it), in float32 whatever autocast
+    the caller runs: the search's counts were set in float32 and some pairs lie at its thresholds (in bfloat16
+    4 of 250 real HoloLens and TUM pairs turned otherwise: docs/model-history.md, "Fitted pruning heads, and the
+    rotation search's precision")."""
     turns = [torch.rot90(target, k, dims=(-2, -1)) for k in range(4)]
-    if source.shape == turns[0].shape:
-        s, t0, t2 = model.trunk_features(torch.cat([source, turns[0], turns[2]])).split(1)
-    else:
-        s, (t0, t2) = model.trunk_features(source), model.trunk_features(torch.cat([turns[0], turns[2]])).split(1)
-    t1, t3 = model.trunk_features(torch.cat([turns[1], turns[3]])).split(1)
+    with torch.autocast(source.device.type, enabled=False):
+        if source.shape == turns[0].shape:
+            s, t0, t2 = model.trunk_features(torch.cat([source, turns[0], turns[2]])).split(1)
+        else:
+            s, (t0, t2) = model.trunk_features(source), model.trunk_features(torch.cat([turns[0], turns[2]])).split(1)
+        t1, t3 = model.trunk_features(torch.cat([turns[1], turns[3]])).split(1)
     return TurnFeatures(s, [t0, t1, t2, t3])
 
 
