@@ -122,6 +122,11 @@ class LocalizeOptions:
         None, "NRE: the NLL of keypoints whose map is not peaked (below 0.37: hidden or out of view, placed by "
         "hallucination) is scaled by this (1 weighs every keypoint alike; default: the value calibrated on the weights, "
         f"else {DEFAULT_HALLUCINATION_WEIGHT:g}).", low=0.0, high=1.0)
+    # On by default for what it removes (a double count), not for a win: on the HoloLens validation half the stage 10
+    # branch kept its right poses (one more given, 1.52 m off), the shipped stage 9 maps their poses (pose/shared_prior.py).
+    divide_shared_prior: bool = setting(True, "NRE: divide each hidden keypoint's map, off the query image, by the mean "
+                                        "of its pair's hidden maps (the prior they share, which NRE would otherwise "
+                                        "count once per keypoint).")
     min_match_support: int = setting(DEFAULT_MIN_MATCH_SUPPORT, "NRE with --matches: this many supporting matches pass "
                                      "the support test alone (with fewer, supporting keypoints make up the rest).", low=1)
     auto_min_inliers: int = setting(DEFAULT_AUTO_MIN_INLIERS, "auto: the matches' LO-RANSAC pose is confident with this "

@@ -9,6 +9,7 @@ from ..model.plane import MapPlane
 from ..pose.correspondences import MatchedPoints
 from ..pose.match_terms import MatchTerms
 from ..pose.nre import DEFAULT_HALLUCINATION_WEIGHT, NREEstimator, build_correspondences, matches_only_correspondences
+from ..pose.shared_prior import divide_shared_prior
 from .base import Estimator, Outcome, QueryInputs, rejected
 from .lo_ransac import argmax_ransac, matches_ransac
 
@@ -54,6 +55,8 @@ class NeuralReprojectionEstimator(Estimator):
             K_C, plane_size, log_omega = plane.K_C, plane.size, float(np.log(plane.cells + 1))
         terms = self.match_terms(matched, K_C, query.K) if matched is not None else None
         if pair_maps:
+            if self.options.divide_shared_prior:
+                pair_maps = [divide_shared_prior(pm, query.image_size) for pm in pair_maps]
             return build_correspondences(pair_maps, frames, query.K, terms)
         if terms is not None:
             return matches_only_correspondences(terms, plane_size, log_omega)

@@ -20,7 +20,8 @@ from .lock import OutputLock
 
 # Settings added in a later version, with the value that gives the earlier behaviour: a settings file
 # written before one existed was made with that value, and resumes with it.
-LATER_SETTINGS = {"min_confident_support": 0, "min_confident_share": 0.0, "hallucination_weight": 1.0}
+LATER_SETTINGS = {"min_confident_support": 0, "min_confident_share": 0.0, "hallucination_weight": 1.0,
+                  "divide_shared_prior": False}
 
 logger = logging.getLogger(__name__)
 
