@@ -189,6 +189,30 @@ def test_results_made_before_a_setting_existed_resume_with_its_old_behaviour(sma
     assert summary.skipped == 2 and summary.localized + len(summary.failed) == 1
 
 
+def test_resuming_lo_ransac_is_not_refused_over_a_setting_only_nre_reads(small_scene_dir, tmp_path):
+    """A lo-ransac settings file from before divide_shared_prior existed (it recorded every option, NRE's too)
+    resumes: that option cannot change a lo-ransac pose. Another value of its own threshold is still refused."""
+    from neurhal_loc.data import load_dataset
+    from neurhal_loc.naming import settings_path
+    from neurhal_loc.pairs import overlap_bin_pairs
+
+    ds = load_dataset(small_scene_dir)
+    pairs, _ = overlap_bin_pairs(ds.frames, ds.frames, total=3, bins=(0.15, 0.3, 0.45, 0.6), seed=0)
+    maps = write_oracle_store(ds, pairs, tmp_path / "maps.h5")
+    out = tmp_path / "results.txt"
+    localize(ds, ds, pairs[:2], out, LocalizeOptions("lo-ransac", maps=maps))
+    stored = json.loads(settings_path(out).read_text())
+    assert "divide_shared_prior" not in stored and "p3p_iterations" not in stored
+    stored.update(p3p_iterations=1000, min_support=12, map_weight=1.0)  # as an earlier version wrote it
+    settings_path(out).write_text(json.dumps(stored))
+    summary = localize(ds, ds, pairs, out, LocalizeOptions("lo-ransac", maps=maps, divide_shared_prior=False))
+    assert summary.skipped == 2 and summary.localized + len(summary.failed) == 1
+    with pytest.raises(DatasetError, match="made with ransac_min_inliers = 12, this run has 30"):
+        localize(ds, ds, pairs, out, LocalizeOptions("lo-ransac", maps=maps, ransac_min_inliers=30))
+    with pytest.raises(DatasetError, match="made with estimator = 'lo-ransac', this run has 'nre'"):
+        localize(ds, ds, pairs, out, LocalizeOptions("nre", p3p_iterations=300, maps=maps))
+
+
 def test_a_query_without_maps_yet_is_tried_again(small_scene_dir, tmp_path):
     """localize run while match has written only some pairs: the others are not final failures."""
     from neurhal_loc.data import load_dataset

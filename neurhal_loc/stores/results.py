@@ -134,7 +134,9 @@ class ResultsWriter:
                 stored = json.loads(path.read_text())
             except ValueError:
                 raise DatasetError(path, "is not JSON: it records the settings of the results beside it") from None
-            for key in sorted(set(stored) | set(settings)):
+            # this run's settings only: one it does not record (another estimator's, or one removed) cannot change
+            # its poses. The estimator first, so results of another estimator are refused naming it.
+            for key in sorted(settings, key=lambda k: (k != "estimator", k)):
                 made_with = stored.get(key, LATER_SETTINGS.get(key))
                 if made_with != settings.get(key):
                     raise DatasetError(self.path, f"holds results made with {key} = {made_with!r}, this run has "
