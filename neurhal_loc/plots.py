@@ -10,6 +10,7 @@ from typing import Sequence
 import numpy as np
 
 from .geometry import relative_pose, warp
+from .pose.correspondences import map_argmax
 from .stores.maps import PairMaps
 
 COLORS = ("#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4")
@@ -58,11 +59,12 @@ def pair_figure(pm: PairMaps, reference, query, path: str | Path, keypoints: Seq
     for k, color in zip(keypoints, COLORS):
         axes[0].plot(*pm.keypoints[k], "o", color=color, ms=7, mec="white")
     h, w = tgt.shape[:2]
+    argmax = map_argmax(pm)
     for ax, k, color in zip(axes[1:], keypoints, COLORS):
         probability = np.exp(-dense[k].astype(np.float64))
         probability[dense[k] >= pm.log_omega] = 0.0  # cells not stored: below the truncation
-        best = pm.cells_index[k][0] if len(pm.cells_index[k]) else None
-        marks = [K_C_inv @ [best % W, best // W, 1]] if best is not None else []
+        best = argmax[k]
+        marks = [K_C_inv @ [best % W, best // W, 1]] if best >= 0 else []
         if truth is not None and np.isfinite(truth[keypoints.index(k)]).all():
             marks.append(np.r_[truth[keypoints.index(k)], 1.0])
         # the image and a margin, widened to the marks off it, within the plane

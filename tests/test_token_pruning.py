@@ -10,10 +10,14 @@ import torch
 
 from neurhal_loc.covisibility import grid_keypoints
 from neurhal_loc.data import load_dataset
+from neurhal_loc.geometry import pose_errors
+from neurhal_loc.localization import LocalizeOptions, localize
 from neurhal_loc.matching import DEFAULT_PRUNE_BELOW, MatchOptions, match_pairs, image_tensor
 from neurhal_loc.model.token_pruning import layers_with_pruning
 from neurhal_loc.model.weights import load_model
+from neurhal_loc.pose.correspondences import map_argmax
 from neurhal_loc.stores.maps import MapsReader
+from neurhal_loc.stores.results import read_results
 
 SIZE = (384, 288)
 PAIR = ("images/00215.png", "images/00193.png")  # query, reference: 8% overlap
@@ -87,3 +91,23 @@ def test_match_records_the_pruning_it_ran_with(pair_inputs, tmp_path):
                                                       rotation_search=False))
         with MapsReader(out) as store:
             assert store.attrs["prune_below"] == threshold
+
+
+def test_lo_ransac_on_pruned_maps_reads_no_argmax_from_the_pruned_keypoints(pair_inputs, tmp_path):
+    """A pruned keypoint's map is flat over the image and has no argmax. Read as the cell its top-k's ties put first
+    (the same for every such keypoint of a pair), they gave LO-RANSAC one degenerate pose that fits them all (on
+    the HoloLens half 28 of 91 queries posed millions of metres away)."""
+    ds = pair_inputs[0]
+    out = tmp_path / "maps.h5"
+    match_pairs(ds, ds, [PAIR], out, MatchOptions(network_size=SIZE, precision="fp32", rotation_search=False))
+    with MapsReader(out) as store:
+        assert store.attrs["prune_below"] == DEFAULT_PRUNE_BELOW
+        pair = store.read(*PAIR)
+    flat = np.array([len(nll) > 1 and nll[-1] == nll[0] for nll in pair.cells_nll])
+    assert 0.2 < flat.mean() < 1.0
+    best = map_argmax(pair)
+    assert (best[flat] == -1).all() and (best[~flat & np.array([len(i) > 0 for i in pair.cells_index])] >= 0).all()
+    results = tmp_path / "argmax.txt"
+    localize(ds, ds, [PAIR], results, LocalizeOptions("lo-ransac", maps=out))
+    rotation_deg, translation_m = pose_errors(read_results(results)[PAIR[0]], ds[PAIR[0]].cam_from_world)
+    assert rotation_deg < 20 and translation_m < 1.5, (rotation_deg, translation_m)
