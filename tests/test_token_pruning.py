@@ -3,6 +3,7 @@ low-overlap HoloLens pair it drops tokens, leaves the confident keypoints' maps 
 keypoints uniform maps at a low visibility, and at 0 changes nothing."""
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -107,6 +108,9 @@ def test_lo_ransac_on_pruned_maps_reads_no_argmax_from_the_pruned_keypoints(pair
     assert 0.2 < flat.mean() < 1.0
     best = map_argmax(pair)
     assert (best[flat] == -1).all() and (best[~flat & np.array([len(i) > 0 for i in pair.cells_index])] >= 0).all()
+    one_cell = SimpleNamespace(cells_index=[np.array([7]), np.array([3, 4]), np.array([], np.int64)],
+                               cells_nll=[np.array([0.1]), np.array([2.0, 2.0]), np.array([])])
+    assert map_argmax(one_cell).tolist() == [7, -1, -1]  # a single stored cell is a peak, not a tie
     results = tmp_path / "argmax.txt"
     localize(ds, ds, [PAIR], results, LocalizeOptions("lo-ransac", maps=out))
     rotation_deg, translation_m = pose_errors(read_results(results)[PAIR[0]], ds[PAIR[0]].cam_from_world)

@@ -26,12 +26,12 @@ def world_points(pixels: np.ndarray, depth: np.ndarray, frame: Frame) -> np.ndar
 
 def map_argmax(pm) -> np.ndarray:
     """(N,) each keypoint's best stored cell (the store keeps them best first), -1 where its map has none: no
-    stored cell, or every stored cell alike. The second is a keypoint the head pruned (``match --prune-below``): its
+    stored cell, or two or more stored cells all alike. The second is a keypoint the head pruned (``match --prune-below``): its
     map is uniform over the image, and the cell the top-k's tie-breaking put first is the same for every such
     keypoint of the pair, so LO-RANSAC would fit one degenerate pose to all of them (on the HoloLens half, 1,447 of
     a pair's 1,804 keypoints on one cell, poses millions of metres away)."""
-    return np.array([idx[0] if len(idx) and nll[-1] > nll[0] else -1 for idx, nll in zip(pm.cells_index, pm.cells_nll)],
-                    dtype=np.int64)
+    return np.array([idx[0] if len(idx) == 1 or (len(idx) and nll[-1] > nll[0]) else -1
+                     for idx, nll in zip(pm.cells_index, pm.cells_nll)], dtype=np.int64)
 
 
 def argmax_correspondences(pair_maps: Sequence, references: Sequence[Frame]) -> tuple[np.ndarray, np.ndarray]:
