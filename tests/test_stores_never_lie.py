@@ -480,3 +480,13 @@ def test_sigterm_ends_a_process_that_loaded_pycolmap_quietly():
     code = "import os, signal, time; import neurhal_loc.pose.ransac; os.kill(os.getpid(), signal.SIGTERM); time.sleep(5)"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == -signal.SIGTERM and "stack trace" not in done.stderr and "Aborted" not in done.stderr, done.stderr
+
+
+def test_the_settings_an_estimator_does_not_record_are_options_of_localize():
+    """A misspelt name in NRE_SETTINGS or AUTO_SETTINGS would leave that option recorded (and a resume refused over it)
+    without any error."""
+    from dataclasses import fields
+
+    from neurhal_loc.localization import AUTO_SETTINGS, NRE_SETTINGS
+
+    assert (NRE_SETTINGS | AUTO_SETTINGS) <= {f.name for f in fields(LocalizeOptions)}
