@@ -35,7 +35,7 @@ MIN_WORST_PAIRS = 5
 # A results file's settings that the report's header names, by estimator (the thresholds that decide its poses).
 _NRE_SETTINGS = ("min_support", "min_support_fraction", "min_confident_support", "min_confident_share")
 _RANSAC_SETTINGS = ("ransac_min_inliers", "ransac_min_inlier_ratio")
-REPORTED_SETTINGS = {"nre": _NRE_SETTINGS + ("map_weight", "hallucination_weight", "divide_shared_prior"),
+REPORTED_SETTINGS = {"nre": _NRE_SETTINGS + ("map_weight", "hallucination_weight", "divide_shared_prior", "argmax_agreement"),
                      "lo-ransac": _RANSAC_SETTINGS,
                      "auto": _NRE_SETTINGS + ("map_weight", "hallucination_weight", "divide_shared_prior", "auto_min_inliers",
                                               "auto_min_inlier_ratio"),

@@ -22,6 +22,7 @@ from .data.dataset import Dataset
 from .errors import DatasetError, MissingInputError, UsageError
 from .estimators import SHIPPED_ESTIMATORS, QueryInputs, estimator_class
 from .estimators.lo_ransac import ARGMAX_THRESHOLD_CELLS
+from .estimators.nre import ARGMAX_AGREEMENT_DEG, ARGMAX_AGREEMENT_M
 from .execution import ExecutorOptions, execute
 from .options import setting
 from .pose.match_terms import DEFAULT_MATCH_OUTLIER_SHARE, DEFAULT_MATCH_SIGMA_PX
@@ -109,6 +110,11 @@ class LocalizeOptions:
     # default: with the shipped weights it changed recall by +1 query of 150 (HoloLens) and -1 of 30
     # (demo scene), and took 1.9x the time on the demo scene.
     ransac_start: bool = setting(False, "NRE: also refine from the LO-RANSAC pose on the maps' argmax; the lower NRE wins.")
+    # On by default: on the HoloLens validation half it gave one more right pose and no wrong one (estimators/nre.py).
+    argmax_agreement: bool = setting(True, "NRE over maps: a pose with enough supporting keypoints that fails the "
+                                     "confident count or share is given where LO-RANSAC on the maps' argmax (passing its "
+                                     f"inlier share) lands within {ARGMAX_AGREEMENT_M:g} m and {ARGMAX_AGREEMENT_DEG:g} deg "
+                                     "of it.")
     maps: Path | None = setting(None, "maps.h5 from match.", kind="path")
     matches: Path | None = setting(None, "Local-feature matches.h5 (hloc layout): alone for lo-ransac; with or without "
                                    "--maps for nre and auto.", kind="path")
@@ -150,7 +156,8 @@ class LocalizeOptions:
 # reads none of them records none, so resuming it is never refused over a setting that cannot change its poses.
 NRE_SETTINGS = frozenset({"p3p_iterations", "top_fraction", "min_support", "min_support_fraction", "min_confident_support",
                           "min_confident_share", "match_sigma_px", "match_outlier_share", "map_weight",
-                          "hallucination_weight", "divide_shared_prior", "min_match_support", "ransac_start"})
+                          "hallucination_weight", "divide_shared_prior", "min_match_support", "ransac_start",
+                          "argmax_agreement"})
 AUTO_SETTINGS = frozenset({"auto_min_inliers", "auto_min_inlier_ratio", "auto_joint_refinement"})
 UNREAD_SETTINGS = {"nre": AUTO_SETTINGS, "lo-ransac": NRE_SETTINGS | AUTO_SETTINGS,
                    "identity": NRE_SETTINGS | AUTO_SETTINGS}

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import DatasetError
+from ..geometry import pose_errors
 from ..model.plane import MapPlane
 from ..pose.correspondences import MatchedPoints
 from ..pose.match_terms import MatchTerms
@@ -16,6 +17,11 @@ from .lo_ransac import argmax_ransac, matches_ransac
 # A query without maps (matches alone under NRE) gets the plane NeurHal would give it: cells of
 # 8 query pixels, padded by half the image on each side.
 MATCHES_ONLY_STRIDE, MATCHES_ONLY_GAMMA = 8, 0.5
+# A pose that fails the support tests is given where LO-RANSAC on the maps' argmax lands this close to it
+# (metres between camera centres, degrees). On the HoloLens validation half every tolerance from (0.1 m, 2 deg)
+# to (1 m, 15 deg) gave the same poses (one more right, none wrong); this is the middle of that range, and one of
+# evaluate's thresholds.
+ARGMAX_AGREEMENT_M, ARGMAX_AGREEMENT_DEG = 0.5, 10.0
 
 
 class NeuralReprojectionEstimator(Estimator):
@@ -81,6 +87,9 @@ class NeuralReprojectionEstimator(Estimator):
         if result.cam_from_world is None:
             return None, {**details, "status": "failed", "reason": result.status}
         reason = self.support_failure(result)
+        if reason is not None and pair_maps and not result.matches and self.options.argmax_agreement \
+                and result.support >= self.needed_support(result):  # agreement stands in for the confident tests only
+            reason = self.argmax_disagreement(result, reason, pair_maps, frames, query, details)
         if reason is None:
             return result.cam_from_world, {**details, "status": "ok"}
         return self.on_rejected(result, reason, corr, ransac, details)
@@ -88,12 +97,39 @@ class NeuralReprojectionEstimator(Estimator):
     def on_rejected(self, result, reason: str, corr, ransac, details: dict) -> Outcome:
         return rejected(details, reason, result.cam_from_world)
 
+    def argmax_disagreement(self, result, reason: str, pair_maps: list, frames: list, query, details: dict) -> str | None:
+        """None where LO-RANSAC on the maps' argmax, passing its own inlier share, lands within (ARGMAX_AGREEMENT_M,
+        ARGMAX_AGREEMENT_DEG) of NRE's pose: two estimators over the same maps, one on their peaks' consensus, one on
+        the whole maps, agree. Else ``reason`` and why they do not. Asked only of poses with enough supporting
+        keypoints: it stands in for the confident count and share, which fail most right poses where few maps peak."""
+        argmax, _ = argmax_ransac(pair_maps, frames, query, self.options)
+        share = argmax.inliers / max(argmax.correspondences, 1)
+        details["timings"]["agreement_s"] = round(argmax.seconds, 4)
+        if argmax.cam_from_world is None:
+            return f"{reason}; LO-RANSAC on the argmax found no pose to agree ({argmax.status})"
+        needed = self.options.ransac_min_inlier_ratio or 0.0
+        if share < needed:
+            return f"{reason}; LO-RANSAC on the argmax too weak to agree (inlier share {share:.3f} < {needed:g})"
+        rotation_deg, distance_m = pose_errors(result.cam_from_world, argmax.cam_from_world)
+        details["argmax_agreement"] = {"m": round(distance_m, 3), "deg": round(rotation_deg, 2),
+                                       "inlier_ratio": round(share, 4)}
+        if distance_m <= ARGMAX_AGREEMENT_M and rotation_deg <= ARGMAX_AGREEMENT_DEG:
+            details["accepted_by"] = f"argmax agreement, after {reason}"
+            return None
+        return (f"{reason}; LO-RANSAC on the argmax lands {distance_m:.2f} m, {rotation_deg:.1f} deg from it "
+                f"(agreement needs {ARGMAX_AGREEMENT_M:g} m, {ARGMAX_AGREEMENT_DEG:g} deg)")
+
+    def needed_support(self, result) -> int:
+        """The supporting keypoints a pose needs: a count and a share of all."""
+        o = self.options
+        return max(o.min_support, int(np.ceil(o.min_support_fraction * result.keypoints)))
+
     def support_failure(self, result) -> str | None:
         """Why NRE's pose is too weakly supported, or None where it passes. Maps alone: enough supporting keypoints
         (a count and a share of all), enough confident ones, a share of the peaked ones that agree. Maps and
         matches: each kind of evidence in units of its own threshold, their sum at least one."""
         o = self.options
-        needed = max(o.min_support, int(np.ceil(o.min_support_fraction * result.keypoints)))
+        needed = self.needed_support(result)
         confident, share = o.min_confident_support or 0, o.min_confident_share or 0.0
         if not result.matches:
             if result.support < needed:

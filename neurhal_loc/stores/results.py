@@ -21,7 +21,7 @@ from .lock import OutputLock
 # Settings added in a later version, with the value that gives the earlier behaviour: a settings file
 # written before one existed was made with that value, and resumes with it.
 LATER_SETTINGS = {"min_confident_support": 0, "min_confident_share": 0.0, "hallucination_weight": 1.0,
-                  "divide_shared_prior": False}
+                  "divide_shared_prior": False, "argmax_agreement": False}
 
 logger = logging.getLogger(__name__)
 
