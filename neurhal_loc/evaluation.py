@@ -15,6 +15,7 @@ import numpy as np
 
 from .data.dataset import Dataset
 from .errors import DatasetError
+from .estimators import ESTIMATORS, estimator_class
 from .geometry import pose_errors
 from .stores.pairs import group_by_query
 from .naming import overlap_path, records_path, settings_path
@@ -32,14 +33,6 @@ CURVE_X = tuple(np.round(np.arange(0.05, 0.801, 0.05), 2))
 WORST_RANGE = (0.02, 0.05)
 # The worst-quarter table needs this many pairs in a quarter: on 2-4 pairs it says nothing (every recall 0 or 100%).
 MIN_WORST_PAIRS = 5
-# A results file's settings that the report's header names, by estimator (the thresholds that decide its poses).
-_NRE_SETTINGS = ("min_support", "min_support_fraction", "min_confident_support", "min_confident_share")
-_RANSAC_SETTINGS = ("ransac_min_inliers", "ransac_min_inlier_ratio")
-REPORTED_SETTINGS = {"nre": _NRE_SETTINGS + ("map_weight", "hallucination_weight", "divide_shared_prior", "argmax_agreement"),
-                     "lo-ransac": _RANSAC_SETTINGS,
-                     "auto": _NRE_SETTINGS + ("map_weight", "hallucination_weight", "divide_shared_prior", "auto_min_inliers",
-                                              "auto_min_inlier_ratio"),
-                     "identity": ()}
 
 
 def threshold_name(t: tuple[float, float]) -> str:
@@ -163,6 +156,11 @@ def _finite_or_none(value: float) -> float | None:
     return float(value) if np.isfinite(value) else None
 
 
+def reported_settings(estimator: str | None) -> tuple[str, ...]:
+    """The settings a report names beside a method of this estimator (none for one this install does not know)."""
+    return estimator_class(estimator).reported if estimator in ESTIMATORS else ()
+
+
 def results_sources(dataset: Dataset, pairs_path: Path, results: dict[str, Path], maps: Path | None) -> dict:
     """What made the report: the dataset, the pairs, and per method its results file and, from the file's settings
     (written by localize beside it), the estimator, the weights of its maps and the thresholds it ran with."""
@@ -175,7 +173,7 @@ def results_sources(dataset: Dataset, pairs_path: Path, results: dict[str, Path]
                 recorded = json.loads(settings.read_text())
             except (OSError, ValueError):
                 recorded = {}
-            told = ("estimator", "maps_weights_id") + REPORTED_SETTINGS.get(recorded.get("estimator"), ())
+            told = ("estimator", "maps_weights_id") + reported_settings(recorded.get("estimator"))
             entry.update({k: recorded[k] for k in told if recorded.get(k) is not None})
         methods[name] = entry
     return {"dataset": str(dataset.root), "pairs": str(pairs_path), "maps": None if maps is None else str(maps),

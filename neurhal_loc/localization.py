@@ -152,17 +152,6 @@ class LocalizeOptions:
                 object.__setattr__(self, name, Path(getattr(self, name)))
 
 
-# Settings read only by the estimators built on NRE (nre, auto), and only by auto: a run of an estimator that
-# reads none of them records none, so resuming it is never refused over a setting that cannot change its poses.
-NRE_SETTINGS = frozenset({"p3p_iterations", "top_fraction", "min_support", "min_support_fraction", "min_confident_support",
-                          "min_confident_share", "match_sigma_px", "match_outlier_share", "map_weight",
-                          "hallucination_weight", "divide_shared_prior", "min_match_support", "ransac_start",
-                          "argmax_agreement"})
-AUTO_SETTINGS = frozenset({"auto_min_inliers", "auto_min_inlier_ratio", "auto_joint_refinement"})
-UNREAD_SETTINGS = {"nre": AUTO_SETTINGS, "lo-ransac": NRE_SETTINGS | AUTO_SETTINGS,
-                   "identity": NRE_SETTINGS | AUTO_SETTINGS}
-
-
 @dataclass
 class LocalizeSummary:
     localized: int = 0
@@ -248,10 +237,17 @@ def localize(
         return _localize_all(references, queries, groups, writer, maps, options, progress, executor)
 
 
+def estimator_settings() -> frozenset[str]:
+    """The settings some shipped estimator reads as its own (Estimator.reads): those a run records only if its
+    estimator reads them."""
+    return frozenset().union(*(estimator_class(name).reads or () for name in SHIPPED_ESTIMATORS))
+
+
 def results_settings(options: LocalizeOptions, maps_weights: str | None) -> dict:
     """Everything that changes a pose with this estimator, as the results' settings file records it (paths made
     absolute)."""
-    unread = UNREAD_SETTINGS.get(options.estimator, frozenset())
+    reads = estimator_class(options.estimator).reads
+    unread = frozenset() if reads is None else estimator_settings() - reads
     settings = {k: (str(Path(v).resolve()) if isinstance(v, (Path, str)) and k in PATH_SETTINGS and v else v)
                 for k, v in asdict(options).items() if k not in unread}
     settings.update(maps_weights_id=maps_weights)

@@ -482,11 +482,25 @@ def test_sigterm_ends_a_process_that_loaded_pycolmap_quietly():
     assert done.returncode == -signal.SIGTERM and "stack trace" not in done.stderr and "Aborted" not in done.stderr, done.stderr
 
 
-def test_the_settings_an_estimator_does_not_record_are_options_of_localize():
-    """A misspelt name in NRE_SETTINGS or AUTO_SETTINGS would leave that option recorded (and a resume refused over it)
-    without any error."""
+def test_the_settings_each_estimator_reads_and_reports_are_options_of_localize():
+    """A misspelt name in an estimator's reads or reported would leave that option recorded (and a resume refused over
+    it), or a threshold unnamed in reports, without any error."""
     from dataclasses import fields
 
-    from neurhal_loc.localization import AUTO_SETTINGS, NRE_SETTINGS
+    from neurhal_loc.estimators import SHIPPED_ESTIMATORS, estimator_class
 
-    assert (NRE_SETTINGS | AUTO_SETTINGS) <= {f.name for f in fields(LocalizeOptions)}
+    names = {f.name for f in fields(LocalizeOptions)}
+    for estimator in SHIPPED_ESTIMATORS:
+        cls = estimator_class(estimator)
+        assert cls.reads is not None and cls.reads <= names and set(cls.reported) <= cls.reads, estimator
+
+
+def test_a_results_file_records_the_settings_its_estimator_reads_and_no_other(tmp_path):
+    from neurhal_loc.localization import results_settings
+
+    identity = results_settings(LocalizeOptions("identity"), None)
+    assert "ransac_min_inliers" not in identity and "min_support" not in identity and identity["seed"] == 0
+    ransac = results_settings(LocalizeOptions("lo-ransac", maps=tmp_path / "maps.h5"), "w")
+    assert "ransac_min_inliers" in ransac and "argmax_agreement" not in ransac and "auto_min_inliers" not in ransac
+    nre = results_settings(LocalizeOptions("nre", maps=tmp_path / "maps.h5"), "w")
+    assert nre["argmax_agreement"] is True and "ransac_min_inlier_ratio" in nre and "auto_min_inliers" not in nre

@@ -10,6 +10,10 @@ from .nre import NeuralReprojectionEstimator
 class AutoEstimator(NeuralReprojectionEstimator):
     name = "auto"
     needs = "matches"
+    reads = NeuralReprojectionEstimator.reads | {"auto_min_inliers", "auto_min_inlier_ratio", "auto_joint_refinement"}
+    # with matches, always: the argmax agreement never runs (NRE over maps alone only)
+    reported = tuple(s for s in NeuralReprojectionEstimator.reported if s != "argmax_agreement") + \
+        ("auto_min_inliers", "auto_min_inlier_ratio")
 
     def pose(self, corr, ransac, pair_maps: list, frames: list, query, details: dict) -> Outcome:
         o = self.options

@@ -63,6 +63,12 @@ class Estimator:
     ``estimate`` once per query. Subclasses say what they take in ``uses_maps`` / ``uses_matches`` / ``needs``."""
 
     name = ""
+    # The LocalizeOptions fields of an estimator's own that its poses depend on: a results file records only these
+    # (besides the stores, the seed and the fallback), so that resuming it is never refused over a setting that cannot
+    # change its poses. None: every field (the safe default of an estimator that does not say).
+    reads: frozenset[str] | None = None
+    # Those of them that a report names beside the method: the thresholds that decide which poses are given.
+    reported: tuple[str, ...] = ()
     uses_maps = True  # takes --maps
     uses_matches = True  # takes --matches
     needs = "maps or matches"  # "maps or matches", "matches", "maps xor matches" or "nothing"

@@ -8,6 +8,7 @@ from .base import Estimator, Outcome, QueryInputs
 class IdentityEstimator(Estimator):
     name = "identity"
     uses_maps, uses_matches, needs = True, False, "nothing"  # given maps, it reads none
+    reads = frozenset()
 
     def estimate(self, inputs: QueryInputs) -> Outcome:
         return inputs.reference_frames[0].cam_from_world.copy(), {"status": "ok"}

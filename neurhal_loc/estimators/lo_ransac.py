@@ -7,11 +7,14 @@ from ..pose.ransac import DEFAULT_MAX_ERROR_PX, estimate_pose
 from .base import Estimator, Outcome, QueryInputs, ransac_outcome
 
 ARGMAX_THRESHOLD_CELLS = 1.5  # LO-RANSAC on NeurHal's argmax: threshold in map cells
+RANSAC_SETTINGS = frozenset({"ransac_max_error_px", "ransac_min_inliers", "ransac_min_inlier_ratio"})
 
 
 class RansacEstimator(Estimator):
     name = "lo-ransac"
     needs = "maps xor matches"
+    reads = RANSAC_SETTINGS
+    reported = ("ransac_min_inliers", "ransac_min_inlier_ratio")
 
     def estimate(self, inputs: QueryInputs) -> Outcome:
         options = self.options

@@ -12,7 +12,7 @@ from ..pose.match_terms import MatchTerms
 from ..pose.nre import DEFAULT_HALLUCINATION_WEIGHT, NREEstimator, build_correspondences, matches_only_correspondences
 from ..pose.shared_prior import divide_shared_prior
 from .base import Estimator, Outcome, QueryInputs, rejected
-from .lo_ransac import argmax_ransac, matches_ransac
+from .lo_ransac import RANSAC_SETTINGS, argmax_ransac, matches_ransac
 
 # A query without maps (matches alone under NRE) gets the plane NeurHal would give it: cells of
 # 8 query pixels, padded by half the image on each side.
@@ -29,6 +29,13 @@ class NeuralReprojectionEstimator(Estimator):
     failure whose record keeps it."""
 
     name = "nre"
+    # LO-RANSAC's settings too: the matches' pose starts NRE, the argmax's is the agreement's
+    reads = RANSAC_SETTINGS | {"p3p_iterations", "top_fraction", "min_support", "min_support_fraction",
+                               "min_confident_support", "min_confident_share", "match_sigma_px", "match_outlier_share",
+                               "map_weight", "hallucination_weight", "divide_shared_prior", "min_match_support",
+                               "ransac_start", "argmax_agreement"}
+    reported = ("min_support", "min_support_fraction", "min_confident_support", "min_confident_share", "map_weight",
+                "hallucination_weight", "divide_shared_prior", "argmax_agreement")
 
     def __init__(self, options):
         super().__init__(options)
