@@ -14,6 +14,19 @@ from .loss import inside_plane, read_log_maps
 from .plane import MapPlane
 
 
+# Points per block of mean_distances: a block's distances (points x cells, float64) stay near 100 MB on a 640x480 plane.
+DISTANCE_BLOCK = 1024
+
+
+def mean_distances(points: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """(N,) mean Euclidean distance from each of ``points`` (N, 2) to every row of ``grid`` (M, 2), float64: the
+    argmax error of a random prediction. In blocks of points (a pair has thousands, a plane over ten thousand cells)."""
+    cells = torch.from_numpy(grid)
+    blocks = [torch.cdist(torch.from_numpy(points[i:i + DISTANCE_BLOCK]), cells).mean(1).numpy()
+              for i in range(0, len(points), DISTANCE_BLOCK)]
+    return np.concatenate(blocks) if blocks else np.zeros(0)
+
+
 class MapStatistics:
     """Accumulates per-keypoint NRE and argmax errors over pairs, by task."""
 
@@ -51,8 +64,7 @@ class MapStatistics:
             # best cell in the 3x3 cells around the correspondent (the issue-14 measure of matching)
             self.values[task]["within_cell"].append(np.abs(argmax[sel] - gt[sel]).max(-1) <= 1.0)
             # a random prediction: the mean distance from every plane cell to the correspondent
-            pts = gt[sel]
-            rand = np.array([np.linalg.norm(self._grid - p, axis=1).mean() for p in pts])
+            rand = mean_distances(gt[sel], self._grid)
             self.values[task]["random_px"].append(rand * self.plane.stride * self.pixel_scale)
 
     def summary(self) -> dict[str, dict[str, float]]:
