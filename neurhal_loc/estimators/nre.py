@@ -17,8 +17,8 @@ from .lo_ransac import RANSAC_SETTINGS, argmax_ransac, matches_ransac
 # A query without maps (matches alone under NRE) gets the plane NeurHal would give it: cells of
 # 8 query pixels, padded by half the image on each side.
 MATCHES_ONLY_STRIDE, MATCHES_ONLY_GAMMA = 8, 0.5
-# A pose that fails the support tests is given where LO-RANSAC on the maps' argmax lands this close to it
-# (metres between camera centres, degrees). On the HoloLens validation half every tolerance from (0.1 m, 2 deg)
+# A pose with its supporting keypoints that fails the confident count or share is given where LO-RANSAC on the
+# maps' argmax lands this close to it (metres between camera centres, degrees). On the HoloLens validation half every tolerance from (0.1 m, 2 deg)
 # to (1 m, 15 deg) gave the same poses (one more right, none wrong); this is the middle of that range, and one of
 # evaluate's thresholds.
 ARGMAX_AGREEMENT_M, ARGMAX_AGREEMENT_DEG = 0.5, 10.0
