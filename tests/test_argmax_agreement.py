@@ -1,5 +1,6 @@
-"""NRE's argmax agreement (localize --argmax-agreement, on by default): a pose that fails NRE's support tests is
-given where LO-RANSAC on the same maps' argmax, passing its own inlier share, lands close to it, and only there.
+"""NRE's argmax agreement (localize --argmax-agreement, on by default): a pose with its supporting keypoints that
+fails NRE's confident share is given where LO-RANSAC on the same maps' argmax, passing its own inlier share, lands
+close to it, and only there.
 On a real low-overlap HoloLens pair, with the share test set so high that NRE's pose fails it."""
 
 import json
