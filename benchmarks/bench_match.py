@@ -1,5 +1,6 @@
 """match's seconds per pair and maps.h5 size: NeurHal end to end at 384x288, 480x360 and 640x480 network input
-(keypoint grids of 8 and 16 px at 640x480), with its default pruning and without, its parts (trunk, head with and
+(at 640x480 also the full 8 px keypoint grid and the 16 px one beside the default checkerboard), with its default
+pruning and without, its parts (trunk, head with and
 without pruning, the maps' top cells to the store, the rotation search), against XFeat, DISK+LightGlue and SIFT at
 the images' own size, on the same pairs in the same run. Pairs: real TUM fr1/rpy frames (640x480) when ../shared/data is there, else a synthetic 640x480 scene.
 
@@ -17,11 +18,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from neurhal_loc.covisibility import grid_keypoints
 from neurhal_loc.data import load_dataset
 from neurhal_loc.data.synthetic import SceneConfig, SyntheticScene
 from neurhal_loc.geometry import default_network_size
-from neurhal_loc.matching import DEFAULT_PRUNE_BELOW, MatchOptions, match_pairs, match_pairs_local
+from neurhal_loc.matching import DEFAULT_PRUNE_BELOW, MatchOptions, match_pairs, match_pairs_local, reference_keypoints
 from neurhal_loc.matchers import MatcherSpec
 from neurhal_loc.matchers.sift import SiftMatcher
 from neurhal_loc.model.precision import cpu_has_native_bf16
@@ -30,7 +30,9 @@ from neurhal_loc.model.weights import load_model
 from neurhal_loc.stores.maps import encode_top_cells
 
 TUM = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "tum_fr1_rpy"
-SIZES = [((384, 288), 8), ((480, 360), 8), ((640, 480), 8), ((640, 480), 16)]
+# (network size, grid cell, keypoint layout)
+SIZES = [((384, 288), 8, "checkerboard"), ((480, 360), 8, "checkerboard"), ((640, 480), 8, "checkerboard"),
+         ((640, 480), 8, "grid"), ((640, 480), 16, "grid")]
 
 
 def bench_pairs(count: int, tmp: Path):
@@ -51,7 +53,7 @@ def image(frame, size) -> torch.Tensor:
     return torch.from_numpy(frame.load_color(size)).permute(2, 0, 1)[None].float().div(255)
 
 
-def part_seconds(model, ds, pairs, size, grid) -> dict[str, float]:
+def part_seconds(model, ds, pairs, size, grid, layout) -> dict[str, float]:
     """Seconds per pair of each part of one NeurHal pair, float32, as match runs them (the head pruned as match
     prunes it by default, and without pruning)."""
     times = dict.fromkeys(("rotation search", "trunk", "head", "head unpruned", "top cells + encode"), 0.0)
@@ -61,7 +63,7 @@ def part_seconds(model, ds, pairs, size, grid) -> dict[str, float]:
     for q, r in pairs:
         ref, query = ds[r], ds[q]
         depth = ref.load_depth(size)
-        points = grid_keypoints(depth, grid, first=model.config.stride // 2)
+        points = reference_keypoints(depth, grid, layout, model.config.stride)
         keypoints = torch.from_numpy(points.astype(np.float32))[None]
         src, tgt = image(ref, size), image(query, size)
         search = default_network_size(ref.image_size, None, model.config.stride, SEARCH_HEIGHT)
@@ -122,17 +124,18 @@ def main() -> None:
         load = time.perf_counter() - t0  # match_pairs loads the weights too: not a pair's cost
         precisions = ["fp32", "bf16"] if cpu_has_native_bf16() else ["fp32"]  # emulated bf16 is not worth timing
         runs = [(precision, DEFAULT_PRUNE_BELOW) for precision in precisions] + [("fp32", 0.0)]
-        for (size, grid) in SIZES:
+        for (size, grid, layout) in SIZES:
             for precision, prune in runs:
-                out = tmp / f"maps-{size[0]}-{grid}-{precision}-{prune}.h5"
+                out = tmp / f"maps-{size[0]}-{grid}-{layout}-{precision}-{prune}.h5"
                 t0 = time.perf_counter()
-                summary = match_pairs(ds, ds, pairs, out, MatchOptions(weights=args.weights, network_size=size, grid_cell=grid,
-                                                                       precision=precision, prune_below=prune))
+                options = MatchOptions(weights=args.weights, network_size=size, grid_cell=grid, keypoint_layout=layout,
+                                       precision=precision, prune_below=prune)
+                summary = match_pairs(ds, ds, pairs, out, options)
                 seconds = (time.perf_counter() - t0 - load) / max(summary.done, 1)
                 mb = out.stat().st_size / 1e6 / max(summary.done, 1)
-                print(f"NeurHal {size[0]}x{size[1]} grid {grid} {precision} prune below {prune:g}: {seconds:.3f} s/pair "
+                print(f"NeurHal {size[0]}x{size[1]} {layout} {grid} px {precision} prune below {prune:g}: {seconds:.3f} s/pair "
                       f"({seconds / reference:.2f}x {against}), {mb:.2f} MB/pair in maps.h5")
-            parts = part_seconds(model, ds, pairs, size, grid)
+            parts = part_seconds(model, ds, pairs, size, grid, layout)
             print("    parts, fp32: " + ", ".join(f"{k} {v:.3f} s" for k, v in parts.items()))
 
 

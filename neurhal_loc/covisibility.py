@@ -40,10 +40,13 @@ DEFAULT_CYCLE_TOLERANCE = 0.01
 
 
 def grid_keypoints(
-    depth: np.ndarray, cell: int = DEFAULT_CELL, max_depth_step: float = DEFAULT_MAX_DEPTH_STEP, first: int | None = None
+    depth: np.ndarray, cell: int = DEFAULT_CELL, max_depth_step: float = DEFAULT_MAX_DEPTH_STEP, first: int | None = None,
+    checkerboard: bool = False,
 ) -> np.ndarray:
     """Keypoints (N, 2) on a regular grid of ``cell`` pixels, where depth is valid and smooth (no neighbour
-    differs by more than ``max_depth_step`` relatively): at the cells' centres, or from pixel ``first`` on."""
+    differs by more than ``max_depth_step`` relatively): at the cells' centres, or from pixel ``first`` on.
+    ``checkerboard``: only the grid points whose row and column indices sum to an even number (half of them,
+    each still on a cell of the grid)."""
     h, w = depth.shape
     first = cell // 2 if first is None else first
     xs = np.arange(first, w, cell)
@@ -51,6 +54,9 @@ def grid_keypoints(
     gx, gy = np.meshgrid(xs, ys)
     d = depth[gy, gx]
     keep = np.isfinite(d)
+    if checkerboard:
+        column, row = np.meshgrid(np.arange(len(xs)), np.arange(len(ys)))
+        keep &= (column + row) % 2 == 0
     padded = np.pad(depth, 1, constant_values=np.nan)
     for dy in (-1, 0, 1):
         for dx in (-1, 0, 1):

@@ -51,6 +51,10 @@ IMPORTED_METHODS = {name: f"{name}'s outputs come in with `neurhal-loc import {c
 # LightGlue's own pruning threshold for XFeat (the wheel's width_confidence 0.95); chosen on the HoloLens validation
 # half against 0.1 and none (model card, "Pruning").
 DEFAULT_PRUNE_BELOW = 0.05
+# Where the reference keypoints lie: every point of the grid, or every other one in a checkerboard (half as many,
+# so the head's attention over them costs about a third less at 640x480); checkerboard chosen on the HoloLens
+# validation half (model card, "Keypoint layout").
+KEYPOINT_LAYOUTS = ("checkerboard", "grid")
 
 
 @dataclass(frozen=True)
@@ -64,6 +68,9 @@ class MatchOptions:
                                         "training height, at the images' aspect; local matchers: the images' own).",
                                         flag="--resize", kind="size")
     grid_cell: int = setting(8, "NeurHal: keypoint grid cell at the network size (pixels).", low=1)
+    keypoint_layout: str = setting("checkerboard", "NeurHal: reference keypoints on every other point of the grid "
+                                   "(checkerboard: half as many, match about 1.5x faster at 640x480) or on every point "
+                                   "(grid).", choices=KEYPOINT_LAYOUTS)
     max_cells: int = setting(256, "NeurHal: map cells kept per keypoint.", low=1)
     device: str = setting("cpu", "cpu, cuda or cuda:N.", kind="device")
     precision: str = setting("auto", "NeurHal: auto is bfloat16 autocast where the device runs it natively (CPUs with "
@@ -225,7 +232,7 @@ def match_pairs(
         raise UsageError(f"network size {size[0]}x{size[1]} (--resize) is not a multiple of the network stride "
                            f"{stride}: use {down} or {up}")
     plane = model.plane(size)
-    _check_memory(first_ref, size, grid_cell, stride, plane, device, executor, len(pairs))
+    _check_memory(first_ref, size, grid_cell, o.keypoint_layout, stride, plane, device, executor, len(pairs))
     settings = {
         "weights_id": meta["weights_id"],
         "model_config": meta["model_config"],
@@ -235,14 +242,15 @@ def match_pairs(
         "log_omega": float(np.log(plane.cells + 1)),
         "max_cells": o.max_cells,
         "grid_cell": grid_cell,
+        "keypoint_layout": o.keypoint_layout,
         "precision": resolve_precision(precision, device),  # bf16 maps differ from fp32 ones within rounding
         "device_kind": torch.device(device).type,  # cpu and cuda kernels differ in the last bits
         "localize_defaults": meta["localize_defaults"],  # travel with the maps to localize
         "rotation_search": o.rotation_search,
         "prune_below": pruning,
     }
-    worker = NeurHalPairWorker(references, queries, weights, size, grid_cell, o.max_cells, device, settings["log_omega"],
-                               precision, o.rotation_search, pruning)
+    worker = NeurHalPairWorker(references, queries, weights, size, grid_cell, o.keypoint_layout, o.max_cells, device,
+                               settings["log_omega"], precision, o.rotation_search, pruning)
     if o.sharded:
         return _match_sharded(pairs, worker, Path(output), settings, executor, progress)
     if executor is None or executor.kind == "local":
@@ -252,14 +260,21 @@ def match_pairs(
                          progress)
 
 
-def _check_memory(ref: Frame, size: Size, grid_cell: int, stride: int, plane, device: str,
+def reference_keypoints(depth: np.ndarray, grid_cell: int, layout: str, stride: int) -> np.ndarray:
+    """The reference keypoints (N, 2) NeurHal gives maps for, at the network size: on the network's own cells,
+    every grid_cell / stride of them (a keypoint between two cells, 16 px from 8, lands between two query cells
+    too, and its map splits its peak over them), where depth is valid."""
+    return grid_keypoints(depth, grid_cell, first=stride // 2, checkerboard=layout == "checkerboard")
+
+
+def _check_memory(ref: Frame, size: Size, grid_cell: int, layout: str, stride: int, plane, device: str,
                   executor: ExecutorOptions | None, pairs: int) -> None:
     """Refuse, before any work, a network size whose maps cannot fit: counted on the first pair's reference
     (its keypoints where depth is valid), one pair per worker on this machine."""
     from .resources import check_pair_memory
 
     try:
-        keypoints = len(grid_keypoints(ref.load_depth(size), grid_cell, first=stride // 2))
+        keypoints = len(reference_keypoints(ref.load_depth(size), grid_cell, layout, stride))
     except DatasetError:
         return  # a bad reference is that pair's failure, reported when it runs
     workers = local_worker_count(executor or ExecutorOptions(), pairs)
@@ -316,12 +331,13 @@ class NeurHalPairWorker:
     """Computes one pair's maps, sparsified for the store (so a remote worker sends ~1 MB, not the
     dense maps). Picklable before its model is loaded; each worker loads the weights once."""
 
-    def __init__(self, references: Dataset, queries: Dataset, weights, size: Size, grid_cell: int, max_cells: int,
-                 device: str, log_omega: float, precision: str = "auto",
+    def __init__(self, references: Dataset, queries: Dataset, weights, size: Size, grid_cell: int, keypoint_layout: str,
+                 max_cells: int, device: str, log_omega: float, precision: str = "auto",
                  rotation_search: bool = MatchOptions.rotation_search, prune_below: float = 0.0):
         self.references, self.queries, self.weights = references, queries, weights
         self.rotation_search, self.prune_below = rotation_search, prune_below
-        self.size, self.grid_cell, self.max_cells, self.device, self.log_omega = size, grid_cell, max_cells, device, log_omega
+        self.size, self.grid_cell, self.keypoint_layout = size, grid_cell, keypoint_layout
+        self.max_cells, self.device, self.log_omega = max_cells, device, log_omega
         resolve_precision(precision, device)  # a bad value fails here, before any work
         self.precision = precision  # resolved where the model is loaded: a Ray worker asks its own hardware
         self.model = None
@@ -348,9 +364,7 @@ class NeurHalPairWorker:
             raise DatasetError(ref.color_path, "reference has no depth or no pose")
         plane = self.model.plane(size)
         depth = ref.load_depth(size)
-        # on the network's own cells, every grid_cell / stride of them: a keypoint between two cells (16 px
-        # from 8) lands between two query cells too, and its map splits its peak over them
-        points = grid_keypoints(depth, self.grid_cell, first=self.model.config.stride // 2)
+        points = reference_keypoints(depth, self.grid_cell, self.keypoint_layout, self.model.config.stride)
         if len(points) == 0:
             raise DatasetError(ref.depth_path, "reference has no valid depth at any keypoint")
         src, tgt = image_tensor(ref, size, self.device), image_tensor(query, size, self.device)

@@ -29,6 +29,17 @@ def test_grid_keypoints_drop_invalid_depth_and_discontinuities():
     assert (40.0, 24.0) in {tuple(p) for p in grid_keypoints(depth, cell=16)}
 
 
+def test_checkerboard_keypoints_are_every_other_grid_point_on_the_network_cells():
+    depth = np.full((48, 64), 2.0, np.float32)
+    depth[4, 20] = np.nan  # a checkerboard point with no depth: dropped as on the full grid
+    full = {tuple(p) for p in grid_keypoints(depth, cell=8, first=4)}
+    board = {tuple(p) for p in grid_keypoints(depth, cell=8, first=4, checkerboard=True)}
+    assert board < full and len(board) == (8 * 6) // 2 - 1
+    # every kept point is a grid point whose column + row index is even; its four grid neighbours are left out
+    assert all(((x - 4) / 8 + (y - 4) / 8) % 2 == 0 for x, y in board)
+    assert (4.0, 4.0) in board and (12.0, 4.0) not in board and (4.0, 12.0) not in board and (12.0, 12.0) in board
+
+
 def test_labels_agree_with_the_renderer_ground_truth(small_scene, small_scene_dir):
     ds = load_dataset(small_scene_dir)
     agree = total = 0

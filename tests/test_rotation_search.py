@@ -104,7 +104,7 @@ def test_match_stores_the_cells_of_the_dense_maps_turned_back(hololens_dir, monk
     model, _ = load_model(None, "cpu")
     dataset = load_dataset(hololens_dir)
     log_omega = float(np.log(model.plane(SIZE).cells + 1))
-    worker = NeurHalPairWorker(dataset, dataset, None, SIZE, 16, 256, "cpu", log_omega, "fp32", rotation_search=True)
+    worker = NeurHalPairWorker(dataset, dataset, None, SIZE, 16, "grid", 256, "cpu", log_omega, "fp32", rotation_search=True)
     worker.model = model
     reference, query = dataset.frames[60], dataset.frames[63]
     points = torch.from_numpy(grid_keypoints(reference.load_depth(SIZE), 16, first=4).astype(np.float32))[None]
@@ -140,7 +140,7 @@ def test_the_search_runs_in_float32_whatever_the_precision(hololens_dir, monkeyp
     dataset = load_dataset(hololens_dir)
     size = (544, 360)
     log_omega = float(np.log(model.plane(size).cells + 1))
-    worker = NeurHalPairWorker(dataset, dataset, None, size, 8, 256, "cpu", log_omega, "bf16", rotation_search=True)
+    worker = NeurHalPairWorker(dataset, dataset, None, size, 8, "grid", 256, "cpu", log_omega, "bf16", rotation_search=True)
     worker.model = model
     ref, query = dataset["images/00275.png"], dataset["images/00287.png"]
     seen = []

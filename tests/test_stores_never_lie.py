@@ -430,6 +430,7 @@ def test_resuming_match_with_another_grid_cell_or_precision_is_refused(small_sce
             str(tiny_weights), "--resize", "96x72", "--precision", "fp32"]
     assert CliRunner().invoke(main, base).exit_code == 0
     for option, value, shown in (("--grid-cell", "16", "grid_cell: file 8, now 16"),
+                                 ("--keypoint-layout", "grid", "keypoint_layout: file 'checkerboard', now 'grid'"),
                                  ("--precision", "bf16", "precision: file 'fp32', now 'bf16'")):
         args = [a for a in base if a not in ("--precision", "fp32")] + ([option, value] if option == "--precision" else
                                                                        ["--precision", "fp32", option, value])

@@ -48,11 +48,12 @@ NAME_BYTES = 256
 PAIR_DTYPE = np.dtype([("key", f"S{2 * NAME_BYTES + 1}"), ("query", f"S{NAME_BYTES}"), ("reference", f"S{NAME_BYTES}"),
                        ("start", "<i8"), ("count", "<i4")])
 # Settings a resumed run must share with the file, or mixing would corrupt the results.
-SETTINGS = ("weights_id", "gamma", "network_size", "plane_size", "max_cells", "grid_cell", "precision", "device_kind",
-            "rotation_search", "prune_below")
+SETTINGS = ("weights_id", "gamma", "network_size", "plane_size", "max_cells", "grid_cell", "keypoint_layout", "precision",
+            "device_kind", "rotation_search", "prune_below")
 # Settings recorded only since a later version, with the value a store written before then was made with,
 # so that it resumes only with that value; None where it is not known (the store is resumed as it is).
-LATER_SETTINGS = {"precision": None, "device_kind": None, "rotation_search": False, "prune_below": 0.0}
+LATER_SETTINGS = {"precision": None, "device_kind": None, "rotation_search": False, "prune_below": 0.0,
+                  "keypoint_layout": "grid"}
 
 
 @dataclass
