@@ -1,9 +1,9 @@
 """Seconds per query of the NRE estimator, split into P3P initialisation and GNC refinement, against LO-RANSAC on
 the maps' argmax (the baseline, same run and maps), at two planes: the shipped network's maps of real TUM fr1/rpy
-pairs matched at 384x288 (a 96x72 plane) and at 640x480 (160x120), the keypoints on match's default
-layout (a checkerboard of the 8 px grid); without ../shared/data, oracle
-maps of a synthetic 640x480 scene (peaked at the true correspondents, 20% outliers) at both sizes. The maps are
-made first (not timed) and read from their maps.h5 as localize does.
+pairs matched at 384x288 (a 96x72 plane) and at 640x480 (160x120), the keypoints on match's default layout (a
+checkerboard of the 8 px grid); without ../shared/data, oracle maps of a synthetic 640x480 scene (peaked at the true
+correspondents, 20% outliers) at both sizes. The maps are made first (not timed) and read from their maps.h5 as
+localize does.
 
     python benchmarks/bench_localize.py [--queries 8] [--iterations 5000]
 """

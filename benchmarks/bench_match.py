@@ -1,8 +1,7 @@
 """match's seconds per pair and maps.h5 size: NeurHal end to end at 384x288, 480x360 and 640x480 network input
 (at 640x480 also the full 8 px keypoint grid and the 16 px one beside the default checkerboard), with its default
-pruning and without, its parts (trunk, head with and
-without pruning, the maps' top cells to the store, the rotation search), against XFeat, DISK+LightGlue and SIFT at
-the images' own size, on the same pairs in the same run. Pairs: real TUM fr1/rpy frames (640x480) when ../shared/data is there, else a synthetic 640x480 scene.
+pruning and without, its parts (trunk, head with and without pruning, the maps' top cells to the store, the rotation
+search), against XFeat, DISK+LightGlue and SIFT at the images' own size, on the same pairs in the same run. Pairs: real TUM fr1/rpy frames (640x480) when ../shared/data is there, else a synthetic 640x480 scene.
 
     python benchmarks/bench_match.py [--pairs 8] [--weights PATH]   (default: the shipped weights)
 """
