@@ -183,10 +183,10 @@ def overlap_bin_pairs(
 
 PAIR_KINDS = ("exhaustive", "poses", "retrieval", "overlap")
 OVERLAP_WARN_PAIRS = 1_000_000  # scoring more than this many takes minutes: say how to thin them
-# NeurHal match's seconds a pair on 2 CPU cores at 640x480 with the shipped weights (benchmarks/bench_match.py,
-# TUM frames: 1.74 s float32, bfloat16 the same), and how it grows with the frame's pixels (0.36 s at 384x288,
-# 0.66 s at 480x360: about pixels^1.5).
-MATCH_SECONDS_AT_640 = 1.74
+# NeurHal match's seconds a pair on 2 CPU cores at 640x480 with the shipped weights and match's defaults
+# (benchmarks/bench_match.py, TUM frames: 1.06 s float32, bfloat16 the same), and how it grows with the frame's
+# pixels (0.23 s at 384x288, 0.49 s at 480x360: about pixels^1.5).
+MATCH_SECONDS_AT_640 = 1.06
 MATCH_PIXEL_EXPONENT = 1.5
 SHOW_ESTIMATE_ABOVE_S = 120.0
 

@@ -145,8 +145,8 @@ def test_pairs_say_what_neurhal_match_will_cost_when_it_is_long(tmp_path):
     from neurhal_loc.pairs import PairsSummary
 
     lines = PairsSummary("overlap", 2500, 187, 187, wanted=2500, frame_size=(640, 480)).lines(tmp_path / "p.txt")
-    assert lines[1] == ("NeurHal match takes about 72 min for these on 2 CPU cores at 640x480, about 1.74 s a 640x480 "
+    assert lines[1] == ("NeurHal match takes about 44 min for these on 2 CPU cores at 640x480, about 1.06 s a 640x480 "
                         "pair (pass a smaller --total)")
     assert len(PairsSummary("overlap", 40, 40, 40, wanted=40, frame_size=(640, 480)).lines(tmp_path / "p.txt")) == 1
     smaller = PairsSummary("exhaustive", 2500, 50, 50, frame_size=(320, 240)).lines(tmp_path / "p.txt")
-    assert "about 9 min" in smaller[1] and "--total" not in smaller[1]  # a quarter of the pixels: about an eighth of the time
+    assert "about 6 min" in smaller[1] and "--total" not in smaller[1]  # a quarter of the pixels: about an eighth of the time
