@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from neurhal_loc.covisibility import grid_keypoints
 from neurhal_loc.data import load_dataset
 from neurhal_loc.geometry import invert_pose, lift, pose_errors, transform_points
 from neurhal_loc.geometry import pixel_to_network
+from neurhal_loc.matching import reference_keypoints
 from neurhal_loc.model.weights import load_model
 from neurhal_loc.stores.pairs import read_pairs
 from neurhal_loc.pose.nre import NREEstimator, build_correspondences, correspondences_from_dense
@@ -27,9 +27,9 @@ THRESHOLDS = ((1.5, 20.0), (0.5, 10.0), (0.25, 5.0))
 
 
 @torch.no_grad()
-def in_memory(model, ref, query, size, grid_cell):
+def in_memory(model, ref, query, size, grid_cell, layout):
     depth = ref.load_depth(size)
-    pts = grid_keypoints(depth, grid_cell)
+    pts = reference_keypoints(depth, grid_cell, layout, model.config.stride)  # where match put them
     src = torch.from_numpy(ref.load_color(size)).permute(2, 0, 1)[None].float() / 255
     tgt = torch.from_numpy(query.load_color(size)).permute(2, 0, 1)[None].float() / 255
     nll = (-model(src, tgt, torch.from_numpy(pts.astype(np.float32))[None], keypoint_chunk=512)[0]).numpy()
@@ -57,12 +57,13 @@ def main() -> None:
     with MapsReader(args.maps) as reader:
         size = tuple(reader.attrs["network_size"])
         cell = int(reader.attrs.get("grid_cell", 8))
+        layout = reader.attrs.get("keypoint_layout", "grid")  # stores from before the layout was recorded: every point
         for q, r in read_pairs(args.pairs):
             if (q, r) not in reader:
                 continue
             truth = ds[q].cam_from_world
             for kind, corr in [("stored", build_correspondences([reader.read(q, r)], [ds[r]], ds[q].K)),
-                               ("memory", in_memory(model, ds[r], ds[q], size, cell))]:
+                               ("memory", in_memory(model, ds[r], ds[q], size, cell, layout))]:
                 res = est.estimate(corr)
                 err = pose_errors(res.cam_from_world, truth) if res.cam_from_world is not None else (np.inf, np.inf)
                 ok[kind].append([err[1] <= t and err[0] <= a for t, a in THRESHOLDS])

@@ -67,7 +67,7 @@ def compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None = None
     pairs = read_pairs(pairs_path)
     maps = out / "maps.h5"
     precision = resolve_precision("auto", "cpu")
-    note = " (native on this CPU: the figures may differ from the README's float32 ones by a query or two)" \
+    note = " (native on this CPU: the figures may differ from float32 ones by a query or two)" \
         if precision == "bf16" else ""
     say(f"match: NeurHal maps for {len(pairs)} pairs, on cpu in {precision}{note}")
     say(_done(match_pairs(ds, ds, pairs, maps, MatchOptions(weights=weights)), "pairs"))

@@ -33,7 +33,7 @@ from .model.precision import PRECISIONS, resolve_precision
 from .naming import failures_path, features_path_for, names_to_pair, shard_files, shards_dir
 from .options import setting
 from .stores.atomic import write_text_atomic
-from .stores.maps import SETTINGS, EncodedPair, MapsReader, MapsWriter, encode_top_cells
+from .stores.maps import EncodedPair, MapsReader, MapsWriter, encode_top_cells, settings_differences
 
 if TYPE_CHECKING:
     from .model.rotation import TurnFeatures
@@ -264,7 +264,13 @@ def reference_keypoints(depth: np.ndarray, grid_cell: int, layout: str, stride: 
     """The reference keypoints (N, 2) NeurHal gives maps for, at the network size: on the network's own cells,
     every grid_cell / stride of them (a keypoint between two cells, 16 px from 8, lands between two query cells
     too, and its map splits its peak over them), where depth is valid."""
+    check_keypoint_layout(layout)
     return grid_keypoints(depth, grid_cell, first=stride // 2, checkerboard=layout == "checkerboard")
+
+
+def check_keypoint_layout(layout: str) -> None:
+    if layout not in KEYPOINT_LAYOUTS:
+        raise UsageError(f"keypoint layout must be one of {', '.join(KEYPOINT_LAYOUTS)}, got {layout!r}")
 
 
 def _check_memory(ref: Frame, size: Size, grid_cell: int, layout: str, stride: int, plane, device: str,
@@ -291,9 +297,10 @@ def _match_sharded(pairs, worker: "NeurHalPairWorker", output: Path, settings: d
     done: set[str] = set()
     if output.is_file() or shard_files(output):
         with MapsReader(output) as reader:
-            diff = [k for k in SETTINGS if reader.attrs.get(k) != settings.get(k)]
-            if diff:
-                raise DatasetError(output, f"was written with other settings ({', '.join(diff)}); use another --output")
+            detail = settings_differences(reader.attrs, settings)
+            if detail:
+                raise DatasetError(output, f"was written with other settings ({detail}); use another --output or the "
+                                           "same settings")
             done = set(reader.index)
     shards_dir(output).mkdir(parents=True, exist_ok=True)
     shard_worker = ShardWriterWorker(worker, shards_dir(output), settings)
@@ -339,6 +346,7 @@ class NeurHalPairWorker:
         self.size, self.grid_cell, self.keypoint_layout = size, grid_cell, keypoint_layout
         self.max_cells, self.device, self.log_omega = max_cells, device, log_omega
         resolve_precision(precision, device)  # a bad value fails here, before any work
+        check_keypoint_layout(keypoint_layout)
         self.precision = precision  # resolved where the model is loaded: a Ray worker asks its own hardware
         self.model = None
 

@@ -438,6 +438,45 @@ def test_resuming_match_with_another_grid_cell_or_precision_is_refused(small_sce
         assert r.exit_code == 2 and shown in " ".join(r.output.split()), r.output
 
 
+def test_a_store_written_before_the_keypoint_layout_existed_resumes_and_reads_as_the_whole_grid(
+        small_scene_dir, tmp_path, tiny_weights):
+    """A maps.h5 of an earlier version has no keypoint_layout: its keypoints are every grid point. Resuming it at
+    the checkerboard default is refused; with --keypoint-layout grid it resumes, and a shard written so reads
+    beside it as one store (the reader and the sharded resume compare settings as the writer does)."""
+    import shutil
+
+    import h5py
+
+    from neurhal_loc.data import load_dataset
+    from neurhal_loc.errors import UsageError
+    from neurhal_loc.matching import MatchOptions, match_pairs
+    from neurhal_loc.naming import shards_dir
+    from neurhal_loc.stores.maps import MapsReader
+
+    ds = load_dataset(small_scene_dir)
+    pairs = [(ds.frames[i + 1].name, ds.frames[i].name) for i in range(0, 6, 2)]
+    old, grid = tmp_path / "old.h5", MatchOptions(weights=tiny_weights, network_size=(96, 72), keypoint_layout="grid")
+    match_pairs(ds, ds, pairs[:1], old, grid)
+    with h5py.File(old, "a") as f:
+        del f.attrs["keypoint_layout"]  # as an earlier version wrote it
+    with pytest.raises(DatasetError, match="keypoint_layout: file 'grid', now 'checkerboard'"):
+        match_pairs(ds, ds, pairs, old, MatchOptions(weights=tiny_weights, network_size=(96, 72)))
+    assert match_pairs(ds, ds, pairs[:2], old, grid).done == 1
+    shard = tmp_path / "shard.h5"
+    match_pairs(ds, ds, pairs[2:], shard, grid)
+    shards_dir(old).mkdir()
+    shutil.move(shard, shards_dir(old) / "worker-1.h5")
+    with MapsReader(old) as reader:
+        assert len(reader) == 3
+    board = tmp_path / "board.h5"
+    match_pairs(ds, ds, pairs[:1], board, MatchOptions(weights=tiny_weights, network_size=(96, 72)))
+    shutil.move(board, shards_dir(old) / "worker-2.h5")
+    with pytest.raises(DatasetError, match=r"worker-2.h5: .*\(keypoint_layout: this file 'checkerboard', that one 'grid'\)"):
+        MapsReader(old)
+    with pytest.raises(UsageError, match="keypoint layout must be one of checkerboard, grid, got 'board'"):
+        match_pairs(ds, ds, pairs, tmp_path / "new.h5", MatchOptions(weights=tiny_weights, keypoint_layout="board"))
+
+
 def test_folder_outputs_that_are_files_and_a_second_training_run_are_refused(small_scene_dir, pairs_file, tmp_path):
     from neurhal_loc.stores.lock import OutputLock
 

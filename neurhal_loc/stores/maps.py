@@ -13,7 +13,8 @@ after a kill at any moment:
     /cell_count  (K,)
     /cells_index (M,)    flat plane cell (y * W + x) of the stored cells
     /cells_nll   (M,)    their negative log-likelihood, uint8 in steps of ln|Omega| / 255
-    attrs: format, version, plane_size (W, H), log_omega, max_cells, weights_id, model_config, gamma, network_size
+    attrs: format, version, plane_size (W, H), log_omega, max_cells, weights_id, model_config, gamma, network_size,
+           grid_cell, keypoint_layout, precision, device_kind, rotation_search, prune_below, localize_defaults
 
 Each keypoint keeps only the cells whose NLL is below the truncation ln|Omega| by at least half a
 quantisation step (those are all the NRE estimator reads: truncated cells cost ln|Omega| anyway), at
@@ -54,6 +55,17 @@ SETTINGS = ("weights_id", "gamma", "network_size", "plane_size", "max_cells", "g
 # so that it resumes only with that value; None where it is not known (the store is resumed as it is).
 LATER_SETTINGS = {"precision": None, "device_kind": None, "rotation_search": False, "prune_below": 0.0,
                   "keypoint_layout": "grid"}
+
+
+def settings_differences(stored: dict, settings: dict, labels: tuple[str, str] = ("file", "now")) -> str:
+    """The SETTINGS a store's attributes ``stored`` and ``settings`` disagree on, as "name: file x, now y; ..."
+    (``labels`` name the two sides), or "" where they agree. A setting either side lacks is what stores were made
+    with before it was recorded (LATER_SETTINGS), and one not known there (None) is not compared."""
+    unknown = {k for k in LATER_SETTINGS if LATER_SETTINGS[k] is None and (k not in stored or k not in settings)}
+    made_with = {k: stored.get(k, LATER_SETTINGS.get(k)) for k in SETTINGS}
+    now = {k: settings.get(k, LATER_SETTINGS.get(k)) for k in SETTINGS}
+    return "; ".join(f"{k}: {labels[0]} {made_with[k]!r}, {labels[1]} {now[k]!r}" for k in SETTINGS
+                     if k not in unknown and made_with[k] != now[k])
 
 
 @dataclass
@@ -334,14 +346,8 @@ class MapsWriter:
             return h5py.File(self.path, "a", libver="latest")
 
     def _check_settings(self, f: h5py.File, settings: dict) -> None:
-        attrs = _read_attrs(f, self.path)
-        made_with = {k: attrs.get(k, LATER_SETTINGS.get(k)) for k in SETTINGS}
-        unknown = {k for k in LATER_SETTINGS if k not in attrs and LATER_SETTINGS[k] is None}
-        # a setting the writer does not give is what stores were made with before it was recorded
-        now = {k: settings.get(k, LATER_SETTINGS.get(k)) for k in SETTINGS}
-        diff = [k for k in SETTINGS if k not in unknown and made_with[k] != now[k]]
-        if diff:
-            detail = "; ".join(f"{k}: file {made_with[k]!r}, now {now[k]!r}" for k in diff)
+        detail = settings_differences(_read_attrs(f, self.path), settings)
+        if detail:
             raise DatasetError(self.path, f"was written with other settings ({detail}); use another --output or the same settings")
 
     def __contains__(self, pair: tuple[str, str]) -> bool:
@@ -474,8 +480,8 @@ class MapsReader:
         self.files.append(f)  # first, so that close() closes it
         if len(self.files) == 1:
             self.attrs = attrs
-        elif any(attrs.get(k) != self.attrs.get(k) for k in SETTINGS):
-            raise DatasetError(f.filename, f"was written with other settings than {self.files[0].filename}")
+        elif detail := settings_differences(attrs, self.attrs, ("this file", "that one")):
+            raise DatasetError(f.filename, f"was written with other settings than {self.files[0].filename} ({detail})")
         for i, r in enumerate(rows):
             self.index.setdefault(r["key"].decode(), (len(self.files) - 1, i))
         self._rows.append(rows)
