@@ -255,9 +255,11 @@ def match_pairs(
         return _match_sharded(pairs, worker, Path(output), settings, executor, progress)
     if executor is None or executor.kind == "local":
         worker.model = model  # already loaded: no second copy in this process
+    # an earlier sharded run's pairs are done too: not recomputed into the main file
+    in_shards = _stored_pairs(Path(output), settings) if shard_files(output) else set()
     with MapsWriter(output, settings) as store:
-        return run_pairs(pairs, lambda q, r: (q, r) in store, worker.factory, store.write_encoded, Path(output), executor,
-                         progress)
+        return run_pairs(pairs, lambda q, r: (q, r) in store or names_to_pair(q, r) in in_shards, worker.factory,
+                         store.write_encoded, Path(output), executor, progress)
 
 
 def reference_keypoints(depth: np.ndarray, grid_cell: int, layout: str, stride: int) -> np.ndarray:
@@ -290,18 +292,24 @@ def _check_memory(ref: Frame, size: Size, grid_cell: int, layout: str, stride: i
     check_pair_memory(keypoints, width * height, workers, device, f"{size[0]}x{size[1]} (--resize)")
 
 
+def _stored_pairs(output: Path, settings: dict) -> set[str]:
+    """The pair keys OUTPUT and its shards already hold; refused, before any work, where they were made with other
+    settings."""
+    if not (output.is_file() or shard_files(output)):
+        return set()
+    with MapsReader(output) as reader:
+        detail = settings_differences(reader.attrs, settings)
+        if detail:
+            raise DatasetError(output, f"was written with other settings ({detail}); use another --output or the same "
+                                       "settings")
+        return set(reader.index)
+
+
 def _match_sharded(pairs, worker: "NeurHalPairWorker", output: Path, settings: dict, executor: ExecutorOptions | None,
                    progress) -> MatchSummary:
     if executor is None or executor.kind != "ray":
         raise DatasetError(output, "a sharded store is written by Ray workers: use --executor ray")
-    done: set[str] = set()
-    if output.is_file() or shard_files(output):
-        with MapsReader(output) as reader:
-            detail = settings_differences(reader.attrs, settings)
-            if detail:
-                raise DatasetError(output, f"was written with other settings ({detail}); use another --output or the "
-                                           "same settings")
-            done = set(reader.index)
+    done = _stored_pairs(output, settings)
     shards_dir(output).mkdir(parents=True, exist_ok=True)
     shard_worker = ShardWriterWorker(worker, shards_dir(output), settings)
     return run_pairs(pairs, lambda q, r: names_to_pair(q, r) in done, shard_worker.factory, lambda q, r, _: None,

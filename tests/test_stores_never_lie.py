@@ -442,7 +442,8 @@ def test_a_store_written_before_the_keypoint_layout_existed_resumes_and_reads_as
         small_scene_dir, tmp_path, tiny_weights):
     """A maps.h5 of an earlier version has no keypoint_layout: its keypoints are every grid point. Resuming it at
     the checkerboard default is refused; with --keypoint-layout grid it resumes, and a shard written so reads
-    beside it as one store (the reader and the sharded resume compare settings as the writer does)."""
+    beside it as one store (the reader and the sharded resume compare settings as the writer does), and a resume
+    without --sharded does not redo the shard's pairs."""
     import shutil
 
     import h5py
@@ -468,6 +469,8 @@ def test_a_store_written_before_the_keypoint_layout_existed_resumes_and_reads_as
     shutil.move(shard, shards_dir(old) / "worker-1.h5")
     with MapsReader(old) as reader:
         assert len(reader) == 3
+    again = match_pairs(ds, ds, pairs, old, grid)  # a run without --sharded counts the shards' pairs as done
+    assert (again.done, again.skipped) == (0, 3)
     board = tmp_path / "board.h5"
     match_pairs(ds, ds, pairs[:1], board, MatchOptions(weights=tiny_weights, network_size=(96, 72)))
     shutil.move(board, shards_dir(old) / "worker-2.h5")
