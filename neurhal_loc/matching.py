@@ -263,9 +263,9 @@ def match_pairs(
 
 
 def reference_keypoints(depth: np.ndarray, grid_cell: int, layout: str, stride: int) -> np.ndarray:
-    """The reference keypoints (N, 2) NeurHal gives maps for, at the network size: on the network's own cells,
-    every grid_cell / stride of them (a keypoint between two cells, 16 px from 8, lands between two query cells
-    too, and its map splits its peak over them), where depth is valid."""
+    """The reference keypoints (N, 2) NeurHal gives maps for, at the network size, where depth is valid: on the
+    network's own cells, every grid_cell / stride of them (a keypoint between two cells, 16 px from 8, lands between
+    two query cells too, and its map splits its peak over them), and with ``layout`` checkerboard every other one."""
     check_keypoint_layout(layout)
     return grid_keypoints(depth, grid_cell, first=stride // 2, checkerboard=layout == "checkerboard")
 
