@@ -4,6 +4,7 @@ close to it, and only there.
 On a real low-overlap HoloLens pair, with the share test set so high that NRE's pose fails it."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -64,3 +65,21 @@ def test_agreement_does_not_stand_in_for_too_few_supporting_keypoints(pair_maps,
     ds, maps = pair_maps
     pose, record = localized(ds, maps, tmp_path / "support.txt", min_support=100_000)
     assert pose is None and record["reason"].startswith("low support") and "argmax_agreement" not in record
+
+
+def test_an_argmax_pose_farther_than_the_tolerance_accepts_nothing_and_the_record_says_how_far(pair_maps, tmp_path,
+                                                                                            monkeypatch):
+    from neurhal_loc.estimators import nre as nre_estimator
+
+    ds, maps = pair_maps
+    _, agreed = localized(ds, maps, tmp_path / "agree.txt")
+    apart = agreed["argmax_agreement"]
+    monkeypatch.setattr(nre_estimator, "ARGMAX_AGREEMENT_M", apart["m"] / 2)  # the same two poses, a tighter tolerance
+    pose, record = localized(ds, maps, tmp_path / "tight.txt")
+    assert pose is None and record["status"] == "failed" and "rejected_pose" in record
+    said = re.search(r"LO-RANSAC on the argmax lands ([0-9.]+) m, ([0-9.]+) deg from it \(agreement needs ([0-9.]+) m",
+                     record["reason"])
+    assert said, record["reason"]
+    assert abs(float(said[1]) - apart["m"]) < 0.01 and abs(float(said[2]) - apart["deg"]) < 0.1
+    assert abs(float(said[3]) - apart["m"] / 2) < 1e-3
+
