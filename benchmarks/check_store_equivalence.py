@@ -21,7 +21,7 @@ from neurhal_loc.matching import reference_keypoints
 from neurhal_loc.model.weights import load_model
 from neurhal_loc.stores.pairs import read_pairs
 from neurhal_loc.pose.nre import NREEstimator, build_correspondences, correspondences_from_dense
-from neurhal_loc.stores.maps import MapsReader
+from neurhal_loc.stores.maps import LATER_SETTINGS, MapsReader
 
 THRESHOLDS = ((1.5, 20.0), (0.5, 10.0), (0.25, 5.0))
 
@@ -57,7 +57,8 @@ def main() -> None:
     with MapsReader(args.maps) as reader:
         size = tuple(reader.attrs["network_size"])
         cell = int(reader.attrs.get("grid_cell", 8))
-        layout = reader.attrs.get("keypoint_layout", "grid")  # stores from before the layout was recorded: every point
+        # a store from before the layout was recorded has every grid point
+        layout = reader.attrs.get("keypoint_layout", LATER_SETTINGS["keypoint_layout"])
         for q, r in read_pairs(args.pairs):
             if (q, r) not in reader:
                 continue

@@ -82,4 +82,3 @@ def test_an_argmax_pose_farther_than_the_tolerance_accepts_nothing_and_the_recor
     assert said, record["reason"]
     assert abs(float(said[1]) - apart["m"]) < 0.01 and abs(float(said[2]) - apart["deg"]) < 0.1
     assert abs(float(said[3]) - apart["m"] / 2) < 1e-3
-

@@ -18,9 +18,9 @@ from .lo_ransac import RANSAC_SETTINGS, argmax_ransac, matches_ransac
 # 8 query pixels, padded by half the image on each side.
 MATCHES_ONLY_STRIDE, MATCHES_ONLY_GAMMA = 8, 0.5
 # A pose with its supporting keypoints that fails the confident count or share is given where LO-RANSAC on the
-# maps' argmax lands this close to it (metres between camera centres, degrees). On the HoloLens validation half every tolerance from (0.1 m, 2 deg)
-# to (1 m, 15 deg) gave the same poses (one more right, none wrong); this is the middle of that range, and one of
-# evaluate's thresholds.
+# maps' argmax lands this close to it (metres between camera centres, degrees). On the HoloLens validation half (maps
+# of every grid point) every tolerance from (0.1 m, 2 deg) to (1 m, 15 deg) gave the same poses (one more right, none
+# wrong); this is the middle of that range, and one of evaluate's thresholds.
 ARGMAX_AGREEMENT_M, ARGMAX_AGREEMENT_DEG = 0.5, 10.0
 
 
