@@ -10,7 +10,6 @@ the image, at the visibility its last layer gave it; a pruned query cell takes n
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 from torch import nn
@@ -31,19 +30,17 @@ class Kept:
 
 
 def layers_with_pruning(layers: nn.ModuleList, matchability_heads: list[nn.Module], threshold: float,
-                        x0: torch.Tensor, x1: torch.Tensor, e0: torch.Tensor, e1: torch.Tensor,
-                        run_layer: Callable | None = None) -> tuple[torch.Tensor, torch.Tensor, Kept]:
+                        x0: torch.Tensor, x1: torch.Tensor, e0: torch.Tensor, e1: torch.Tensor
+                        ) -> tuple[torch.Tensor, torch.Tensor, Kept]:
     """LightGlue's layers over one pair's tokens x0 (1, N, d) and x1 (1, M, d) with their positional encodings
     e0 (2, 1, 1, N, d') and e1, pruning after layer i the tokens whose matchability sigmoid from
-    ``matchability_heads[i]`` is below ``threshold`` -> the kept tokens' last states and what was kept.
-    ``run_layer(layer, x0, x1, e0, e1, kept1)`` runs one layer (default: the layer itself)."""
-    run_layer = run_layer or (lambda layer, x0, x1, e0, e1, cells: layer(x0, x1, e0, e1))
+    ``matchability_heads[i]`` is below ``threshold`` -> the kept tokens' last states and what was kept."""
     kept0 = torch.arange(x0.shape[1], device=x0.device)
     kept1 = torch.arange(x1.shape[1], device=x1.device)
     left_at = torch.full((x0.shape[1],), float("inf"), device=x0.device)
     logit = torch.logit(torch.tensor(threshold)).item()
     for i, layer in enumerate(layers):
-        x0, x1 = run_layer(layer, x0, x1, e0, e1, kept1)
+        x0, x1 = layer(x0, x1, e0, e1)
         if i == len(layers) - 1:
             break
         head = matchability_heads[i]

@@ -34,7 +34,6 @@ from .backbone import build_trunk
 from .loss import assignment_loss
 from .network import MapNetwork, sample_descriptors
 from .offimage_branch import Hallucination, OffImageBranch
-from .pooled_attention import layer_with_pooled_cells
 from .token_pruning import layers_with_pruning
 from .plane import MapPlane, cell_centres, in_image_mask, plane_cell_centres
 
@@ -51,9 +50,6 @@ class XFeatLighterGlueConfig:
     # with outpaint_layers: the share of the learned hallucination map in the maps' hidden part, the rest the
     # uniform map (set on a trained checkpoint by scripts/set_model_options.py: no parameters)
     hallucination_share: float = 1.0
-    # the query cells' self-attention over the mean keys of pool x pool blocks of cells (model/pooled_attention.py);
-    # 1: every cell's own key, as LighterGlue was trained
-    cell_key_pool: int = 1
 
     def problem(self) -> str | None:
         """What is wrong with these values, or None."""
@@ -61,8 +57,6 @@ class XFeatLighterGlueConfig:
             return f"stride must be 8 (XFeat's features are 1/8), got {self.stride!r}"
         if not 0.0 <= self.hallucination_share <= 1.0:
             return f"hallucination_share must be from 0 to 1, got {self.hallucination_share!r}"
-        if not isinstance(self.cell_key_pool, int) or self.cell_key_pool < 1:
-            return f"cell_key_pool must be a whole number of cells, at least 1, got {self.cell_key_pool!r}"
         return None
 
 
@@ -70,11 +64,9 @@ class LighterGlueHead(nn.Module):
     """LighterGlue's layers (frozen unless ``trainable``) and a calibration of its maps that always learns:
     a log-temperature of the scores (0 at the start) and the visibility's scale and offset (1 and 0)."""
 
-    def __init__(self, trainable: bool = False, outpaint_layers: int = 0, hallucination_share: float = 1.0,
-                 cell_key_pool: int = 1):
+    def __init__(self, trainable: bool = False, outpaint_layers: int = 0, hallucination_share: float = 1.0):
         super().__init__()
         self.hallucination_share = hallucination_share
-        self.cell_key_pool = cell_key_pool
         # LightGlue's point pruning at inference (model/token_pruning.py), set by MapNetwork.set_pruning:
         # tokens whose matchability after a layer is below this leave the later layers; 0: none leave
         self.pruning_threshold = 0.0
@@ -112,12 +104,10 @@ class LighterGlueHead(nn.Module):
             x0, x1 = self.input_proj(desc0), self.input_proj(desc1)
             e0 = self.posenc(_normalised(keypoints.float(), source_hw))
             e1 = self.posenc(_normalised(cell_centres(h, w, stride, trunk_T.device).expand(B, -1, -1), (h * stride, w * stride)))
-            run_layer = self._layer_runner(w)
             if self.prunes(B):
-                return self._pruned_maps(x0, x1, e0, e1, keypoints.shape[1], h * w, run_layer)
-            every_cell = torch.arange(h * w, device=x1.device)
+                return self._pruned_maps(x0, x1, e0, e1, keypoints.shape[1], h * w)
             for layer in self.layers:
-                x0, x1 = run_layer(layer, x0, x1, e0, e1, every_cell)
+                x0, x1 = layer(x0, x1, e0, e1)
             dual, visibility = self._assignment(x0, x1)
             hallucination = None
             if self.offimage is not None:
@@ -137,23 +127,15 @@ class LighterGlueHead(nn.Module):
         dual = scores.log_softmax(-1) + scores.log_softmax(-2) + F.logsigmoid(a.matchability(x1)).transpose(1, 2)
         return dual, self.visibility_scale * a.matchability(x0) + self.visibility_offset
 
-    def _layer_runner(self, grid_width: int):
-        """(layer, x0, x1, e0, e1, cells) -> one layer's new states: LighterGlue's own, or with cell_key_pool
-        the query cells' self-attention over pooled keys."""
-        if self.cell_key_pool == 1:
-            return lambda layer, x0, x1, e0, e1, cells: layer(x0, x1, e0, e1)
-        return lambda layer, x0, x1, e0, e1, cells: layer_with_pooled_cells(layer, x0, x1, e0, e1, cells, grid_width,
-                                                                            self.cell_key_pool)
-
     def prunes(self, batch: int) -> bool:
         """Whether this forward prunes: at inference, one pair at a time (each keeps its own tokens)."""
         return self.pruning_threshold > 0 and not self.training and batch == 1
 
-    def _pruned_maps(self, x0, x1, e0, e1, keypoint_count: int, cells: int, run_layer) -> tuple[torch.Tensor, torch.Tensor, None]:
+    def _pruned_maps(self, x0, x1, e0, e1, keypoint_count: int, cells: int) -> tuple[torch.Tensor, torch.Tensor, None]:
         """forward's outputs with the layers pruning (model/token_pruning.py): a kept keypoint's map over the kept
         cells, -inf on the pruned ones; a pruned keypoint's map uniform, at the visibility it left with."""
         heads = [h.to(x0.device) for h in self.pruning_heads]
-        x0, x1, kept = layers_with_pruning(self.layers, heads, self.pruning_threshold, x0, x1, e0, e1, run_layer)
+        x0, x1, kept = layers_with_pruning(self.layers, heads, self.pruning_threshold, x0, x1, e0, e1)
         dual_kept, visibility_kept = self._assignment(x0, x1)
         rows = torch.full((1, len(kept.first), cells), -math.inf, device=x0.device)
         rows[:, :, kept.second] = dual_kept
@@ -170,7 +152,7 @@ class XFeatLighterGlue(MapNetwork):
     losses = ("nre_loss", "visibility_loss", "assignment_loss")
     addable = {"outpaint_layers": ("head.offimage.",)}
     # head_trainable says what learns, not what the network is: a frozen head's checkpoint fine-tunes
-    weightless = ("gamma", "head_trainable", "hallucination_share", "cell_key_pool")
+    weightless = ("gamma", "head_trainable", "hallucination_share")
     fast_scalars = ("head.offimage.log_scale",)
 
     def __init__(self, config: XFeatLighterGlueConfig | None = None):
@@ -179,8 +161,7 @@ class XFeatLighterGlue(MapNetwork):
             raise ValueError(config.problem())
         super().__init__(config)
         self.trunk = build_trunk("xfeat", config.stride, config.trunk_trainable)
-        self.head = LighterGlueHead(config.head_trainable, config.outpaint_layers, config.hallucination_share,
-                                    config.cell_key_pool)
+        self.head = LighterGlueHead(config.head_trainable, config.outpaint_layers, config.hallucination_share)
 
     def in_image_maps_and_visibility(self, source: torch.Tensor, target: torch.Tensor, keypoints: torch.Tensor,
                                      trunk: tuple[torch.Tensor, torch.Tensor] | None = None
