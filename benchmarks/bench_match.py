@@ -82,7 +82,7 @@ def part_seconds(model, ds, pairs, size, grid, layout) -> dict[str, float]:
             model.set_pruning(DEFAULT_PRUNE_BELOW)
             t_top = time.perf_counter()
             index, log_p = model.top_cells(src, tgt, keypoints, 256, keypoint_chunk=512, trunk=trunk)
-            encode_top_cells(points, depth[:1], np.eye(3), index[0].numpy(), (-log_p[0]).numpy(), log_omega)
+            encode_top_cells(points, depth[:1], np.eye(3), index[0].numpy(), (-log_p[0]).numpy(), log_omega, cut=True)
             t4 = time.perf_counter()
         times["rotation search"] += t1 - t0
         times["trunk"] += t2 - t1

@@ -401,7 +401,10 @@ class NeurHalPairWorker:
         keypoints = points @ to_ref[:2, :2].T + to_ref[:2, 2]
         d = depth[points[:, 1].astype(int), points[:, 0].astype(int)]
         K_C = plane.K_C @ pixel_to_network(query.image_size, size)
-        return encode_top_cells(keypoints, d, K_C, index[0].cpu().numpy(), (-log_p[0]).cpu().numpy(), self.log_omega)
+        # rows of max_cells were cut from the image's cells (at most as many: nothing was cut, but a flat map
+        # of every cell says nothing NRE needs)
+        return encode_top_cells(keypoints, d, K_C, index[0].cpu().numpy(), (-log_p[0]).cpu().numpy(), self.log_omega,
+                                cut=index.shape[-1] == self.max_cells)
 
     def _upright_turns(self, ref: Frame, query: Frame, src, tgt, depth: np.ndarray) -> tuple[int, TurnFeatures | None]:
         """The quarter turns that bring the query upright against ``ref`` (model/rotation.py), searched at most

@@ -71,6 +71,36 @@ def test_cells_that_round_to_the_truncation_are_not_stored():
     assert idx[0].tolist() == [44, 11] and vals[0].tolist() == [round(1.0 / step), 254]
 
 
+def test_a_flat_map_cut_short_keeps_no_cells():
+    """A keypoint that pruning let go has a map flat over the image: its first cells by rank are an arbitrary few of
+    many equal ones (ties: the image's top rows), which would read back as more likely than the rest. Stored, it
+    keeps none; a flat map stored whole, or a peaked one with a plateau behind its peak, keeps its cells."""
+    log_omega = np.log(101.0)
+    flat = np.full((1, 10, 10), log_omega - 0.5, np.float32)
+    idx, _ = sparsify(flat, log_omega, max_cells=40)
+    assert idx[0].size == 0
+    idx, _ = sparsify(flat, log_omega, max_cells=100)
+    assert idx[0].size == 100
+    peaked = flat.copy()
+    peaked[0, 3, 3] = 1.0
+    idx, _ = sparsify(peaked, log_omega, max_cells=40)
+    assert idx[0].size == 40 and idx[0][0] == 33
+
+
+def test_a_store_written_pair_by_pair_stays_near_the_size_of_its_data(tmp_path):
+    """Every pair is flushed as it is written; a compressed chunk that grows moves and leaves its old place unused.
+    With the store's chunk sizes that costs less than its data: 200 pairs of 500 keypoints with 20 cells each."""
+    rng = np.random.default_rng(3)
+    settings = {**SETTINGS, "max_cells": 20}
+    with MapsWriter(tmp_path / "m.h5", settings) as store:
+        for i in range(200):
+            nll = random_nll(rng, 500, settings["log_omega"])
+            store.write(f"q{i}.png", "r.png", rng.uniform(0, 60, (500, 2)), rng.uniform(1, 3, 500), np.eye(3), nll)
+    with h5py.File(tmp_path / "m.h5", "r") as f:
+        data = sum(f[name].id.get_storage_size() for name in f)
+    assert os.path.getsize(tmp_path / "m.h5") < 2 * data  # 4.5x with chunks of 65,536 cells and 4,096 keypoints
+
+
 def test_second_writer_and_other_settings_are_refused(tmp_path):
     path = tmp_path / "m.h5"
     with MapsWriter(path, SETTINGS):

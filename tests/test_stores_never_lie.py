@@ -369,6 +369,7 @@ def test_disk_full_during_match_stops_cleanly_and_resumes(small_disk, small_scen
     """On a real full filesystem: exit 2 with one line, every pair the store lists is whole, and the same
     command finishes the store once there is room."""
     from neurhal_loc.stores.maps import MapsReader
+    from neurhal_loc.stores.space import CHUNKED_MARGIN_BYTES
 
     pairs = tmp_path / "pairs.txt"
     r = CliRunner().invoke(main, ["pairs", "overlap", "--dataset", str(small_scene_dir), "--total", "12", "--bins",
@@ -377,6 +378,13 @@ def test_disk_full_during_match_stops_cleanly_and_resumes(small_disk, small_scen
     out = small_disk / "maps.h5"
     command = [sys.executable, "-m", "neurhal_loc.cli", "match", "--dataset", str(small_scene_dir), "--pairs", str(pairs),
                "--output", str(out), "--weights", str(tiny_weights), "--resize", "160x120"]
+    # the whole store's size, from a run with room, and the small disk filled to leave room for half of it
+    whole = subprocess.run(command[:-5] + [str(tmp_path / "whole.h5")] + command[-4:], capture_output=True, text=True)
+    assert whole.returncode == 0, whole.stdout + whole.stderr
+    free = os.statvfs(small_disk).f_bavail * os.statvfs(small_disk).f_frsize
+    room = CHUNKED_MARGIN_BYTES + (tmp_path / "whole.h5").stat().st_size // 2
+    assert free > room
+    (small_disk / "filler").write_bytes(bytes(free - room))
     first = subprocess.run(command, capture_output=True, text=True)
     assert first.returncode == 2 and "free space and rerun" in first.stdout + first.stderr, first.stdout + first.stderr
     assert "Traceback" not in first.stderr
@@ -384,6 +392,7 @@ def test_disk_full_during_match_stops_cleanly_and_resumes(small_disk, small_scen
         stored = len(reader)
         assert 0 < stored < 12
         assert all(sum(len(i) for i in reader.read(q, ref).cells_index) > 0 for q, ref in reader.pairs)
+    (small_disk / "filler").unlink()
     subprocess.run(["mount", "-o", "remount,size=64m", str(small_disk)], check=True)
     second = subprocess.run(command, capture_output=True, text=True)
     assert second.returncode == 0, second.stdout + second.stderr

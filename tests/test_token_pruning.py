@@ -97,20 +97,22 @@ def test_match_records_the_pruning_it_ran_with(pair_inputs, tmp_path):
 def test_lo_ransac_on_pruned_maps_reads_no_argmax_from_the_pruned_keypoints(pair_inputs, tmp_path):
     """A pruned keypoint's map is flat over the image and has no argmax. Read as the cell its top-k's ties put first
     (the same for every such keypoint of a pair), they gave LO-RANSAC one degenerate pose that fits them all (on
-    the HoloLens half 28 of 91 queries posed millions of metres away)."""
+    the HoloLens half 28 of 91 queries posed millions of metres away). match stores such a map with no cells; a
+    store from before holds its first cells by rank, all equal, and those have no argmax either."""
     ds = pair_inputs[0]
     out = tmp_path / "maps.h5"
     match_pairs(ds, ds, [PAIR], out, MatchOptions(network_size=SIZE, precision="fp32", rotation_search=False))
     with MapsReader(out) as store:
         assert store.attrs["prune_below"] == DEFAULT_PRUNE_BELOW
         pair = store.read(*PAIR)
-    flat = np.array([len(nll) > 1 and nll[-1] == nll[0] for nll in pair.cells_nll])
-    assert 0.2 < flat.mean() < 1.0
+    stored = np.array([len(i) > 0 for i in pair.cells_index])
+    assert 0.2 < (~stored).mean() < 1.0
+    assert not any(len(nll) > 1 and nll[-1] == nll[0] for nll in pair.cells_nll)  # no flat map is stored cut short
     best = map_argmax(pair)
-    assert (best[flat] == -1).all() and (best[~flat & np.array([len(i) > 0 for i in pair.cells_index])] >= 0).all()
-    one_cell = SimpleNamespace(cells_index=[np.array([7]), np.array([3, 4]), np.array([], np.int64)],
-                               cells_nll=[np.array([0.1]), np.array([2.0, 2.0]), np.array([])])
-    assert map_argmax(one_cell).tolist() == [7, -1, -1]  # a single stored cell is a peak, not a tie
+    assert (best[~stored] == -1).all() and (best[stored] >= 0).all()
+    before = SimpleNamespace(cells_index=[np.array([7]), np.array([3, 4]), np.array([], np.int64)],
+                             cells_nll=[np.array([0.1]), np.array([2.0, 2.0]), np.array([])])
+    assert map_argmax(before).tolist() == [7, -1, -1]  # a single stored cell is a peak, not a tie
     results = tmp_path / "argmax.txt"
     localize(ds, ds, [PAIR], results, LocalizeOptions("lo-ransac", maps=out))
     rotation_deg, translation_m = pose_errors(read_results(results)[PAIR[0]], ds[PAIR[0]].cam_from_world)

@@ -112,10 +112,10 @@ def encode_pair(keypoints: np.ndarray, depth: np.ndarray, K_C: np.ndarray, nll: 
 
 
 def encode_top_cells(keypoints: np.ndarray, depth: np.ndarray, K_C: np.ndarray, index: np.ndarray, nll: np.ndarray,
-                     log_omega: float) -> EncodedPair:
+                     log_omega: float, cut: bool) -> EncodedPair:
     """From each keypoint's most likely cells, already ranked: flat plane indices (N, k) and their NLL (N, k),
-    ascending along each row (NeurHal.top_cells)."""
-    indices, values = _kept_cells(index, nll, log_omega)
+    ascending along each row (NeurHal.top_cells); ``cut``: the rows are the first k of longer ones."""
+    indices, values = _kept_cells(index, nll, log_omega, cut)
     return EncodedPair(keypoints.astype(np.float32), depth.astype(np.float32), np.asarray(K_C, np.float64), indices, values)
 
 
@@ -126,28 +126,40 @@ def sparsify(nll: np.ndarray, log_omega: float, max_cells: int) -> tuple[list[np
     k = min(max_cells, flat.shape[1])
     top = np.argpartition(flat, k - 1, axis=1)[:, :k]
     top = np.take_along_axis(top, np.argsort(np.take_along_axis(flat, top, 1), axis=1, kind="stable"), 1)
-    return _kept_cells(top, np.take_along_axis(flat, top, 1), log_omega)
+    return _kept_cells(top, np.take_along_axis(flat, top, 1), log_omega, k < flat.shape[1])
 
 
-def _kept_cells(index: np.ndarray, nll: np.ndarray, log_omega: float) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def _kept_cells(index: np.ndarray, nll: np.ndarray, log_omega: float, cut: bool) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Rows of ranked cells (N, k), NLL ascending -> per keypoint the cells kept, their NLL quantised to uint8 in
     steps of ln|Omega| / 255. A cell that rounds to 255 reads back as ln|Omega|, the truncation, where a cell not
-    stored reads too, and weighs nothing in NRE: it is not stored (off the image, the shipped maps' every cell)."""
+    stored reads too, and weighs nothing in NRE: it is not stored (off the image, the shipped maps' every cell).
+    A ``cut`` row whose cells all quantise alike keeps none: it is a flat map (a keypoint that pruning let go is
+    uniform over the image), and its first k cells are an arbitrary few of many equal ones (the ranking's ties:
+    the image's top rows), which read back as more likely than the rest of the image would pull NRE there."""
     quantised = np.clip(np.rint(nll / log_omega * 255), 0, 255).astype(np.uint8)
     counts = (quantised < 255).sum(1)  # a prefix of each row: the quantisation is monotone
+    if cut and quantised.shape[1] > 1:
+        counts[quantised[:, 0] == quantised[:, -1]] = 0
     index = index.astype(np.uint32)
     return [index[n, :c] for n, c in enumerate(counts)], [quantised[n, :c] for n, c in enumerate(counts)]
+
+
+# HDF5 chunk sizes. Every pair is flushed as it is written (finished work is never lost), and a compressed chunk
+# rewritten larger moves, leaving its old place unused: small chunks leak little (a HoloLens store of 91 pairs:
+# 13.6 MB with chunks of 65,536 cells and 4,096 keypoints, 7.7 MB with these, 5.4 MB of data).
+CELL_CHUNK = 1 << 13
+KEYPOINT_CHUNK = 1 << 10
 
 
 def _create_layout(f: h5py.File, attrs: dict) -> None:
     f.create_dataset("pairs", (0,), maxshape=(None,), dtype=PAIR_DTYPE, chunks=(64,))
     f.create_dataset("K_C", (0, 3, 3), maxshape=(None, 3, 3), dtype="f8", chunks=(64, 3, 3))
-    f.create_dataset("keypoints", (0, 2), maxshape=(None, 2), dtype="f4", chunks=(4096, 2), compression="gzip", shuffle=True)
-    f.create_dataset("depth", (0,), maxshape=(None,), dtype="f4", chunks=(4096,))
-    f.create_dataset("cell_start", (0,), maxshape=(None,), dtype="i8", chunks=(4096,), compression="gzip", shuffle=True)
-    f.create_dataset("cell_count", (0,), maxshape=(None,), dtype="i4", chunks=(4096,), compression="gzip", shuffle=True)
-    f.create_dataset("cells_index", (0,), maxshape=(None,), dtype="u4", chunks=(1 << 16,), compression="gzip", shuffle=True)
-    f.create_dataset("cells_nll", (0,), maxshape=(None,), dtype="u1", chunks=(1 << 16,), compression="gzip", shuffle=True)
+    f.create_dataset("keypoints", (0, 2), maxshape=(None, 2), dtype="f4", chunks=(KEYPOINT_CHUNK, 2), compression="gzip", shuffle=True)
+    f.create_dataset("depth", (0,), maxshape=(None,), dtype="f4", chunks=(KEYPOINT_CHUNK,))
+    f.create_dataset("cell_start", (0,), maxshape=(None,), dtype="i8", chunks=(KEYPOINT_CHUNK,), compression="gzip", shuffle=True)
+    f.create_dataset("cell_count", (0,), maxshape=(None,), dtype="i4", chunks=(KEYPOINT_CHUNK,), compression="gzip", shuffle=True)
+    f.create_dataset("cells_index", (0,), maxshape=(None,), dtype="u4", chunks=(CELL_CHUNK,), compression="gzip", shuffle=True)
+    f.create_dataset("cells_nll", (0,), maxshape=(None,), dtype="u1", chunks=(CELL_CHUNK,), compression="gzip", shuffle=True)
     f.attrs["format"] = FORMAT
     f.attrs["version"] = VERSION
     for key, value in attrs.items():
