@@ -1,7 +1,9 @@
 """match's seconds per pair and maps.h5 size: NeurHal end to end at 384x288, 480x360 and 640x480 network input
 (at 640x480 also the full 8 px keypoint grid and the 16 px one beside the default checkerboard), with its default
 pruning and without, its parts (trunk, head with and without pruning, the maps' top cells to the store, the rotation
-search), against XFeat, DISK+LightGlue and SIFT at the images' own size, on the same pairs in the same run. Pairs: real TUM fr1/rpy frames (640x480) when ../shared/data is there, else a synthetic 640x480 scene.
+search), against XFeat, DISK+LightGlue and SIFT at the images' own size, on the same pairs in the same run; then
+pairs as retrieval gives them (4 queries x 4 references), where both keep each image's work across its pairs.
+Pairs: real TUM fr1/rpy frames (640x480) when ../shared/data is there, else a synthetic 640x480 scene.
 
     python benchmarks/bench_match.py [--pairs 8] [--weights PATH]   (default: the shipped weights)
 """
@@ -136,6 +138,24 @@ def main() -> None:
                       f"({seconds / reference:.2f}x {against}), {mb:.2f} MB/pair in maps.h5")
             parts = part_seconds(model, ds, pairs, size, grid, layout)
             print("    parts, fp32: " + ", ".join(f"{k} {v:.3f} s" for k, v in parts.items()))
+        if "xfeat" in local and len(pairs) >= 8:
+            retrieval_pairs(ds, pairs, tmp, load, args.weights)
+
+
+def retrieval_pairs(ds, pairs, tmp: Path, load: float, weights: Path | None) -> None:
+    """As retrieval gives them: 4 queries each against the same 4 references, so every image meets 4 pairs and
+    each matcher's per-image work is done once (NeurHal's trunk cache, XFeat's feature cache); 640x480 defaults."""
+    queries, references = [q for q, _ in pairs[:4]], [r for _, r in pairs[4:8]]
+    grid = [(q, r) for q in queries for r in references]
+    t0 = time.perf_counter()
+    match_pairs_local(ds, ds, grid, tmp / "xfeat-retrieval.h5", MatcherSpec("xfeat").build())
+    xfeat = (time.perf_counter() - t0) / len(grid)
+    for precision in ["fp32", "bf16"] if cpu_has_native_bf16() else ["fp32"]:
+        t0 = time.perf_counter()
+        summary = match_pairs(ds, ds, grid, tmp / f"maps-retrieval-{precision}.h5", MatchOptions(weights=weights, precision=precision))
+        seconds = (time.perf_counter() - t0 - load) / max(summary.done, 1)
+        print(f"4 queries x 4 references, NeurHal 640x480 defaults {precision}: {seconds:.3f} s/pair "
+              f"({seconds / xfeat:.2f}x XFeat's {xfeat:.3f} s/pair on these pairs)")
 
 
 if __name__ == "__main__":

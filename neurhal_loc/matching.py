@@ -30,6 +30,7 @@ from .geometry import Size, default_network_size, pixel_to_network
 from .matchers import LOCAL_MATCHERS, MatcherSpec
 from .matchers.worker import LocalMatchWorker, PairMatches
 from .model.precision import PRECISIONS, resolve_precision
+from .model.trunk_cache import TrunkCache
 from .naming import failures_path, features_path_for, names_to_pair, shard_files, shards_dir
 from .options import setting
 from .stores.atomic import write_text_atomic
@@ -357,12 +358,13 @@ class NeurHalPairWorker:
         check_keypoint_layout(keypoint_layout)
         self.precision = precision  # resolved where the model is loaded: a Ray worker asks its own hardware
         self.model = None
+        self.trunk_cache = TrunkCache()  # each image's trunk features across its pairs
 
     def factory(self) -> "NeurHalPairWorker":
         return self
 
     def __getstate__(self) -> dict:
-        return {**self.__dict__, "model": None}  # workers load their own copy
+        return {**self.__dict__, "model": None, "trunk_cache": TrunkCache()}  # workers load their own copy
 
     def __call__(self, pair: tuple[str, str]) -> EncodedPair:
         import torch
@@ -385,13 +387,18 @@ class NeurHalPairWorker:
             raise DatasetError(ref.depth_path, "reference has no valid depth at any keypoint")
         src, tgt = image_tensor(ref, size, self.device), image_tensor(query, size, self.device)
         kps = torch.from_numpy(points.astype(np.float32))[None].to(self.device)
-        with torch.no_grad(), autocast(resolve_precision(self.precision, self.device), self.device):
+        precision = resolve_precision(self.precision, self.device)
+        with torch.no_grad(), autocast(precision, self.device):
             turns, trunk = 0, None
             if self.rotation_search:
                 turns, features = self._upright_turns(ref, query, src, tgt, depth)
                 if features is not None:  # the search ran at this size: the head reuses its trunk features
                     trunk = (features.source, features.turned[turns])
             turned = torch.rot90(tgt, turns, dims=(-2, -1)).contiguous()
+            if trunk is None:
+                cache, trunk_of = self.trunk_cache, self.model.trunk_features
+                trunk = (cache.get((("reference", r), size, 0, precision), lambda: trunk_of(src)),
+                         cache.get((("query", q), size, turns, precision), lambda: trunk_of(turned)))
             index, log_p = self.model.top_cells(src, turned, kps, self.max_cells, keypoint_chunk=512, trunk=trunk)
         if turns:
             logger.debug("%s: query turned %d quarter turn(s) against %s", q, turns, r)
@@ -416,7 +423,7 @@ class NeurHalPairWorker:
             size = default_network_size(ref.image_size, None, self.model.config.stride, SEARCH_HEIGHT)
             src, tgt = image_tensor(ref, size, self.device), image_tensor(query, size, self.device)
             depth = ref.load_depth(size)
-        features = turn_features(self.model, src, tgt)
+        features = turn_features(self.model, src, tgt, self.trunk_cache, (("reference", ref.name), ("query", query.name)))
         scores = quarter_turn_scores(self.model, src, tgt, depth, ref.intrinsics(size), query.intrinsics(size), features)
         return upright_quarter_turns(scores), features if size == self.size else None
 

@@ -15,6 +15,7 @@ while a pose explains only the true ones.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Hashable
 
 import cv2
 import numpy as np
@@ -22,6 +23,7 @@ import torch
 import torch.nn.functional as F
 
 from .plane import cell_centres
+from .trunk_cache import TrunkCache
 
 # A mutual nearest neighbour counts when its cosine is above this: XFeat's 1/8 features of matching cells
 # lie around 0.9, while at a wrong turn most mutual pairs are chance ones, under 0.8.
@@ -46,20 +48,20 @@ class TurnFeatures:
     turned: list[torch.Tensor]
 
 
-def turn_features(model, source: torch.Tensor, target: torch.Tensor) -> TurnFeatures:
-    """The trunk over the source and the four turns of the target, in two batches of one shape each (at a
-    non-square size, the half turn keeps the shape and the quarter turns swap it), in float32 whatever autocast
-    the caller runs: the search's counts were set in float32 and some pairs lie at its thresholds (in bfloat16
-    4 of 250 real HoloLens and TUM pairs turned otherwise: docs/model-history.md, "Fitted pruning heads, and the
-    rotation search's precision")."""
-    turns = [torch.rot90(target, k, dims=(-2, -1)) for k in range(4)]
+def turn_features(model, source: torch.Tensor, target: torch.Tensor, cache: TrunkCache | None = None,
+                  keys: tuple[Hashable, Hashable] = ("source", "target")) -> TurnFeatures:
+    """The trunk over the source and the four turns of the target, each image alone (model/trunk_cache.py), in
+    float32 whatever autocast the caller runs: the search's counts were set in float32 and some pairs lie at its
+    thresholds (in bfloat16 4 of 250 real HoloLens and TUM pairs turned otherwise: docs/model-history.md, "Fitted
+    pruning heads, and the rotation search's precision"). With a ``cache``, ``keys`` name the two images in it."""
+    cache = cache if cache is not None else TrunkCache()
+    shape = tuple(source.shape[-2:]), tuple(target.shape[-2:])
     with torch.autocast(source.device.type, enabled=False):
-        if source.shape == turns[0].shape:
-            s, t0, t2 = model.trunk_features(torch.cat([source, turns[0], turns[2]])).split(1)
-        else:
-            s, (t0, t2) = model.trunk_features(source), model.trunk_features(torch.cat([turns[0], turns[2]])).split(1)
-        t1, t3 = model.trunk_features(torch.cat([turns[1], turns[3]])).split(1)
-    return TurnFeatures(s, [t0, t1, t2, t3])
+        s = cache.get((keys[0], shape[0], 0, "search"), lambda: model.trunk_features(source))
+        turned = [cache.get((keys[1], shape[1], k, "search"),
+                            lambda k=k: model.trunk_features(torch.rot90(target, k, dims=(-2, -1))))
+                  for k in range(4)]
+    return TurnFeatures(s, turned)
 
 
 def quarter_turn_scores(model, source: torch.Tensor, target: torch.Tensor, source_depth: np.ndarray,
