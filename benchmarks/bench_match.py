@@ -147,8 +147,9 @@ def retrieval_pairs(ds, pairs, tmp: Path, load: float, weights: Path | None) -> 
     each matcher's per-image work is done once (NeurHal's trunk cache, XFeat's feature cache); 640x480 defaults."""
     queries, references = [q for q, _ in pairs[:4]], [r for _, r in pairs[4:8]]
     grid = [(q, r) for q in queries for r in references]
+    xfeat_matcher = MatcherSpec("xfeat").build()  # loading the weights is not timed
     t0 = time.perf_counter()
-    match_pairs_local(ds, ds, grid, tmp / "xfeat-retrieval.h5", MatcherSpec("xfeat").build())
+    match_pairs_local(ds, ds, grid, tmp / "xfeat-retrieval.h5", xfeat_matcher)
     xfeat = (time.perf_counter() - t0) / len(grid)
     for precision in ["fp32", "bf16"] if cpu_has_native_bf16() else ["fp32"]:
         t0 = time.perf_counter()

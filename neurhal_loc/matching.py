@@ -408,8 +408,8 @@ class NeurHalPairWorker:
         keypoints = points @ to_ref[:2, :2].T + to_ref[:2, 2]
         d = depth[points[:, 1].astype(int), points[:, 0].astype(int)]
         K_C = plane.K_C @ pixel_to_network(query.image_size, size)
-        # a row of max_cells cells was cut from the image's (on an image of no more cells nothing was, and a map
-        # flat over all of them is dropped too: it says nothing NRE reads)
+        # a row of max_cells cells was cut from the image's (on an image of exactly max_cells cells nothing was,
+        # and a map flat over all of them is dropped too: it loses only that the keypoint is in the image)
         return encode_top_cells(keypoints, d, K_C, index[0].cpu().numpy(), (-log_p[0]).cpu().numpy(), self.log_omega,
                                 cut=index.shape[-1] == self.max_cells)
 

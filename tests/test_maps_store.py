@@ -85,6 +85,10 @@ def test_a_flat_map_cut_short_keeps_no_cells():
     peaked[0, 3, 3] = 1.0
     idx, _ = sparsify(peaked, log_omega, max_cells=40)
     assert idx[0].size == 40 and idx[0][0] == 33
+    split = flat.copy()
+    split[0, 0, :2] = 0.700, 0.705  # a peak across two cells that quantise alike is no flat map
+    idx, _ = sparsify(split, log_omega, max_cells=2)
+    assert idx[0].tolist() == [0, 1]
 
 
 def test_a_store_written_pair_by_pair_stays_near_the_size_of_its_data(tmp_path):

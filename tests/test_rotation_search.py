@@ -135,6 +135,7 @@ def test_the_search_runs_in_float32_whatever_the_precision(hololens_dir, monkeyp
     from neurhal_loc.matching import NeurHalPairWorker, image_tensor
     from neurhal_loc.model import rotation
     from neurhal_loc.model.precision import autocast
+    from neurhal_loc.model.trunk_cache import TrunkCache
 
     model, _ = load_model(None, "cpu")
     dataset = load_dataset(hololens_dir)
@@ -149,6 +150,7 @@ def test_the_search_runs_in_float32_whatever_the_precision(hololens_dir, monkeyp
                         lambda m, s, t, *rest: seen.append(rest[-1].source.dtype) or real_scores(m, s, t, *rest))
     turns = {}
     for precision in ("fp32", "bf16"):
+        worker.trunk_cache = TrunkCache()  # the search's features afresh under each precision
         with torch.no_grad(), autocast(precision, "cpu"):
             src, tgt = image_tensor(ref, size, "cpu"), image_tensor(query, size, "cpu")
             turns[precision] = worker._upright_turns(ref, query, src, tgt, ref.load_depth(size))[0]

@@ -36,8 +36,9 @@ def test_a_pair_gives_the_same_maps_alone_and_after_pairs_that_share_its_images(
     shared = worker()
     for pair in ((q1, r1), (q2, r1), (q1, r2)):
         after = shared(pair)
-    # the third pair's four images were all seen: the reference's and the query's features at both sizes
-    assert shared.trunk_cache.hits >= 6
+    # a HoloLens walk never turns: per pair the reference at the search's size and the network's, the query's four
+    # turns and its upright one at the network's. Pair 2 meets r1 again (2 hits), pair 3 q1 again (5 hits).
+    assert (shared.trunk_cache.hits, shared.trunk_cache.misses) == (7, 14)
     alone = worker()((q1, r2))
     assert sum(map(len, alone.cells_index)) > 0
     for a, b in zip(alone.cells_index + alone.cells_nll, after.cells_index + after.cells_nll):

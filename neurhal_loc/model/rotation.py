@@ -49,12 +49,15 @@ class TurnFeatures:
 
 
 def turn_features(model, source: torch.Tensor, target: torch.Tensor, cache: TrunkCache | None = None,
-                  keys: tuple[Hashable, Hashable] = ("source", "target")) -> TurnFeatures:
+                  keys: tuple[Hashable, Hashable] | None = None) -> TurnFeatures:
     """The trunk over the source and the four turns of the target, each image alone (model/trunk_cache.py), in
     float32 whatever autocast the caller runs: the search's counts were set in float32 and some pairs lie at its
     thresholds (in bfloat16 4 of 250 real HoloLens and TUM pairs turned otherwise: docs/model-history.md, "Fitted
     pruning heads, and the rotation search's precision"). With a ``cache``, ``keys`` name the two images in it."""
-    cache = cache if cache is not None else TrunkCache()
+    if cache is None:
+        cache, keys = TrunkCache(), ("source", "target")
+    elif keys is None:
+        raise ValueError("turn_features: a cache needs the keys that name the two images in it")
     shape = tuple(source.shape[-2:]), tuple(target.shape[-2:])
     with torch.autocast(source.device.type, enabled=False):
         s = cache.get((keys[0], shape[0], 0, "search"), lambda: model.trunk_features(source))

@@ -133,13 +133,14 @@ def _kept_cells(index: np.ndarray, nll: np.ndarray, log_omega: float, cut: bool)
     """Rows of ranked cells (N, k), NLL ascending -> per keypoint the cells kept, their NLL quantised to uint8 in
     steps of ln|Omega| / 255. A cell that rounds to 255 reads back as ln|Omega|, the truncation, where a cell not
     stored reads too, and weighs nothing in NRE: it is not stored (off the image, the shipped maps' every cell).
-    A ``cut`` row whose cells all quantise alike keeps none: it is a flat map (a keypoint that pruning let go is
-    uniform over the image), and its first k cells are an arbitrary few of many equal ones (the ranking's ties:
-    the image's top rows), which read back as more likely than the rest of the image would pull NRE there."""
+    A ``cut`` row of two or more cells whose NLL are all equal keeps none: it is a flat map (a keypoint that pruning
+    let go is exactly uniform over the image), and its first k cells are an arbitrary few of many equal ones (the
+    ranking's ties: the image's top rows), which read back as more likely than the rest of the image would pull NRE
+    there. (A row of one cell cannot show that it is flat: with --max-cells 1 it is kept.)"""
     quantised = np.clip(np.rint(nll / log_omega * 255), 0, 255).astype(np.uint8)
     counts = (quantised < 255).sum(1)  # a prefix of each row: the quantisation is monotone
     if cut and quantised.shape[1] > 1:
-        counts[quantised[:, 0] == quantised[:, -1]] = 0
+        counts[nll[:, 0] == nll[:, -1]] = 0
     index = index.astype(np.uint32)
     return [index[n, :c] for n, c in enumerate(counts)], [quantised[n, :c] for n, c in enumerate(counts)]
 
