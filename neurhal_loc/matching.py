@@ -34,7 +34,7 @@ from .model.trunk_cache import TrunkCache
 from .naming import failures_path, features_path_for, names_to_pair, shard_files, shards_dir
 from .options import setting
 from .stores.atomic import write_text_atomic
-from .stores.maps import EncodedPair, MapsReader, MapsWriter, encode_top_cells, settings_differences
+from .stores.maps import EncodedPair, MapsReader, MapsWriter, check_same_settings, encode_top_cells
 
 if TYPE_CHECKING:
     from .model.rotation import TurnFeatures
@@ -299,10 +299,7 @@ def _stored_pairs(output: Path, settings: dict) -> set[str]:
     if not (output.is_file() or shard_files(output)):
         return set()
     with MapsReader(output) as reader:
-        detail = settings_differences(reader.attrs, settings)
-        if detail:
-            raise DatasetError(output, f"was written with other settings ({detail}); use another --output or the same "
-                                       "settings")
+        check_same_settings(output, reader.attrs, settings)
         return set(reader.index)
 
 

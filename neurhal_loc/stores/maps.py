@@ -68,6 +68,14 @@ def settings_differences(stored: dict, settings: dict, labels: tuple[str, str] =
                      if k not in unknown and made_with[k] != now[k])
 
 
+def check_same_settings(path: Path, stored: dict, settings: dict) -> None:
+    """DatasetError naming ``path`` and every setting that differs, where a store made with ``stored`` cannot be
+    resumed with ``settings``."""
+    detail = settings_differences(stored, settings)
+    if detail:
+        raise DatasetError(path, f"was written with other settings ({detail}); use another --output or the same settings")
+
+
 @dataclass
 class PairMaps:
     key: str
@@ -359,9 +367,7 @@ class MapsWriter:
             return h5py.File(self.path, "a", libver="latest")
 
     def _check_settings(self, f: h5py.File, settings: dict) -> None:
-        detail = settings_differences(_read_attrs(f, self.path), settings)
-        if detail:
-            raise DatasetError(self.path, f"was written with other settings ({detail}); use another --output or the same settings")
+        check_same_settings(self.path, _read_attrs(f, self.path), settings)
 
     def __contains__(self, pair: tuple[str, str]) -> bool:
         return names_to_pair(*pair) in self.keys
