@@ -2,25 +2,18 @@
 
 from __future__ import annotations
 
-import math
-
 import torch
-import torch.nn.functional as F
 
 from ..covisibility import Label
 from .plane import cell_xy
 
 
 def read_log_maps(log_maps: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
-    """Bilinear interpolation of log maps (B, N, H, W) at continuous cells (B, N, 2) = (x, y), or at several
-    cells per map (B, N, D, 2) -> (B, N, D).
+    """Bilinear interpolation of log maps (B, N, H, W) at continuous cells (B, N, 2) = (x, y).
 
     Interpolating *after* the log, as the paper specifies. Cells must lie inside [0, W-1] x [0, H-1].
     """
     B, N, H, W = log_maps.shape
-    one = cells.dim() == 3
-    if one:
-        cells = cells.unsqueeze(2)
     x = cells[..., 0].clamp(0, W - 1)
     y = cells[..., 1].clamp(0, H - 1)
     x0 = x.floor().clamp(max=W - 2).long()
@@ -29,15 +22,14 @@ def read_log_maps(log_maps: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
     flat = log_maps.reshape(B, N, H * W)
 
     def at(yy, xx):
-        return flat.gather(2, yy * W + xx)
+        return flat.gather(2, (yy * W + xx).unsqueeze(-1)).squeeze(-1)
 
-    values = (
+    return (
         at(y0, x0) * (1 - fx) * (1 - fy)
         + at(y0, x0 + 1) * fx * (1 - fy)
         + at(y0 + 1, x0) * (1 - fx) * fy
         + at(y0 + 1, x0 + 1) * fx * fy
     )
-    return values.squeeze(2) if one else values
 
 
 def inside_plane(cells: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -60,56 +52,6 @@ def nre_loss(log_maps: torch.Tensor, cells: torch.Tensor, valid: torch.Tensor) -
         return log_maps.sum() * 0.0, stats
     nre = -read_log_maps(log_maps, torch.where(ok[..., None], cells, torch.zeros_like(cells)))
     return nre[ok].mean(), stats
-
-
-def moved_cells(cells: torch.Tensor, size: tuple[int, int], draws: int, min_move: float = 3.0,
-                generator: torch.Generator | None = None) -> torch.Tensor:
-    """(B, draws, N, 2) each pair's ground-truth cells (B, N, 2) moved together by a random similarity of the
-    plane of ``size`` = (W, H) about its centre: a turn of up to 30 deg, a scale of 0.75-1.33, a shift of up to a
-    third of the plane's width plus ``min_move`` cells (so no draw is the truth itself). To first order what a wrong
-    pose does to every keypoint's projection at once."""
-    B = cells.shape[0]
-    W, H = size
-    shape = (B, draws)
-    rand = lambda: torch.rand(shape, generator=generator, device=cells.device)  # noqa: E731
-    angle = (rand() * 2 - 1) * math.radians(30.0)
-    scale = torch.exp((rand() * 2 - 1) * math.log(4 / 3))
-    direction = rand() * 2 * math.pi
-    shift = rand() * W / 3 + min_move
-    centre = cells.new_tensor([(W - 1) / 2, (H - 1) / 2])
-    cos, sin = torch.cos(angle) * scale, torch.sin(angle) * scale
-    offset = torch.stack([torch.cos(direction), torch.sin(direction)], -1) * shift[..., None]  # (B, draws, 2)
-    xy = cells[:, None] - centre  # (B, 1, N, 2)
-    x, y = xy[..., 0], xy[..., 1]
-    turned = torch.stack([cos[..., None] * x - sin[..., None] * y, sin[..., None] * x + cos[..., None] * y], -1)
-    return turned + centre + offset[:, :, None]
-
-
-def pose_contrast_loss(log_maps: torch.Tensor, cells: torch.Tensor, valid: torch.Tensor, draws: int = 4,
-                       temperature: float = 0.25, generator: torch.Generator | None = None
-                       ) -> tuple[torch.Tensor, int]:
-    """How much a pair's maps, summed as NRE sums them, prefer the ground truth's cells to the same cells moved
-    together (moved_cells): softplus((mean NRE at the truth - mean NRE at the moved cells) / temperature), over
-    the keypoints valid and inside the plane at both, averaged over draws and pairs. The NRE loss scores each
-    keypoint alone; hidden keypoints' maps that share a bias then pull a pose that moves every keypoint towards it
-    (what the pose search found on low-overlap pairs), and only a loss over the pair's keypoints together sees it.
-
-    Returns (loss, number of pair-draws with keypoints to compare)."""
-    H, W = log_maps.shape[-2:]
-    B, N = cells.shape[:2]
-    moved = moved_cells(torch.nan_to_num(cells), (W, H), draws, generator=generator)  # (B, D, N, 2)
-    here = valid & inside_plane(cells, (W, H))
-    ok = here[:, None] & inside_plane(moved, (W, H))  # (B, D, N)
-    safe_true = torch.where(here[..., None], cells, torch.zeros_like(cells))
-    at_truth = -read_log_maps(log_maps, safe_true)  # (B, N)
-    safe_moved = torch.where(ok[..., None], moved, torch.zeros_like(moved))
-    at_moved = -read_log_maps(log_maps, safe_moved.transpose(1, 2)).transpose(1, 2)  # (B, D, N)
-    count = ok.sum(-1)  # (B, D)
-    used = count > 0
-    if not bool(used.any()):
-        return log_maps.sum() * 0.0, 0
-    gap = ((at_truth[:, None] - at_moved) * ok).sum(-1) / count.clamp(min=1)  # mean NRE gap per pair-draw
-    return F.softplus(gap[used] / temperature).mean(), int(used.sum())
 
 
 def assignment_loss(in_image_log_maps: torch.Tensor, cells: torch.Tensor, labels: torch.Tensor, valid: torch.Tensor,

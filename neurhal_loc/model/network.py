@@ -11,7 +11,7 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
-from .loss import nre_loss, pose_contrast_loss, visibility_loss, visibility_targets
+from .loss import nre_loss, visibility_loss, visibility_targets
 from .plane import MapPlane
 
 if TYPE_CHECKING:
@@ -28,7 +28,7 @@ class MapNetwork(nn.Module):
 
     name: ClassVar[str] = ""
     Conf: ClassVar[type]
-    losses: ClassVar[tuple[str, ...]] = ("nre_loss", "pose_contrast_loss")
+    losses: ClassVar[tuple[str, ...]] = ("nre_loss",)
     addable: ClassVar[dict[str, tuple[str, ...]]] = {}
     weightless: ClassVar[tuple[str, ...]] = ("gamma",)
     # single scalars that set how much of a term the maps take: they learn optim.nn_scale_lr_factor times faster
@@ -112,8 +112,7 @@ class MapNetwork(nn.Module):
 
     def loss(self, prediction: dict, batch: dict, optim: "OptimConfig") -> tuple[torch.Tensor, dict]:
         """(the weighted sum of the losses ``optim`` switches on, float32; the training log's figures of the step):
-        the paper's NRE loss (eq. 2) over every keypoint, the visibility's cross-entropy where it has one, and
-        the pose contrast (the pair's keypoints at the truth against all of them moved together)."""
+        the paper's NRE loss (eq. 2) over every keypoint, and the visibility's cross-entropy where it has one."""
         log_maps, visibility = prediction["log_maps"], prediction["visibility"]
         loss, counts = nre_loss(log_maps, batch["cells"], batch["valid"])
         total = loss * optim.nre_loss
@@ -123,10 +122,6 @@ class MapNetwork(nn.Module):
             vis = visibility_loss(visibility, targets, batch["valid"])
             total = total + optim.visibility_loss * vis
             row["visibility_loss"] = round(vis.item(), 4)
-        if optim.pose_contrast_loss:
-            contrast, compared = pose_contrast_loss(log_maps, batch["cells"], batch["valid"])
-            total = total + optim.pose_contrast_loss * contrast
-            row.update(pose_contrast_loss=round(contrast.item(), 4), contrasted=compared)
         return total, row
 
 
