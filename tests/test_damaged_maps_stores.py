@@ -100,6 +100,22 @@ def test_resuming_a_store_truncated_past_its_metadata_is_one_line_not_a_tracebac
                           "move it away or pass another --output")
 
 
+@pytest.mark.parametrize("command", ["localize", "evaluate", "maps show", "match"])
+@pytest.mark.parametrize("attribute, value, says", [
+    ("keypoint_layout", "grid", "setting 'keypoint_layout' is not what match writes ('grid')"),
+    ("version", "x", "has no readable maps format version ('x')"),
+])
+def test_a_store_whose_settings_were_edited_is_one_line(attribute, value, says, command, matched, tmp_path):
+    """A setting in the file's attributes that match did not write (edited by hand or by another tool) is named,
+    in every command that reads the store; json's own error was the traceback before."""
+    store = tmp_path / "maps.h5"
+    shutil.copy(matched["store"], store)
+    with h5py.File(store, "r+") as f:
+        f.attrs[attribute] = value  # match writes its settings as JSON: "grid" unquoted is not
+    done = run_cli(reading_commands(matched, store, tmp_path)[command])
+    assert_one_error_line(done, f"{store}: {says}", "damaged")
+
+
 @pytest.mark.parametrize("size, of", [(30, "of at least 48"), (45, "of {whole}")])
 def test_a_store_cut_inside_its_superblock_is_one_line(size, of, matched, tmp_path):
     whole = matched["store"].stat().st_size

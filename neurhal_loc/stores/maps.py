@@ -178,9 +178,23 @@ def _create_layout(f: h5py.File, attrs: dict) -> None:
 def _read_attrs(f: h5py.File, path: Path) -> dict:
     if f.attrs.get("format") != FORMAT:
         raise DatasetError(path, "is not a neurhal-loc maps store")
-    if int(f.attrs["version"]) != VERSION:
-        raise DatasetError(path, f"is maps format version {f.attrs['version']}, this neurhal-loc reads version {VERSION}")
-    return {k: json.loads(v) for k, v in f.attrs.items() if k not in ("format", "version")}
+    version = f.attrs.get("version")
+    try:
+        readable = int(version) == VERSION
+    except (TypeError, ValueError):
+        raise DatasetError(path, f"has no readable maps format version ({version!r}): it is damaged; {READ_ADVICE}") from None
+    if not readable:
+        raise DatasetError(path, f"is maps format version {version}, this neurhal-loc reads version {VERSION}")
+    attrs = {}
+    for key, value in f.attrs.items():
+        if key in ("format", "version"):
+            continue
+        try:  # every setting is written as JSON (_create); anything else was not written by match
+            attrs[key] = json.loads(value)
+        except (TypeError, ValueError):
+            raise DatasetError(path, f"setting {key!r} is not what match writes ({str(value)[:60]!r}): the file is "
+                                     f"damaged; {READ_ADVICE}") from None
+    return attrs
 
 
 READ_ADVICE = "match again into another --output"
