@@ -556,3 +556,23 @@ def test_a_results_file_records_the_settings_its_estimator_reads_and_no_other(tm
     assert "ransac_min_inliers" in ransac and "argmax_agreement" not in ransac and "auto_min_inliers" not in ransac
     nre = results_settings(LocalizeOptions("nre", maps=tmp_path / "maps.h5"), "w")
     assert nre["argmax_agreement"] is True and "ransac_min_inlier_ratio" in nre and "auto_min_inliers" not in nre
+
+
+@pytest.mark.parametrize("text", ["not json", "[1, 2]"])
+def test_a_settings_file_that_is_not_a_json_object_is_refused_naming_it(text, small_scene_dir, tmp_path):
+    """Resuming beside a settings file that is not an object (damaged, or written by another tool) is a clear error
+    naming it, and the finished results stay as they were."""
+    from neurhal_loc.data import load_dataset
+    from neurhal_loc.naming import settings_path
+    from neurhal_loc.pairs import overlap_bin_pairs
+
+    ds = load_dataset(small_scene_dir)
+    pairs, _ = overlap_bin_pairs(ds.frames, ds.frames, total=3, bins=(0.15, 0.3, 0.45, 0.6), seed=0)
+    maps = write_oracle_store(ds, pairs, tmp_path / "maps.h5")
+    out = tmp_path / "results.txt"
+    localize(ds, ds, pairs[:2], out, LocalizeOptions("lo-ransac", maps=maps))
+    before = out.read_text()
+    settings_path(out).write_text(text)
+    with pytest.raises(DatasetError, match="is not a JSON object") as err:
+        localize(ds, ds, pairs, out, LocalizeOptions("lo-ransac", maps=maps))
+    assert str(settings_path(out)) in str(err.value) and out.read_text() == before
