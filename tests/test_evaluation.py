@@ -138,6 +138,19 @@ def test_an_empty_results_file_is_scored_0_with_a_warning_naming_it(small_scene_
     assert metrics["methods"]["X"]["localized"] == 0
 
 
+def test_a_settings_file_beside_results_that_is_not_an_object_is_read_as_naming_nothing(small_scene_dir, tmp_path):
+    """evaluate reads the settings beside a results file only to name them in the report: one that is not an
+    object (written by another tool) names none, and the poses are still scored."""
+    ds = load_dataset(small_scene_dir)
+    results = tmp_path / "r.txt"
+    results.write_text(format_pose_line(ds.names[0], ds[ds.names[0]].cam_from_world) + "\n")
+    (tmp_path / "r.txt.settings.json").write_text("[1, 2]")
+    res = _evaluate(small_scene_dir, tmp_path, results)
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((tmp_path / "report" / "metrics.json").read_text())
+    assert metrics["methods"]["X"]["localized"] == 1 and metrics["source"]["methods"]["X"] == {"results": str(results)}
+
+
 def test_local_matcher_correspondences_per_task_are_exact(small_scene_dir, tmp_path):
     from neurhal_loc.covisibility import Label, label_keypoints
     from neurhal_loc.evaluation import matcher_correspondence_metrics
