@@ -10,6 +10,7 @@ from typing import Callable
 
 from .data import load_dataset
 from .data.synthetic import SceneConfig, render_scene
+from .errors import OtherSettingsError
 from .localization import LocalizeOptions, localize
 from .matching import MatchOptions, match_pairs, match_pairs_local
 from .model.precision import resolve_precision
@@ -59,11 +60,19 @@ def compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None = None
     """NeurHal (NRE and LO-RANSAC on its argmax), the local ``matchers`` (LO-RANSAC), NRE over NeurHal's
     maps and one matcher's matches (XFeat if given, else the last) and ``auto`` on both, and the identity
     pose on one pairs file, then the evaluation; every stage resumes."""
+    try:
+        return _compare_methods(ds, Path(out), pairs_path, weights, matchers, p3p_iterations, say)
+    except OtherSettingsError as err:  # the user chose none of these settings: "the same settings" is no advice
+        raise OtherSettingsError(err.path, err.made_with, f"{out} was made by another neurhal-loc version or other "
+                                 "weights; remove it or give another output folder") from None
+
+
+def _compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None, matchers: tuple[str, ...],
+                     p3p_iterations: int, say: Callable[[str], None]) -> dict:
     from .evaluation import run_evaluation  # plotting libraries: only when the demo runs
     from .plots import pair_figure
     from .stores.maps import MapsReader
 
-    out = Path(out)
     pairs = read_pairs(pairs_path)
     maps = out / "maps.h5"
     precision = resolve_precision("auto", "cpu")

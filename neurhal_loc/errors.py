@@ -24,6 +24,18 @@ class DatasetError(ValueError):
         return type(self), (self.path, self.problem)
 
 
+class OtherSettingsError(DatasetError):
+    """An output made with other settings than this run's (``made_with`` says which): resuming into it would mix
+    the two. ``advice`` is what the user can do; a command that chose the settings itself (the demo) gives its own."""
+
+    def __init__(self, path: str | Path | None, made_with: str, advice: str = "use another --output or the same settings"):
+        self.made_with, self.advice = made_with, advice
+        super().__init__(path, f"{made_with}; {advice}")
+
+    def __reduce__(self):
+        return type(self), (self.path, self.made_with, self.advice)
+
+
 class StoreWriteError(DatasetError):
     """An output store could not be written (disk full, I/O error): the batch stops, what was
     committed before stays readable, and rerunning the command resumes."""

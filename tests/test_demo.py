@@ -3,6 +3,7 @@ method, and the network poses queries of a room it never saw."""
 
 import json
 
+import h5py
 from click.testing import CliRunner
 
 from neurhal_loc.cli import main
@@ -40,3 +41,15 @@ def test_demo_small(tmp_path):
     assert again.exit_code == 0, again.output
     assert json.loads((out / "report" / "metrics.json").read_text()) == metrics
     assert again.output.count("nothing to do; 5 done before") == 8  # 2 match stages, 6 localize runs
+    # a folder an older version made (other store settings) is refused in one line that says what to do, untouched
+    with h5py.File(out / "maps.h5", "r+") as f:
+        f.attrs["keypoint_layout"] = json.dumps("grid")  # the layout before checkerboard became the default
+    before = (out / "maps.h5").read_bytes()
+    old = CliRunner().invoke(main, ["demo", "--output", str(out), "--frames", "12", "--size", "320x240",
+                                    "--pair-count", "5"])
+    assert old.exit_code == 2 and "Traceback" not in old.output, old.output
+    last = old.output.strip().splitlines()[-1]
+    assert last.startswith(f"error: {out / 'maps.h5'}: was written with other settings (keypoint_layout"), old.output
+    assert last.endswith(f"{out} was made by another neurhal-loc version or other weights; remove it or give another "
+                         "output folder"), old.output
+    assert (out / "maps.h5").read_bytes() == before

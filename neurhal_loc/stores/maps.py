@@ -34,7 +34,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from ..errors import DatasetError, StoreWriteError
+from ..errors import DatasetError, OtherSettingsError, StoreWriteError
 from ..naming import names_to_pair, shard_files, shards_dir
 from .hdf5 import HDF5_SIGNATURE
 from .lock import OutputLock, writer_is_live
@@ -73,7 +73,7 @@ def check_same_settings(path: Path, stored: dict, settings: dict) -> None:
     resumed with ``settings``."""
     detail = settings_differences(stored, settings)
     if detail:
-        raise DatasetError(path, f"was written with other settings ({detail}); use another --output or the same settings")
+        raise OtherSettingsError(path, f"was written with other settings ({detail})")
 
 
 @dataclass
@@ -184,7 +184,8 @@ def _read_attrs(f: h5py.File, path: Path) -> dict:
     except (TypeError, ValueError):
         raise DatasetError(path, f"has no readable maps format version ({version!r}): it is damaged; {READ_ADVICE}") from None
     if not readable:
-        raise DatasetError(path, f"is maps format version {version}, this neurhal-loc reads version {VERSION}")
+        raise OtherSettingsError(path, f"is maps format version {version}, this neurhal-loc reads version {VERSION}",
+                                 READ_ADVICE)
     attrs = {}
     for key, value in f.attrs.items():
         if key in ("format", "version"):

@@ -16,7 +16,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from ..errors import DatasetError, MissingInputError, StoreWriteError
+from ..errors import DatasetError, MissingInputError, OtherSettingsError, StoreWriteError
 from ..naming import features_path_for, names_to_pair, names_to_pair_old
 from .hdf5 import open_hdf5
 from .lock import OutputLock
@@ -225,8 +225,8 @@ def _refuse_other_settings(path: Path, f: h5py.File, settings: dict) -> None:
     stored = recorded_settings(f)
     problem = _settings_difference(stored, settings) if stored else None
     if problem:
-        raise DatasetError(path, f"was made with {problem}: its matches would index another keypoint list; use another "
-                           "--output or --features")
+        raise OtherSettingsError(path, f"was made with {problem}: its matches would index another keypoint list",
+                                 "use another --output or --features")
 
 
 def check_features_replaceable(features: Path, settings: dict) -> None:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import DatasetError, StoreWriteError
+from ..errors import DatasetError, OtherSettingsError, StoreWriteError
 from ..geometry import make_pose, qvec_to_rotmat, rotmat_to_qvec
 from ..naming import records_path, settings_path
 from .atomic import write_text_atomic
@@ -141,8 +141,8 @@ class ResultsWriter:
             for key in sorted(settings, key=lambda k: (k != "estimator", k)):
                 made_with = stored.get(key, LATER_SETTINGS.get(key))
                 if made_with != settings.get(key):
-                    raise DatasetError(self.path, f"holds results made with {key} = {made_with!r}, this run has "
-                                       f"{settings.get(key)!r}; resuming would mix them: use another --output")
+                    raise OtherSettingsError(self.path, f"holds results made with {key} = {made_with!r}, this run has "
+                                             f"{settings.get(key)!r}; resuming would mix them", "use another --output")
             return
         write_text_atomic(path, json.dumps(settings, indent=1, sort_keys=True))
 
