@@ -190,7 +190,7 @@ def _read_attrs(f: h5py.File, path: Path) -> dict:
     for key, value in f.attrs.items():
         if key in ("format", "version"):
             continue
-        try:  # every setting is written as JSON (_create); anything else was not written by match
+        try:  # every setting is written as JSON (_create_layout); anything else was not written by match
             attrs[key] = json.loads(value)
         except (TypeError, ValueError):
             raise DatasetError(path, f"setting {key!r} is not what match writes ({str(value)[:60]!r}): the file is "
