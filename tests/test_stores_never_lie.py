@@ -10,6 +10,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -52,6 +53,23 @@ def test_crafted_weights_never_run_code(small_scene_dir, pairs_file, tmp_path):
     text = " ".join(r.output.split())  # the console wraps the message at its width, after a long tmp path
     assert r.exit_code == 2 and "not a NeurHal checkpoint" in text and "Python objects" in text, r.output
     assert not marker.exists()
+
+
+@pytest.mark.parametrize("kind, says", [("random", "not a file torch.save writes"),
+                                        ("hdf5", "not a file torch.save writes (it is an HDF5 file: a maps or matches store?)")])
+def test_weights_that_are_no_torch_file_are_named_so(kind, says, small_scene_dir, pairs_file, tmp_path):
+    """Another file given as --weights (a maps store, noise) is named for what it is, not as a checkpoint holding
+    Python objects (torch's weights-only loader says the same of both)."""
+    weights = tmp_path / "w.pt"
+    if kind == "hdf5":
+        with h5py.File(weights, "w") as f:
+            f["x"] = np.arange(3)
+    else:
+        weights.write_bytes(np.random.default_rng(0).bytes(1000))
+    r = CliRunner().invoke(main, ["match", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file), "--output",
+                                  str(tmp_path / "maps.h5"), "--weights", str(weights)])
+    text = " ".join(r.output.split())
+    assert r.exit_code == 2 and f"not a NeurHal checkpoint: {says}" in text and "Python objects" not in text, r.output
 
 
 def test_crafted_loftr_dump_never_runs_code(small_scene_dir, pairs_file, tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import pickle
+import zipfile
 from pathlib import Path
 
 import torch
@@ -11,6 +12,7 @@ import torch
 from ..errors import DatasetError, UsageError
 from ..geometry import Size, default_network_size
 from ..localization import check_calibrated_thresholds
+from ..stores.hdf5 import HDF5_SIGNATURE
 from . import SHIPPED, network_from_stored
 from .network import MapNetwork
 
@@ -24,11 +26,25 @@ def weights_identity(path: Path) -> str:
     return h.hexdigest()[:16]
 
 
+PICKLE_PROTOCOL_2_OR_LATER = 0x80  # the first byte of a legacy (non-zip) torch.save file
+
+
+def _refuse_other_file_kinds(path: Path) -> None:
+    """A file that is no torch file at all (torch's own error would call it a checkpoint holding Python objects)."""
+    with path.open("rb") as f:
+        head = f.read(len(HDF5_SIGNATURE))
+    if zipfile.is_zipfile(path) or head[:1] == bytes([PICKLE_PROTOCOL_2_OR_LATER]):
+        return
+    kind = " (it is an HDF5 file: a maps or matches store?)" if head == HDF5_SIGNATURE else ""
+    raise DatasetError(path, f"not a NeurHal checkpoint: not a file torch.save writes{kind}")
+
+
 def load_model(path: str | Path | None = None, device: str | torch.device = "cpu") -> tuple[MapNetwork, dict]:
     """(model in eval mode, checkpoint metadata) from ``path`` (default: the shipped weights)."""
     path = Path(path) if path is not None else SHIPPED
     if not path.is_file():
         raise DatasetError(path, "missing NeurHal weights" + (" (the package ships none yet)" if path == SHIPPED else ""))
+    _refuse_other_file_kinds(path)
     try:
         # weights_only: tensors and plain data only, so a crafted file cannot run code while it is read
         ckpt = torch.load(path, map_location=device, weights_only=True)
