@@ -106,6 +106,16 @@ def test_malformed_results_line_is_named(tmp_path):
         read_results(bad)
 
 
+@pytest.mark.parametrize("values, says", [("nan 0 0 0 0 0 0", "line 2 holds a value that is not a finite number"),
+                                          ("1 0 0 0 inf 0 0", "line 2 holds a value that is not a finite number"),
+                                          ("0 0 0 0 1 2 3", "line 2 has a zero quaternion, which is no rotation")])
+def test_a_results_line_of_the_right_form_but_no_pose_says_why(values, says, tmp_path):
+    bad = tmp_path / "r.txt"
+    bad.write_text(f"img.png 1 0 0 0 0 0 0\nimg2.png {values}\n")
+    with pytest.raises(DatasetError, match=f"r.txt: {says}: 'img2.png {values}'"):
+        read_results(bad)
+
+
 def _evaluate(dataset, tmp_path, results: Path):
     ds = load_dataset(dataset)
     pairs_file = write_pairs(tmp_path / "pairs.txt", [(ds.names[0], ds.names[5]), (ds.names[1], ds.names[6])])

@@ -65,10 +65,12 @@ def read_results(path: str | Path) -> dict[str, np.ndarray]:
                 raise ValueError
             q = np.array([float(v) for v in parts[1:5]])
             t = np.array([float(v) for v in parts[5:8]])
-            if not np.all(np.isfinite(np.r_[q, t])) or np.linalg.norm(q) < 1e-9:
-                raise ValueError
         except ValueError:
             raise DatasetError(path, f"line {lineno} is not 'name qw qx qy qz tx ty tz': {line!r}") from None
+        if not np.all(np.isfinite(np.r_[q, t])):
+            raise DatasetError(path, f"line {lineno} holds a value that is not a finite number: {line!r}")
+        if np.linalg.norm(q) < 1e-9:
+            raise DatasetError(path, f"line {lineno} has a zero quaternion, which is no rotation: {line!r}")
         if parts[0] in first_line:  # which pose is meant? localize never writes a query twice
             raise DatasetError(path, f"line {lineno} gives query {parts[0]} a second pose (the first is on line "
                                f"{first_line[parts[0]]})")
