@@ -63,8 +63,9 @@ def compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None = None
     try:
         return _compare_methods(ds, Path(out), pairs_path, weights, matchers, p3p_iterations, say)
     except OtherSettingsError as err:  # the user chose none of these settings: "the same settings" is no advice
-        raise OtherSettingsError(err.path, err.made_with, f"{out} was made by another neurhal-loc version or other "
-                                 "weights; remove it or give another output folder") from None
+        raise OtherSettingsError(err.path, err.made_with, f"{out} was made with other settings (another neurhal-loc "
+                                 "version, other weights or options, another machine's precision, or it was moved); "
+                                 "remove it or give another output folder") from None
 
 
 def _compare_methods(ds, out: Path, pairs_path: Path, weights: Path | None, matchers: tuple[str, ...],

@@ -43,7 +43,10 @@ def main() -> None:
         pairs, overlaps = overlap_bin_pairs(frames, frames, args.pairs, args.bins)
         write_pairs(pairs_path, pairs, overlaps)
         print(f"{len(pairs)} pairs over overlap bins {args.bins}")
-    result = compare_methods(ds, args.out, pairs_path, args.weights, installed_matchers(), args.iterations)
+    try:
+        result = compare_methods(ds, args.out, pairs_path, args.weights, installed_matchers(), args.iterations)
+    except DatasetError as err:  # bad input or a folder of other settings: one line, as the CLI gives it
+        raise SystemExit(f"error: {err}") from None
     print((args.out / "report" / "report.md").read_text())
     print(f"report: {result['report']}")
 

@@ -50,8 +50,11 @@ def main() -> None:
         scenes.append(Scene(name, ds, frames, frames))
     if not scenes:
         raise SystemExit("no readable scene")
-    report = compare_scenes(scenes, args.out, max(1, args.pairs // len(scenes)), args.bins, args.weights,
-                            installed_matchers(), args.iterations)
+    try:
+        report = compare_scenes(scenes, args.out, max(1, args.pairs // len(scenes)), args.bins, args.weights,
+                                installed_matchers(), args.iterations)
+    except DatasetError as err:  # bad input or a folder of other settings: one line, as the CLI gives it
+        raise SystemExit(f"error: {err}") from None
     print(report.read_text())
     print(f"report over all scenes: {report}")
 

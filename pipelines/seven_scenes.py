@@ -69,8 +69,11 @@ def main() -> None:
         scenes = [load_scene(d, intrinsics, args.frame_step) for d in scene_dirs]
     except DatasetError as err:
         raise SystemExit(f"error: {err}") from None
-    report = compare_scenes(scenes, args.out, args.pairs_per_scene, args.bins, args.weights, installed_matchers(),
-                            args.iterations)
+    try:
+        report = compare_scenes(scenes, args.out, args.pairs_per_scene, args.bins, args.weights, installed_matchers(),
+                                args.iterations)
+    except DatasetError as err:  # bad input or a folder of other settings: one line, as the CLI gives it
+        raise SystemExit(f"error: {err}") from None
     print(report.read_text())
     print(f"report over all scenes: {report}")
 

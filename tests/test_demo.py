@@ -50,6 +50,6 @@ def test_demo_small(tmp_path):
     assert old.exit_code == 2 and "Traceback" not in old.output, old.output
     last = old.output.strip().splitlines()[-1]
     assert last.startswith(f"error: {out / 'maps.h5'}: was written with other settings (keypoint_layout"), old.output
-    assert last.endswith(f"{out} was made by another neurhal-loc version or other weights; remove it or give another "
-                         "output folder"), old.output
+    assert last.endswith(f"{out} was made with other settings (another neurhal-loc version, other weights or options, "
+                         "another machine's precision, or it was moved); remove it or give another output folder"), old.output
     assert (out / "maps.h5").read_bytes() == before

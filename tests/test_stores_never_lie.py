@@ -55,21 +55,29 @@ def test_crafted_weights_never_run_code(small_scene_dir, pairs_file, tmp_path):
     assert not marker.exists()
 
 
-@pytest.mark.parametrize("kind, says", [("random", "not a file torch.save writes"),
-                                        ("hdf5", "not a file torch.save writes (it is an HDF5 file: a maps or matches store?)")])
+@pytest.mark.parametrize("kind, says", [("random", ": not a file torch.save writes"),
+                                        ("hdf5", ": not a file torch.save writes (it is an HDF5 file: a maps or matches store?)"),
+                                        ("empty", ": the file is empty"),
+                                        ("cut", " (RuntimeError: ")])
 def test_weights_that_are_no_torch_file_are_named_so(kind, says, small_scene_dir, pairs_file, tmp_path):
-    """Another file given as --weights (a maps store, noise) is named for what it is, not as a checkpoint holding
-    Python objects (torch's weights-only loader says the same of both)."""
+    """Another file given as --weights (a maps store, noise, nothing) is named for what it is, not as a checkpoint
+    holding Python objects (torch's weights-only loader says the same of all); a checkpoint cut short is left to
+    torch's reader, which names what is missing."""
     weights = tmp_path / "w.pt"
     if kind == "hdf5":
         with h5py.File(weights, "w") as f:
             f["x"] = np.arange(3)
+    elif kind == "empty":
+        weights.write_bytes(b"")
+    elif kind == "cut":  # a checkpoint copied in part: torch's own reader names what is missing
+        torch.save({"model": {"w": torch.zeros(1000)}}, weights)
+        weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])
     else:
         weights.write_bytes(np.random.default_rng(0).bytes(1000))
     r = CliRunner().invoke(main, ["match", "--dataset", str(small_scene_dir), "--pairs", str(pairs_file), "--output",
                                   str(tmp_path / "maps.h5"), "--weights", str(weights)])
     text = " ".join(r.output.split())
-    assert r.exit_code == 2 and f"not a NeurHal checkpoint: {says}" in text and "Python objects" not in text, r.output
+    assert r.exit_code == 2 and f"not a NeurHal checkpoint{says}" in text and "Python objects" not in text, r.output
 
 
 def test_crafted_loftr_dump_never_runs_code(small_scene_dir, pairs_file, tmp_path):

@@ -27,14 +27,20 @@ def weights_identity(path: Path) -> str:
 
 
 PICKLE_PROTOCOL_2_OR_LATER = 0x80  # the first byte of a legacy (non-zip) torch.save file
+ZIP_SIGNATURE = b"PK\x03\x04"  # torch.save's own format; a cut one lacks its central directory: torch names that
 
 
 def _refuse_other_file_kinds(path: Path) -> None:
     """A file that is no torch file at all (torch's own error would call it a checkpoint holding Python objects)."""
-    with path.open("rb") as f:
-        head = f.read(len(HDF5_SIGNATURE))
-    if zipfile.is_zipfile(path) or head[:1] == bytes([PICKLE_PROTOCOL_2_OR_LATER]):
+    try:
+        with path.open("rb") as f:
+            head = f.read(len(HDF5_SIGNATURE))
+    except OSError as exc:
+        raise DatasetError(path, f"cannot be read ({exc.strerror or exc})") from None
+    if head.startswith(ZIP_SIGNATURE) or head[:1] == bytes([PICKLE_PROTOCOL_2_OR_LATER]) or zipfile.is_zipfile(path):
         return
+    if not head:
+        raise DatasetError(path, "not a NeurHal checkpoint: the file is empty")
     kind = " (it is an HDF5 file: a maps or matches store?)" if head == HDF5_SIGNATURE else ""
     raise DatasetError(path, f"not a NeurHal checkpoint: not a file torch.save writes{kind}")
 

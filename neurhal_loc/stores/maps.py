@@ -175,17 +175,24 @@ def _create_layout(f: h5py.File, attrs: dict) -> None:
         f.attrs[key] = json.dumps(value)
 
 
-def _read_attrs(f: h5py.File, path: Path) -> dict:
+READ_ADVICE = "match again into another --output"
+RESUME_ADVICE = "move it away or pass another --output"
+SHARD_ADVICE = "move it out of the shards folder: the next match run redoes its pairs"
+
+
+def _read_attrs(f: h5py.File, path: Path, advice: str = READ_ADVICE) -> dict:
+    """The store's settings; a file whose settings match did not write is one DatasetError ending in ``advice``."""
     if f.attrs.get("format") != FORMAT:
         raise DatasetError(path, "is not a neurhal-loc maps store")
     version = f.attrs.get("version")
     try:
         readable = int(version) == VERSION
     except (TypeError, ValueError):
-        raise DatasetError(path, f"has no readable maps format version ({version!r}): it is damaged; {READ_ADVICE}") from None
+        raise DatasetError(path, f"has no readable maps format version ({version!r}): it is damaged; {advice}") from None
     if not readable:
-        raise OtherSettingsError(path, f"is maps format version {version}, this neurhal-loc reads version {VERSION}",
-                                 READ_ADVICE)
+        newer = "; a newer neurhal-loc reads it" if int(version) > VERSION else ""
+        raise OtherSettingsError(path, f"is maps format version {version}, this neurhal-loc reads version {VERSION}"
+                                 f"{newer}", advice)
     attrs = {}
     for key, value in f.attrs.items():
         if key in ("format", "version"):
@@ -194,13 +201,8 @@ def _read_attrs(f: h5py.File, path: Path) -> dict:
             attrs[key] = json.loads(value)
         except (TypeError, ValueError):
             raise DatasetError(path, f"setting {key!r} is not what match writes ({str(value)[:60]!r}): the file is "
-                                     f"damaged; {READ_ADVICE}") from None
+                                     f"damaged; {advice}") from None
     return attrs
-
-
-READ_ADVICE = "match again into another --output"
-RESUME_ADVICE = "move it away or pass another --output"
-SHARD_ADVICE = "move it out of the shards folder: the next match run redoes its pairs"
 
 
 @dataclass(frozen=True)
@@ -299,7 +301,7 @@ def _recover(path: Path) -> None:
     where it goes), swapped in atomically."""
     tmp = Path(str(path) + ".recover")
     with _open_at_rest(path, RESUME_ADVICE) as src:  # our caller holds the lock
-        attrs = _read_attrs(src, path)
+        attrs = _read_attrs(src, path, RESUME_ADVICE)
         n, k, c = _committed_sizes(src)
         dst = create_new_hdf5(tmp, libver="latest")
         try:
@@ -382,7 +384,7 @@ class MapsWriter:
             return h5py.File(self.path, "a", libver="latest")
 
     def _check_settings(self, f: h5py.File, settings: dict) -> None:
-        check_same_settings(self.path, _read_attrs(f, self.path), settings)
+        check_same_settings(self.path, _read_attrs(f, self.path, RESUME_ADVICE), settings)
 
     def __contains__(self, pair: tuple[str, str]) -> bool:
         return names_to_pair(*pair) in self.keys
@@ -460,7 +462,7 @@ def _read_index(path: Path, at_rest: bool, advice: str) -> tuple[h5py.File, dict
     """A store file opened, with its attributes and committed /pairs rows; a damaged file is one DatasetError."""
     f = _open_committed(path, at_rest, advice)
     try:
-        attrs = _read_attrs(f, path)
+        attrs = _read_attrs(f, path, advice)
         n, _, _ = _committed_sizes(f)
         return f, attrs, f["pairs"][:n]
     except (OSError, KeyError) as exc:  # damaged after it was written (KeyError: a dataset is gone)
