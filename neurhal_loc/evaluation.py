@@ -172,8 +172,8 @@ def results_sources(dataset: Dataset, pairs_path: Path, results: dict[str, Path]
             try:
                 recorded = json.loads(settings.read_text())
             except (OSError, ValueError):
-                recorded = {}
-            if not isinstance(recorded, dict):  # not what localize writes: the report names no settings for it
+                recorded = None
+            if not isinstance(recorded, dict):  # unreadable, or not what localize writes: it names no settings
                 recorded = {}
             told = ("estimator", "maps_weights_id") + reported_settings(recorded.get("estimator"))
             entry.update({k: recorded[k] for k in told if recorded.get(k) is not None})

@@ -29,11 +29,15 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=2500)
     add_common_arguments(parser, frame_step=None)
     args = parser.parse_args()
-    intrinsics = tuple(float(v) for v in args.intrinsics.split(",")) if args.intrinsics else None
     try:
-        ds = load_dataset(args.dataset, args.layout, intrinsics)
-    except DatasetError as err:
+        compare(args)
+    except DatasetError as err:  # bad input or a folder of other settings: one line, as the CLI gives it
         raise SystemExit(f"error: {err}") from None
+
+
+def compare(args: argparse.Namespace) -> None:
+    intrinsics = tuple(float(v) for v in args.intrinsics.split(",")) if args.intrinsics else None
+    ds = load_dataset(args.dataset, args.layout, intrinsics)
     args.out.mkdir(parents=True, exist_ok=True)
     pairs_path = args.out / "pairs.txt"
     if not pairs_path.exists():
@@ -43,13 +47,9 @@ def main() -> None:
         pairs, overlaps = overlap_bin_pairs(frames, frames, args.pairs, args.bins)
         write_pairs(pairs_path, pairs, overlaps)
         print(f"{len(pairs)} pairs over overlap bins {args.bins}")
-    try:
-        result = compare_methods(ds, args.out, pairs_path, args.weights, installed_matchers(), args.iterations)
-    except DatasetError as err:  # bad input or a folder of other settings: one line, as the CLI gives it
-        raise SystemExit(f"error: {err}") from None
+    result = compare_methods(ds, args.out, pairs_path, args.weights, installed_matchers(), args.iterations)
     print((args.out / "report" / "report.md").read_text())
     print(f"report: {result['report']}")
-
 
 if __name__ == "__main__":
     main()

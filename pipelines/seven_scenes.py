@@ -65,14 +65,11 @@ def main() -> None:
         scene_dirs = sorted(d for d in args.root.iterdir() if (d / "TestSplit.txt").is_file())
     if not scene_dirs:
         raise SystemExit(f"{args.root}: no scene folder with a TestSplit.txt")
-    try:
+    try:  # bad input or a folder of other settings: one line, as the CLI gives it
         scenes = [load_scene(d, intrinsics, args.frame_step) for d in scene_dirs]
-    except DatasetError as err:
-        raise SystemExit(f"error: {err}") from None
-    try:
         report = compare_scenes(scenes, args.out, args.pairs_per_scene, args.bins, args.weights, installed_matchers(),
                                 args.iterations)
-    except DatasetError as err:  # bad input or a folder of other settings: one line, as the CLI gives it
+    except DatasetError as err:
         raise SystemExit(f"error: {err}") from None
     print(report.read_text())
     print(f"report over all scenes: {report}")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import pickle
-import zipfile
 from pathlib import Path
 
 import torch
@@ -37,7 +36,7 @@ def _refuse_other_file_kinds(path: Path) -> None:
             head = f.read(len(HDF5_SIGNATURE))
     except OSError as exc:
         raise DatasetError(path, f"cannot be read ({exc.strerror or exc})") from None
-    if head.startswith(ZIP_SIGNATURE) or head[:1] == bytes([PICKLE_PROTOCOL_2_OR_LATER]) or zipfile.is_zipfile(path):
+    if head.startswith(ZIP_SIGNATURE) or head[:1] == bytes([PICKLE_PROTOCOL_2_OR_LATER]):
         return
     if not head:
         raise DatasetError(path, "not a NeurHal checkpoint: the file is empty")

@@ -69,8 +69,8 @@ def settings_differences(stored: dict, settings: dict, labels: tuple[str, str] =
 
 
 def check_same_settings(path: Path, stored: dict, settings: dict) -> None:
-    """DatasetError naming ``path`` and every setting that differs, where a store made with ``stored`` cannot be
-    resumed with ``settings``."""
+    """OtherSettingsError naming ``path`` and every setting that differs, where a store made with ``stored`` cannot
+    be resumed with ``settings``."""
     detail = settings_differences(stored, settings)
     if detail:
         raise OtherSettingsError(path, f"was written with other settings ({detail})")
@@ -186,11 +186,11 @@ def _read_attrs(f: h5py.File, path: Path, advice: str = READ_ADVICE) -> dict:
         raise DatasetError(path, "is not a neurhal-loc maps store")
     version = f.attrs.get("version")
     try:
-        readable = int(version) == VERSION
+        number = int(version)
     except (TypeError, ValueError):
         raise DatasetError(path, f"has no readable maps format version ({version!r}): it is damaged; {advice}") from None
-    if not readable:
-        newer = "; a newer neurhal-loc reads it" if int(version) > VERSION else ""
+    if number != VERSION:
+        newer = "; a newer neurhal-loc reads it" if number > VERSION else ""
         raise OtherSettingsError(path, f"is maps format version {version}, this neurhal-loc reads version {VERSION}"
                                  f"{newer}", advice)
     attrs = {}

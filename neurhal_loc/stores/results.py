@@ -137,7 +137,7 @@ class ResultsWriter:
             except ValueError:
                 stored = None
             if not isinstance(stored, dict):
-                raise DatasetError(path, "is not a JSON object: it records the settings of the results beside it") from None
+                raise DatasetError(path, "is not a JSON object: it records the settings of the results beside it")
             # this run's settings only: one it does not record (another estimator's, or one removed) cannot change
             # its poses. The estimator first, so results of another estimator are refused naming it.
             for key in sorted(settings, key=lambda k: (k != "estimator", k)):

@@ -11,8 +11,8 @@ from pathlib import Path
 from ..errors import StoreWriteError
 
 # Beyond an item's own bytes: for a maps store, the partly filled chunks HDF5 rewrites elsewhere in the
-# file (about 0.5 MB over its datasets in a store made before 2026-12-25, well under it since) and its metadata cache; for a features/matches store (small
-# contiguous datasets per image or pair), its metadata.
+# file (well under 0.5 MB over its datasets at maps.py's chunk sizes) and its metadata cache; for a features/matches
+# store (small contiguous datasets per image or pair), its metadata.
 CHUNKED_MARGIN_BYTES = 2 << 20
 CONTIGUOUS_MARGIN_BYTES = 128 << 10
 
