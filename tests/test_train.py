@@ -137,7 +137,7 @@ def test_the_configs_in_the_tree_are_the_papers_network_the_shipped_chain_and_sm
     assert not load_config(configs / "neurhal-lighterglue.toml").init_from  # the shipped chain starts from the wheel
     assert sorted(p.name for p in configs.glob("*.toml")) == [  # experiments that lost live under a git tag
         "neurhal-cpu.toml", "neurhal-lighterglue-finetune.toml", "neurhal-lighterglue-lowoverlap.toml",
-        "neurhal-lighterglue.toml", "neurhal-outpaint.toml", "smoke.toml"]
+        "neurhal-lighterglue.toml", "neurhal-outpaint-hard-contrast.toml", "neurhal-outpaint.toml", "smoke.toml"]
 
 
 def test_validate_command_on_a_trained_checkpoint(small_scene_dir, tmp_path):

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
+import torch.nn.functional as F
 
 from ..covisibility import Label
 from .plane import cell_xy
@@ -52,6 +55,37 @@ def nre_loss(log_maps: torch.Tensor, cells: torch.Tensor, valid: torch.Tensor) -
         return log_maps.sum() * 0.0, stats
     nre = -read_log_maps(log_maps, torch.where(ok[..., None], cells, torch.zeros_like(cells)))
     return nre[ok].mean(), stats
+
+
+def truncated_read(log_maps: torch.Tensor, cells: torch.Tensor, log_omega: float) -> torch.Tensor:
+    """(B, N) NRE of maps (B, N, H, W) at cells (B, N, 2) as the estimator reads it (pose/nre.py truncated_nre):
+    at most ln|Omega|, and ln|Omega| outside the plane or at NaN cells (behind the camera), with no gradient there."""
+    H, W = log_maps.shape[-2:]
+    inside = inside_plane(cells, (W, H))
+    nre = -read_log_maps(log_maps.clamp(min=-log_omega), torch.where(inside[..., None], cells, torch.zeros_like(cells)))
+    return torch.where(inside, nre.clamp(max=log_omega), torch.full_like(nre, log_omega))
+
+
+def pose_contrast_loss(log_maps: torch.Tensor, cells: torch.Tensor, negative_cells: torch.Tensor, valid: torch.Tensor,
+                       keypoint_weights: torch.Tensor, temperature: float = 0.25) -> tuple[torch.Tensor, int]:
+    """How much a pair's maps, summed as the estimator sums them, prefer a wrong pose's cells ``negative_cells``
+    (B, N, 2; NaN where the pair has none) to the truth's ``cells``: softplus((NRE at the truth - NRE at the wrong
+    pose) / temperature), each NRE the ``keypoint_weights`` (B, N)-weighted mean over the valid keypoints inside the
+    plane at either, truncated as the estimator truncates it; averaged over the pairs with a negative. The NRE loss
+    scores each keypoint alone; hidden keypoints whose maps share one error all pull one wrong pose, and only a loss
+    over the pair's keypoints together sees it.
+
+    Returns (loss, number of pairs with a negative)."""
+    H, W = log_maps.shape[-2:]
+    log_omega = math.log(H * W + 1)
+    used = valid & (inside_plane(cells, (W, H)) | inside_plane(negative_cells, (W, H)))
+    has_negative = torch.isfinite(negative_cells).any(-1).any(-1) & used.any(-1)
+    if not bool(has_negative.any()):
+        return log_maps.sum() * 0.0, 0
+    weights = keypoint_weights * used
+    gap = truncated_read(log_maps, cells, log_omega) - truncated_read(log_maps, negative_cells, log_omega)
+    mean_gap = (gap * weights).sum(-1) / weights.sum(-1).clamp(min=1e-9)
+    return F.softplus(mean_gap[has_negative] / temperature).mean(), int(has_negative.sum())
 
 
 def assignment_loss(in_image_log_maps: torch.Tensor, cells: torch.Tensor, labels: torch.Tensor, valid: torch.Tensor,

@@ -28,7 +28,7 @@ class MapNetwork(nn.Module):
 
     name: ClassVar[str] = ""
     Conf: ClassVar[type]
-    losses: ClassVar[tuple[str, ...]] = ("nre_loss",)
+    losses: ClassVar[tuple[str, ...]] = ("nre_loss", "pose_contrast_loss")
     addable: ClassVar[dict[str, tuple[str, ...]]] = {}
     weightless: ClassVar[tuple[str, ...]] = ("gamma",)
     # single scalars that set how much of a term the maps take: they learn optim.nn_scale_lr_factor times faster
@@ -112,7 +112,8 @@ class MapNetwork(nn.Module):
 
     def loss(self, prediction: dict, batch: dict, optim: "OptimConfig") -> tuple[torch.Tensor, dict]:
         """(the weighted sum of the losses ``optim`` switches on, float32; the training log's figures of the step):
-        the paper's NRE loss (eq. 2) over every keypoint, and the visibility's cross-entropy where it has one."""
+        the paper's NRE loss (eq. 2) over every keypoint, the visibility's cross-entropy where it has one, and the
+        pose contrast against the estimator's wrong poses."""
         log_maps, visibility = prediction["log_maps"], prediction["visibility"]
         loss, counts = nre_loss(log_maps, batch["cells"], batch["valid"])
         total = loss * optim.nre_loss
@@ -122,6 +123,13 @@ class MapNetwork(nn.Module):
             vis = visibility_loss(visibility, targets, batch["valid"])
             total = total + optim.visibility_loss * vis
             row["visibility_loss"] = round(vis.item(), 4)
+        if optim.pose_contrast_loss:
+            from ..train.hard_negatives import hard_pose_contrast  # training's data and the estimator: not at import
+
+            plane = self.plane(batch["target"].shape[-1:-3:-1])
+            contrast, figures = hard_pose_contrast(log_maps, batch, plane, optim.pose_contrast_temperature)
+            total = total + optim.pose_contrast_loss * contrast
+            row.update(figures)
         return total, row
 
 

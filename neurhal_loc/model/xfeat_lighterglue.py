@@ -149,7 +149,7 @@ class LighterGlueHead(nn.Module):
 class XFeatLighterGlue(MapNetwork):
     name = "xfeat-lighterglue"
     Conf = XFeatLighterGlueConfig
-    losses = ("nre_loss", "visibility_loss", "assignment_loss")
+    losses = ("nre_loss", "visibility_loss", "assignment_loss", "pose_contrast_loss")
     addable = {"outpaint_layers": ("head.offimage.",)}
     # head_trainable says what learns, not what the network is: a frozen head's checkpoint fine-tunes
     weightless = ("gamma", "head_trainable", "hallucination_share")

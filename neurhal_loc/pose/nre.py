@@ -174,11 +174,18 @@ def build_correspondences(pair_maps: Sequence, references: Sequence, K_query: np
                           matches: MatchTerms | None = None) -> Correspondences:
     """From PairMaps (stores.maps) and their reference Frames, for a query with intrinsics K_query;
     ``matches`` (on the same plane) join them."""
+    points3d = [world_points(pm.keypoints, pm.depth, ref) for pm, ref in zip(pair_maps, references)]
+    return correspondences_of(pair_maps, points3d, K_query, matches)
+
+
+def correspondences_of(pair_maps: Sequence, points3d: Sequence[np.ndarray], K_query: np.ndarray,
+                       matches: MatchTerms | None = None) -> Correspondences:
+    """build_correspondences with each pair's keypoints' 3D points (N, 3) given in one frame (the world)."""
     pts, Kps, kp_ids, xys, ws = [], [], [], [], []
     offset = 0
     log_omega = float(pair_maps[0].log_omega)
-    for pm, ref in zip(pair_maps, references):
-        pts.append(world_points(pm.keypoints, pm.depth, ref))
+    for pm, X in zip(pair_maps, points3d):
+        pts.append(np.asarray(X, np.float64))
         Kp = pm.K_C @ K_query
         Kps.append(np.tile([Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2]], (len(pm.keypoints), 1)))
         W = pm.plane_size[0]

@@ -80,6 +80,10 @@ class OptimConfig:
     # assignment_loss), to fine-tune its layers (model.head_trainable) with the loss they were trained with;
     # the maps' temperature then stays as it starts.
     assignment_loss: float = 0.0
+    # Weight of the pose contrast (train/hard_negatives.py): each pair's maps, summed over its keypoints as the
+    # estimator sums them, against the wrong pose the estimator finds from them; and its temperature (mean nats)
+    pose_contrast_loss: float = 0.0
+    pose_contrast_temperature: float = 0.25
     # What that cross-entropy teaches: "identified" the covisibility label, "peak" whether the map's argmax
     # lies within 1.5 cells of the truth (model/loss.py visibility_targets)
     visibility_target: str = "identified"
@@ -114,9 +118,10 @@ class TrainConfig:
 # Values that must be above 0, or at least 0 (the rest of the numbers: any finite value of their type).
 POSITIVE = {"lr", "batch_size", "epochs", "steps_per_epoch", "keypoints_per_pair", "grid_cell", "validation_pairs",
             "checkpoint_every_steps", "halve_every_epochs", "patience_epochs", "grad_clip", "nn_scale_lr_factor",
-            "image_size", "frames", "dim", "heads", "stride", "max_minutes", "max_frame_gap"}
+            "image_size", "frames", "dim", "heads", "stride", "max_minutes", "max_frame_gap",
+            "pose_contrast_temperature"}
 AT_LEAST_0 = {"weight_decay", "warmup_epochs", "weight", "scenes", "nre_loss", "visibility_loss", "assignment_loss",
-              "gamma", "cross_layers", "outpaint_layers"}
+              "pose_contrast_loss", "gamma", "cross_layers", "outpaint_layers"}
 
 
 def _build(cls, values: object, where: Path, section: str = ""):
@@ -219,9 +224,10 @@ def config_from_dict(doc: dict, where: Path, base: Path | None = None) -> TrainC
     if "architecture" in doc:
         raise DatasetError(where, "architecture belongs in the [model] table (model.architecture)")
     cfg = _build(TrainConfig, doc, where)
-    losses = {"nre_loss": optim.nre_loss, "visibility_loss": optim.visibility_loss, "assignment_loss": optim.assignment_loss}
+    losses = {"nre_loss": optim.nre_loss, "visibility_loss": optim.visibility_loss, "assignment_loss": optim.assignment_loss,
+              "pose_contrast_loss": optim.pose_contrast_loss}
     if min(losses.values()) < 0 or not any(losses.values()):
-        raise DatasetError(where, "optim.nre_loss, optim.visibility_loss and optim.assignment_loss must be at least 0 "
+        raise DatasetError(where, "optim's losses (nre_loss, visibility_loss, assignment_loss, pose_contrast_loss) must be at least 0 "
                                   f"and not all 0, got {', '.join(f'{k} = {v!r}' for k, v in losses.items())}")
     own = architecture_class(architecture).losses
     if other := next((name for name, weight in losses.items() if weight and name not in own), None):

@@ -18,7 +18,7 @@ from ..covisibility import Label, grid_keypoints, label_keypoints
 from ..data.dataset import Dataset
 from ..data.frame import Frame
 from ..errors import DatasetError
-from ..geometry import Size, in_image, relative_pose, warp
+from ..geometry import Size, in_image, lift, relative_pose, warp
 from ..model.plane import MapPlane
 from ..covisibility import frame_overlaps
 
@@ -39,6 +39,10 @@ class PairSample:
     valid: np.ndarray  # (N,) bool, False for padding keypoints
     overlap: float
     names: tuple[str, str]
+    # What the estimator needs to pose the pair from its maps (train/hard_negatives.py): each keypoint's 3D point
+    # in the source camera (N, 3) and the target's intrinsics (3, 3) at the network size; None for a homography pair
+    points3d: np.ndarray | None = None
+    target_K: np.ndarray | None = None
 
 
 def pair_overlaps(dataset: Dataset, cache_dir: Path | None = None) -> np.ndarray:
@@ -150,6 +154,8 @@ def build_sample(
     points, valid = draw_keypoints(points, n_keypoints, rng)
     d = depth_s[points[:, 1].astype(int), points[:, 0].astype(int)]
     uv, z = warp(points, d, K_s, K_t, T)
+    # the points in the source camera: the world of a training pair, with the target's pose T
+    points3d = lift(points.astype(np.float64), d.astype(np.float64), K_s)
     cells = plane.pixel_to_cell(uv)
     cells[~(z > 1e-6)] = np.nan
     labels = label_keypoints(points, depth_s, K_s, depth_t, K_t, T)
@@ -167,6 +173,8 @@ def build_sample(
         valid=valid,
         overlap=float(overlap),
         names=(source.name, target.name),
+        points3d=points3d.astype(np.float32),
+        target_K=np.asarray(K_t, np.float64),
     )
 
 
@@ -317,6 +325,11 @@ def collate(samples: Sequence[PairSample]) -> dict[str, torch.Tensor]:
     def images(key):
         return torch.from_numpy(np.stack([getattr(s, key) for s in samples])).permute(0, 3, 1, 2).float() / 255.0
 
+    def geometry(key, shape):  # NaN for the samples without it (homography pairs)
+        return torch.from_numpy(np.stack([np.full(shape, np.nan) if getattr(s, key) is None else getattr(s, key)
+                                          for s in samples]).astype(np.float32))
+
+    n = len(samples[0].keypoints)
     return {
         "source": images("source"),
         "target": images("target"),
@@ -324,4 +337,6 @@ def collate(samples: Sequence[PairSample]) -> dict[str, torch.Tensor]:
         "cells": torch.from_numpy(np.stack([s.cells for s in samples])),
         "labels": torch.from_numpy(np.stack([s.labels for s in samples]).astype(np.int64)),
         "valid": torch.from_numpy(np.stack([s.valid for s in samples])),
+        "points3d": geometry("points3d", (n, 3)),
+        "target_K": geometry("target_K", (3, 3)),
     }
