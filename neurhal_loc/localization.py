@@ -19,7 +19,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from .data.dataset import Dataset
-from .errors import DatasetError, MissingInputError, UsageError
+from .errors import DatasetError, MissingInputError, OtherSettingsError, UsageError
 from .estimators import SHIPPED_ESTIMATORS, QueryInputs, estimator_class
 from .estimators.lo_ransac import ARGMAX_THRESHOLD_CELLS
 from .estimators.nre import ARGMAX_AGREEMENT_DEG, ARGMAX_AGREEMENT_M
@@ -258,13 +258,13 @@ def _localize_all(references, queries, groups, writer: ResultsWriter, maps, opti
     output = writer.path
     other = {rec.get("estimator") for rec in writer.done.values()} - {options.estimator}
     if other:  # results from before settings files were written
-        raise DatasetError(output, f"holds results of estimator {sorted(other)[0]}; resuming it with {options.estimator} "
-                           "would mix them: use another --output")
+        raise OtherSettingsError(output, f"holds results of estimator {sorted(other)[0]}, this run has "
+                                 f"{options.estimator}; resuming would mix them", "use another --output")
     for q, refs in groups.items():
         done = writer.done.get(q)
         if done is not None and done.get("references") != list(refs):
-            raise DatasetError(output, f"localized query {q} against {done.get('references')}, the pairs now give "
-                               f"{list(refs)}; resuming would mix them: use another --output")
+            raise OtherSettingsError(output, f"localized query {q} against {done.get('references')}, the pairs now "
+                                     f"give {list(refs)}; resuming would mix them", "use another --output")
     # a query that failed because its maps or matches were not written yet is tried again
     final = {q for q, rec in writer.done.items() if not rec.get("retry")}
     summary = LocalizeSummary(skipped=sum(q in final for q in groups))

@@ -17,7 +17,7 @@ import torch
 from click.testing import CliRunner
 
 from neurhal_loc.cli import main
-from neurhal_loc.errors import DatasetError
+from neurhal_loc.errors import DatasetError, OtherSettingsError
 from neurhal_loc.localization import LocalizeOptions, localize
 from neurhal_loc.stores.matches import read_keypoints
 from neurhal_loc.naming import lock_path, records_path
@@ -184,7 +184,9 @@ def test_resuming_localize_with_other_settings_or_references_is_refused(small_sc
     with pytest.raises(DatasetError, match="made with min_support = 12, this run has 20"):
         localize(ds, ds, pairs, out, LocalizeOptions("nre", p3p_iterations=300, min_support=20, maps=maps))
     other_ref = next(f.name for f in ds.frames if f.name not in (pairs[0][0], pairs[0][1]))
-    with pytest.raises(DatasetError, match=f"localized query {pairs[0][0]} against"):
+    # one refusal of other settings, with its advice, as every store's (errors.OtherSettingsError)
+    with pytest.raises(OtherSettingsError, match=f"localized query {pairs[0][0]} against .*resuming would mix them; use "
+                       "another --output"):
         localize(ds, ds, [(pairs[0][0], other_ref), *pairs[1:]], out, LocalizeOptions("nre", p3p_iterations=300, maps=maps))
     summary = localize(ds, ds, pairs, out, LocalizeOptions("nre", p3p_iterations=300, maps=maps))  # same settings
     assert summary.skipped == 2 and summary.localized + len(summary.failed) == 1
@@ -584,8 +586,8 @@ def test_a_results_file_records_the_settings_its_estimator_reads_and_no_other(tm
     assert nre["argmax_agreement"] is True and "ransac_min_inlier_ratio" in nre and "auto_min_inliers" not in nre
 
 
-@pytest.mark.parametrize("text", ["not json", "[1, 2]"])
-def test_a_settings_file_that_is_not_a_json_object_is_refused_naming_it(text, small_scene_dir, tmp_path):
+@pytest.mark.parametrize("text, problem", [("not json", "is not JSON:"), ("[1, 2]", "is not a JSON object")])
+def test_a_settings_file_that_is_not_a_json_object_is_refused_naming_it(text, problem, small_scene_dir, tmp_path):
     """Resuming beside a settings file that is not an object (damaged, or written by another tool) is a clear error
     naming it, and the finished results stay as they were."""
     from neurhal_loc.data import load_dataset
@@ -599,6 +601,6 @@ def test_a_settings_file_that_is_not_a_json_object_is_refused_naming_it(text, sm
     localize(ds, ds, pairs[:2], out, LocalizeOptions("lo-ransac", maps=maps))
     before = out.read_text()
     settings_path(out).write_text(text)
-    with pytest.raises(DatasetError, match="is not a JSON object") as err:
+    with pytest.raises(DatasetError, match=problem) as err:
         localize(ds, ds, pairs, out, LocalizeOptions("lo-ransac", maps=maps))
     assert str(settings_path(out)) in str(err.value) and out.read_text() == before

@@ -135,7 +135,7 @@ class ResultsWriter:
             try:
                 stored = json.loads(path.read_text())
             except ValueError:
-                stored = None
+                raise DatasetError(path, "is not JSON: it records the settings of the results beside it") from None
             if not isinstance(stored, dict):
                 raise DatasetError(path, "is not a JSON object: it records the settings of the results beside it")
             # this run's settings only: one it does not record (another estimator's, or one removed) cannot change
