@@ -51,5 +51,6 @@ def compare(args: argparse.Namespace) -> None:
     print((args.out / "report" / "report.md").read_text())
     print(f"report: {result['report']}")
 
+
 if __name__ == "__main__":
     main()

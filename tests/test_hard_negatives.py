@@ -55,14 +55,7 @@ def test_maps_peaked_at_the_truth_give_no_negative_and_maps_of_another_pose_give
     none = estimator_negatives(_blob_maps(sample.cells, plane), batch, plane, estimator)
     assert torch.isnan(none).all()
 
-    turn = np.deg2rad(12.0)  # the target camera turned about its vertical axis and moved 0.3 m sideways
-    other = np.eye(4)
-    other[:3, :3] = [[np.cos(turn), 0, np.sin(turn)], [0, 1, 0], [-np.sin(turn), 0, np.cos(turn)]]
-    other[0, 3] = 0.3
-    T = other @ relative_pose(target.cam_from_world, source.cam_from_world)
-    uv, z = project(transform_points(T, sample.points3d.astype(np.float64)), target.intrinsics(SIZE))
-    wrong = plane.pixel_to_cell(uv)
-    wrong[~(z > 1e-6)] = np.nan
+    wrong = _cells_at_another_pose(source, target, sample, plane)
     found = estimator_negatives(_blob_maps(wrong, plane), batch, plane, estimator)[0].numpy()
     ok = sample.valid & plane.contains(wrong)
     assert ok.sum() > 100
@@ -70,11 +63,28 @@ def test_maps_peaked_at_the_truth_give_no_negative_and_maps_of_another_pose_give
     assert np.median(np.linalg.norm(found[ok] - sample.cells[ok], axis=1)) > 3.0
 
 
+def _cells_at_another_pose(source, target, sample, plane: MapPlane) -> np.ndarray:
+    """The sample's keypoints' cells with the target camera turned 12 deg about its vertical axis and moved 0.3 m
+    sideways."""
+    turn = np.deg2rad(12.0)
+    other = np.eye(4)
+    other[:3, :3] = [[np.cos(turn), 0, np.sin(turn)], [0, 1, 0], [-np.sin(turn), 0, np.cos(turn)]]
+    other[0, 3] = 0.3
+    T = other @ relative_pose(target.cam_from_world, source.cam_from_world)
+    uv, z = project(transform_points(T, sample.points3d.astype(np.float64)), target.intrinsics(SIZE))
+    wrong = plane.pixel_to_cell(uv)
+    wrong[~(z > 1e-6)] = np.nan
+    return wrong
+
+
 def test_a_pair_without_3d_points_has_no_negative(real_pair):
-    _, _, sample, plane = real_pair
+    """Maps that give a negative with the pair's 3D points give none without them (a homography pair's)."""
+    source, target, sample, plane = real_pair
+    maps = _blob_maps(_cells_at_another_pose(source, target, sample, plane), plane)
     batch = collate([sample])
-    batch["points3d"][:] = float("nan")  # as a homography pair has
-    assert torch.isnan(estimator_negatives(_blob_maps(sample.cells, plane), batch, plane, training_estimator())).all()
+    assert torch.isfinite(estimator_negatives(maps, batch, plane, training_estimator())).any()
+    batch["points3d"][:] = float("nan")
+    assert torch.isnan(estimator_negatives(maps, batch, plane, training_estimator())).all()
 
 
 B, N, H, W = 2, 50, 20, 28

@@ -124,7 +124,7 @@ class MapNetwork(nn.Module):
             total = total + optim.visibility_loss * vis
             row["visibility_loss"] = round(vis.item(), 4)
         if optim.pose_contrast_loss:
-            from ..train.hard_negatives import hard_pose_contrast  # training's data and the estimator: not at import
+            from ..train.hard_negatives import hard_pose_contrast  # model/ reaches into train/ only where it trains
 
             plane = self.plane(batch["target"].shape[-1:-3:-1])
             contrast, figures = hard_pose_contrast(log_maps, batch, plane, optim.pose_contrast_temperature)

@@ -68,19 +68,13 @@ def project_pair(nll: np.ndarray, points3d: np.ndarray, K_target: np.ndarray, pl
     step = log_omega / 255  # the store's quantisation, read back as localize reads it
     pair = PairMaps("", "", "", np.zeros((len(nll), 2), np.float32), points3d[:, 2].astype(np.float32), plane.K_C,
                     plane.size, log_omega, index, [v.astype(np.float32) * step for v in values])
-    pair = divide_shared_prior(pair, plane.image_size)
-    result = estimator.estimate(correspondences_of([pair], [points3d], K_target))
-    pose = result.cam_from_world
+    c = correspondences_of([divide_shared_prior(pair, plane.image_size)], [points3d], K_target)
+    pose = estimator.estimate(c).cam_from_world
     if pose is None:
         return None
-    cells, z = project_cells(pose[:3, :3], pose[:3, 3], points3d, _cell_intrinsics(plane, K_target, len(points3d)))
+    cells, z = project_cells(pose[:3, :3], pose[:3, 3], c.points3d, c.Kp)
     cells[~(z > 1e-4)] = np.nan
     return cells
-
-
-def _cell_intrinsics(plane: MapPlane, K_target: np.ndarray, n: int) -> np.ndarray:
-    Kp = plane.K_C @ K_target
-    return np.tile([Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2]], (n, 1))
 
 
 def hard_pose_contrast(log_maps: torch.Tensor, batch: dict, plane: MapPlane, temperature: float
